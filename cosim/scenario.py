@@ -1,0 +1,421 @@
+"""Scenario files: TOML parsed into frozen dataclasses at load time.
+
+Every key is checked when the file is loaded: an unknown key, a wrong type or a missing file is a
+``ScenarioError`` that names the key path (and the nearest valid key), so nothing runs on a bad
+scenario. Units: seconds, hertz and the plant's own units (those of its model description).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cosim.errors import ScenarioError
+
+__all__ = [
+    "Limiter",
+    "PlantConfig",
+    "ExcitationConfig",
+    "ImitatorConfig",
+    "ControllerConfig",
+    "BaselineConfig",
+    "ValidationConfig",
+    "SweepConfig",
+    "Scenario",
+    "load_scenario",
+    "parse_scenario",
+    "section_hash",
+]
+
+
+@dataclass(frozen=True)
+class Limiter:
+    """One limiter of the plant: a state variable clamped to [lower, upper].
+
+    ``activity`` optionally names an FMU output that is 1 while the limiter is active; without it
+    the recorder detects the limiter from the state reaching its bound.
+    """
+
+    name: str
+    variable: str
+    lower: float
+    upper: float
+    activity: str = ""
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The plant FMU and how it is used.
+
+    ``fmu`` is the name of one of our plants (``"HydraulicDrive"``) or a path, relative to the
+    scenario file; after loading, a path is absolute. ``states`` are read back as the full state
+    vector (n_x), ``inputs`` are set (n_u), ``outputs`` are the controlled outputs (n_y; the first
+    is the one the metrics speak of). ``input_min``/``input_max`` are the actuator limits (n_u).
+    """
+
+    fmu: str
+    inputs: tuple[str, ...]
+    states: tuple[str, ...]
+    outputs: tuple[str, ...]
+    input_min: tuple[float, ...]
+    input_max: tuple[float, ...]
+    ts: float
+    fmi_version: int = 2
+    interface: str = "cs"
+    step_size: float = 0.0
+    limiters: tuple[Limiter, ...] = ()
+    parameters: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ExcitationConfig:
+    """Excitation runs (paper section 4): sines and meanders over amplitude x frequency ladders.
+
+    ``amplitudes`` empty lets the recorder choose them per category; ``frequencies`` in Hz,
+    ``duration`` in s per run; ``interface`` empty takes the plant's.
+    """
+
+    signals: tuple[str, ...] = ("sine", "meander")
+    frequencies: tuple[float, ...] = (0.2, 0.5, 1.0, 2.0, 5.0)
+    amplitudes: tuple[float, ...] = ()
+    offsets: tuple[float, ...] = (0.0,)
+    duration: float = 5.0
+    runs_per_category: int = 10
+    interface: str = ""
+    workers: int = 2
+    test_fraction: float = 0.1
+
+
+@dataclass(frozen=True)
+class ImitatorConfig:
+    """Neural imitator of the plant (paper section 3, eq. 7, and section 5 items 2-3).
+
+    ``hidden`` empty takes eq. 7: 4 n_sat + 2 n_lin ReLU neurons in one layer. ``linear`` > 0 puts
+    a first hidden layer of that many neurons without activation ahead of them (the paper's
+    HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``.
+    """
+
+    mode: str = "state"
+    hidden: tuple[int, ...] = ()
+    linear: int = 0
+    epochs: int = 400
+    batch_size: int = 512
+    learning_rate: float = 3e-3
+    target_loss: float = 0.0
+    patience: int = 40
+    lbfgs: bool = True
+    dtype: str = "float64"
+    search: bool = False
+    search_steps: int = 4
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Neural controller trained through the frozen imitator (paper section 5 item 4).
+
+    ``initial_min``/``initial_max`` bound the initial states drawn for training (n_x each; empty
+    takes the validation ranges). ``loss``: ``"itae"`` (time-weighted absolute error, the default
+    for regulation), ``"mse"`` (tracking). ``horizon`` in s. ``warm_start`` is ``"lqr"`` or
+    ``"none"``.
+    """
+
+    mode: str = "regulation"
+    hidden: tuple[int, ...] = (24, 8)
+    activation: str = "leaky_relu"
+    zero_at_origin: bool = True
+    loss: str = "itae"
+    effort_weight: float = 0.0
+    horizon: float = 3.0
+    initial_min: tuple[float, ...] = ()
+    initial_max: tuple[float, ...] = ()
+    reference_min: float = 0.0
+    reference_max: float = 0.0
+    n_train: int = 256
+    n_holdout: int = 64
+    epochs: int = 300
+    batch_size: int = 64
+    learning_rate: float = 3e-3
+    warm_start: str = "lqr"
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """LQR baseline on the linear model without limiters.
+
+    ``linear_model``: ``"linearize"`` (Model Exchange derivatives of the FMU at the origin, limiters
+    inactive) or ``"given"`` (continuous-time ``a`` (n_x x n_x) and ``b`` (n_x x n_u) below).
+    ``q``/``r`` are diagonals; empty takes Bryson's rule from ``state_max``/``input_max`` (empty:
+    the limiter bounds, the validation initial deviations and the actuator limits).
+    """
+
+    linear_model: str = "linearize"
+    a: tuple[tuple[float, ...], ...] = ()
+    b: tuple[tuple[float, ...], ...] = ()
+    q: tuple[float, ...] = ()
+    r: tuple[float, ...] = ()
+    state_max: tuple[float, ...] = ()
+    input_max: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Closed-loop validation on the real FMU.
+
+    ``initial_state`` is the test case (n_x); ``n_random`` further initial states are drawn from
+    ``random_min``/``random_max`` (n_x each; empty takes the controller's training ranges).
+    ``duration`` in s, ``bands`` as fractions of the initial deviation.
+    """
+
+    initial_state: tuple[float, ...] = ()
+    duration: float = 5.0
+    bands: tuple[float, ...] = (0.02, 0.05)
+    n_random: int = 200
+    random_min: tuple[float, ...] = ()
+    random_max: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Monte-Carlo robustness sweep: parameter spreads in percent, by FMU parameter name."""
+
+    n_variations: int = 100
+    spread_percent: dict[str, float] = field(default_factory=dict)
+    scheduler: str = ""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole scenario. ``path`` is the file it came from, ``hash`` the sha256 of its content."""
+
+    name: str
+    plant: PlantConfig
+    seed: int = 0
+    output: str = "runs"
+    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
+    imitator: ImitatorConfig = field(default_factory=ImitatorConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    baseline: BaselineConfig = field(default_factory=BaselineConfig)
+    validation: ValidationConfig = field(default_factory=ValidationConfig)
+    sweep: SweepConfig = field(default_factory=SweepConfig)
+    path: str = ""
+    hash: str = ""
+
+    @property
+    def run_dir(self) -> Path:
+        """The run folder ``<output>/<name>``."""
+        return Path(self.output) / self.name
+
+
+_INTERNAL = {"path", "hash"}
+_CHOICES = {
+    "plant.interface": ("cs", "me"),
+    "plant.fmi_version": (2, 3),
+    "excitation.interface": ("", "cs", "me"),
+    "imitator.mode": ("state", "delay"),
+    "imitator.dtype": ("float32", "float64"),
+    "controller.mode": ("regulation", "tracking"),
+    "controller.activation": ("leaky_relu", "relu", "tanh"),
+    "controller.loss": ("itae", "iae", "mse"),
+    "controller.warm_start": ("lqr", "none"),
+    "baseline.linear_model": ("linearize", "given"),
+}
+_SIGNALS = ("sine", "meander")
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        return f"list of {_type_name(args[0])}"
+    if origin is dict:
+        return "table of numbers"
+    if dataclasses.is_dataclass(tp):
+        return "table"
+    return {float: "number", int: "integer", str: "string", bool: "boolean"}.get(tp, str(tp))
+
+
+def _convert(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it in the dataclass's form."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError("unions are not used in the schema")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ScenarioError(f"expected a table, got {type(value).__name__}", key)
+        return _build(tp, value, key)
+    if origin is tuple:
+        (item,) = typing.get_args(tp)[:1]
+        if not isinstance(value, list):
+            raise ScenarioError(f"expected a {_type_name(tp)}, got {type(value).__name__}", key)
+        return tuple(_convert(v, item, f"{key}[{i}]") for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"expected a table, got {type(value).__name__}", key)
+        return {str(k): _convert(v, float, f"{key}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"expected true or false, got {value!r}", key)
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"expected an integer, got {value!r}", key)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"expected a number, got {value!r}", key)
+        if not math.isfinite(value):
+            raise ScenarioError(f"expected a finite number, got {value!r}", key)
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"expected a string, got {value!r}", key)
+        return value
+    raise TypeError(f"unsupported schema type {tp!r}")
+
+
+def _build(cls: type, table: dict, prefix: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _INTERNAL}
+    for key in table:
+        if key not in fields:
+            path = f"{prefix}.{key}" if prefix else key
+            near = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f"; did you mean '{near[0]}'?" if near else f"; valid keys: {', '.join(fields)}"
+            raise ScenarioError(f"unknown key '{key}'{hint}", path)
+    kwargs = {}
+    for name, f in fields.items():
+        path = f"{prefix}.{name}" if prefix else name
+        if name in table:
+            kwargs[name] = _convert(table[name], hints[name], path)
+            choices = _CHOICES.get(path)
+            if choices is not None and kwargs[name] not in choices:
+                raise ScenarioError(
+                    f"{kwargs[name]!r} is not one of {', '.join(map(repr, choices))}", path
+                )
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(f"missing required key '{name}'", path)
+    return cls(**kwargs)
+
+
+def _check(s: Scenario) -> None:
+    """Cross-field checks that the types alone do not catch."""
+    p = s.plant
+    n_x, n_u = len(p.states), len(p.inputs)
+    if n_x == 0:
+        raise ScenarioError("at least one state is needed", "plant.states")
+    if n_u == 0:
+        raise ScenarioError("at least one input is needed", "plant.inputs")
+    if not p.outputs:
+        raise ScenarioError("at least one controlled output is needed", "plant.outputs")
+    if p.ts <= 0:
+        raise ScenarioError(f"the sample period must be positive, got {p.ts}", "plant.ts")
+    if p.step_size < 0 or p.step_size > p.ts:
+        raise ScenarioError("step_size must lie in [0, ts] (0 takes the FMU's default)",
+                            "plant.step_size")
+    for key, vec, n in (("plant.input_min", p.input_min, n_u), ("plant.input_max", p.input_max, n_u)):
+        if len(vec) != n:
+            raise ScenarioError(f"expected {n} values (one per input), got {len(vec)}", key)
+    for i, (lo, hi) in enumerate(zip(p.input_min, p.input_max)):
+        if not lo < hi:
+            raise ScenarioError(f"input_min {lo} is not below input_max {hi}", f"plant.input_max[{i}]")
+    for i, lim in enumerate(p.limiters):
+        if not lim.lower < lim.upper:
+            raise ScenarioError(f"lower {lim.lower} is not below upper {lim.upper}",
+                                f"plant.limiters[{i}].upper")
+        if lim.variable not in p.states:
+            raise ScenarioError(f"limited variable '{lim.variable}' is not among plant.states "
+                                f"({', '.join(p.states)})", f"plant.limiters[{i}].variable")
+    names = [lim.name for lim in p.limiters]
+    if len(set(names)) != len(names):
+        raise ScenarioError("limiter names must be unique", "plant.limiters")
+    e = s.excitation
+    for i, sig in enumerate(e.signals):
+        if sig not in _SIGNALS:
+            raise ScenarioError(f"unknown signal {sig!r}; one of {', '.join(_SIGNALS)}",
+                                f"excitation.signals[{i}]")
+    if e.duration <= 0:
+        raise ScenarioError("must be positive", "excitation.duration")
+    if not 0 < e.test_fraction < 1:
+        raise ScenarioError("must lie strictly between 0 and 1", "excitation.test_fraction")
+    if e.workers < 1:
+        raise ScenarioError("must be at least 1", "excitation.workers")
+    if any(f <= 0 for f in e.frequencies):
+        raise ScenarioError("frequencies must be positive", "excitation.frequencies")
+    for key, vec in (("controller.initial_min", s.controller.initial_min),
+                     ("controller.initial_max", s.controller.initial_max),
+                     ("validation.initial_state", s.validation.initial_state),
+                     ("validation.random_min", s.validation.random_min),
+                     ("validation.random_max", s.validation.random_max),
+                     ("baseline.q", s.baseline.q),
+                     ("baseline.state_max", s.baseline.state_max)):
+        if vec and len(vec) != n_x:
+            raise ScenarioError(f"expected {n_x} values (one per state), got {len(vec)}", key)
+    for key, vec in (("baseline.r", s.baseline.r), ("baseline.input_max", s.baseline.input_max)):
+        if vec and len(vec) != n_u:
+            raise ScenarioError(f"expected {n_u} values (one per input), got {len(vec)}", key)
+    if s.baseline.linear_model == "given":
+        b = s.baseline
+        if len(b.a) != n_x or any(len(row) != n_x for row in b.a):
+            raise ScenarioError(f"expected a {n_x} x {n_x} matrix", "baseline.a")
+        if len(b.b) != n_x or any(len(row) != n_u for row in b.b):
+            raise ScenarioError(f"expected a {n_x} x {n_u} matrix", "baseline.b")
+    if s.validation.duration <= 0:
+        raise ScenarioError("must be positive", "validation.duration")
+    if s.controller.horizon <= 0:
+        raise ScenarioError("must be positive", "controller.horizon")
+
+
+def section_hash(obj: Any) -> str:
+    """sha256 of a dataclass (or plain value) in canonical JSON: stable across runs and comments."""
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def parse_scenario(table: dict, path: str | Path = "", base_dir: str | Path | None = None) -> Scenario:
+    """Build a ``Scenario`` from a parsed TOML table.
+
+    A plant ``fmu`` that contains a path separator or ends in ``.fmu`` is taken as a file relative
+    to ``base_dir`` (default: the scenario file's folder) and must exist.
+    """
+    path = str(path)
+    try:
+        scenario = _build(Scenario, table, "")
+        if base_dir is None:
+            base_dir = Path(path).parent if path else Path.cwd()
+        fmu = scenario.plant.fmu
+        if fmu.endswith(".fmu") or "/" in fmu or "\\" in fmu:
+            resolved = (Path(base_dir) / fmu).resolve()
+            if not resolved.is_file():
+                raise ScenarioError(f"FMU file not found: {resolved}", "plant.fmu")
+            scenario = dataclasses.replace(
+                scenario, plant=dataclasses.replace(scenario.plant, fmu=str(resolved)))
+        _check(scenario)
+    except ScenarioError as err:
+        if path and err.path is None:
+            raise ScenarioError(err.reason, key=err.key, path=path) from None
+        raise
+    canonical = dataclasses.replace(scenario, path="", hash="")
+    return dataclasses.replace(scenario, path=path, hash=section_hash(canonical))
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and check a scenario TOML file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"scenario file not found: {path}")
+    try:
+        table = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ScenarioError(f"not valid TOML: {err}", path=str(path)) from None
+    return parse_scenario(table, path=str(path))
