@@ -1,0 +1,102 @@
+"""Closed-loop quality figures of plants.md "Metrics", on the sample grid.
+
+Every figure speaks of the first controlled output (phi for the HydraulicDrive). Bands are fractions
+of the initial deviation ``|y0|``; a run that ends outside a band never settled in it (infinite
+settling time).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["band_label", "compute_metrics", "settling_time"]
+
+
+def band_label(band: float) -> str:
+    """The key a band goes by in the metrics: ``0.02 -> "2%"``."""
+    return f"{100.0 * band:g}%"
+
+
+def settling_time(t: np.ndarray, y: np.ndarray, bound: float) -> float:
+    """First sample time after which ``|y| <= bound`` for the rest of the run.
+
+    ``t``, ``y`` (N+1,). The time of the sample after the last exit from the band; 0 when the run
+    never leaves it, ``inf`` when its last sample lies outside.
+    """
+    outside = np.flatnonzero(np.abs(y) > bound)
+    if outside.size == 0:
+        return 0.0
+    last = int(outside[-1])
+    if last == len(y) - 1:
+        return math.inf
+    return float(t[last + 1])
+
+
+def _trapezoid(f: np.ndarray, t: np.ndarray) -> float:
+    return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(t)))
+
+
+def compute_metrics(
+    t: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    active: np.ndarray,
+    *,
+    y0: float | None = None,
+    bands: tuple[float, ...] = (0.02, 0.05),
+    limiter_names: tuple[str, ...] = (),
+) -> dict:
+    """Metrics of one closed-loop run.
+
+    ``t`` (N+1,) s; ``y`` (N+1,) or (N+1, n_y), only the first column counts; ``u`` (N,) or
+    (N, n_u); ``active`` (N+1, n_lim) bool, limiter j active at t[k] (may have 0 columns).
+    ``y0`` is the initial deviation the bands and the overshoot refer to (default ``y[0]``).
+
+    Returns a JSON-ready dict (infinite settling times as ``math.inf``):
+    ``settling_time`` {band label: s}, ``settled`` {band label: bool}, ``overshoot`` (largest
+    excursion of opposite sign to y0, fraction of |y0|; 0 if none), ``iae`` and ``itae``
+    (trapezoidal on the grid, units of y times s and s^2), ``peak`` (the value of y of largest
+    magnitude, signed), ``max_abs_u``, ``limiter_time`` {name: s, a limiter counted active over
+    [t[k], t[k+1]) when active at t[k]} and ``limiter_hit`` {name: bool}.
+    """
+    t = np.asarray(t, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if y.ndim == 2:
+        y = y[:, 0]
+    u = np.asarray(u, dtype=float)
+    active = np.asarray(active, dtype=bool)
+    if active.ndim == 1:
+        active = active[:, None]
+    if t.ndim != 1 or y.shape != t.shape:
+        raise ValueError(f"t and y must have the same length, got {t.shape} and {y.shape}")
+    if u.shape[0] != t.size - 1:
+        raise ValueError(f"u must have one row fewer than t ({t.size - 1}), got {u.shape[0]}")
+    if active.shape[0] != t.size:
+        raise ValueError(f"active must have one row per sample ({t.size}), got {active.shape[0]}")
+    names = tuple(limiter_names) or tuple(f"limiter{j}" for j in range(active.shape[1]))
+    if len(names) != active.shape[1]:
+        raise ValueError(f"{len(names)} limiter names for {active.shape[1]} activity columns")
+
+    y0 = float(y[0] if y0 is None else y0)
+    scale = abs(y0)
+    settling = {band_label(b): settling_time(t, y, b * scale) for b in bands}
+    if y0 != 0.0:
+        opposite = -math.copysign(1.0, y0) * y
+        overshoot = max(0.0, float(opposite.max())) / scale
+    else:
+        overshoot = math.inf if np.any(y != 0.0) else 0.0
+    abs_y = np.abs(y)
+    dt = np.diff(t)
+    return {
+        "settling_time": settling,
+        "settled": {k: math.isfinite(v) for k, v in settling.items()},
+        "overshoot": overshoot,
+        "iae": _trapezoid(abs_y, t),
+        "itae": _trapezoid(t * abs_y, t),
+        "peak": float(y[int(np.argmax(abs_y))]),
+        "max_abs_u": float(np.max(np.abs(u))) if u.size else 0.0,
+        "limiter_time": {n: float(np.sum(dt[active[:-1, j]])) for j, n in enumerate(names)},
+        "limiter_hit": {n: bool(np.any(active[:, j])) for j, n in enumerate(names)},
+    }
