@@ -1,0 +1,257 @@
+"""The run report: one self-contained HTML file, plus the closed-loop plot and the summary table.
+
+The report is built from the stage manifests of a run folder (see ``cosim.pipeline``), so it needs
+nothing but the folder. A manifest's ``summary`` may hold, by convention:
+
+- ``figures``: ``[{"file": "fidelity_linear.png", "caption": "..."}]``, PNG files of the stage,
+  embedded as base64 so that the page reads offline;
+- ``tables``: ``[{"title": "...", "columns": [...], "rows": [[...], ...]}]``;
+- ``artifacts``: ``{"controller ONNX": "controller.onnx"}``, the files a user looks for;
+- ``comparison``: ``{"network": metrics, "LQR": metrics}`` with metrics as
+  ``cosim.metrics.compute_metrics`` returns them (the validate stage): the headline table.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import os
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_report", "format_comparison", "comparison_rows", "plot_closed_loop"]
+
+STAGE_ORDER = ("record", "imitator", "controller", "export", "validate", "report")
+
+_CSS = """
+body { font-family: system-ui, sans-serif; max-width: 70rem; margin: 2rem auto; padding: 0 1rem;
+       color: #222; }
+h1 { font-size: 1.6rem; } h2 { font-size: 1.25rem; border-bottom: 1px solid #ccc; margin-top: 2rem; }
+table { border-collapse: collapse; margin: 0.8rem 0; }
+th, td { border: 1px solid #ccc; padding: 0.25rem 0.6rem; text-align: right; }
+th:first-child, td:first-child { text-align: left; }
+th { background: #f2f2f2; }
+figure { margin: 1rem 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
+figcaption { font-size: 0.9rem; color: #555; }
+code { font-size: 0.85rem; word-break: break-all; }
+.muted { color: #777; font-size: 0.9rem; }
+"""
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
+        if math.isinf(value):
+            return "never" if value > 0 else "-inf"
+        if math.isnan(value):
+            return "n/a"
+        return f"{value:.{digits}g}"
+    return str(value)
+
+
+def comparison_rows(comparison: dict) -> tuple[list[str], list[list]]:
+    """Columns and rows of the network-vs-LQR table from ``{label: compute_metrics(...)}``.
+
+    Settling times in s, overshoot in % of the initial deviation, IAE in units of y times s,
+    limiter time in s per limiter.
+    """
+    if not comparison:
+        return [], []
+    first = next(iter(comparison.values()))
+    bands = list(first.get("settling_time", {}))
+    limiters = list(first.get("limiter_time", {}))
+    columns = (["controller"] + [f"settling {b} (s)" for b in bands]
+               + ["overshoot (%)", "IAE", "max |u|"] + [f"at {n} (s)" for n in limiters])
+    rows = []
+    for label, m in comparison.items():
+        rows.append([label] + [m["settling_time"][b] for b in bands]
+                    + [100.0 * m["overshoot"], m["iae"], m.get("max_abs_u", math.nan)]
+                    + [m["limiter_time"][n] for n in limiters])
+    return columns, rows
+
+
+def format_comparison(summary: dict) -> str:
+    """The headline table as text (what ``cosim run`` prints); empty when there is nothing to show.
+
+    ``summary`` is the validate stage's summary (its ``comparison`` entry is used).
+    """
+    columns, rows = comparison_rows(summary.get("comparison", {}))
+    if not rows:
+        return ""
+    cells = [columns] + [[_fmt(v) for v in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
+
+    def line(r: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+
+    title = summary.get("comparison_title", "closed loop on the FMU")
+    return "\n".join([title, line(cells[0]), "  ".join("-" * w for w in widths)]
+                     + [line(r) for r in cells[1:]])
+
+
+def plot_closed_loop(t: np.ndarray, runs: dict[str, dict], path: Path, *,
+                     output_name: str = "y", input_name: str = "u",
+                     bands: tuple[float, ...] = (0.02, 0.05), title: str = "") -> Path:
+    """The paper's Fig. 11: controlled output and control signal of each controller, one plot.
+
+    ``t`` (N+1,) s; ``runs[label]`` holds ``y`` (N+1,) the controlled output and ``u`` (N,) the
+    control signal (held over each sample). The settling bands are drawn around zero as fractions
+    of the first run's initial deviation. Writes a PNG atomically; returns ``path``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(t, dtype=float)
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
+                                     gridspec_kw={"height_ratios": [2, 1]})
+    styles = ["-", "--", "-.", ":"]
+    y0 = None
+    for i, (label, run) in enumerate(runs.items()):
+        y = np.asarray(run["y"], dtype=float).reshape(len(t), -1)[:, 0]
+        u = np.asarray(run["u"], dtype=float).reshape(len(t) - 1, -1)[:, 0]
+        y0 = y[0] if y0 is None else y0
+        ax_y.plot(t, y, styles[i % len(styles)], label=label)
+        ax_u.step(t[:-1], u, styles[i % len(styles)], where="post", label=label)
+    for b in bands:
+        if y0:
+            ax_y.axhspan(-b * abs(y0), b * abs(y0), color="0.85", alpha=0.5, lw=0)
+    ax_y.axhline(0.0, color="0.5", lw=0.8)
+    ax_y.set_ylabel(output_name)
+    ax_y.legend()
+    ax_y.grid(alpha=0.3)
+    ax_u.set_ylabel(input_name)
+    ax_u.set_xlabel("t (s)")
+    ax_u.grid(alpha=0.3)
+    if title:
+        ax_y.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+def _table(columns: list[str], rows: list[list]) -> str:
+    head = "".join(f"<th>{html.escape(str(c))}</th>" for c in columns)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(_fmt(v))}</td>" for v in row) + "</tr>"
+                   for row in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _figure(path: Path, caption: str) -> str:
+    if not path.is_file():
+        return f'<p class="muted">missing figure: <code>{html.escape(str(path))}</code></p>'
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    return (f'<figure><img alt="{html.escape(caption)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+
+
+def _read_manifests(run_dir: Path) -> dict[str, dict]:
+    manifests = {}
+    names = list(STAGE_ORDER) + sorted(p.name for p in run_dir.iterdir()
+                                       if p.is_dir() and p.name not in STAGE_ORDER)
+    for name in names:
+        try:
+            manifests[name] = json.loads((run_dir / name / "manifest.json").read_text())
+        except (OSError, ValueError):
+            continue
+    return manifests
+
+
+def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
+                 title: str | None = None) -> Path:
+    """Write the HTML report of the run folder ``run_dir``; return its path.
+
+    Default ``out_path``: ``<run_dir>/report/report.html``. The page embeds every figure (base64),
+    so it reads offline, and links each artifact by its path relative to the page.
+    """
+    from cosim.errors import CosimError
+
+    run_dir = Path(run_dir).resolve()
+    if not run_dir.is_dir():
+        raise CosimError(f"run folder not found: {run_dir}")
+    out_path = Path(out_path) if out_path is not None else run_dir / "report" / "report.html"
+    out_path = out_path.resolve()
+    manifests = _read_manifests(run_dir)
+    if not manifests:
+        raise CosimError(f"no finished stage in {run_dir} (no */manifest.json): nothing to report")
+    first = next(iter(manifests.values()))
+    name = first.get("scenario") or run_dir.name
+    parts = [f"<h1>{html.escape(title or f'cosim run: {name}')}</h1>",
+             f'<p class="muted">scenario hash <code>{html.escape(str(first.get("scenario_hash", "")))}'
+             f"</code>, seed {html.escape(str(first.get('seed')))}, written "
+             f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}</p>"]
+
+    validate = manifests.get("validate", {}).get("summary", {})
+    columns, rows = comparison_rows(validate.get("comparison", {}))
+    if rows:
+        parts.append(f"<h2>{html.escape(validate.get('comparison_title', 'Closed loop on the FMU'))}</h2>")
+        parts.append(_table(columns, rows))
+
+    for stage, manifest in manifests.items():
+        summary = manifest.get("summary", {})
+        stage_dir = run_dir / stage
+        section = []
+        for table in summary.get("tables", []):
+            section.append(f"<h3>{html.escape(table.get('title', ''))}</h3>")
+            section.append(_table(table["columns"], table["rows"]))
+        for fig in summary.get("figures", []):
+            section.append(_figure(stage_dir / fig["file"], fig.get("caption", fig["file"])))
+        if section:
+            parts.append(f"<h2>{html.escape(stage)}</h2>")
+            parts.extend(section)
+
+    parts.append("<h2>Where the artifacts are</h2>")
+    rows = []
+    for stage, manifest in manifests.items():
+        for label, rel in manifest.get("summary", {}).get("artifacts", {}).items():
+            rows.append((stage, label, run_dir / stage / rel))
+    if rows:
+        parts.append("<table><thead><tr><th>stage</th><th>artifact</th><th>file</th></tr></thead><tbody>")
+        for stage, label, path in rows:
+            rel = os.path.relpath(path, out_path.parent)
+            parts.append(f"<tr><td>{html.escape(stage)}</td><td>{html.escape(label)}</td>"
+                         f'<td style="text-align:left"><a href="{html.escape(rel)}"><code>'
+                         f"{html.escape(str(path))}</code></a></td></tr>")
+        parts.append("</tbody></table>")
+
+    parts.append("<h2>Stages</h2>")
+    stage_rows = [[stage, m.get("wall_s", math.nan), m.get("finished", ""),
+                   "yes" if m.get("resumed") else "no", len(m.get("artifacts", {})),
+                   str(m.get("inputs_hash", ""))[:12]] for stage, m in manifests.items()]
+    parts.append(_table(["stage", "wall time (s)", "finished", "resumed", "files", "inputs hash"],
+                        stage_rows))
+    versions = first.get("versions", {})
+    if versions:
+        parts.append('<p class="muted">versions: ' + html.escape(
+            ", ".join(f"{k} {v}" for k, v in sorted(versions.items()))) + "</p>")
+
+    page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(name)}</title><style>{_CSS}</style></head><body>"
+            + "\n".join(parts) + "</body></html>\n")
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(page)
+        os.replace(tmp, out_path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return out_path
