@@ -1,4 +1,4 @@
-"""ONNX -> C generator and the controller FMU, checked against onnxruntime on the same ONNX file."""
+"""ONNX -> C generator, checked against onnxruntime and torch on the same ONNX file."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
 from cosim.errors import ExportError  # noqa: E402
-from export.controller_fmu import compile_network, generate_network_c  # noqa: E402
+from export.network_c import compile_network, generate_network_c  # noqa: E402
 
 torch.set_num_threads(1)
 
