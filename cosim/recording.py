@@ -2,15 +2,59 @@
 
 Time grid (docs/design.md): ``t[k] = k ts``; ``x`` (N+1, n_x) and ``y`` (N+1, n_y) at t[k];
 ``u`` (N, n_u) with ``u[k]`` held over [t[k], t[k+1]).
+
+Each run is labelled by the set of limiters it reached (``none``, a limiter's name, names joined
+by ``+``, ``all``). Unless the scenario fixes the amplitudes, the recorder chooses them: for each
+signal kind, frequency, offset and input it bisects, on simulated runs, the amplitude at which each
+limiter is first reached, and places the runs of every category inside that category's amplitude
+interval, so that the categories get about equal sample counts (paper section 4, item 1).
 """
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import os
+import warnings
+import zipfile
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["Run", "Recording", "Pairs"]
+from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, category_counts,
+                              find_thresholds, format_balance, name_category, plan_amplitudes)
+from cosim.errors import DatasetError, FMUError, ScenarioError
+from cosim.scenario import ExcitationConfig, PlantConfig
+from cosim.signals import SignalSpec, count_samples, make_ladder
+
+__all__ = [
+    "Run",
+    "Recording",
+    "Pairs",
+    "BalanceWarning",
+    "record_excitation",
+    "save_recording",
+    "load_recording",
+    "split_runs",
+    "make_pairs",
+    "category_counts",
+    "balance_report",
+    "format_balance",
+    "plot_coverage",
+]
+
+FORMAT = "cosim.recording/1"
+# A bounds-detected limiter is active within this fraction of its range from a bound: the plants
+# clamp exactly, but Model Exchange integration may leave the state a few ulps off the bound.
+_BOUND_RTOL = 1e-6
+# More chunks than workers keep the progress bar moving and balance uneven runs; each chunk opens
+# the FMU once and resets it between its runs, so a chunk costs one instantiation.
+_CHUNKS_PER_WORKER = 4
 
 
 @dataclass(frozen=True)
@@ -65,3 +109,528 @@ class Pairs:
     output_names: tuple[str, ...]
     train_runs: tuple[int, ...]
     test_runs: tuple[int, ...]
+
+
+# ---------------------------------------------------------------------------------------------
+# Simulation in worker processes (top-level and picklable, for any concurrent.futures executor)
+
+
+@dataclass(frozen=True)
+class _Job:
+    """What a worker needs to simulate runs; the FMU travels as a file path."""
+
+    path: str
+    interface: str
+    inputs: tuple[str, ...]
+    read: tuple[str, ...]
+    ts: float
+    duration: float
+    parameters: tuple[tuple[str, float], ...]
+    rest: tuple[float, ...]
+    # (column of the variable in ``read``, lower, upper, column of the activity output or -1)
+    limiters: tuple[tuple[int, float, float, int], ...]
+
+
+def _input_matrix(job: _Job, spec: SignalSpec) -> np.ndarray:
+    n = count_samples(job.duration, job.ts)
+    u = np.tile(np.asarray(job.rest, dtype=float), (n, 1))
+    u[:, spec.input] = spec.sample(job.duration, job.ts)
+    return u
+
+
+def _detect_activity(job: _Job, y: np.ndarray) -> np.ndarray:
+    """(N+1, n_lim) bool: limiter j active at t[k], from its activity output or its bounds."""
+    cols = []
+    for col, lower, upper, act in job.limiters:
+        if act >= 0:
+            cols.append(y[:, act] != 0)
+        else:
+            tol = _BOUND_RTOL * max(upper - lower, 1.0)
+            cols.append((y[:, col] >= upper - tol) | (y[:, col] <= lower + tol))
+    return np.stack(cols, axis=1) if cols else np.zeros((len(y), 0), dtype=bool)
+
+
+class _Simulator:
+    """Runs of one job on one FMU instance (Co-Simulation, reset between runs) or Model Exchange."""
+
+    def __init__(self, job: _Job):
+        self.job = job
+        self.session = None
+
+    def __enter__(self) -> _Simulator:
+        if self.job.interface == "cs":
+            from cosim.fmu import CoSimSession
+
+            self.session = CoSimSession(self.job.path, list(self.job.inputs), list(self.job.read),
+                                        self.job.ts, parameters=dict(self.job.parameters) or None)
+            self.session.__enter__()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.session is not None:
+            self.session.__exit__(*exc)
+
+    def run(self, spec: SignalSpec) -> tuple[np.ndarray, np.ndarray]:
+        """(U (N, n_u), Y (N+1, n_read)) of one run from the FMU's start values."""
+        u = _input_matrix(self.job, spec)
+        if self.session is not None:
+            y = self.session.simulate(u)
+        else:
+            from cosim.fmu import simulate_me
+
+            y = simulate_me(self.job.path, list(self.job.inputs), list(self.job.read), u, self.job.ts,
+                            parameters=dict(self.job.parameters) or None)
+        return u, np.asarray(y, dtype=float)
+
+
+def _error_info(err: FMUError, index: int | None, spec: SignalSpec) -> dict:
+    return {"index": index, "signal": spec.to_dict(), "message": getattr(err, "args", [""])[0],
+            "function": err.function, "status": err.status, "log": err.log}
+
+
+def _record_chunk(job: _Job, items: list[tuple[int, dict]]) -> tuple[list, dict | None]:
+    """Simulate the runs ``items`` ((index, signal dict) pairs); stop at the first FMU failure.
+
+    Returns the runs done as (index, U, Y) and the failure (or None).
+    """
+    done = []
+    spec = SignalSpec.from_dict(items[0][1])
+    try:
+        with _Simulator(job) as sim:
+            for index, table in items:
+                spec = SignalSpec.from_dict(table)
+                u, y = sim.run(spec)
+                done.append((index, u, y))
+    except FMUError as err:
+        pending = [i for i, _ in items if i not in {d[0] for d in done}]
+        return done, _error_info(err, pending[0] if pending else None, spec)
+    return done, None
+
+
+def _probe_group(job: _Job, table: dict, a_max: float, rtol: float) -> tuple[list, int, dict | None]:
+    """Thresholds of one group (see ``find_thresholds``), simulated on one FMU instance."""
+    base = SignalSpec.from_dict(table)
+    spec = base
+    try:
+        with _Simulator(job) as sim:
+            def reach(a: float) -> np.ndarray:
+                nonlocal spec
+                spec = dataclasses.replace(base, amplitude=a)
+                return _detect_activity(job, sim.run(spec)[1]).any(axis=0)
+
+            thresholds, n = find_thresholds(reach, a_max, len(job.limiters), rtol=rtol)
+    except FMUError as err:
+        return [], 0, _error_info(err, None, spec)
+    return thresholds, n, None
+
+
+def _gather(executor: cf.Executor, fn: Callable, tasks: list[tuple], weights: list[int], bar) -> tuple[list, dict | None]:
+    """Run ``fn(*task)`` for every task; results in task order. On the first reported failure the
+    pending tasks are cancelled and those already running are waited for (their runs are kept)."""
+    futures = {executor.submit(fn, *task): i for i, task in enumerate(tasks)}
+    results: list = [None] * len(tasks)
+    failure = None
+    try:
+        for fut in cf.as_completed(futures):
+            if fut.cancelled():
+                continue
+            res = fut.result()
+            results[futures[fut]] = res
+            bar.update(weights[futures[fut]])
+            if res[-1] is not None and failure is None:
+                failure = res[-1]
+                for other in futures:
+                    other.cancel()
+    except BaseException:
+        for other in futures:
+            other.cancel()
+        raise
+    return results, failure
+
+
+# ---------------------------------------------------------------------------------------------
+# Recording
+
+
+def _require(model, names: Sequence[str], key: str) -> None:
+    from cosim.fmu import require_variables
+
+    require_variables(model, list(names), key)
+
+
+def _versions() -> dict:
+    import importlib.metadata
+    import platform
+
+    import fmpy
+
+    try:
+        own = importlib.metadata.version("cosim")
+    except importlib.metadata.PackageNotFoundError:
+        own = "unknown"
+    return {"numpy": np.__version__, "fmpy": fmpy.__version__, "cosim": own,
+            "python": platform.python_version()}
+
+
+def _reuse_key(fmu_sha256: str, plant: PlantConfig, excitation: ExcitationConfig, interface: str,
+               seed: int) -> str:
+    # The FMU enters by content, not path; the worker count does not change the data.
+    table = {"format": FORMAT, "fmu_sha256": fmu_sha256, "interface": interface, "seed": seed,
+             "plant": {k: v for k, v in dataclasses.asdict(plant).items() if k != "fmu"},
+             "excitation": {k: v for k, v in dataclasses.asdict(excitation).items() if k != "workers"}}
+    text = json.dumps(table, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _group_bases(plant: PlantConfig, excitation: ExcitationConfig) -> list[tuple[SignalSpec, float]]:
+    """(spec with amplitude 0, largest admissible amplitude) per kind x frequency x offset x input."""
+    out = []
+    for kind in excitation.signals:
+        for f in excitation.frequencies:
+            for io, offset in enumerate(excitation.offsets):
+                for j in range(len(plant.inputs)):
+                    a_max = min(plant.input_max[j] - offset, offset - plant.input_min[j])
+                    if a_max <= 0:
+                        raise ScenarioError(
+                            f"offset {offset} leaves no room inside the actuator limits "
+                            f"[{plant.input_min[j]}, {plant.input_max[j]}] of {plant.inputs[j]}",
+                            f"excitation.offsets[{io}]")
+                    out.append((SignalSpec(kind, 0.0, float(f), float(offset), j), float(a_max)))
+    return out
+
+
+def _fixed_specs(plant: PlantConfig, excitation: ExcitationConfig, seed: int) -> list[SignalSpec]:
+    specs = make_ladder(excitation.signals, excitation.amplitudes, excitation.frequencies,
+                        excitation.offsets, inputs=range(len(plant.inputs)), seed=seed)
+    for spec in specs:
+        lo, hi = plant.input_min[spec.input], plant.input_max[spec.input]
+        if spec.offset - spec.amplitude < lo - 1e-12 or spec.offset + spec.amplitude > hi + 1e-12:
+            i = list(excitation.amplitudes).index(spec.amplitude)
+            raise ScenarioError(
+                f"amplitude {spec.amplitude} about offset {spec.offset} leaves the actuator limits "
+                f"[{lo}, {hi}] of {plant.inputs[spec.input]}", f"excitation.amplitudes[{i}]")
+    return specs
+
+
+def _describe(spec: dict) -> str:
+    return (f"{spec['kind']} amplitude {spec['amplitude']:.6g} frequency {spec['frequency']:g} Hz "
+            f"offset {spec['offset']:g} on input {spec['input']}")
+
+
+def record_excitation(
+    plant: PlantConfig,
+    excitation: ExcitationConfig,
+    out_path: str | Path,
+    *,
+    seed: int = 0,
+    scenario_hash: str = "",
+    executor: cf.Executor | None = None,
+    progress: bool = True,
+    reuse: bool = True,
+) -> Recording:
+    """Record the plant's response to the excitation ladder into ``out_path`` (.npz) and return it.
+
+    Every run starts from the FMU's start values (zero state) and lasts ``excitation.duration`` s
+    at ``plant.ts``. Amplitudes are ``excitation.amplitudes`` or, when empty, chosen per category
+    (see the module docstring); they never take the input beyond ``plant.input_min/input_max``.
+    Runs go to ``executor`` (default: a process pool of ``excitation.workers``) in chunks, each
+    chunk on one FMU instance. With ``reuse``, an existing file recorded from the same FMU content,
+    plant and excitation configuration and seed is loaded instead of recording again.
+
+    Warns ``BalanceWarning`` naming each category that is empty or off by more than 20 %.
+    Raises ``ScenarioError`` (key path and the FMU's variables) for a name the FMU lacks, and
+    ``FMUError`` (run index, signal, FMU log) when a run fails; the runs done by then are written
+    to ``<name>.partial.npz`` next to ``out_path``.
+    """
+    from tqdm.auto import tqdm
+
+    from cosim.fmu import read_model
+    from cosim.plants import resolve_fmu
+
+    out_path = Path(out_path)
+    path = str(resolve_fmu(plant.fmu, plant.fmi_version))
+    model = read_model(path)
+    for key, names in (("plant.inputs", plant.inputs), ("plant.states", plant.states),
+                       ("plant.outputs", plant.outputs)):
+        _require(model, names, key)
+    for i, lim in enumerate(plant.limiters):
+        _require(model, [lim.activity] if lim.activity else [lim.variable],
+                 f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
+    n_u = len(plant.inputs)
+    for key, vec in (("plant.input_min", plant.input_min), ("plant.input_max", plant.input_max)):
+        if len(vec) != n_u:
+            raise ScenarioError(f"expected {n_u} values (one per input), got {len(vec)}", key)
+    interface = excitation.interface or plant.interface
+    key = _reuse_key(model.sha256, plant, excitation, interface, seed)
+    if reuse and out_path.is_file():
+        try:
+            old = load_recording(out_path)
+        except DatasetError:
+            old = None
+        if old is not None and old.meta.get("reuse_key") == key:
+            return old
+
+    read = list(dict.fromkeys([*plant.states, *plant.outputs,
+                               *[lim.variable for lim in plant.limiters if not lim.activity],
+                               *[lim.activity for lim in plant.limiters if lim.activity]]))
+    parameters = dict(plant.parameters)
+    if plant.step_size > 0 and interface == "cs" and "solver_step" in model.variables:
+        parameters["solver_step"] = plant.step_size
+    job = _Job(path=path, interface=interface, inputs=tuple(plant.inputs), read=tuple(read), ts=plant.ts,
+               duration=excitation.duration, parameters=tuple(sorted(parameters.items())),
+               rest=tuple(float(np.clip(0.0, lo, hi)) for lo, hi in zip(plant.input_min, plant.input_max)),
+               limiters=tuple((read.index(lim.variable) if not lim.activity else -1, lim.lower, lim.upper,
+                               read.index(lim.activity) if lim.activity else -1) for lim in plant.limiters))
+    names = tuple(lim.name for lim in plant.limiters)
+
+    own_executor = executor is None
+    if own_executor:
+        context = multiprocessing.get_context("forkserver" if os.name == "posix" else "spawn")
+        executor = cf.ProcessPoolExecutor(max_workers=excitation.workers, mp_context=context)
+    try:
+        selection: dict = {}
+        planned: list[str | None]
+        if excitation.amplitudes:
+            specs = _fixed_specs(plant, excitation, seed)
+            planned = [None] * len(specs)
+        else:
+            bases = _group_bases(plant, excitation)
+            with tqdm(total=len(bases), desc="choosing amplitudes", unit="group", disable=not progress) as bar:
+                results, failure = _gather(executor, _probe_group,
+                                           [(job, b.to_dict(), a, THRESHOLD_RTOL) for b, a in bases],
+                                           [1] * len(bases), bar)
+            if failure is not None:
+                raise FMUError(f"probing {_describe(failure['signal'])} failed: {failure['message']}",
+                               function=failure["function"], status=failure["status"],
+                               log=failure["log"], fmu=path)
+            groups = [{"spec": b, "a_max": a, "thresholds": r[0]} for (b, a), r in zip(bases, results)]
+            specs, planned, selection = plan_amplitudes(groups, names, excitation.runs_per_category, seed)
+            selection["probe_runs"] = int(sum(r[1] for r in results))
+            order = np.random.default_rng(seed).permutation(len(specs))
+            specs, planned = [specs[i] for i in order], [planned[i] for i in order]
+
+        n_chunks = max(1, min(len(specs), _CHUNKS_PER_WORKER * excitation.workers))
+        chunks = [[(i, specs[i].to_dict()) for i in range(c, len(specs), n_chunks)] for c in range(n_chunks)]
+        with tqdm(total=len(specs), desc="recording", unit="run", disable=not progress) as bar:
+            results, failure = _gather(executor, _record_chunk, [(job, ch) for ch in chunks],
+                                       [len(ch) for ch in chunks], bar)
+    finally:
+        if own_executor:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+    done = {index: (u, y) for res in results if res is not None for index, u, y in res[0]}
+    meta = {
+        "format": FORMAT, "reuse_key": key, "fmu": path, "fmu_sha256": model.sha256,
+        "fmi_version": getattr(model, "fmi_version", plant.fmi_version), "interface": interface,
+        "ts": plant.ts, "duration": excitation.duration, "seed": seed, "scenario_hash": scenario_hash,
+        "versions": _versions(), "plant": dataclasses.asdict(plant),
+        "excitation": dataclasses.asdict(excitation),
+        "limiters": [dataclasses.asdict(lim) for lim in plant.limiters],
+        "selection": selection,
+        "target_runs_per_category": None if excitation.amplitudes else excitation.runs_per_category,
+    }
+    kept = sorted(done)
+    meta["planned_categories"] = [planned[i] for i in kept]
+    runs = []
+    for i in kept:
+        u, y = done[i]
+        active = _detect_activity(job, y)
+        runs.append(Run(t=np.arange(len(y)) * plant.ts, u=u, x=y[:, [read.index(v) for v in plant.states]],
+                        y=y[:, [read.index(v) for v in plant.outputs]], active=active,
+                        category=name_category(active.any(axis=0), names), signal=specs[i].to_dict()))
+    recording = Recording(runs=tuple(runs), input_names=tuple(plant.inputs), state_names=tuple(plant.states),
+                          output_names=tuple(plant.outputs), limiter_names=names, ts=plant.ts, meta=meta)
+    if failure is not None:
+        partial = out_path.with_name(out_path.name.removesuffix(".npz") + ".partial.npz")
+        meta["partial"] = True
+        save_recording(recording, partial)
+        index = failure["index"]
+        what = f"run {index} ({_describe(failure['signal'])})" if index is not None else "closing the FMU"
+        raise FMUError(f"{what} failed: {failure['message']}; the {len(runs)} runs done are kept in {partial}",
+                       function=failure["function"], status=failure["status"], log=failure["log"], fmu=path)
+    report = balance_report(recording)
+    meta["balance"] = report
+    for category, message in report["problems"].items():
+        warnings.warn(f"category '{category}': {message}", BalanceWarning, stacklevel=2)
+    save_recording(recording, out_path)
+    return recording
+
+
+# ---------------------------------------------------------------------------------------------
+# Dataset file
+
+
+def save_recording(recording: Recording, path: str | Path) -> Path:
+    """Write ``recording`` to ``path`` (.npz, per-run arrays and a JSON ``meta`` entry) atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(recording.meta)
+    meta.update(format=FORMAT, input_names=list(recording.input_names),
+                state_names=list(recording.state_names), output_names=list(recording.output_names),
+                limiter_names=list(recording.limiter_names), ts=recording.ts,
+                runs=[{"category": r.category, "signal": r.signal} for r in recording.runs])
+    arrays = {"meta": np.array(json.dumps(meta, default=_json_default))}
+    for i, run in enumerate(recording.runs):
+        for name in ("t", "u", "x", "y", "active"):
+            arrays[f"run{i:05d}_{name}"] = np.asarray(getattr(run, name))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Read a recording written by ``record_excitation``/``save_recording``; ``DatasetError`` if
+    the file is missing, not a recording or damaged."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"recording not found: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            meta = json.loads(str(data["meta"]))
+            if meta.get("format") != FORMAT:
+                raise DatasetError(f"{path}: not a cosim recording (format {meta.get('format')!r}, "
+                                   f"expected {FORMAT!r})")
+            runs = tuple(
+                Run(t=data[f"run{i:05d}_t"], u=data[f"run{i:05d}_u"], x=data[f"run{i:05d}_x"],
+                    y=data[f"run{i:05d}_y"], active=data[f"run{i:05d}_active"],
+                    category=info["category"], signal=info["signal"])
+                for i, info in enumerate(meta["runs"]))
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, json.JSONDecodeError) as err:
+        raise DatasetError(f"{path}: damaged or incomplete recording ({type(err).__name__}: {err})") from None
+    meta = {k: v for k, v in meta.items() if k != "runs"}
+    return Recording(runs=runs, input_names=tuple(meta["input_names"]), state_names=tuple(meta["state_names"]),
+                     output_names=tuple(meta["output_names"]), limiter_names=tuple(meta["limiter_names"]),
+                     ts=float(meta["ts"]), meta=meta)
+
+
+# ---------------------------------------------------------------------------------------------
+# Training pairs
+
+
+def split_runs(categories: Sequence[str], test_fraction: float = 0.1, seed: int = 0
+               ) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Split run indices into training and test parts, stratified by category.
+
+    Each category with at least 2 runs gives ``round(test_fraction * n)`` of them (at least 1, at
+    most n - 1) to the test part, drawn with ``numpy.random.default_rng(seed)``.
+    """
+    if not 0 < test_fraction < 1:
+        raise DatasetError(f"test_fraction must lie strictly between 0 and 1, got {test_fraction}")
+    rng = np.random.default_rng(seed)
+    train, test = [], []
+    for category in sorted(set(categories)):
+        members = [i for i, c in enumerate(categories) if c == category]
+        n_test = min(len(members) - 1, max(1, round(test_fraction * len(members)))) if len(members) > 1 else 0
+        shuffled = rng.permutation(members)
+        test += shuffled[:n_test].tolist()
+        train += shuffled[n_test:].tolist()
+    return tuple(sorted(train)), tuple(sorted(test))
+
+
+def _lagged(a: np.ndarray, n: int) -> np.ndarray:
+    """Rows ``[a[k], a[k-1], .., a[k-n+1]]`` (flattened) for k = n-1 .. len(a)-1."""
+    windows = np.lib.stride_tricks.sliding_window_view(a, n, axis=0)  # (len-n+1, n_cols, n)
+    return windows[:, :, ::-1].transpose(0, 2, 1).reshape(len(windows), -1)
+
+
+def _cut(run: Run, mode: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    if mode == "state":
+        return np.hstack([run.x[:-1], run.u]), run.x[1:]
+    steps = len(run.u)
+    if steps < n:
+        return np.zeros((0, n * (run.u.shape[1] + run.y.shape[1]))), np.zeros((0, run.y.shape[1]))
+    return np.hstack([_lagged(run.u, n), _lagged(run.y[:-1], n)]), run.y[n:]
+
+
+def make_pairs(recording: Recording, mode: str = "state", n_delay: int | None = None,
+               test_fraction: float = 0.1, seed: int = 0) -> Pairs:
+    """Cut training pairs from every run and split them by run (see ``split_runs``).
+
+    State mode: ``[x[k], u[k]] -> x[k+1]``, k = 0..N-1. Delay mode: ``[u[k..k-n+1], y[k..k-n+1]]
+    -> y[k+1]`` for k = n-1..N-1, n = ``n_delay`` (default n_x). Pairs never straddle two runs.
+    """
+    if mode not in ("state", "delay"):
+        raise DatasetError(f"unknown pair mode {mode!r}; one of state, delay")
+    if not recording.runs:
+        raise DatasetError("the recording has no runs")
+    n = len(recording.state_names) if n_delay is None else int(n_delay)
+    if mode == "delay" and n < 1:
+        raise DatasetError(f"n_delay must be at least 1, got {n_delay}")
+    if mode == "state":
+        in_names = (*recording.state_names, *recording.input_names)
+        out_names = tuple(recording.state_names)
+    else:
+        lag = lambda name, j: f"{name}[k]" if j == 0 else f"{name}[k-{j}]"  # noqa: E731
+        in_names = tuple(lag(v, j) for names in (recording.input_names, recording.output_names)
+                         for j in range(n) for v in names)
+        out_names = tuple(recording.output_names)
+    train_runs, test_runs = split_runs([r.category for r in recording.runs], test_fraction, seed)
+
+    def stack(indices):
+        parts = [(*_cut(recording.runs[i], mode, n), recording.runs[i].category) for i in indices]
+        x = np.vstack([p[0] for p in parts]) if parts else np.zeros((0, len(in_names)))
+        y = np.vstack([p[1] for p in parts]) if parts else np.zeros((0, len(out_names)))
+        cat = np.array([c for p in parts for c in [p[2]] * len(p[0])], dtype=str)
+        return x.astype(np.float64), y.astype(np.float64), cat
+
+    x_train, y_train, c_train = stack(train_runs)
+    x_test, y_test, c_test = stack(test_runs)
+    return Pairs(mode=mode, x_train=x_train, y_train=y_train, x_test=x_test, y_test=y_test,
+                 category_train=c_train, category_test=c_test, input_names=in_names,
+                 output_names=out_names, train_runs=train_runs, test_runs=test_runs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Coverage
+
+
+def plot_coverage(recording: Recording, path: str | Path) -> Path:
+    """PNG of each state's range visited per category, with the limiter bounds; written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    counts = category_counts(recording)
+    cats = [c for c, v in counts.items() if v["runs"]]
+    n_x = len(recording.state_names)
+    fig = Figure(figsize=(8, 0.6 + (0.4 * len(cats) + 0.8) * n_x), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(n_x, 1, squeeze=False)[:, 0]
+    limiters = recording.meta.get("limiters", [])
+    for j, (ax, name) in enumerate(zip(axes, recording.state_names)):
+        for row, c in enumerate(cats):
+            xs = np.concatenate([r.x[:, j] for r in recording.runs if r.category == c])
+            ax.barh(row, xs.max() - xs.min(), left=xs.min(), height=0.6, color=f"C{row}")
+        for lim in limiters:
+            if lim["variable"] == name:
+                for bound in (lim["lower"], lim["upper"]):
+                    ax.axvline(bound, color="k", linestyle="--", linewidth=1)
+                ax.text(lim["upper"], len(cats) - 0.5, f" {lim['name']}", va="top", fontsize=8)
+        ax.set_yticks(range(len(cats)), cats)
+        ax.set_xlabel(name)
+    fig.suptitle("state range visited per category (dashed: limiter bounds)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fig.savefig(tmp, format="png", dpi=100)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
