@@ -1,0 +1,560 @@
+"""Opening FMUs (FMI 2.0 and 3.0, ours or a user's), the Co-Simulation stepping session and Model
+Exchange runs through FMPy's CVode.
+
+``CoSimSession`` instantiates once and resets between runs (``fmi2Reset`` / ``fmi3Reset``):
+re-instantiating thousands of times is slow and known to crash FMPy. Its hot path calls the FMU's
+C functions directly with value references and buffers prepared once.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import difflib
+import functools
+import hashlib
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cosim.errors import FMUError, ScenarioError
+
+__all__ = [
+    "FMUVariable",
+    "ModelInfo",
+    "read_model",
+    "require_variables",
+    "CoSimSession",
+    "simulate_me",
+]
+
+_STATUS_NAMES = ("OK", "Warning", "Discard", "Error", "Fatal", "Pending")
+
+# FMI type name -> (ctypes element type, getter suffix, setter suffix)
+_TYPES_FMI2 = {
+    "Real": (ctypes.c_double, "Real"),
+    "Integer": (ctypes.c_int, "Integer"),
+    "Enumeration": (ctypes.c_int, "Integer"),
+    "Boolean": (ctypes.c_int, "Boolean"),
+}
+_TYPES_FMI3 = {
+    "Float64": (ctypes.c_double, "Float64"),
+    "Float32": (ctypes.c_float, "Float32"),
+    "Int8": (ctypes.c_int8, "Int8"),
+    "UInt8": (ctypes.c_uint8, "UInt8"),
+    "Int16": (ctypes.c_int16, "Int16"),
+    "UInt16": (ctypes.c_uint16, "UInt16"),
+    "Int32": (ctypes.c_int32, "Int32"),
+    "UInt32": (ctypes.c_uint32, "UInt32"),
+    "Int64": (ctypes.c_int64, "Int64"),
+    "UInt64": (ctypes.c_uint64, "UInt64"),
+    "Enumeration": (ctypes.c_int64, "Int64"),
+    "Boolean": (ctypes.c_bool, "Boolean"),
+}
+
+
+@dataclass(frozen=True)
+class FMUVariable:
+    """One scalar variable of a model description."""
+
+    name: str
+    vr: int
+    causality: str
+    type: str
+    variability: str = ""
+    initial: str = ""
+    unit: str = ""
+    start: float | None = None
+    nominal: float | None = None
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What cosim needs from a model description. ``variables`` maps name -> FMUVariable."""
+
+    path: Path
+    sha256: str
+    fmi_version: int
+    name: str
+    description: str
+    interfaces: tuple[str, ...]
+    n_states: int
+    n_event_indicators: int
+    variables: dict[str, FMUVariable]
+    guid: str
+    model_identifier_cs: str | None
+    model_identifier_me: str | None
+    default_step: float | None = None
+    raw: Any = field(default=None, repr=False, compare=False)
+
+
+def _float_or_none(value: Any) -> float | None:
+    if value is None:
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return 1.0 if value.lower() == "true" else 0.0
+        return None
+
+
+@functools.lru_cache(maxsize=64)
+def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
+    from fmpy import read_model_description
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    try:
+        md = read_model_description(path, validate=False)
+    except Exception as exc:
+        raise FMUError(f"cannot read the model description of {path}: {exc}") from exc
+    version = int(md.fmiVersion.split(".")[0])
+    if version not in (2, 3):
+        raise FMUError(f"{path}: FMI {md.fmiVersion} is not supported (2.0 and 3.0 are)")
+    variables = {}
+    for v in md.modelVariables:
+        variables[v.name] = FMUVariable(
+            name=v.name,
+            vr=int(v.valueReference),
+            causality=v.causality or "local",
+            type=v.type,
+            variability=v.variability or "",
+            initial=v.initial or "",
+            unit=v.unit or (v.declaredType.unit if v.declaredType is not None else "") or "",
+            start=_float_or_none(v.start),
+            nominal=_float_or_none(v.nominal),
+            description=v.description or "",
+        )
+    interfaces = tuple(
+        name for name, element in (("cs", md.coSimulation), ("me", md.modelExchange)) if element
+    )
+    step = md.defaultExperiment.stepSize if md.defaultExperiment else None
+    return ModelInfo(
+        path=Path(path),
+        sha256=digest.hexdigest(),
+        fmi_version=version,
+        name=md.modelName,
+        description=md.description or "",
+        interfaces=interfaces,
+        n_states=len(md.derivatives),
+        n_event_indicators=int(md.numberOfEventIndicators or 0),
+        variables=variables,
+        guid=md.guid,
+        model_identifier_cs=md.coSimulation.modelIdentifier if md.coSimulation else None,
+        model_identifier_me=md.modelExchange.modelIdentifier if md.modelExchange else None,
+        default_step=_float_or_none(step),
+        raw=md,
+    )
+
+
+def read_model(path: str | os.PathLike) -> ModelInfo:
+    """Read an FMU's model description (cached by path, mtime and size)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FMUError(f"FMU not found: {p}")
+    st = p.stat()
+    return _read_model_cached(str(p.resolve()), st.st_mtime_ns, st.st_size)
+
+
+def require_variables(model: ModelInfo, names: Sequence[str], key: str) -> list[FMUVariable]:
+    """The variables ``names`` of ``model``; ScenarioError naming ``key`` and the nearest names."""
+    found = []
+    for i, name in enumerate(names):
+        var = model.variables.get(name)
+        if var is None:
+            near = difflib.get_close_matches(name, list(model.variables), n=3)
+            hint = f"; nearest: {', '.join(near)}" if near else ""
+            raise ScenarioError(
+                f"{model.path.name} has no variable {name!r}{hint}", key=f"{key}[{i}]"
+            )
+        found.append(var)
+    return found
+
+
+class _Logger:
+    """Collects the FMU's log messages so an FMUError can carry them."""
+
+    def __init__(self, limit: int = 200):
+        self.limit = limit
+        self.messages: list[str] = []
+
+    def add(self, status: int, category: bytes | None, message: bytes | None) -> None:
+        status_name = _STATUS_NAMES[status] if 0 <= status < len(_STATUS_NAMES) else str(status)
+        text = (message or b"").decode("utf-8", "replace")
+        cat = (category or b"").decode("utf-8", "replace")
+        self.messages.append(f"[{status_name}] {cat}: {text}")
+        del self.messages[: -self.limit]
+
+    def text(self) -> str:
+        return "\n".join(self.messages)
+
+
+class CoSimSession:
+    """A Co-Simulation FMU opened once for many runs.
+
+    ``inputs`` (n_in names) are set before each step and held over ``ts`` (s); ``outputs`` (n_out
+    names, any type, returned as float64) are read after. ``parameters`` (name -> value) are set
+    before every initialization. Use as a context manager; ``close()`` terminates and frees.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        inputs: Sequence[str],
+        outputs: Sequence[str],
+        ts: float,
+        parameters: Mapping[str, float] | None = None,
+        *,
+        debug_logging: bool = False,
+        instance_name: str = "cosim",
+    ):
+        if not ts > 0:
+            raise ScenarioError(f"sample period ts = {ts} must be > 0", key="plant.ts")
+        self.model = read_model(path)
+        if "cs" not in self.model.interfaces:
+            raise FMUError(f"{self.model.path.name} does not support Co-Simulation")
+        self.inputs = tuple(inputs)
+        self.outputs = tuple(outputs)
+        self.ts = float(ts)
+        self.parameters = dict(parameters or {})
+        self._in_vars = require_variables(self.model, self.inputs, "plant.inputs")
+        self._out_vars = require_variables(self.model, self.outputs, "plant.outputs")
+        require_variables(self.model, list(self.parameters), "plant.parameters")
+        self._logger = _Logger()
+        self._unzipdir: str | None = None
+        self._fmu = None
+        self._initialized = False
+        self._instantiated = False
+        self._k = 0
+        self._t0 = 0.0
+        self._open(debug_logging, instance_name)
+
+    # ---- lifecycle ----------------------------------------------------------------------------
+
+    def _open(self, debug_logging: bool, instance_name: str) -> None:
+        from fmpy import extract
+
+        model = self.model
+        v3 = model.fmi_version == 3
+        self._types = _TYPES_FMI3 if v3 else _TYPES_FMI2
+        self._prefix = "fmi3" if v3 else "fmi2"
+        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-fmu-"))
+        try:
+            if v3:
+                from fmpy.fmi3 import FMU3Slave
+
+                self._fmu = FMU3Slave(guid=model.guid, unzipDirectory=self._unzipdir,
+                                      modelIdentifier=model.model_identifier_cs,
+                                      instanceName=instance_name)
+
+                def log3(env, status, category, message):
+                    self._logger.add(status, category, message)
+
+                self._call("fmi3InstantiateCoSimulation", self._fmu.instantiate,
+                           loggingOn=debug_logging, logMessage=log3)
+            else:
+                from fmpy.fmi2 import (FMU2Slave, defaultCallbacks, fmi2CallbackFunctions,
+                                       fmi2CallbackLoggerTYPE)
+
+                self._fmu = FMU2Slave(guid=model.guid, unzipDirectory=self._unzipdir,
+                                      modelIdentifier=model.model_identifier_cs,
+                                      instanceName=instance_name)
+
+                def log2(env, name, status, category, message):
+                    self._logger.add(status, category, message)
+
+                cb = fmi2CallbackFunctions()
+                self._log_callback = fmi2CallbackLoggerTYPE(log2)
+                cb.logger = self._log_callback
+                cb.allocateMemory = defaultCallbacks.allocateMemory
+                cb.freeMemory = defaultCallbacks.freeMemory
+                self._callbacks = cb
+                self._call("fmi2Instantiate", self._fmu.instantiate, callbacks=cb,
+                           loggingOn=debug_logging)
+            self._instantiated = True
+            self._prepare_buffers()
+        except BaseException:
+            self.close()
+            raise
+
+    def _prepare_buffers(self) -> None:
+        """Group the inputs and outputs by type, with ctypes arrays reused at every step."""
+        dll = self._fmu.dll
+        self._component = self._fmu.component
+        self._set_groups = self._make_groups(self._in_vars, "Set")
+        self._get_groups = self._make_groups(self._out_vars, "Get")
+        self._y = np.zeros(len(self._out_vars))
+        if self.model.fmi_version == 3:
+            self._do_step = dll.fmi3DoStep
+            self._do_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
+                                      ctypes.POINTER(ctypes.c_bool), ctypes.POINTER(ctypes.c_bool),
+                                      ctypes.POINTER(ctypes.c_bool), ctypes.POINTER(ctypes.c_double)]
+            self._do_step.restype = ctypes.c_int
+            self._flags = [ctypes.c_bool() for _ in range(3)]
+            self._last_time = ctypes.c_double()
+            self._flag_refs = [ctypes.byref(f) for f in self._flags] + [ctypes.byref(self._last_time)]
+        else:
+            self._do_step = dll.fmi2DoStep
+            self._do_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
+            self._do_step.restype = ctypes.c_int
+            self._flag_refs = []
+
+    def _make_groups(self, variables: Sequence[FMUVariable], verb: str) -> list[tuple]:
+        groups: dict[str, list[int]] = {}
+        for i, var in enumerate(variables):
+            if var.type not in self._types:
+                raise FMUError(f"{self.model.path.name}: variable {var.name} of type {var.type} "
+                               "cannot be exchanged")
+            groups.setdefault(var.type, []).append(i)
+        result = []
+        v3 = self.model.fmi_version == 3
+        for type_name, idx in groups.items():
+            ctype, suffix = self._types[type_name]
+            name = f"{self._prefix}{verb}{suffix}"
+            func = getattr(self._fmu.dll, name)
+            n = len(idx)
+            vr_array = (ctypes.c_uint * n)(*[variables[i].vr for i in idx])
+            values = (ctype * n)()
+            if v3:
+                func.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint), ctypes.c_size_t,
+                                 ctypes.POINTER(ctype), ctypes.c_size_t]
+            else:
+                func.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint), ctypes.c_size_t,
+                                 ctypes.POINTER(ctype)]
+            func.restype = ctypes.c_int
+            args = (self._component, vr_array, n, values) + ((n,) if v3 else ())
+            is_real = ctype in (ctypes.c_double,)
+            view = np.ctypeslib.as_array(values) if is_real else None
+            result.append((name, func, args, np.asarray(idx), values, view))
+        return result
+
+    def _call(self, function: str, method, *args, **kwargs):
+        from fmpy.fmi1 import FMICallException
+
+        try:
+            return method(*args, **kwargs)
+        except FMICallException as exc:
+            status = _STATUS_NAMES[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+            raise FMUError("call failed", function=exc.function, status=status,
+                           log=self._logger.text(), fmu=self.model.path.name) from None
+        except Exception as exc:
+            raise FMUError(str(exc), function=function, log=self._logger.text(),
+                           fmu=self.model.path.name) from None
+
+    def _fail(self, function: str, status: int, time: float) -> None:
+        name = _STATUS_NAMES[status] if 0 <= status < 6 else str(status)
+        self._initialized = False
+        raise FMUError(f"at t = {time:.6g} s", function=function, status=name,
+                       log=self._logger.text(), fmu=self.model.path.name)
+
+    def close(self) -> None:
+        """Terminate (if initialized) and free the instance, remove the extracted files."""
+        fmu, self._fmu = self._fmu, None
+        try:
+            if fmu is not None and self._instantiated:
+                try:
+                    if self._initialized:
+                        fmu.terminate()
+                except Exception:
+                    pass
+                finally:
+                    fmu.freeInstance()
+                    self._instantiated = False
+                    self._initialized = False
+        finally:
+            if self._unzipdir:
+                shutil.rmtree(self._unzipdir, ignore_errors=True)
+                self._unzipdir = None
+
+    def __enter__(self) -> "CoSimSession":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    @property
+    def log(self) -> str:
+        """The FMU's log messages so far."""
+        return self._logger.text()
+
+    # ---- runs ---------------------------------------------------------------------------------
+
+    def _set_values(self, values: Mapping[str, float], what: str) -> None:
+        fmu = self._fmu
+        for name, value in values.items():
+            var = self.model.variables.get(name)
+            if var is None:
+                require_variables(self.model, [name], what)
+            if var.type not in self._types:
+                raise FMUError(f"{self.model.path.name}: cannot set {name} of type {var.type}")
+            suffix = self._types[var.type][1]
+            setter = getattr(fmu, f"set{suffix}")
+            if suffix == "Boolean":
+                value = bool(value)
+            elif suffix not in ("Real", "Float64", "Float32"):
+                if float(value) != int(value):
+                    raise ScenarioError(f"{name} is an integer variable, got {value}", key=what)
+                value = int(value)
+            else:
+                value = float(value)
+            self._call(f"{self._prefix}Set{suffix}", setter, [var.vr], [value])
+
+    def reset(self, start: Mapping[str, float] | None = None) -> np.ndarray:
+        """Re-initialize at t = 0 with ``parameters`` and ``start`` (name -> value, e.g. initial
+        states); returns the outputs at t = 0, shape (n_out,). Never re-instantiates."""
+        if self._fmu is None:
+            raise FMUError("session is closed", fmu=self.model.path.name)
+        fmu = self._fmu
+        self._logger.messages.clear()
+        if self._initialized or getattr(self, "_needs_reset", False):
+            self._call(f"{self._prefix}Reset", fmu.reset)
+        self._needs_reset = True
+        self._initialized = False
+        self._set_values(self.parameters, "plant.parameters")
+        if start:
+            self._set_values(start, "start")
+        if self.model.fmi_version == 3:
+            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
+            self._call("fmi3ExitInitializationMode", fmu.exitInitializationMode)
+        else:
+            self._call("fmi2SetupExperiment", fmu.setupExperiment, startTime=0.0)
+            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+            self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+        self._k = 0
+        return self._read_outputs(0.0)
+
+    def _read_outputs(self, time: float) -> np.ndarray:
+        y = self._y
+        for name, func, args, idx, values, view in self._get_groups:
+            status = func(*args)
+            if status > 1:
+                self._fail(name, status, time)
+            y[idx] = view if view is not None else [float(x) for x in values]
+        return y.copy()
+
+    def step(self, u: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Hold ``u`` (n_in,) over one ts; returns the outputs (n_out,) at the end of the step."""
+        if not self._initialized:
+            raise FMUError("step() before reset() or after a failure", fmu=self.model.path.name)
+        u = np.asarray(u, dtype=float).reshape(-1)
+        if u.shape[0] != len(self._in_vars):
+            raise ValueError(f"u has {u.shape[0]} values, the session has {len(self._in_vars)} inputs")
+        t = self._k * self.ts
+        for name, func, args, idx, values, view in self._set_groups:
+            if view is not None:
+                view[:] = u[idx]
+            else:
+                for j, i in enumerate(idx):
+                    values[j] = _to_c(values, u[i])
+            status = func(*args)
+            if status > 1:
+                self._fail(name, status, t)
+        status = self._do_step(self._component, t, self.ts, True, *self._flag_refs)
+        if status > 1:
+            self._fail(f"{self._prefix}DoStep", status, t)
+        self._k += 1
+        return self._read_outputs(self._k * self.ts)
+
+    def simulate(self, U: np.ndarray, start: Mapping[str, float] | None = None) -> np.ndarray:
+        """Run from reset(start) with inputs ``U`` (N, n_in); returns outputs (N+1, n_out)."""
+        U = np.asarray(U, dtype=float)
+        if U.ndim == 1:
+            U = U[:, None]
+        Y = np.empty((U.shape[0] + 1, len(self._out_vars)))
+        Y[0] = self.reset(start)
+        for k in range(U.shape[0]):
+            Y[k + 1] = self.step(U[k])
+        return Y
+
+    @property
+    def time(self) -> float:
+        """The FMU's time (s): k * ts after k steps."""
+        return self._k * self.ts
+
+
+def _to_c(values, x: float):
+    element = values._type_
+    if element is ctypes.c_bool:
+        return bool(x)
+    if element in (ctypes.c_float, ctypes.c_double):
+        return float(x)
+    return int(round(x))
+
+
+def simulate_me(
+    path: str | os.PathLike,
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    U: np.ndarray,
+    ts: float,
+    start: Mapping[str, float] | None = None,
+    parameters: Mapping[str, float] | None = None,
+    *,
+    relative_tolerance: float = 1e-8,
+) -> np.ndarray:
+    """Model Exchange run through FMPy's CVode with event handling; returns Y (N+1, n_out).
+
+    ``U`` (N, n_in) is held (ZOH) over [k ts, (k+1) ts): each jump is an input event. Y[k] is the
+    output at t = k ts before the input jump there (as a CoSimSession returns it).
+    """
+    from fmpy import simulate_fmu
+
+    model = read_model(path)
+    if "me" not in model.interfaces:
+        raise FMUError(f"{model.path.name} does not support Model Exchange")
+    require_variables(model, list(inputs), "plant.inputs")
+    require_variables(model, list(outputs), "plant.outputs")
+    U = np.asarray(U, dtype=float)
+    if U.ndim == 1:
+        U = U[:, None]
+    n = U.shape[0]
+    t = np.arange(n + 1) * ts
+    table = np.zeros(2 * n, dtype=[("time", np.float64)] + [(name, np.float64) for name in inputs])
+    table["time"][0::2] = t[:-1]
+    table["time"][1::2] = t[1:]
+    for j, name in enumerate(inputs):
+        table[name][0::2] = U[:, j]
+        table[name][1::2] = U[:, j]
+    values = {**(parameters or {}), **(start or {})}
+    logger = _Logger()
+
+    def log(*args):
+        status, category, message = args[-3], args[-2], args[-1]
+        logger.add(status, category, message)
+
+    try:
+        result = simulate_fmu(
+            str(model.path), validate=False, fmi_type="ModelExchange", start_time=0.0,
+            stop_time=n * ts, solver="CVode", relative_tolerance=relative_tolerance,
+            output_interval=ts, start_values=values, input=table, output=list(outputs),
+            record_events=True, logger=log,
+        )
+    except Exception as exc:
+        function = getattr(exc, "function", None)
+        status = getattr(exc, "status", None)
+        raise FMUError(str(exc), function=function,
+                       status=_STATUS_NAMES[status] if isinstance(status, int) and 0 <= status < 6 else None,
+                       log=logger.text(), fmu=model.path.name) from None
+    times = result["time"]
+    # first row at or after each grid time (rows at events come in before/after pairs)
+    rows = np.searchsorted(times, t - 1e-9 * ts)
+    rows = np.minimum(rows, len(times) - 1)
+    if not np.allclose(times[rows], t, atol=1e-9 * ts + 1e-12):
+        raise FMUError(f"{model.path.name}: ME result misses grid times", fmu=model.path.name)
+    return np.column_stack([np.asarray(result[name], dtype=float)[rows] for name in outputs])

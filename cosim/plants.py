@@ -1,0 +1,154 @@
+"""Our plant FMUs: sources under ``fmus/<Name>/`` plus the shared runtime ``fmus/runtime/``.
+
+A plant is built on first use into a cache keyed by the hash of its sources (env ``COSIM_CACHE``,
+default ``~/.cache/cosim``), so the same sources never compile twice and an edit rebuilds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from cosim.errors import BuildError, FMUError, ScenarioError
+
+__all__ = [
+    "PLANT_NAMES",
+    "fmus_dir",
+    "cache_dir",
+    "plant_sources",
+    "build_plant",
+    "resolve_fmu",
+    "list_plants",
+    "describe_fmu",
+]
+
+PLANT_NAMES: tuple[str, ...] = ("SaturationLink", "HardStopLink", "HydraulicDrive")
+
+_RUNTIME_COMMON = ("model.h", "instance.c", "solver.c")
+
+
+def fmus_dir() -> Path:
+    """The folder of plant sources: env ``COSIM_FMUS_DIR`` or the repository's ``fmus/``."""
+    env = os.environ.get("COSIM_FMUS_DIR")
+    return Path(env) if env else Path(__file__).resolve().parent.parent / "fmus"
+
+
+def cache_dir() -> Path:
+    """Where built FMUs are cached: env ``COSIM_CACHE`` or ``~/.cache/cosim``."""
+    env = os.environ.get("COSIM_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "cosim"
+
+
+def _check_name(name: str) -> None:
+    if name not in PLANT_NAMES:
+        import difflib
+
+        near = difflib.get_close_matches(name, PLANT_NAMES, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ScenarioError(f"unknown plant {name!r}{hint}; plants: {', '.join(PLANT_NAMES)}",
+                            key="plant.fmu")
+
+
+def _check_version(fmi_version: int) -> None:
+    if fmi_version not in (2, 3):
+        raise ScenarioError(f"fmi_version must be 2 or 3, got {fmi_version!r}", key="plant.fmi_version")
+
+
+def plant_sources(name: str, fmi_version: int = 2) -> tuple[Path, list[Path]]:
+    """(model description, C sources and headers) of plant ``name`` for ``fmi_version``."""
+    _check_name(name)
+    _check_version(fmi_version)
+    root = fmus_dir()
+    runtime = root / "runtime"
+    folder = root / name
+    sources = [runtime / f for f in _RUNTIME_COMMON] + [runtime / f"fmi{fmi_version}.c"]
+    sources += [folder / "config.h", folder / "model.c"]
+    missing = [str(p) for p in sources if not p.is_file()]
+    md = folder / f"FMI{fmi_version}.xml"
+    if not md.is_file():
+        missing.append(str(md))
+    if missing:
+        raise BuildError(f"plant {name}: missing files {', '.join(missing)} (fmus dir {root})")
+    return md, sources
+
+
+def _source_hash(md: Path, sources: list[Path], fmi_version: int) -> str:
+    h = hashlib.sha256(f"fmi{fmi_version}".encode())
+    for path in [md, *sources]:
+        h.update(path.name.encode() + b"\0")
+        h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def build_plant(name: str, fmi_version: int = 2, out_dir: str | os.PathLike | None = None) -> Path:
+    """Build ``<name>-fmi<version>.fmu`` (CS + ME, source FMU); returns its path.
+
+    With ``out_dir`` the FMU is written there (always rebuilt, for ``cosim fmus build``); without,
+    it lands in the cache under the source hash and is reused while the sources are unchanged.
+    """
+    from cosim.packaging import build_fmu
+
+    md, sources = plant_sources(name, fmi_version)
+    filename = f"{name}-fmi{fmi_version}.fmu"
+    if out_dir is not None:
+        return build_fmu(name, md, sources, Path(out_dir) / filename, fmi_version)
+    target = cache_dir() / _source_hash(md, sources, fmi_version) / filename
+    if target.is_file():
+        return target
+    return build_fmu(name, md, sources, target, fmi_version)
+
+
+def resolve_fmu(fmu: str | os.PathLike, fmi_version: int = 2) -> Path:
+    """An FMU file for ``fmu``: one of our plant names (built on first use) or a path to an FMU."""
+    if isinstance(fmu, str) and fmu in PLANT_NAMES:
+        return build_plant(fmu, fmi_version)
+    path = Path(fmu)
+    if path.is_file():
+        return path
+    if isinstance(fmu, str) and os.sep not in fmu and not fmu.endswith(".fmu"):
+        _check_name(fmu)
+    raise ScenarioError(f"FMU file not found: {path}", key="plant.fmu")
+
+
+def list_plants() -> list[dict[str, str]]:
+    """One entry per plant: ``name``, ``description`` (from its FMI 2.0 model description), ``folder``."""
+    import xml.etree.ElementTree as ET
+
+    entries = []
+    for name in PLANT_NAMES:
+        folder = fmus_dir() / name
+        description = ""
+        md = folder / "FMI2.xml"
+        if md.is_file():
+            description = ET.parse(md).getroot().get("description", "")
+        entries.append({"name": name, "description": description, "folder": str(folder)})
+    return entries
+
+
+def describe_fmu(path: str | os.PathLike) -> str:
+    """Human-readable summary of an FMU: version, interfaces, variables with units and starts."""
+    from cosim.fmu import read_model
+
+    model = read_model(path)
+    lines = [
+        f"{Path(path).name}: {model.name}, FMI {model.fmi_version}, "
+        f"interfaces: {', '.join(model.interfaces)}",
+        f"sha256 {model.sha256}",
+        f"{model.n_states} continuous states, {model.n_event_indicators} event indicators",
+    ]
+    if model.description:
+        lines.append(model.description)
+    width = max((len(n) for n in model.variables), default=4)
+    for causality in ("input", "output", "parameter"):
+        group = [v for v in model.variables.values() if v.causality == causality]
+        if not group:
+            continue
+        lines.append(f"{causality}s:")
+        for v in group:
+            unit = f" [{v.unit}]" if v.unit else ""
+            start = f" start={v.start:g}" if v.start is not None else ""
+            lines.append(f"  {v.name:<{width}} {v.type}{unit}{start}  {v.description}".rstrip())
+    if not model.variables:
+        raise FMUError(f"{path}: no variables in the model description")
+    return "\n".join(lines)

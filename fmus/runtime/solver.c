@@ -1,0 +1,147 @@
+/* The Co-Simulation internal solver: classical RK4 on sub-steps of solver_step with event
+   localization. A sub-step whose end has a negative event indicator is bisected (re-integrating
+   from its start) until the crossing is bracketed within EVENT_TIME_TOLERANCE; the state just past
+   the crossing goes through the model's event update (mode switch, clamp, velocity reset) and the
+   rest of the sub-step is integrated in the new mode. The limiters are thus exact up to the RK4
+   error of the free dynamics, not "integrate, then clip". */
+
+#include <math.h>
+
+#include "model.h"
+
+#define EVENT_TIME_TOLERANCE 1e-13   /* s: bracket width of a located event */
+#define MAX_BISECTIONS 80
+#define MAX_EVENTS_PER_SUBSTEP 100   /* more means chattering: a modelling error, reported */
+
+static void rk4(ModelInstance *m, const double x0[], double h, double x1[])
+{
+#if N_STATES > 0
+    double k1[N_STATES], k2[N_STATES], k3[N_STATES], k4[N_STATES];
+    int i;
+    const unsigned *s = model_state_vr;
+
+    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i];
+    model_derivatives(m, k1);
+    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + 0.5 * h * k1[i];
+    model_derivatives(m, k2);
+    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + 0.5 * h * k2[i];
+    model_derivatives(m, k3);
+    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + h * k3[i];
+    model_derivatives(m, k4);
+    for (i = 0; i < N_STATES; i++) {
+        x1[i] = x0[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        m->v[s[i]] = x1[i];
+    }
+#else
+    (void)m; (void)x0; (void)h; (void)x1;
+#endif
+}
+
+/* Does the state now in m->v violate the current modes (some indicator < 0)? */
+static bool event_pending(ModelInstance *m)
+{
+#if N_EVENT_INDICATORS > 0
+    double z[N_EVENT_INDICATORS];
+    int i;
+    model_event_indicators(m, z);
+    for (i = 0; i < N_EVENT_INDICATORS; i++) {
+        if (z[i] < 0) return true;
+    }
+#else
+    (void)m;
+#endif
+    return false;
+}
+
+static Status check_finite(ModelInstance *m)
+{
+    int i;
+    for (i = 0; i < N_STATES; i++) {
+        if (!isfinite(m->v[model_state_vr[i]])) {
+            log_error(m, "fmiDoStep: state %s became %g at t = %.17g (diverged).",
+                      model_variables[model_state_vr[i]].name, m->v[model_state_vr[i]], m->time);
+            return STATUS_ERROR;
+        }
+    }
+    return STATUS_OK;
+}
+
+/* Integrate over h from m->time, handling every event inside. */
+static Status advance(ModelInstance *m, double h)
+{
+    double x0[N_STATES_ALLOC], x1[N_STATES_ALLOC];
+    double remaining = h;
+    int events = 0, i, iter;
+
+    while (remaining > 0) {
+        for (i = 0; i < N_STATES; i++) x0[i] = m->v[model_state_vr[i]];
+        rk4(m, x0, remaining, x1);
+        if (!event_pending(m)) {
+            m->time += remaining;
+            return check_finite(m);
+        }
+        {
+            double lo = 0.0, hi = remaining;
+            for (iter = 0; iter < MAX_BISECTIONS && hi - lo > EVENT_TIME_TOLERANCE; iter++) {
+                double mid = 0.5 * (lo + hi);
+                rk4(m, x0, mid, x1);
+                if (event_pending(m)) {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            rk4(m, x0, hi, x1);
+            m->time += hi;
+            remaining -= hi;
+        }
+        model_update_modes(m);
+        m->states_changed = false;
+        if (++events > MAX_EVENTS_PER_SUBSTEP) {
+            log_error(m, "fmiDoStep: more than %d events within one solver step at t = %.17g "
+                         "(chattering).", MAX_EVENTS_PER_SUBSTEP, m->time);
+            return STATUS_ERROR;
+        }
+        log_message(m, STATUS_OK, "logEvents", "event at t = %.17g", m->time);
+    }
+    return check_finite(m);
+}
+
+Status solver_do_step(ModelInstance *m, double current_time, double step_size)
+{
+    double h, end = current_time + step_size;
+    long n, k;
+
+    if (!(step_size > 0) || !isfinite(step_size)) {
+        log_error(m, "fmiDoStep: communication step size %g must be > 0.", step_size);
+        return STATUS_ERROR;
+    }
+    if (fabs(current_time - m->time) > 1e-9 * (1.0 + fabs(m->time))) {
+        log_error(m, "fmiDoStep: currentCommunicationPoint %.17g differs from the FMU's time "
+                     "%.17g.", current_time, m->time);
+        return STATUS_ERROR;
+    }
+    m->time = current_time;
+
+    /* Inputs may have jumped at this communication point: modes follow them first. */
+    model_update_modes(m);
+    m->states_changed = false;
+
+#ifdef VR_SOLVER_STEP
+    n = (long)ceil(step_size / m->v[VR_SOLVER_STEP] - 1e-9);
+#else
+    n = 1;
+#endif
+    if (n < 1) n = 1;
+    h = step_size / (double)n;
+    for (k = 0; k < n; k++) {
+        double target = (k == n - 1) ? end : current_time + (double)(k + 1) * h;
+        Status status = advance(m, target - m->time);
+        if (status != STATUS_OK) {
+            return status;
+        }
+    }
+    m->time = end;
+    model_calculate(m);
+    return STATUS_OK;
+}
