@@ -53,7 +53,8 @@ _UNARY = {
     "Softplus": "({0} > 0.0 ? {0} + log1p(exp(-{0})) : log1p(exp({0})))",
     "Sin": "sin({0})",
     "Cos": "cos({0})",
-    "Sign": "(({0} > 0.0) - ({0} < 0.0))",
+    "Sign": "(double)(({0} > 0.0) - ({0} < 0.0))",
+    "Not": "(double)({0} == 0.0)",
 }
 _BINARY = {
     "Add": "({0} + {1})",
@@ -62,6 +63,15 @@ _BINARY = {
     "Div": "({0} / {1})",
     "Pow": "pow({0}, {1})",
     "PRelu": "({0} >= 0.0 ? {0} : {1} * {0})",
+    # Booleans are carried as 0.0 / 1.0 in double buffers.
+    "Greater": "(double)({0} > {1})",
+    "GreaterOrEqual": "(double)({0} >= {1})",
+    "Less": "(double)({0} < {1})",
+    "LessOrEqual": "(double)({0} <= {1})",
+    "Equal": "(double)({0} == {1})",
+    "And": "(double)({0} != 0.0 && {1} != 0.0)",
+    "Or": "(double)({0} != 0.0 || {1} != 0.0)",
+    "Xor": "(double)(({0} != 0.0) != ({1} != 0.0))",
 }
 _VARIADIC = {"Sum": "+", "Min": "fmin", "Max": "fmax", "Mean": "+"}
 # Data movement: positions of the inputs whose elements move (the others must be constant).
@@ -75,7 +85,7 @@ _ADDRESS_BITS = 32
 SUPPORTED_OPERATORS = tuple(sorted(
     set(_UNARY) | set(_BINARY) | set(_VARIADIC) | set(_MOVE)
     | {"Gemm", "MatMul", "LeakyRelu", "Elu", "Selu", "Celu", "HardSigmoid", "HardSwish", "Clip",
-       "Cast", "Dropout", "BatchNormalization", "Constant", "Shape", "Size"}))
+       "Cast", "Dropout", "BatchNormalization", "Constant", "Shape", "Size", "Where"}))
 
 
 @dataclass
@@ -429,10 +439,15 @@ class _Emitter:
                                      c=inputs[2] if len(inputs) > 2 else None)]
         elif op == "MatMul":
             outs = [self.emit_matmul(node, x, inputs[1])]
+        elif op == "Where":
+            outs = [self.emit_elementwise(node, inputs[:3], "({0} != 0.0 ? {1} : {2})")]
         elif op == "Cast":
-            if attrs.get("to") not in _FLOAT_TYPES:
+            if attrs.get("to") == 9:  # BOOL
+                outs = [self.emit_elementwise(node, [x], "(double)({0} != 0.0)")]
+            elif attrs.get("to") in _FLOAT_TYPES:
+                outs = [x]
+            else:
                 raise ExportError(f"{why}: cast of a run-time tensor to a non-float type")
-            outs = [x]
         elif op == "Dropout":
             outs = [x]  # inference: identity; a mask output is not supported
             if len([o for o in node.output if o]) > 1:
@@ -563,10 +578,13 @@ def compile_network(network: NetworkC, directory: str | Path) -> CompiledNetwork
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    source = directory / f"{network.function}.c"
+    # The file name carries the source hash: dlopen returns an already loaded library for a path
+    # it has seen, so a rebuilt network under the same name would silently stay the old one.
+    tag = hashlib.sha256(network.source.encode()).hexdigest()[:12]
+    source = directory / f"{network.function}_{tag}.c"
     source.write_text(network.source)
     suffix = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
-    library = directory / f"{network.function}{suffix}"
+    library = directory / f"{network.function}_{tag}{suffix}"
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         raise BuildError("no C compiler found (set CC)")
