@@ -184,8 +184,16 @@ class _Simulator:
 
 
 def _error_info(err: FMUError, index: int | None, spec: SignalSpec) -> dict:
-    return {"index": index, "signal": spec.to_dict(), "message": getattr(err, "args", [""])[0],
-            "function": err.function, "status": err.status, "log": err.log}
+    text = str(err.args[0]) if err.args else ""
+    return {"index": index, "signal": spec.to_dict(), "message": text.split("\nFMU log:\n")[0],
+            "function": err.function, "status": err.status, "log": err.log, "fmu": err.fmu}
+
+
+def _raise_failure(failure: dict, what: str) -> None:
+    """Raise the worker's FMU failure again, in this process, prefixed by ``what``."""
+    err = FMUError(f"{what} failed: {failure['message']}", log=failure["log"] or "")
+    err.function, err.status, err.fmu = failure["function"], failure["status"], failure["fmu"]
+    raise err
 
 
 def _record_chunk(job: _Job, items: list[tuple[int, dict]]) -> tuple[list, dict | None]:
@@ -255,7 +263,11 @@ def _gather(executor: cf.Executor, fn: Callable, tasks: list[tuple], weights: li
 def _require(model, names: Sequence[str], key: str) -> None:
     from cosim.fmu import require_variables
 
-    require_variables(model, list(names), key)
+    try:
+        require_variables(model, list(names), key)
+    except ScenarioError as err:
+        raise ScenarioError(f"{err.reason}; the FMU's variables: {', '.join(model.variables)}",
+                            key=err.key) from None
 
 
 def _versions() -> dict:
@@ -400,9 +412,7 @@ def record_excitation(
                                            [(job, b.to_dict(), a, THRESHOLD_RTOL) for b, a in bases],
                                            [1] * len(bases), bar)
             if failure is not None:
-                raise FMUError(f"probing {_describe(failure['signal'])} failed: {failure['message']}",
-                               function=failure["function"], status=failure["status"],
-                               log=failure["log"], fmu=path)
+                _raise_failure(failure, f"probing {_describe(failure['signal'])}")
             groups = [{"spec": b, "a_max": a, "thresholds": r[0]} for (b, a), r in zip(bases, results)]
             specs, planned, selection = plan_amplitudes(groups, names, excitation.runs_per_category, seed)
             selection["probe_runs"] = int(sum(r[1] for r in results))
@@ -446,8 +456,8 @@ def record_excitation(
         save_recording(recording, partial)
         index = failure["index"]
         what = f"run {index} ({_describe(failure['signal'])})" if index is not None else "closing the FMU"
-        raise FMUError(f"{what} failed: {failure['message']}; the {len(runs)} runs done are kept in {partial}",
-                       function=failure["function"], status=failure["status"], log=failure["log"], fmu=path)
+        failure["message"] += f"; the {len(runs)} runs done are kept in {partial}"
+        _raise_failure(failure, what)
     report = balance_report(recording)
     meta["balance"] = report
     for category, message in report["problems"].items():
@@ -622,6 +632,8 @@ def plot_coverage(recording: Recording, path: str | Path) -> Path:
                 for bound in (lim["lower"], lim["upper"]):
                     ax.axvline(bound, color="k", linestyle="--", linewidth=1)
                 ax.text(lim["upper"], len(cats) - 0.5, f" {lim['name']}", va="top", fontsize=8)
+        ax.use_sticky_edges = False  # keep a margin around bars that start at a bound
+        ax.autoscale_view()
         ax.set_yticks(range(len(cats)), cats)
         ax.set_xlabel(name)
     fig.suptitle("state range visited per category (dashed: limiter bounds)")

@@ -1,14 +1,17 @@
 """Recordings: pairs, split, dataset file and coverage plot on hand-made recordings built from known
 difference equations; excitation runs on our plant FMUs."""
 
+import concurrent.futures as cf
+import dataclasses
 import os
 
 import numpy as np
 import pytest
 
-from cosim.errors import DatasetError
-from cosim.recording import (Recording, Run, load_recording, make_pairs, plot_coverage, save_recording,
-                             split_runs)
+from cosim.errors import DatasetError, FMUError, ScenarioError
+from cosim.recording import (BalanceWarning, Recording, Run, format_balance, load_recording, make_pairs,
+                             plot_coverage, record_excitation, save_recording, split_runs)
+from cosim.scenario import ExcitationConfig, Limiter, PlantConfig
 from cosim.signals import SignalSpec
 
 TS = 0.01
@@ -176,3 +179,154 @@ def test_coverage_plot_is_a_png(tmp_path):
     out = plot_coverage(_hand_recording(), tmp_path / "coverage.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert os.listdir(tmp_path) == ["coverage.png"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Excitation runs on our plant FMUs (short runs, few of them: each test takes a second or two)
+
+HYDRAULIC = PlantConfig(
+    fmu="HydraulicDrive", inputs=("u",), states=("gamma", "p", "omega", "phi"), outputs=("phi",),
+    input_min=(-10.0,), input_max=(10.0,), ts=0.01,
+    limiters=(Limiter("cradle", "gamma", -0.3, 0.3, "gamma_limited"),
+              Limiter("relief", "p", -20.0, 20.0, "p_limited")))
+SATURATION = PlantConfig(
+    fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",), input_min=(-1.0,),
+    input_max=(1.0,), ts=0.01, limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
+
+
+class _RefusingExecutor(cf.Executor):
+    """Proves a recording was reused: any simulation submitted to it fails the test."""
+
+    def submit(self, fn, *args, **kwargs):
+        raise AssertionError("the recording should have been reused, not simulated")
+
+
+def test_saturation_link_labels_match_the_limit(tmp_path):
+    excitation = ExcitationConfig(frequencies=(1.0, 3.0), duration=1.0, runs_per_category=3, workers=2)
+    rec = record_excitation(SATURATION, excitation, tmp_path / "sat.npz", progress=False)
+    cats = [r.category for r in rec.runs]
+    assert cats.count("none") == 3 and cats.count("sat") == 3
+    for run in rec.runs:
+        x = np.abs(run.x[:, 0])
+        if run.category == "none":
+            assert x.max() < 1.0 and not run.active.any()
+        else:
+            # the FMU clamps exactly: x is D to the last bit wherever the limiter is active
+            assert np.all(x[run.active[:, 0]] == 1.0)
+            assert np.all(x <= 1.0)
+            # and it holds there: some stretch of consecutive active samples
+            assert np.any(run.active[1:, 0] & run.active[:-1, 0])
+        assert run.u.shape == (100, 1) and run.x.shape == (101, 1) and run.t[-1] == pytest.approx(1.0)
+        assert np.all(np.abs(run.u) <= 1.0)
+
+
+def test_hydraulic_drive_reaches_each_limiter_and_reports(tmp_path):
+    excitation = ExcitationConfig(frequencies=(0.5, 2.0), duration=2.0, runs_per_category=2, workers=2)
+    with pytest.warns(BalanceWarning, match="'cradle'.*cannot be reached alone"):
+        rec = record_excitation(HYDRAULIC, excitation, tmp_path / "hd.npz", progress=False,
+                                scenario_hash="abc", seed=1)
+    assert any(r.active[:, 0].any() for r in rec.runs)  # the cradle limit
+    assert any(r.active[:, 1].any() for r in rec.runs)  # the relief valve
+    report = rec.meta["balance"]
+    assert {c: v["runs"] for c, v in report["counts"].items()} == {"none": 2, "cradle": 0, "relief": 2, "all": 2}
+    assert "relief always reached first" in report["unreachable"]["cradle"]
+    text = format_balance(report)
+    assert "none" in text and "relief" in text and "not reachable: cradle" in text
+    for run in rec.runs:  # every chosen amplitude is listed in the report
+        assert f"{run.signal['amplitude']:.4g}" in text
+    meta = load_recording(tmp_path / "hd.npz").meta
+    assert meta["scenario_hash"] == "abc" and meta["seed"] == 1 and len(meta["fmu_sha256"]) == 64
+    assert {"numpy", "fmpy", "cosim"} <= set(meta["versions"])
+
+
+def test_recording_is_reused_only_for_the_same_inputs(tmp_path):
+    out = tmp_path / "hd.npz"
+    excitation = ExcitationConfig(signals=("meander",), frequencies=(1.0,), amplitudes=(0.2, 8.0),
+                                  duration=0.5, workers=1)
+    with cf.ThreadPoolExecutor(1) as pool:
+        with pytest.warns(BalanceWarning):
+            first = record_excitation(HYDRAULIC, excitation, out, executor=pool, progress=False)
+    stamp = out.stat().st_mtime_ns
+    again = record_excitation(HYDRAULIC, dataclasses.replace(excitation, workers=2), out,
+                              executor=_RefusingExecutor(), progress=False)
+    assert out.stat().st_mtime_ns == stamp and len(again.runs) == len(first.runs)
+    np.testing.assert_array_equal(again.runs[1].x, first.runs[1].x)
+    with pytest.raises(AssertionError, match="reused"):  # another seed is another recording
+        record_excitation(HYDRAULIC, excitation, out, seed=5, executor=_RefusingExecutor(), progress=False)
+    with pytest.raises(AssertionError, match="reused"):  # and reuse=False always records
+        record_excitation(HYDRAULIC, excitation, out, reuse=False, executor=_RefusingExecutor(),
+                          progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hd.npz"]
+
+
+def test_bad_variable_name_lists_the_fmu_variables(tmp_path):
+    plant = dataclasses.replace(HYDRAULIC, states=("gamma", "p", "omgea", "phi"))
+    with pytest.raises(ScenarioError) as info:
+        record_excitation(plant, ExcitationConfig(duration=0.1), tmp_path / "x.npz", progress=False)
+    assert info.value.key == "plant.states[2]"
+    assert "omgea" in str(info.value) and "omega" in str(info.value) and "p_limited" in str(info.value)
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_amplitude_beyond_the_actuator_limits_is_refused(tmp_path):
+    excitation = ExcitationConfig(amplitudes=(2.0, 12.0), duration=0.1)
+    with pytest.raises(ScenarioError, match=r"leaves the actuator limits") as info:
+        record_excitation(HYDRAULIC, excitation, tmp_path / "x.npz", progress=False)
+    assert info.value.key == "excitation.amplitudes[1]"
+
+
+def test_fmu_failure_names_the_run_and_carries_the_log(tmp_path):
+    # J = 0 is refused by the FMU at initialization, with a log message saying why.
+    plant = dataclasses.replace(HYDRAULIC, parameters={"J": 0.0})
+    excitation = ExcitationConfig(signals=("sine",), frequencies=(1.0,), amplitudes=(1.0,), duration=0.1)
+    with cf.ThreadPoolExecutor(1) as pool, pytest.raises(FMUError) as info:
+        record_excitation(plant, excitation, tmp_path / "hd.npz", executor=pool, progress=False)
+    message = str(info.value)
+    assert "run 0 (sine amplitude 1" in message and "must be > 0" in info.value.log
+    assert "hd.partial.npz" in message and not (tmp_path / "hd.npz").exists()
+
+
+def test_runs_done_before_a_failure_are_kept(tmp_path, monkeypatch):
+    # A failure in the middle of a recording: the runs before it must survive in the partial file.
+    from cosim import recording
+
+    real_run = recording._Simulator.run
+
+    def failing_run(self, spec):
+        if spec.amplitude == 2.0:
+            raise FMUError("at t = 0.2 s", function="fmi2DoStep", status="Error", log="[Error] boom")
+        return real_run(self, spec)
+
+    monkeypatch.setattr(recording._Simulator, "run", failing_run)
+    excitation = ExcitationConfig(signals=("sine",), frequencies=(1.0,), amplitudes=(1.0, 2.0, 3.0, 4.0),
+                                  duration=0.2, workers=1)
+    with cf.ThreadPoolExecutor(1) as pool, pytest.raises(FMUError) as info:
+        record_excitation(HYDRAULIC, excitation, tmp_path / "hd.npz", executor=pool, progress=False)
+    err = info.value
+    assert err.function == "fmi2DoStep" and err.log == "[Error] boom"
+    partial = load_recording(tmp_path / "hd.partial.npz")
+    assert partial.meta["partial"] is True
+    # The seeded order is 3, 1, 2, 4 (one run per chunk, one thread): 3 and 1 ran before the
+    # failure; 4 may have started before the cancellation arrived.
+    kept = {r.signal["amplitude"] for r in partial.runs}
+    assert {3.0, 1.0} <= kept and 2.0 not in kept
+    assert "amplitude 2 " in str(err) and f"the {len(kept)} runs done are kept in" in str(err)
+    assert not (tmp_path / "hd.npz").exists()
+
+
+def test_model_exchange_agrees_with_co_simulation(tmp_path):
+    # Bounds detection (no activity output) on the ME run; CVode against the FMU's own CS solver.
+    plant = dataclasses.replace(HYDRAULIC, limiters=(Limiter("cradle", "gamma", -0.3, 0.3),
+                                                     Limiter("relief", "p", -20.0, 20.0)))
+    excitation = ExcitationConfig(signals=("sine",), frequencies=(1.0,), amplitudes=(0.2, 2.0, 8.0), duration=1.0)
+    with cf.ThreadPoolExecutor(1) as pool, pytest.warns(BalanceWarning, match="'cradle': empty"):
+        cs = record_excitation(plant, excitation, tmp_path / "cs.npz", executor=pool, progress=False)
+        me = record_excitation(plant, dataclasses.replace(excitation, interface="me"), tmp_path / "me.npz",
+                               executor=pool, progress=False)
+    assert [r.category for r in cs.runs] == [r.category for r in me.runs]
+    assert {r.category for r in cs.runs} == {"none", "relief", "all"}
+    for a, b in zip(cs.runs, me.runs):
+        # CVode at rtol 1e-8 against the FMU's fixed-step RK4 (its solver_step default): the
+        # difference is RK4's truncation error, seen at 1e-5 of each state's range; allow 1e-4.
+        scale = np.abs(a.x).max(axis=0)
+        np.testing.assert_allclose(b.x / scale, a.x / scale, rtol=0, atol=1e-4)
