@@ -98,9 +98,11 @@ void model_event_indicators(const ModelInstance *m, double z[N_EVENT_INDICATORS]
 {
     const double *v = m->v;
     const double d1 = v[VR_D1], d2 = v[VR_D2];
+    /* rate scales: full cradle stroke over T_g; pressure rise rate of the full pump flow */
     z[0] = limiter_indicator(m->modes[MODE_GAMMA], v[VR_GAMMA], d1, free_gamma_rate(v, d1),
-                             free_gamma_rate(v, -d1));
-    z[1] = limiter_indicator(m->modes[MODE_P], v[VR_P], d2, free_p_rate(v, d2), free_p_rate(v, -d2));
+                             free_gamma_rate(v, -d1), d1 / v[VR_T_G]);
+    z[1] = limiter_indicator(m->modes[MODE_P], v[VR_P], d2, free_p_rate(v, d2), free_p_rate(v, -d2),
+                             v[VR_E] / v[VR_V] * v[VR_G] * d1 / MPA);
 }
 
 void model_update_modes(ModelInstance *m)

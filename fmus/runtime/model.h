@@ -93,6 +93,7 @@ typedef struct ModelInstance {
     double v[N_VARIABLES];      /* every variable's value, indexed by value reference */
     int modes[N_MODES_ALLOC];   /* discrete state (limiter modes -1/0/+1) */
     bool states_changed;        /* set by model_update_modes when it moves a continuous state */
+    bool event_mode_used;       /* FMI 3.0 Co-Simulation with event mode */
 } ModelInstance;
 
 /* ---- provided by model.c -------------------------------------------------------------------- */
@@ -191,15 +192,20 @@ static inline bool limiter_update(int *mode, double *x, double bound, double f_u
     return false;
 }
 
-/* Event indicator of such a limiter: distance to the bounds while free, the outward push while on
-   a bound (>= 0 while the mode holds). */
-static inline double limiter_indicator(int mode, double x, double bound, double f_upper, double f_lower)
+/* Event indicator of such a limiter: distance to the bounds while free; while on a bound, the
+   outward push plus a margin of 1e-9 * rate_scale (rate_scale: a typical magnitude of the free
+   derivative, e.g. bound / time constant). An importer's root finder stops where the indicator
+   is zero up to rounding; the margin makes the push there clearly inward (about -1e-9 of its
+   scale), so the event update leaves the bound instead of staying on it and losing the event. */
+static inline double limiter_indicator(int mode, double x, double bound, double f_upper,
+                                       double f_lower, double rate_scale)
 {
+    const double margin = 1e-9 * rate_scale;
     if (mode == 1) {
-        return f_upper;
+        return f_upper + margin;
     }
     if (mode == -1) {
-        return -f_lower;
+        return -f_lower + margin;
     }
     return bound - (x < 0 ? -x : x);
 }
