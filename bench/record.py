@@ -12,7 +12,9 @@ instantiation, result transfer and the atomic file write are all included.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import dataclasses
+import os
 import tempfile
 import time
 import warnings
@@ -58,6 +60,14 @@ def main() -> None:
             print(f"{workers} worker(s): {samples} samples in {wall:.2f} s = {rates[workers]:.0f} samples/s "
                   f"({args.interface}, Ts {plant.ts} s, {args.duration} s per run)")
         print(f"speed-up 2 vs 1 workers: {rates[2] / rates[1]:.2f}x")
+        with cf.ThreadPoolExecutor(1) as pool:  # the FMU runs alone, without process start-up
+            start = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", BalanceWarning)
+                rec = record_excitation(plant, ladder, out, executor=pool, progress=False, reuse=False)
+            wall = time.perf_counter() - start
+        print(f"in this process (one thread, no pool): {sum(len(r.u) for r in rec.runs) / wall:.0f} samples/s")
+        print(f"load average over the last minute: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
 
         chosen = dataclasses.replace(ladder, amplitudes=(), workers=2)
         start = time.perf_counter()

@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Sequence
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
 from cosim.signals import SignalSpec
+
+if TYPE_CHECKING:
+    from cosim.recording import Recording
 
 __all__ = [
     "BalanceWarning",
@@ -27,6 +32,7 @@ __all__ = [
     "category_counts",
     "balance_report",
     "format_balance",
+    "plot_coverage",
 ]
 
 # Bisection resolution, as a fraction of the largest admissible amplitude: 8 halvings per limiter.
@@ -215,7 +221,8 @@ def format_balance(report: dict) -> str:
     total = sum(v["samples"] for v in report["counts"].values()) or 1
     lines = [f"{'category':<28} {'runs':>5} {'samples':>8} {'share':>6}"]
     for c, v in report["counts"].items():
-        note = f"  <- {report['problems'][c]}" if c in report["problems"] else ""
+        note = ("  <- empty: not reachable, see below" if c in report["unreachable"] and not v["runs"]
+                else f"  <- {report['problems'][c]}" if c in report["problems"] else "")
         lines.append(f"{c:<28} {v['runs']:>5} {v['samples']:>8} {100 * v['samples'] / total:>5.1f}%{note}")
     lines.append(f"target {report['target_samples']:.0f} samples per category; "
                  f"{report['off_plan_runs']} runs reached another category than planned; "
@@ -230,3 +237,40 @@ def format_balance(report: dict) -> str:
             if amps:
                 lines.append(f"    {c:<24} " + " ".join(f"{a:.4g}" for a in amps))
     return "\n".join(lines)
+
+
+def plot_coverage(recording: Recording, path: str | Path) -> Path:
+    """PNG of each state's range visited per category, with the limiter bounds; written atomically."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    counts = category_counts(recording)
+    cats = [c for c, v in counts.items() if v["runs"]]
+    n_x = len(recording.state_names)
+    fig = Figure(figsize=(8, 0.6 + (0.4 * len(cats) + 0.8) * n_x), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(n_x, 1, squeeze=False)[:, 0]
+    limiters = recording.meta.get("limiters", [])
+    for j, (ax, name) in enumerate(zip(axes, recording.state_names)):
+        for row, c in enumerate(cats):
+            xs = np.concatenate([r.x[:, j] for r in recording.runs if r.category == c])
+            ax.barh(row, xs.max() - xs.min(), left=xs.min(), height=0.6, color=f"C{row}")
+        bounded = [lim for lim in limiters if lim["variable"] == name]
+        for lim in bounded:
+            for bound in (lim["lower"], lim["upper"]):
+                ax.axvline(bound, color="k", linestyle="--", linewidth=1)
+        ax.use_sticky_edges = False  # keep a margin around bars that start at a bound
+        ax.autoscale_view()
+        ax.set_yticks(range(len(cats)), cats)
+        ax.set_xlabel(name + "".join(f"  (dashed: {lim['name']} bounds)" for lim in bounded))
+    fig.suptitle("state range visited per category (dashed: limiter bounds)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fig.savefig(tmp, format="png", dpi=100)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

@@ -15,6 +15,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import dataclasses
 import hashlib
+import itertools
 import json
 import multiprocessing
 import os
@@ -27,7 +28,8 @@ from typing import Callable, Sequence
 import numpy as np
 
 from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, category_counts,
-                              find_thresholds, format_balance, name_category, plan_amplitudes)
+                              find_thresholds, format_balance, name_category, plan_amplitudes,
+                              plot_coverage)
 from cosim.errors import DatasetError, FMUError, ScenarioError
 from cosim.scenario import ExcitationConfig, PlantConfig
 from cosim.signals import SignalSpec, count_samples, make_ladder
@@ -276,20 +278,17 @@ def _versions() -> dict:
 
     import fmpy
 
-    try:
-        own = importlib.metadata.version("cosim")
-    except importlib.metadata.PackageNotFoundError:
-        own = "unknown"
-    return {"numpy": np.__version__, "fmpy": fmpy.__version__, "cosim": own,
-            "python": platform.python_version()}
+    return {"numpy": np.__version__, "fmpy": fmpy.__version__, "python": platform.python_version(),
+            "cosim": importlib.metadata.version("cosim")}
 
 
 def _reuse_key(fmu_sha256: str, plant: PlantConfig, excitation: ExcitationConfig, interface: str,
                seed: int) -> str:
-    # The FMU enters by content, not path; the worker count does not change the data.
+    # The FMU enters by content, not path; workers and the test split do not change the data.
     table = {"format": FORMAT, "fmu_sha256": fmu_sha256, "interface": interface, "seed": seed,
              "plant": {k: v for k, v in dataclasses.asdict(plant).items() if k != "fmu"},
-             "excitation": {k: v for k, v in dataclasses.asdict(excitation).items() if k != "workers"}}
+             "excitation": {k: v for k, v in dataclasses.asdict(excitation).items()
+                            if k not in ("workers", "test_fraction")}}
     text = json.dumps(table, sort_keys=True, default=str, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -297,17 +296,14 @@ def _reuse_key(fmu_sha256: str, plant: PlantConfig, excitation: ExcitationConfig
 def _group_bases(plant: PlantConfig, excitation: ExcitationConfig) -> list[tuple[SignalSpec, float]]:
     """(spec with amplitude 0, largest admissible amplitude) per kind x frequency x offset x input."""
     out = []
-    for kind in excitation.signals:
-        for f in excitation.frequencies:
-            for io, offset in enumerate(excitation.offsets):
-                for j in range(len(plant.inputs)):
-                    a_max = min(plant.input_max[j] - offset, offset - plant.input_min[j])
-                    if a_max <= 0:
-                        raise ScenarioError(
-                            f"offset {offset} leaves no room inside the actuator limits "
-                            f"[{plant.input_min[j]}, {plant.input_max[j]}] of {plant.inputs[j]}",
-                            f"excitation.offsets[{io}]")
-                    out.append((SignalSpec(kind, 0.0, float(f), float(offset), j), float(a_max)))
+    for kind, f, (io, offset), j in itertools.product(excitation.signals, excitation.frequencies,
+                                                      enumerate(excitation.offsets), range(len(plant.inputs))):
+        a_max = min(plant.input_max[j] - offset, offset - plant.input_min[j])
+        if a_max <= 0:
+            raise ScenarioError(f"offset {offset} leaves no room inside the actuator limits "
+                                f"[{plant.input_min[j]}, {plant.input_max[j]}] of {plant.inputs[j]}",
+                                f"excitation.offsets[{io}]")
+        out.append((SignalSpec(kind, 0.0, float(f), float(offset), j), float(a_max)))
     return out
 
 
@@ -429,18 +425,16 @@ def record_excitation(
             executor.shutdown(wait=True, cancel_futures=True)
 
     done = {index: (u, y) for res in results if res is not None for index, u, y in res[0]}
+    kept = sorted(done)
     meta = {
         "format": FORMAT, "reuse_key": key, "fmu": path, "fmu_sha256": model.sha256,
-        "fmi_version": getattr(model, "fmi_version", plant.fmi_version), "interface": interface,
-        "ts": plant.ts, "duration": excitation.duration, "seed": seed, "scenario_hash": scenario_hash,
-        "versions": _versions(), "plant": dataclasses.asdict(plant),
-        "excitation": dataclasses.asdict(excitation),
-        "limiters": [dataclasses.asdict(lim) for lim in plant.limiters],
-        "selection": selection,
+        "fmi_version": model.fmi_version, "interface": interface, "ts": plant.ts,
+        "duration": excitation.duration, "seed": seed, "scenario_hash": scenario_hash,
+        "versions": _versions(), "plant": dataclasses.asdict(plant), "excitation": dataclasses.asdict(excitation),
+        "limiters": [dataclasses.asdict(lim) for lim in plant.limiters], "selection": selection,
         "target_runs_per_category": None if excitation.amplitudes else excitation.runs_per_category,
+        "planned_categories": [planned[i] for i in kept],
     }
-    kept = sorted(done)
-    meta["planned_categories"] = [planned[i] for i in kept]
     runs = []
     for i in kept:
         u, y = done[i]
@@ -604,45 +598,3 @@ def make_pairs(recording: Recording, mode: str = "state", n_delay: int | None = 
     return Pairs(mode=mode, x_train=x_train, y_train=y_train, x_test=x_test, y_test=y_test,
                  category_train=c_train, category_test=c_test, input_names=in_names,
                  output_names=out_names, train_runs=train_runs, test_runs=test_runs)
-
-
-# ---------------------------------------------------------------------------------------------
-# Coverage
-
-
-def plot_coverage(recording: Recording, path: str | Path) -> Path:
-    """PNG of each state's range visited per category, with the limiter bounds; written atomically."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    path = Path(path)
-    counts = category_counts(recording)
-    cats = [c for c, v in counts.items() if v["runs"]]
-    n_x = len(recording.state_names)
-    fig = Figure(figsize=(8, 0.6 + (0.4 * len(cats) + 0.8) * n_x), layout="constrained")
-    FigureCanvasAgg(fig)
-    axes = fig.subplots(n_x, 1, squeeze=False)[:, 0]
-    limiters = recording.meta.get("limiters", [])
-    for j, (ax, name) in enumerate(zip(axes, recording.state_names)):
-        for row, c in enumerate(cats):
-            xs = np.concatenate([r.x[:, j] for r in recording.runs if r.category == c])
-            ax.barh(row, xs.max() - xs.min(), left=xs.min(), height=0.6, color=f"C{row}")
-        for lim in limiters:
-            if lim["variable"] == name:
-                for bound in (lim["lower"], lim["upper"]):
-                    ax.axvline(bound, color="k", linestyle="--", linewidth=1)
-                ax.text(lim["upper"], len(cats) - 0.5, f" {lim['name']}", va="top", fontsize=8)
-        ax.use_sticky_edges = False  # keep a margin around bars that start at a bound
-        ax.autoscale_view()
-        ax.set_yticks(range(len(cats)), cats)
-        ax.set_xlabel(name)
-    fig.suptitle("state range visited per category (dashed: limiter bounds)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        fig.savefig(tmp, format="png", dpi=100)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
