@@ -1,0 +1,423 @@
+"""Closed loop of the real plant FMU (Co-Simulation at ts) with a controller: the network run by
+onnxruntime from its ONNX file, or the clipped LQR; validation of the two side by side.
+
+Many initial states run at once: one FMU instance per state of a chunk, stepped in lockstep, so the
+controller is called once per sample for the whole chunk (one onnxruntime call instead of one per
+state). Torch is never imported here.
+
+Time grid (docs/design.md): ``t[k] = k ts``; ``x`` and ``y`` at t[k], ``u[k]`` held over
+[t[k], t[k+1]).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from cosim.errors import ExportError, ScenarioError
+from cosim.metrics import band_label, compute_metrics
+from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
+
+__all__ = [
+    "LinearController",
+    "OnnxController",
+    "ClosedLoopResult",
+    "run_closed_loop",
+    "draw_initial_states",
+    "validate_closed_loop",
+    "plot_closed_loop",
+]
+
+_BOUND_RTOL = 1e-9
+_MAX_SESSIONS = 64
+
+
+class LinearController:
+    """u = clip(-K x, u_min, u_max): ``K`` (n_u, n_x); ``__call__(x (batch, n_x)) -> (batch, n_u)``."""
+
+    def __init__(self, K, u_min, u_max):
+        self.K = np.atleast_2d(np.asarray(K, dtype=float))
+        self.u_min = np.asarray(u_min, dtype=float).reshape(-1)
+        self.u_max = np.asarray(u_max, dtype=float).reshape(-1)
+        if self.u_min.size != self.K.shape[0] or self.u_max.size != self.K.shape[0]:
+            raise ScenarioError(f"{self.K.shape[0]} inputs in K but {self.u_min.size} actuator limits",
+                                "plant.input_min")
+
+    def __call__(self, x: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+        return np.clip(-np.atleast_2d(x) @ self.K.T, self.u_min, self.u_max)
+
+
+class OnnxController:
+    """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) (and ``reference``
+    (batch, n_y) for a tracking controller), output ``u`` (batch, n_u); float64 in and out whatever
+    the graph's precision. ``metadata`` holds the graph's metadata props."""
+
+    def __init__(self, path: str | os.PathLike, *, threads: int = 1):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise ExportError(f"controller ONNX file not found: {self.path}")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as err:
+            raise ExportError(f"{self.path}: onnxruntime cannot load it ({err})") from None
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        if "state" not in inputs:
+            raise ExportError(f"{self.path}: no input named 'state' (has {', '.join(inputs)})")
+        outputs = [o.name for o in self.session.get_outputs()]
+        if "u" not in outputs:
+            raise ExportError(f"{self.path}: no output named 'u' (has {', '.join(outputs)})")
+        self.tracking = "reference" in inputs
+        self._dtype = np.float32 if inputs["state"].type == "tensor(float)" else np.float64
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+
+    def __call__(self, x: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+        feed = {"state": np.ascontiguousarray(np.atleast_2d(x), dtype=self._dtype)}
+        if self.tracking:
+            if reference is None:
+                raise ExportError(f"{self.path.name} is a tracking controller: it needs a reference")
+            feed["reference"] = np.ascontiguousarray(np.atleast_2d(reference), dtype=self._dtype)
+        return np.asarray(self.session.run(["u"], feed)[0], dtype=float)
+
+
+@dataclass
+class ClosedLoopResult:
+    """Closed-loop runs from ``x0`` (batch, n_x): ``t`` (N+1,) s, ``x`` (batch, N+1, n_x),
+    ``y`` (batch, N+1, n_y), ``u`` (batch, N, n_u), ``active`` (batch, N+1, n_lim) bool;
+    ``reference`` (batch, n_y) or None."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    active: np.ndarray
+    x0: np.ndarray
+    state_names: tuple[str, ...]
+    output_names: tuple[str, ...]
+    limiter_names: tuple[str, ...]
+    reference: np.ndarray | None = None
+
+    def metrics(self, bands: Sequence[float] = (0.02, 0.05)) -> list[dict]:
+        """plants.md metrics of every run (of y - r in tracking mode)."""
+        out = []
+        for i in range(self.x.shape[0]):
+            e = self.y[i, :, 0] - (0.0 if self.reference is None else self.reference[i, 0])
+            out.append(compute_metrics(self.t, e, self.u[i], self.active[i], bands=tuple(bands),
+                                       limiter_names=self.limiter_names))
+        return out
+
+
+def _session_parameters(plant: PlantConfig, parameters: dict | None, variables) -> dict:
+    merged = dict(plant.parameters)
+    if plant.step_size > 0 and "solver_step" in variables:
+        merged["solver_step"] = plant.step_size
+    merged.update(parameters or {})
+    return merged
+
+
+def run_closed_loop(
+    fmu_path: str | os.PathLike,
+    plant: PlantConfig,
+    controller: Callable,
+    x0s,
+    duration: float,
+    *,
+    parameters: dict[str, float] | None = None,
+    reference=None,
+    max_sessions: int = _MAX_SESSIONS,
+    progress: bool = False,
+) -> ClosedLoopResult:
+    """Run ``controller`` on the FMU in Co-Simulation at ``plant.ts`` from each row of ``x0s``.
+
+    ``controller(x (b, n_x)[, reference (b, n_y)]) -> u (b, n_u)`` is called once per sample for
+    a chunk of up to ``max_sessions`` initial states, each on its own FMU instance (reset, never
+    re-instantiated, between chunks). ``x0s`` (batch, n_x) in the order of ``plant.states``, set as
+    start values; ``duration`` s; ``parameters`` override ``plant.parameters``. The control is
+    clipped to the actuator limits before it reaches the FMU.
+    """
+    from cosim.fmu import CoSimSession, read_model, require_variables
+
+    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+    batch, n_x = x0s.shape
+    if n_x != len(plant.states):
+        raise ScenarioError(f"initial states have {n_x} columns, the plant {len(plant.states)} states",
+                            "plant.states")
+    model = read_model(fmu_path)
+    require_variables(model, plant.states, "plant.states")
+    require_variables(model, plant.outputs, "plant.outputs")
+    for i, lim in enumerate(plant.limiters):
+        require_variables(model, [lim.activity or lim.variable],
+                          f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
+    read = list(dict.fromkeys([*plant.states, *plant.outputs,
+                               *[lim.activity or lim.variable for lim in plant.limiters]]))
+    cols_x = [read.index(v) for v in plant.states]
+    cols_y = [read.index(v) for v in plant.outputs]
+    params = _session_parameters(plant, parameters, model.variables)
+    steps = int(round(duration / plant.ts))
+    if steps < 1:
+        raise ScenarioError(f"duration {duration} s is shorter than one sample", "validation.duration")
+    u_min = np.asarray(plant.input_min, dtype=float)
+    u_max = np.asarray(plant.input_max, dtype=float)
+    n_u = u_min.size
+    ref = None
+    if reference is not None:
+        ref = np.broadcast_to(np.asarray(reference, dtype=float), (batch, len(plant.outputs))).copy()
+
+    raw = np.empty((batch, steps + 1, len(read)))
+    u_all = np.empty((batch, steps, n_u))
+    n_sessions = max(1, min(max_sessions, batch))
+    sessions = []
+    from tqdm import tqdm
+
+    try:
+        for j in range(n_sessions):
+            sessions.append(CoSimSession(fmu_path, plant.inputs, read, plant.ts, parameters=params,
+                                         instance_name=f"closed_loop_{j}"))
+        bar = tqdm(total=batch, desc="closed loop", unit="run", disable=not progress, leave=False)
+        for start in range(0, batch, n_sessions):
+            chunk = range(start, min(batch, start + n_sessions))
+            active_sessions = sessions[:len(chunk)]
+            for s, i in zip(active_sessions, chunk):
+                raw[i, 0] = s.reset({name: float(v) for name, v in zip(plant.states, x0s[i])})
+            r_chunk = None if ref is None else ref[chunk.start:chunk.stop]
+            for k in range(steps):
+                x_k = raw[chunk.start:chunk.stop, k][:, cols_x]
+                u = controller(x_k) if r_chunk is None else controller(x_k, r_chunk)
+                u = np.clip(np.asarray(u, dtype=float).reshape(len(chunk), n_u), u_min, u_max)
+                u_all[chunk.start:chunk.stop, k] = u
+                for s, i, u_i in zip(active_sessions, chunk, u):
+                    raw[i, k + 1] = s.step(u_i)
+            bar.update(len(chunk))
+        bar.close()
+    finally:
+        for s in sessions:
+            s.close()
+
+    active = np.zeros((batch, steps + 1, len(plant.limiters)), dtype=bool)
+    for j, lim in enumerate(plant.limiters):
+        if lim.activity:
+            active[..., j] = raw[..., read.index(lim.activity)] != 0
+        else:
+            v = raw[..., read.index(lim.variable)]
+            tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
+            active[..., j] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+    return ClosedLoopResult(
+        t=np.arange(steps + 1) * plant.ts, x=raw[..., cols_x], y=raw[..., cols_y], u=u_all,
+        active=active, x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),
+        limiter_names=tuple(lim.name for lim in plant.limiters), reference=ref)
+
+
+def draw_initial_states(low, high, n: int, seed: int) -> np.ndarray:
+    """``n`` initial states (n, n_x) uniform in [low, high], from a stream of ``seed`` that the
+    controller's training and held-out draws (torch generators) do not share."""
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    rng = np.random.default_rng([int(seed), 0x5EED_7E57])
+    return low + (high - low) * rng.random((int(n), low.size))
+
+
+def _finite_or_none(obj):
+    """JSON-ready copy: infinite and NaN floats become None (strict JSON has neither)."""
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def _write_json_atomic(obj: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(_finite_or_none(obj), f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _summarize(net: list[dict], lqr: list[dict], bands: Sequence[float]) -> dict:
+    """Per band: median of the per-state settling ratio network / LQR, counts unsettled, share
+    of states where the network settles faster; median overshoot of each."""
+    out: dict = {"n": len(net)}
+    for b in bands:
+        key = band_label(b)
+        sn = np.array([m["settling_time"][key] for m in net])
+        sl = np.array([m["settling_time"][key] for m in lqr])
+        both = np.isfinite(sn) & np.isfinite(sl) & (sl > 0)
+        ratio = np.where(both, sn / np.where(sl > 0, sl, 1.0), np.nan)
+        out[key] = {
+            "median_ratio": float(np.nanmedian(ratio)) if both.any() else math.nan,
+            "worst_ratio": float(np.nanmax(ratio)) if both.any() else math.nan,
+            "fraction_faster": float(np.mean(sn[both] < sl[both])) if both.any() else math.nan,
+            "unsettled_network": int(np.sum(~np.isfinite(sn))),
+            "unsettled_lqr": int(np.sum(~np.isfinite(sl))),
+            "median_network": float(np.median(sn)), "median_lqr": float(np.median(sl)),
+        }
+    out["median_overshoot_network"] = float(np.median([m["overshoot"] for m in net]))
+    out["median_overshoot_lqr"] = float(np.median([m["overshoot"] for m in lqr]))
+    return out
+
+
+def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLike, *,
+                     index: int = 0, title: str = "") -> Path:
+    """The paper's Fig. 11 for run ``index`` of each result (label -> result): the controlled
+    output, the second state that drives it (the speed, when there is one), the control and the
+    limiter states, one curve per controller. Written as a PNG (matplotlib Agg), atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    first = next(iter(results.values()))
+    y_name = first.output_names[0]
+    x_idx = [i for i, n in enumerate(first.state_names) if n != y_name]
+    speed = x_idx[-1] if x_idx else None
+    n_lim = len(first.limiter_names)
+    rows = 2 + (speed is not None) + (n_lim > 0)
+    fig, axes = plt.subplots(rows, 1, figsize=(7.5, 2.0 * rows + 0.6), sharex=True)
+    axes = np.atleast_1d(axes)
+    for label, r in results.items():
+        axes[0].plot(r.t, r.y[index, :, 0], label=label)
+    axes[0].set_ylabel(y_name)
+    axes[0].axhline(0.0, color="k", lw=0.5)
+    axes[0].legend(loc="upper right")
+    row = 1
+    if speed is not None:
+        for label, r in results.items():
+            axes[row].plot(r.t, r.x[index, :, speed], label=label)
+        axes[row].set_ylabel(first.state_names[speed])
+        row += 1
+    for label, r in results.items():
+        axes[row].step(r.t[:-1], r.u[index, :, 0], where="post", label=label)
+    axes[row].set_ylabel("u")
+    row += 1
+    if n_lim:
+        for label, r in results.items():
+            for j, name in enumerate(r.limiter_names):
+                axes[row].step(r.t, r.active[index, :, j] * (1.0 + 0.1 * j), where="post",
+                               label=f"{label}: {name}")
+        axes[row].set_ylabel("limiter active")
+        axes[row].legend(loc="upper right", fontsize="small")
+    axes[-1].set_xlabel("t (s)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+def validate_closed_loop(
+    fmu_path: str | os.PathLike,
+    plant: PlantConfig,
+    validation: ValidationConfig,
+    network: Callable | str | os.PathLike,
+    lqr: Callable,
+    out_dir: str | os.PathLike,
+    *,
+    controller_config: ControllerConfig | None = None,
+    seed: int = 0,
+    parameters: dict[str, float] | None = None,
+    meta: dict | None = None,
+    reference=None,
+    plot: bool = True,
+    progress: bool = False,
+) -> dict:
+    """Network against LQR on the real FMU, from the test case and ``validation.n_random`` random
+    initial states (uniform in ``validation.random_min/max``, else the controller's training
+    ranges, drawn by :func:`draw_initial_states` from ``seed``: held out from training).
+
+    ``network`` is a controller callable or the path of its ONNX file; ``lqr`` a controller
+    callable (``LinearController``). Writes ``out_dir/validation.json`` (metrics of every run, a
+    summary with per-state settling ratios network / LQR, infinities as null), ``validation.npz``
+    (the trajectories) and, with ``plot``, ``closed_loop.png`` (the test case, paper Fig. 11).
+    Returns the dict written.
+    """
+    out_dir = Path(out_dir)
+    if not callable(network):
+        network = OnnxController(network)
+    bands = tuple(validation.bands)
+    if not validation.initial_state:
+        raise ScenarioError("the test case is missing", "validation.initial_state")
+    x_test = np.asarray(validation.initial_state, dtype=float)[None, :]
+    lo, hi = validation.random_min, validation.random_max
+    if (not lo or not hi) and controller_config is not None:
+        lo, hi = controller_config.initial_min, controller_config.initial_max
+    n_random = int(validation.n_random)
+    if n_random > 0 and (not lo or not hi):
+        raise ScenarioError("no range for the random initial states: give validation.random_min/max"
+                            " or controller.initial_min/max", "validation.random_min")
+    x_rand = draw_initial_states(lo, hi, n_random, seed) if n_random > 0 \
+        else np.zeros((0, len(plant.states)))
+    x0s = np.vstack([x_test, x_rand])
+    runs = {}
+    for label, ctl in (("network", network), ("lqr", lqr)):
+        runs[label] = run_closed_loop(fmu_path, plant, ctl, x0s, validation.duration,
+                                      parameters=parameters, reference=reference, progress=progress)
+    metrics = {label: r.metrics(bands) for label, r in runs.items()}
+    test = {label: m[0] for label, m in metrics.items()}
+    ratio = {}
+    for b in bands:
+        key = band_label(b)
+        sn, sl = test["network"]["settling_time"][key], test["lqr"]["settling_time"][key]
+        ratio[key] = sn / sl if math.isfinite(sn) and math.isfinite(sl) and sl > 0 else math.nan
+    on = test["network"]["overshoot"]
+    ol = test["lqr"]["overshoot"]
+    result = {
+        "test_case": {"x0": x_test[0].tolist(), "network": test["network"], "lqr": test["lqr"],
+                      "settling_ratio": ratio,
+                      "overshoot_ratio": on / ol if ol > 0 else math.nan},
+        "random": {"x0": x_rand.tolist(), "low": list(lo or ()), "high": list(hi or ()),
+                   "seed": int(seed), "network": metrics["network"][1:], "lqr": metrics["lqr"][1:],
+                   "summary": _summarize(metrics["network"][1:], metrics["lqr"][1:], bands)
+                   if n_random > 0 else {}},
+        "duration": validation.duration, "bands": list(bands), "ts": plant.ts,
+        "state_names": list(plant.states), "limiter_names": [lim.name for lim in plant.limiters],
+        "meta": dict(meta or {}),
+    }
+    if isinstance(network, OnnxController):
+        result["network_onnx"] = str(network.path)
+    _write_json_atomic(result, out_dir / "validation.json")
+    arrays = {"t": runs["network"].t, "x0": x0s}
+    for label, r in runs.items():
+        arrays.update({f"{label}_x": r.x, f"{label}_y": r.y, f"{label}_u": r.u,
+                       f"{label}_active": r.active})
+    fd, tmp = tempfile.mkstemp(prefix="validation.npz.", suffix=".npz", dir=out_dir)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, out_dir / "validation.npz")
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if plot:
+        plot_closed_loop(runs, out_dir / "closed_loop.png", index=0,
+                         title=f"from {x_test[0].tolist()}: network vs LQR")
+    return result
