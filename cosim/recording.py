@@ -204,16 +204,13 @@ def _record_chunk(job: _Job, items: list[tuple[int, dict]]) -> tuple[list, dict 
     Returns the runs done as (index, U, Y) and the failure (or None).
     """
     done = []
-    spec = SignalSpec.from_dict(items[0][1])
     try:
         with _Simulator(job) as sim:
             for index, table in items:
-                spec = SignalSpec.from_dict(table)
-                u, y = sim.run(spec)
-                done.append((index, u, y))
+                done.append((index, *sim.run(SignalSpec.from_dict(table))))
     except FMUError as err:
-        pending = [i for i, _ in items if i not in {d[0] for d in done}]
-        return done, _error_info(err, pending[0] if pending else None, spec)
+        index, table = items[len(done)] if len(done) < len(items) else (None, items[-1][1])
+        return done, _error_info(err, index, SignalSpec.from_dict(table))
     return done, None
 
 
@@ -364,10 +361,11 @@ def record_excitation(
     for i, lim in enumerate(plant.limiters):
         _require(model, [lim.activity] if lim.activity else [lim.variable],
                  f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
-    n_u = len(plant.inputs)
     for key, vec in (("plant.input_min", plant.input_min), ("plant.input_max", plant.input_max)):
-        if len(vec) != n_u:
-            raise ScenarioError(f"expected {n_u} values (one per input), got {len(vec)}", key)
+        if len(vec) != len(plant.inputs):
+            raise ScenarioError(f"expected {len(plant.inputs)} values (one per input), got {len(vec)}", key)
+    if not excitation.amplitudes and excitation.runs_per_category < 1:
+        raise ScenarioError("must be at least 1 to choose amplitudes", "excitation.runs_per_category")
     interface = excitation.interface or plant.interface
     key = _reuse_key(model.sha256, plant, excitation, interface, seed)
     if reuse and out_path.is_file():
@@ -415,7 +413,9 @@ def record_excitation(
             order = np.random.default_rng(seed).permutation(len(specs))
             specs, planned = [specs[i] for i in order], [planned[i] for i in order]
 
-        n_chunks = max(1, min(len(specs), _CHUNKS_PER_WORKER * excitation.workers))
+        if not specs:
+            raise ScenarioError("no runs to record: give signals and frequencies", "excitation")
+        n_chunks = min(len(specs), _CHUNKS_PER_WORKER * excitation.workers)
         chunks = [[(i, specs[i].to_dict()) for i in range(c, len(specs), n_chunks)] for c in range(n_chunks)]
         with tqdm(total=len(specs), desc="recording", unit="run", disable=not progress) as bar:
             results, failure = _gather(executor, _record_chunk, [(job, ch) for ch in chunks],

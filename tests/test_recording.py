@@ -330,3 +330,23 @@ def test_model_exchange_agrees_with_co_simulation(tmp_path):
         # difference is RK4's truncation error, seen at 1e-5 of each state's range; allow 1e-4.
         scale = np.abs(a.x).max(axis=0)
         np.testing.assert_allclose(b.x / scale, a.x / scale, rtol=0, atol=1e-4)
+
+
+def test_fmi3_records_the_same_runs_as_fmi2(tmp_path):
+    excitation = ExcitationConfig(signals=("sine",), frequencies=(1.0,), amplitudes=(0.2, 8.0), duration=1.0)
+    with cf.ThreadPoolExecutor(1) as pool, pytest.warns(BalanceWarning):
+        two = record_excitation(HYDRAULIC, excitation, tmp_path / "two.npz", executor=pool, progress=False)
+        three = record_excitation(dataclasses.replace(HYDRAULIC, fmi_version=3), excitation,
+                                  tmp_path / "three.npz", executor=pool, progress=False)
+    assert three.meta["fmi_version"] == 3 and three.meta["fmu_sha256"] != two.meta["fmu_sha256"]
+    for a, b in zip(two.runs, three.runs):
+        # the same C model and solver behind both wrappers: identical to the last bit
+        np.testing.assert_array_equal(a.x, b.x)
+        assert a.category == b.category
+
+
+def test_nothing_to_record_is_a_scenario_error(tmp_path):
+    with pytest.raises(ScenarioError) as info:
+        record_excitation(SATURATION, ExcitationConfig(runs_per_category=0, duration=0.1), tmp_path / "x.npz",
+                          executor=_RefusingExecutor(), progress=False)
+    assert info.value.key == "excitation.runs_per_category"
