@@ -1,0 +1,276 @@
+"""Two-FMU co-simulation: the plant FMU and the controller FMU connected by variable names.
+
+A small fixed-step master. Each communication point t[k] = k ts:
+
+    plant outputs at t[k] -> controller inputs; controller outputs (direct feedthrough, read at
+    the same point) -> plant inputs; both FMUs step over [t[k], t[k+1]).
+
+The controller's outputs are read after its inputs are set and before it steps, so a controller FMU
+whose outputs depend directly on its inputs (ours: declared in its model structure) gives u[k] for
+x[k], as the onnxruntime closed loop (``cosim.closed_loop``) does. The master passes values as they
+are: no clipping, no interpolation. Time grid and shapes follow docs/design.md.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from cosim.errors import FMUError, ScenarioError
+
+__all__ = ["CosimulationResult", "default_connections", "cosimulate"]
+
+
+@dataclass
+class CosimulationResult:
+    """``t`` (N+1,) s; ``plant`` (N+1, n_p) recorded plant variables at t[k] (``plant_names``);
+    ``controller`` (N, n_c) controller outputs u[k], held over [t[k], t[k+1])
+    (``controller_names``); ``connections`` source -> destination (``plant.x`` / ``controller.x``).
+    ``result["phi"]`` is the trajectory of a plant variable or controller output by name."""
+
+    t: np.ndarray
+    plant: np.ndarray
+    controller: np.ndarray
+    plant_names: tuple[str, ...]
+    controller_names: tuple[str, ...]
+    connections: dict[str, str]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name in self.plant_names:
+            return self.plant[:, self.plant_names.index(name)]
+        if name in self.controller_names:
+            return self.controller[:, self.controller_names.index(name)]
+        raise KeyError(f"{name!r} is neither a recorded plant variable "
+                       f"({', '.join(self.plant_names)}) nor a controller output "
+                       f"({', '.join(self.controller_names)})")
+
+
+class _DirectSlave:
+    """A Co-Simulation FMU driven through FMPy with set -> get -> doStep at each point (direct
+    feedthrough: outputs read for the inputs just set). Real (Float64) variables only."""
+
+    def __init__(self, model, inputs: Sequence[str], outputs: Sequence[str]):
+        from fmpy import extract
+
+        self.model = model
+        self._log: list[str] = []
+        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-ctl-"))
+        self._fmu = None
+        self.v3 = model.fmi_version == 3
+        try:
+            self._in = [model.variables[n].vr for n in inputs]
+            self._out = [model.variables[n].vr for n in outputs]
+            for name in [*inputs, *outputs]:
+                if model.variables[name].type not in ("Real", "Float64"):
+                    raise FMUError(f"{model.path.name}: {name} is of type "
+                                   f"{model.variables[name].type}; the master exchanges reals")
+            if self.v3:
+                from fmpy.fmi3 import FMU3Slave
+
+                self._fmu = FMU3Slave(guid=model.guid, unzipDirectory=self._unzipdir,
+                                      modelIdentifier=model.model_identifier_cs,
+                                      instanceName="controller")
+                self._call("fmi3InstantiateCoSimulation", self._fmu.instantiate,
+                           logMessage=lambda env, status, cat, msg: self._add(status, msg))
+                self._set, self._get = self._fmu.setFloat64, self._fmu.getFloat64
+            else:
+                from fmpy.fmi2 import (FMU2Slave, defaultCallbacks, fmi2CallbackFunctions,
+                                       fmi2CallbackLoggerTYPE)
+
+                self._fmu = FMU2Slave(guid=model.guid, unzipDirectory=self._unzipdir,
+                                      modelIdentifier=model.model_identifier_cs,
+                                      instanceName="controller")
+                callbacks = fmi2CallbackFunctions()
+                self._logger = fmi2CallbackLoggerTYPE(
+                    lambda env, name, status, cat, msg: self._add(status, msg))
+                callbacks.logger = self._logger
+                callbacks.allocateMemory = defaultCallbacks.allocateMemory
+                callbacks.freeMemory = defaultCallbacks.freeMemory
+                self._callbacks = callbacks
+                self._call("fmi2Instantiate", self._fmu.instantiate, callbacks=callbacks)
+                self._set, self._get = self._fmu.setReal, self._fmu.getReal
+        except BaseException:
+            self.close()
+            raise
+        self._initialized = False
+
+    def _add(self, status, message) -> None:
+        self._log.append(f"[{status}] {(message or b'').decode('utf-8', 'replace')}")
+        del self._log[:-100]
+
+    def _call(self, function: str, method, *args, **kwargs):
+        from fmpy.fmi1 import FMICallException
+
+        try:
+            return method(*args, **kwargs)
+        except FMICallException as exc:
+            raise FMUError("call failed", function=exc.function, status=str(exc.status),
+                           log="\n".join(self._log), fmu=self.model.path.name) from None
+        except FMUError:
+            raise
+        except Exception as exc:
+            raise FMUError(str(exc), function=function, log="\n".join(self._log),
+                           fmu=self.model.path.name) from None
+
+    def initialize(self, start: Mapping[str, float]) -> None:
+        fmu = self._fmu
+        prefix = "fmi3" if self.v3 else "fmi2"
+        if self._initialized:
+            self._call(f"{prefix}Reset", fmu.reset)
+        for name, value in start.items():
+            self._call(f"{prefix}Set", self._set, [self.model.variables[name].vr], [float(value)])
+        if self.v3:
+            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
+            self._call("fmi3ExitInitializationMode", fmu.exitInitializationMode)
+        else:
+            self._call("fmi2SetupExperiment", fmu.setupExperiment, startTime=0.0)
+            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+            self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+
+    def exchange(self, inputs: np.ndarray) -> np.ndarray:
+        """Set the inputs, return the outputs at the same communication point."""
+        prefix = "fmi3" if self.v3 else "fmi2"
+        self._call(f"{prefix}Set", self._set, self._in, list(inputs))
+        return np.asarray(self._call(f"{prefix}Get", self._get, self._out), dtype=float)
+
+    def step(self, t: float, h: float) -> None:
+        self._call(f"{'fmi3' if self.v3 else 'fmi2'}DoStep", self._fmu.doStep, t, h)
+
+    def close(self) -> None:
+        fmu, self._fmu = self._fmu, None
+        try:
+            if fmu is not None and getattr(fmu, "component", None) is not None:
+                try:
+                    if self._initialized:
+                        fmu.terminate()
+                finally:
+                    fmu.freeInstance()
+        finally:
+            shutil.rmtree(self._unzipdir, ignore_errors=True)
+
+
+def _split(name: str) -> tuple[str, str]:
+    side, _, var = name.partition(".")
+    if side not in ("plant", "controller") or not var:
+        raise ScenarioError(f"connection end {name!r} must be 'plant.<variable>' or "
+                            "'controller.<variable>'", "connections")
+    return side, var
+
+
+def default_connections(plant_model, controller_model) -> dict[str, str]:
+    """Same-name connections: each controller input from the plant variable of that name (an
+    output, or a state exposed as output), each controller output to the plant input of that name."""
+    out = {}
+    for v in sorted(controller_model.variables.values(), key=lambda v: v.vr):
+        p = plant_model.variables.get(v.name)
+        if v.causality == "input" and p is not None and p.causality in ("output", "local"):
+            out[f"plant.{v.name}"] = f"controller.{v.name}"
+        elif v.causality == "output" and p is not None and p.causality == "input":
+            out[f"controller.{v.name}"] = f"plant.{v.name}"
+    return out
+
+
+def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
+               connections: Mapping[str, str] | None = None, x0=None, duration: float = 5.0,
+               ts: float | None = None, *, parameters: Mapping[str, float] | None = None,
+               external: Mapping[str, float] | None = None, record: Sequence[str] | None = None,
+               progress: bool = False) -> CosimulationResult:
+    """Run the plant FMU and the controller FMU together for ``duration`` s at step ``ts``.
+
+    ``connections``: source -> destination, ``"plant.<name>"`` / ``"controller.<name>"`` (default
+    ``default_connections``). ``x0``: plant start values, a mapping name -> value or a sequence in
+    the order of the plant variables that feed the controller (the state, for our controllers).
+    ``ts`` default: the controller FMU's default step. ``parameters``: plant parameters.
+    ``external``: values held on controller inputs that no connection feeds (the reference of a
+    tracking controller, ``{"phi_ref": 2.0}``). ``record``: plant variables to record (default:
+    every plant output). Raises ``ScenarioError`` for an unknown or unfed variable, ``FMUError``
+    when an FMU call fails.
+    """
+    from tqdm import tqdm
+
+    from cosim.fmu import CoSimSession, read_model, require_variables
+
+    plant, ctl = read_model(plant_fmu), read_model(controller_fmu)
+    for m in (plant, ctl):
+        if "cs" not in m.interfaces:
+            raise FMUError(f"{m.path.name} does not support Co-Simulation", fmu=m.path.name)
+    links = dict(default_connections(plant, ctl) if connections is None else connections)
+    if ts is None:
+        ts = ctl.default_step
+    if ts is None or not ts > 0:
+        raise ScenarioError(f"no valid step: ts = {ts!r} and {ctl.path.name} has no default "
+                            "step", "ts")
+    steps = int(round(duration / ts))
+    if steps < 1:
+        raise ScenarioError(f"duration {duration} s is shorter than one step of {ts} s", "duration")
+    feeds, drives = [], []  # (plant output -> controller input), (controller output -> plant input)
+    for src, dst in links.items():
+        (s_side, s_var), (d_side, d_var) = _split(src), _split(dst)
+        require_variables(plant if s_side == "plant" else ctl, [s_var], src)
+        require_variables(plant if d_side == "plant" else ctl, [d_var], dst)
+        if (s_side, d_side) == ("plant", "controller"):
+            feeds.append((s_var, d_var))
+        elif (s_side, d_side) == ("controller", "plant"):
+            drives.append((s_var, d_var))
+        else:
+            raise ScenarioError(f"connection {src} -> {dst} must join the plant and the "
+                                "controller", "connections")
+    external = dict(external or {})
+    require_variables(ctl, list(external), "external")
+    ctl_inputs = [v.name for v in sorted(ctl.variables.values(), key=lambda v: v.vr)
+                  if v.causality == "input"]
+    fed = {d for _, d in feeds} | set(external)
+    unfed = [n for n in ctl_inputs if n not in fed]
+    if unfed:
+        raise ScenarioError(f"controller inputs {unfed} are fed by no connection: connect them "
+                            "or give them in external", "connections")
+    ctl_outputs = list(dict.fromkeys(s for s, _ in drives))
+    plant_inputs = [d for _, d in drives]
+    if record is None:
+        record = [v.name for v in sorted(plant.variables.values(), key=lambda v: v.vr)
+                  if v.causality == "output"]
+    read = list(dict.fromkeys([*[s for s, _ in feeds], *record]))
+    require_variables(plant, read, "record")
+    if x0 is None:
+        start = {}
+    elif isinstance(x0, Mapping):
+        start = {str(k): float(v) for k, v in x0.items()}
+    else:
+        values = np.asarray(x0, dtype=float).reshape(-1)
+        sources = list(dict.fromkeys(s for s, _ in feeds))
+        if values.size != len(sources):
+            raise ScenarioError(f"x0 has {values.size} values for the {len(sources)} plant "
+                                f"variables that feed the controller ({', '.join(sources)})", "x0")
+        start = dict(zip(sources, values.tolist()))
+    feed_cols = [read.index(s) for s, _ in feeds]
+    feed_dst = [ctl_inputs.index(d) for _, d in feeds]
+    ext_dst = [ctl_inputs.index(n) for n in external]
+    drive_cols = [ctl_outputs.index(s) for s, _ in drives]
+    rec_cols = [read.index(n) for n in record]
+
+    y = np.empty((steps + 1, len(read)))
+    c = np.empty((steps, len(ctl_outputs)))
+    c_in = np.zeros(len(ctl_inputs))
+    c_in[ext_dst] = list(external.values())
+    with CoSimSession(plant_fmu, plant_inputs, read, ts, parameters=parameters) as session:
+        controller = _DirectSlave(ctl, ctl_inputs, ctl_outputs)
+        try:
+            controller.initialize({n: c_in[i] for i, n in enumerate(ctl_inputs)})
+            y[0] = session.reset(start)
+            for k in tqdm(range(steps), desc="co-simulation", unit="step", disable=not progress,
+                          leave=False):
+                c_in[feed_dst] = y[k, feed_cols]
+                c[k] = controller.exchange(c_in)
+                y[k + 1] = session.step(c[k, drive_cols])
+                controller.step(k * ts, ts)
+        finally:
+            controller.close()
+    return CosimulationResult(t=np.arange(steps + 1) * ts, plant=y[:, rec_cols], controller=c,
+                              plant_names=tuple(record), controller_names=tuple(ctl_outputs),
+                              connections=links)
