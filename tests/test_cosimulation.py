@@ -117,6 +117,26 @@ def test_cosimulation_equals_onnxruntime_closed_loop(setup, version):
     assert abs(result["phi"][-1]) < 0.02
 
 
+def test_cosimulation_equals_run_closed_loop_with_onnx_controller(setup):
+    """The project's own onnxruntime validation loop (cosim.closed_loop) as the reference."""
+    from cosim.closed_loop import OnnxController, run_closed_loop
+    from cosim.scenario import Limiter, PlantConfig
+
+    _, onnx_path, controllers, plants = setup
+    plant = PlantConfig(fmu="HydraulicDrive", inputs=("u",), states=tuple(STATES),
+                        outputs=("phi",), input_min=(-10.0,), input_max=(10.0,), ts=TS,
+                        limiters=(Limiter("cradle", "gamma", -0.3, 0.3, "gamma_limited"),
+                                  Limiter("relief", "p", -20.0, 20.0, "p_limited")))
+    reference = run_closed_loop(plants[2], plant, OnnxController(onnx_path), [X0], 5.0)
+    result = cosimulate(plants[2], controllers[2], x0=X0, duration=5.0)
+    x = np.column_stack([result[n] for n in STATES])
+    scale = np.abs(reference.x[0]).max(axis=0)
+    assert np.all(np.abs(x - reference.x[0]).max(axis=0) <= RTOL_TRAJECTORY * scale)
+    np.testing.assert_allclose(result["u"], reference.u[0, :, 0], rtol=0,
+                               atol=RTOL_TRAJECTORY * 10.0)
+    np.testing.assert_array_equal(result["p_limited"] != 0, reference.active[0, :, 1])
+
+
 def test_connections_by_name_and_explicit_mapping_agree(setup):
     _, _, controllers, plants = setup
     links = default_connections(read_model(plants[2]), read_model(controllers[2]))
