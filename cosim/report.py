@@ -1,4 +1,4 @@
-"""The run report: one self-contained HTML file, plus the closed-loop plot and the summary table.
+"""The run report: one self-contained HTML file, and the network-vs-LQR summary table.
 
 The report is built from the stage manifests of a run folder (see ``cosim.pipeline``), so it needs
 nothing but the folder. A manifest's ``summary`` may hold, by convention:
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_report", "format_comparison", "comparison_rows", "plot_closed_loop"]
+__all__ = ["write_report", "format_comparison", "comparison_rows"]
 
 STAGE_ORDER = ("record", "imitator", "controller", "export", "validate", "report")
 
@@ -72,8 +72,11 @@ def comparison_rows(comparison: dict) -> tuple[list[str], list[list]]:
                + ["overshoot (%)", "IAE", "max |u|"] + [f"at {n} (s)" for n in limiters])
     rows = []
     for label, m in comparison.items():
-        rows.append([label] + [m["settling_time"][b] for b in bands]
-                    + [100.0 * m["overshoot"], m["iae"], m.get("max_abs_u", math.nan)]
+        # Strict-JSON writers store an infinite settling time (never settled) as null.
+        settling = [math.inf if m["settling_time"][b] is None else m["settling_time"][b]
+                    for b in bands]
+        overshoot = math.nan if m["overshoot"] is None else 100.0 * m["overshoot"]
+        rows.append([label] + settling + [overshoot, m["iae"], m.get("max_abs_u", math.nan)]
                     + [m["limiter_time"][n] for n in limiters])
     return columns, rows
 
@@ -95,56 +98,6 @@ def format_comparison(summary: dict) -> str:
     title = summary.get("comparison_title", "closed loop on the FMU")
     return "\n".join([title, line(cells[0]), "  ".join("-" * w for w in widths)]
                      + [line(r) for r in cells[1:]])
-
-
-def plot_closed_loop(t: np.ndarray, runs: dict[str, dict], path: Path, *,
-                     output_name: str = "y", input_name: str = "u",
-                     bands: tuple[float, ...] = (0.02, 0.05), title: str = "") -> Path:
-    """The paper's Fig. 11: controlled output and control signal of each controller, one plot.
-
-    ``t`` (N+1,) s; ``runs[label]`` holds ``y`` (N+1,) the controlled output and ``u`` (N,) the
-    control signal (held over each sample). The settling bands are drawn around zero as fractions
-    of the first run's initial deviation. Writes a PNG atomically; returns ``path``.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t = np.asarray(t, dtype=float)
-    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(8, 6), sharex=True,
-                                     gridspec_kw={"height_ratios": [2, 1]})
-    styles = ["-", "--", "-.", ":"]
-    y0 = None
-    for i, (label, run) in enumerate(runs.items()):
-        y = np.asarray(run["y"], dtype=float).reshape(len(t), -1)[:, 0]
-        u = np.asarray(run["u"], dtype=float).reshape(len(t) - 1, -1)[:, 0]
-        y0 = y[0] if y0 is None else y0
-        ax_y.plot(t, y, styles[i % len(styles)], label=label)
-        ax_u.step(t[:-1], u, styles[i % len(styles)], where="post", label=label)
-    for b in bands:
-        if y0:
-            ax_y.axhspan(-b * abs(y0), b * abs(y0), color="0.85", alpha=0.5, lw=0)
-    ax_y.axhline(0.0, color="0.5", lw=0.8)
-    ax_y.set_ylabel(output_name)
-    ax_y.legend()
-    ax_y.grid(alpha=0.3)
-    ax_u.set_ylabel(input_name)
-    ax_u.set_xlabel("t (s)")
-    ax_u.grid(alpha=0.3)
-    if title:
-        ax_y.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
-    return path
 
 
 def _table(columns: list[str], rows: list[list]) -> str:

@@ -33,6 +33,7 @@ __all__ = [
     "Scenario",
     "load_scenario",
     "parse_scenario",
+    "check_scenario",
     "section_hash",
 ]
 
@@ -419,3 +420,59 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"not valid TOML: {err}", path=str(path)) from None
     return parse_scenario(table, path=str(path))
+
+
+
+def check_scenario(scenario: Scenario) -> Any:
+    """Check every variable name of ``scenario`` against its plant FMU; return the ``ModelInfo``.
+
+    Resolves ``plant.fmu`` (one of our plants by name, built on first use, or a file) and reads its
+    model description. Raises ``ScenarioError`` naming the key path (and the nearest valid name)
+    for a plant that does not exist, an interface or FMI version the FMU does not have, a variable
+    that is not in the FMU, or one of the wrong causality (inputs must be inputs, parameter
+    overrides parameters).
+    """
+    # Imported here: parsing a scenario needs no FMU; only this check reads the model description.
+    from cosim.fmu import read_model, require_variables
+    from cosim.plants import resolve_fmu
+
+    p = scenario.plant
+    try:
+        model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
+        if model.fmi_version != p.fmi_version:
+            raise ScenarioError(f"the FMU is FMI {model.fmi_version}.0; set fmi_version = "
+                                f"{model.fmi_version}", "plant.fmi_version")
+        for key, interface in (("plant.interface", p.interface),
+                               ("excitation.interface", scenario.excitation.interface)):
+            if interface and interface not in model.interfaces:
+                raise ScenarioError(f"the FMU has no {interface!r} interface (it has "
+                                    f"{', '.join(model.interfaces)})", key)
+        groups = [("plant.inputs", p.inputs, "input"), ("plant.states", p.states, ""),
+                  ("plant.outputs", p.outputs, "")]
+        for key, names, causality in groups:
+            variables = require_variables(model, names, key)
+            _check_causality(variables, causality, [f"{key}[{i}]" for i in range(len(names))])
+        singles = [(f"plant.limiters[{i}].activity", lim.activity, "")
+                   for i, lim in enumerate(p.limiters) if lim.activity]
+        singles += [(f"plant.parameters.{k}", k, "parameter") for k in p.parameters]
+        singles += [(f"sweep.spread_percent.{k}", k, "parameter") for k in scenario.sweep.spread_percent]
+        for key, name, causality in singles:
+            try:
+                variables = require_variables(model, [name], key)
+            except ScenarioError as err:
+                raise ScenarioError(err.reason, key=key) from None
+            _check_causality(variables, causality, [key])
+    except ScenarioError as err:
+        if scenario.path and err.path is None:
+            raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None
+        raise
+    return model
+
+
+def _check_causality(variables: list, causality: str, keys: list[str]) -> None:
+    if not causality:
+        return
+    for var, key in zip(variables, keys):
+        if var.causality != causality:
+            raise ScenarioError(f"variable {var.name!r} has causality {var.causality!r}, "
+                                f"expected {causality!r}", key)

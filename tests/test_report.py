@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import base64
 import json
-import math
 import re
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from cosim.errors import CosimError
-from cosim.report import format_comparison, plot_closed_loop, write_report
+from cosim.report import format_comparison, write_report
 
 # A 1x1 PNG: the report must embed figure bytes exactly as written.
 PNG = base64.b64decode(
@@ -85,7 +83,7 @@ def test_report_headline_table_compares_network_and_lqr(run_dir):
 
 
 def test_format_comparison_prints_one_row_per_controller():
-    text = format_comparison({"comparison": {"network": metrics(1.2, math.inf, 0.1),
+    text = format_comparison({"comparison": {"network": metrics(1.2, None, 0.1),
                                              "LQR": metrics(1.58, 1.47, 1.38)}})
     lines = text.splitlines()
     assert lines[1].split()[:3] == ["controller", "settling", "2%"]
@@ -99,12 +97,3 @@ def test_report_of_an_empty_folder_is_an_error(tmp_path):
         write_report(tmp_path)
     with pytest.raises(CosimError, match="run folder not found"):
         write_report(tmp_path / "absent")
-
-
-def test_plot_closed_loop_writes_a_png(tmp_path):
-    t = np.arange(101) * 0.01
-    runs = {"network": {"y": np.exp(-t), "u": -np.ones(100)},
-            "LQR": {"y": np.exp(-2 * t), "u": -2 * np.ones(100)}}
-    out = plot_closed_loop(t, runs, tmp_path / "fig.png", output_name="phi (rad)")
-    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert [p.name for p in tmp_path.iterdir()] == ["fig.png"]
