@@ -1,0 +1,141 @@
+"""cosim.fmu: model descriptions, the Co-Simulation session (reset instead of re-instantiation,
+errors naming the FMI function with the FMU's log) and Model Exchange runs."""
+
+import hashlib
+import math
+
+import numpy as np
+import pytest
+
+from cosim.errors import FMUError, ScenarioError
+from cosim.fmu import CoSimSession, read_model, require_variables, simulate_me
+from cosim.plants import build_plant
+
+TS = 0.01
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fmus")
+    return {(n, v): build_plant(n, v, out_dir=out)
+            for n in ("SaturationLink", "HydraulicDrive") for v in (2, 3)}
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_read_model(fmus, version):
+    path = fmus["HydraulicDrive", version]
+    model = read_model(path)
+    assert model.sha256 == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert model.fmi_version == version and model.name == "HydraulicDrive"
+    assert model.interfaces == ("cs", "me") and model.n_states == 4 and model.n_event_indicators == 2
+    p = model.variables["p"]
+    assert (p.vr, p.causality, p.unit, p.start, p.nominal) == (3, "output", "MPa", 0.0, 20.0)
+    assert p.type == ("Real" if version == 2 else "Float64")
+    assert model.variables["p_limited"].type == ("Integer" if version == 2 else "Int32")
+    assert model.variables["E"].start == 1.4e9
+    assert read_model(path) is model  # cached while the file is unchanged
+
+
+def test_read_model_errors(tmp_path):
+    with pytest.raises(FMUError, match="not found"):
+        read_model(tmp_path / "none.fmu")
+    junk = tmp_path / "junk.fmu"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(FMUError, match="cannot read the model description"):
+        read_model(junk)
+
+
+def test_require_variables_names_key_and_nearest(fmus):
+    model = read_model(fmus["HydraulicDrive", 2])
+    got = require_variables(model, ["phi", "omega"], "plant.states")
+    assert [v.name for v in got] == ["phi", "omega"]
+    with pytest.raises(ScenarioError) as info:
+        require_variables(model, ["phi", "omgea"], "plant.states")
+    assert info.value.key == "plant.states[1]" and "omega" in str(info.value)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_session_reset_step_simulate(fmus, version):
+    path = fmus["HydraulicDrive", version]
+    outs = ["gamma", "p", "omega", "phi", "p_limited"]
+    U = np.r_[np.full(50, 10.0), np.full(50, -10.0)][:, None]
+    with CoSimSession(path, ["u"], outs, TS) as s:
+        y0 = s.reset(start={"omega": 50.0, "phi": 1.0})
+        assert y0.dtype == np.float64 and y0.shape == (5,)
+        np.testing.assert_array_equal(y0, [0.0, 0.0, 50.0, 1.0, 0.0])
+        y1 = s.step([10.0])
+        assert s.time == pytest.approx(TS) and y1[3] > 1.0
+        Y1 = s.simulate(U, start={"omega": 50.0})
+        Y2 = s.simulate(U, start={"omega": 50.0})
+        Y3 = s.simulate(U)
+    assert Y1.shape == (101, 5)
+    np.testing.assert_array_equal(Y1, Y2)            # a reset restores everything
+    assert Y1[0, 2] == 50.0 and Y3[0, 2] == 0.0      # start values do not leak into the next run
+    assert set(np.unique(Y1[:, 4])) <= {-1.0, 0.0, 1.0} and Y1[:, 4].any()
+
+
+def test_many_resets_reuse_one_instance(fmus):
+    U = np.full((20, 1), 1.0)
+    with CoSimSession(fmus["SaturationLink", 2], ["u"], ["x"], TS) as s:
+        first = s.simulate(U)
+        for _ in range(500):
+            last = s.simulate(U)
+    np.testing.assert_array_equal(first, last)
+
+
+def test_session_parameters_apply_at_every_reset(fmus):
+    with CoSimSession(fmus["SaturationLink", 3], ["u"], ["x"], TS, parameters={"D": 0.25}) as s:
+        for _ in range(2):
+            Y = s.simulate(np.full((60, 1), 1.0))
+            assert Y[-1, 0] == 0.25
+
+
+def test_session_errors(fmus):
+    path = fmus["SaturationLink", 2]
+    with pytest.raises(ScenarioError) as info:
+        CoSimSession(path, ["v"], ["x"], TS)
+    assert info.value.key == "plant.inputs[0]"
+    with pytest.raises(ScenarioError):
+        CoSimSession(path, ["u"], ["x"], 0.0)
+    s = CoSimSession(path, ["u"], ["x"], TS, parameters={"T": -1.0})
+    with pytest.raises(FMUError, match="step\\(\\) before reset"):
+        s.step([0.0])
+    with pytest.raises(FMUError) as info:
+        s.reset()
+    err = info.value
+    assert err.function == "fmi2ExitInitializationMode" and err.status == "Error"
+    assert "T = -1" in err.log and "FMU log" in str(err) and err.fmu == path.name
+    assert "T = -1" in s.log
+    s.close()
+    s.close()                                         # idempotent
+    with pytest.raises(FMUError, match="closed"):
+        s.reset()
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_simulate_me_grid_and_activity_before_input_jump(fmus, version):
+    path = fmus["SaturationLink", version]
+    U = np.r_[np.full(50, 1.0), np.full(50, -0.2)][:, None]
+    me = simulate_me(path, ["u"], ["x", "x_limited"], U, TS, start={"x": 0.5})
+    with CoSimSession(path, ["u"], ["x", "x_limited"], TS) as s:
+        cs = s.simulate(U, start={"x": 0.5})
+    assert me.shape == (101, 2) and me[0, 0] == 0.5
+    # Y[50] is at t = 0.5 before the input turns: still on the limit, as the CS session reports it
+    assert me[50, 1] == 1 and cs[50, 1] == 1 and me[51, 1] == 0
+    np.testing.assert_array_equal(me[:, 1], cs[:, 1])
+    # CVode at rtol 1e-8 against RK4 with located events: 1e-6 of a unit-scale state
+    np.testing.assert_allclose(me[:, 0], cs[:, 0], atol=1e-6)
+    t_hit = 0.1 * math.log((2.0 - 0.5) / (2.0 - 1.0))
+    t = np.arange(101) * TS
+    assert np.all(me[(t > t_hit + 1e-9) & (t <= 0.5), 0] == 1.0)
+
+
+def test_simulate_me_parameters_and_errors(fmus):
+    path = fmus["SaturationLink", 2]
+    Y = simulate_me(path, ["u"], ["x"], np.full((40, 1), 1.0), TS, parameters={"D": 0.5})
+    assert Y[-1, 0] == 0.5
+    with pytest.raises(FMUError) as info:
+        simulate_me(path, ["u"], ["x"], np.full((10, 1), 1.0), TS, parameters={"T": -0.1})
+    assert "T = -0.1" in info.value.log
+    with pytest.raises(ScenarioError):
+        simulate_me(path, ["u"], ["y"], np.zeros((10, 1)), TS)
