@@ -3,9 +3,9 @@ generated C function through ctypes and in a C loop) against onnxruntime at batc
 
     python bench/controller_fmu.py [--onnx controller.onnx] [--calls 20000] [--repeat 5]
 
-Without ``--onnx`` a controller of the project's shape (normalization, 4-24-8-1 leaky ReLU, u(0) = 0,
-tanh bound) is exported with torch. Each figure is the best over ``--repeat`` rounds of ``--calls``
-calls (the machine is shared), in microseconds per call; inputs change at every call.
+Without ``--onnx`` a controller of the project's shape (normalization, 4-24-8-1 leaky ReLU,
+u(0) = 0, tanh bound) is exported with torch. Each figure is the best over ``--repeat`` rounds of
+``--calls`` calls (the machine is shared), in microseconds per call; inputs change at every call.
 
 - ``C loop``: the generated function called from a C loop (the network's own cost).
 - ``C via ctypes``: one ctypes call per step (Python -> C overhead included).
@@ -88,7 +88,8 @@ int main(void) {{
         struct timespec a, b;
         clock_gettime(CLOCK_MONOTONIC, &a);
         for (long i = 0; i < {calls}L; ++i) {{
-            for (int j = 0; j < {network.n_in}; ++j) in[j] = 1e-4 * (double)((i + 7 * j) % 2001 - 1000);
+            for (int j = 0; j < {network.n_in}; ++j)
+                in[j] = 1e-4 * (double)((i + 7 * j) % 2001 - 1000);
             {network.function}(in, out);
             sink += out[0];
         }}
@@ -142,7 +143,8 @@ def main() -> None:
         ins = [v for v in sorted(model.variables.values(), key=lambda v: v.vr)
                if v.causality == "input"]
         outs = [v for v in model.variables.values() if v.causality == "output"]
-        slave = FMU2Slave(guid=model.guid, unzipDirectory=fmpy.extract(str(fmu_path), str(tmp / "u")),
+        slave = FMU2Slave(guid=model.guid,
+                          unzipDirectory=fmpy.extract(str(fmu_path), str(tmp / "u")),
                           modelIdentifier=model.model_identifier_cs)
         slave.instantiate()
         slave.setupExperiment(startTime=0.0)

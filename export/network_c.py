@@ -363,7 +363,8 @@ class _Emitter:
         try:
             inputs = [self.values[name] if name else None for name in node.input]
         except KeyError as err:
-            raise ExportError(f"{why}: input {err.args[0]!r} is not produced by the graph") from None
+            raise ExportError(f"{why}: input {err.args[0]!r} is not produced by the "
+                              "graph") from None
         attrs = {a.name: oh.get_attribute_value(a) for a in node.attribute}
         dynamic = any(isinstance(v, _Dyn) for v in inputs)
         if not dynamic:
@@ -407,7 +408,8 @@ class _Emitter:
             outs = [self.emit_elementwise(node, [x], f"({{0}} >= 0.0 ? {{0}} : {a} * {{0}})")]
         elif op == "Elu":
             a = _literal(attrs.get("alpha", 1.0))
-            outs = [self.emit_elementwise(node, [x], f"({{0}} >= 0.0 ? {{0}} : {a} * expm1({{0}}))")]
+            outs = [self.emit_elementwise(node, [x],
+                                          f"({{0}} >= 0.0 ? {{0}} : {a} * expm1({{0}}))")]
         elif op == "Celu":
             a = _literal(attrs.get("alpha", 1.0))
             outs = [self.emit_elementwise(

@@ -13,7 +13,8 @@ torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
-from cosim.cosimulation import cosimulate, default_connections  # noqa: E402
+from cosim.cosimulation import cosimulate, default_connections, write_container_fmu  # noqa: E402
+from cosim.errors import FMUError  # noqa: E402
 from cosim.errors import ScenarioError  # noqa: E402
 from cosim.fmu import CoSimSession, read_model  # noqa: E402
 from cosim.plants import resolve_fmu  # noqa: E402
@@ -184,3 +185,29 @@ def test_bad_connection_names_the_variable(setup):
     with pytest.raises(ScenarioError, match="plant.<variable>"):
         cosimulate(plants[2], controllers[2], connections={"omega": "controller.omega"},
                    x0=X0, duration=0.1)
+
+
+def test_container_fmu_runs_the_same_loop_in_fmpy(setup):
+    """FMPy's container FMU (FMI 3.0) with the same two FMUs and connections: FMPy's own master
+    drives it, and it must give the master loop's result (same binaries, same call order)."""
+    import fmpy
+    from fmpy.validation import validate_fmu
+
+    root, _, controllers, plants = setup
+    x0 = dict(zip(STATES, X0))
+    container = write_container_fmu(plants[3], controllers[3], root / "loop.fmu", start=x0,
+                                    duration=2.0)
+    assert validate_fmu(str(container)) == []
+    got = fmpy.simulate_fmu(str(container), output_interval=TS)
+    expected = cosimulate(plants[3], controllers[3], x0=x0, duration=2.0)
+    np.testing.assert_allclose(got["time"], expected.t, rtol=0, atol=1e-12)
+    for name in STATES:
+        # identical calls on identical binaries: equal up to the last bits
+        np.testing.assert_allclose(got[name], expected[name], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(got["controller_u"][:-1], expected["u"], rtol=1e-12, atol=1e-12)
+
+
+def test_container_refuses_fmi2(setup):
+    root, _, controllers, plants = setup
+    with pytest.raises(FMUError, match="FMI 3.0"):
+        write_container_fmu(plants[2], controllers[2], root / "loop2.fmu")
