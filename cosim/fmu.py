@@ -287,26 +287,31 @@ class CoSimSession:
             raise
 
     def _prepare_buffers(self) -> None:
-        """Group the inputs and outputs by type, with ctypes arrays reused at every step."""
-        dll = self._fmu.dll
-        self._component = self._fmu.component
+        """Group the inputs and outputs by type, with buffers reused at every step. The C functions
+        are bound anew (not FMPy's objects) with plain pointer arguments, so a call converts only
+        integers and floats."""
+        c_void = ctypes.c_void_p
+        self._component = ctypes.cast(self._fmu.component, c_void).value
         self._set_groups = self._make_groups(self._in_vars, "Set")
         self._get_groups = self._make_groups(self._out_vars, "Get")
         self._y = np.zeros(len(self._out_vars))
         if self.model.fmi_version == 3:
-            self._do_step = dll.fmi3DoStep
-            self._do_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_bool,
-                                      ctypes.POINTER(ctypes.c_bool), ctypes.POINTER(ctypes.c_bool),
-                                      ctypes.POINTER(ctypes.c_bool), ctypes.POINTER(ctypes.c_double)]
-            self._do_step.restype = ctypes.c_int
-            self._flags = [ctypes.c_bool() for _ in range(3)]
+            self._do_step = self._bind("fmi3DoStep", ctypes.c_int, c_void, ctypes.c_double,
+                                       ctypes.c_double, ctypes.c_bool, c_void, c_void, c_void, c_void)
+            self._flags = (ctypes.c_bool * 3)()
             self._last_time = ctypes.c_double()
-            self._flag_refs = [ctypes.byref(f) for f in self._flags] + [ctypes.byref(self._last_time)]
+            base = ctypes.addressof(self._flags)
+            self._flag_refs = (base, base + 1, base + 2, ctypes.addressof(self._last_time))
         else:
-            self._do_step = dll.fmi2DoStep
-            self._do_step.argtypes = [ctypes.c_void_p, ctypes.c_double, ctypes.c_double, ctypes.c_int]
-            self._do_step.restype = ctypes.c_int
-            self._flag_refs = []
+            self._do_step = self._bind("fmi2DoStep", ctypes.c_int, c_void, ctypes.c_double,
+                                       ctypes.c_double, ctypes.c_int)
+            self._flag_refs = ()
+
+    def _bind(self, name: str, restype, *argtypes):
+        try:
+            return ctypes.CFUNCTYPE(restype, *argtypes)((name, self._fmu.dll))
+        except AttributeError:
+            raise FMUError(f"the library does not export {name}", fmu=self.model.path.name) from None
 
     def _make_groups(self, variables: Sequence[FMUVariable], verb: str) -> list[tuple]:
         groups: dict[str, list[int]] = {}
@@ -317,24 +322,21 @@ class CoSimSession:
             groups.setdefault(var.type, []).append(i)
         result = []
         v3 = self.model.fmi_version == 3
+        c_void, c_size = ctypes.c_void_p, ctypes.c_size_t
         for type_name, idx in groups.items():
             ctype, suffix = self._types[type_name]
             name = f"{self._prefix}{verb}{suffix}"
-            func = getattr(self._fmu.dll, name)
             n = len(idx)
+            func = self._bind(name, ctypes.c_int, c_void, c_void, c_size, c_void,
+                              *((c_size,) if v3 else ()))
             vr_array = (ctypes.c_uint * n)(*[variables[i].vr for i in idx])
             values = (ctype * n)()
-            if v3:
-                func.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint), ctypes.c_size_t,
-                                 ctypes.POINTER(ctype), ctypes.c_size_t]
-            else:
-                func.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_uint), ctypes.c_size_t,
-                                 ctypes.POINTER(ctype)]
-            func.restype = ctypes.c_int
-            args = (self._component, vr_array, n, values) + ((n,) if v3 else ())
-            is_real = ctype in (ctypes.c_double,)
-            view = np.ctypeslib.as_array(values) if is_real else None
-            result.append((name, func, args, np.asarray(idx), values, view))
+            self._keep = getattr(self, "_keep", []) + [vr_array, values]
+            args = (self._component, ctypes.addressof(vr_array), n, ctypes.addressof(values))
+            args += (n,) if v3 else ()
+            view = np.ctypeslib.as_array(values) if ctype is ctypes.c_double else None
+            where = slice(idx[0], idx[-1] + 1) if idx == list(range(idx[0], idx[-1] + 1)) else np.asarray(idx)
+            result.append((name, func, args, where, values, view))
         return result
 
     def _call(self, function: str, method, *args, **kwargs):
@@ -460,8 +462,8 @@ class CoSimSession:
             if view is not None:
                 view[:] = u[idx]
             else:
-                for j, i in enumerate(idx):
-                    values[j] = _to_c(values, u[i])
+                for j, x in enumerate(u[idx]):
+                    values[j] = _to_c(values, x)
             status = func(*args)
             if status > 1:
                 self._fail(name, status, t)
