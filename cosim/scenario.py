@@ -126,7 +126,11 @@ class ControllerConfig:
     ``initial_min``/``initial_max`` bound the initial states drawn for training (n_x each; empty
     takes the validation ranges). ``loss``: ``"itae"`` (time-weighted absolute error, the default
     for regulation), ``"mse"`` (tracking). ``horizon`` in s. ``warm_start`` is ``"lqr"`` or
-    ``"none"``.
+    ``"none"``. ``terminal_weight`` adds the mean normalized |state| over the last tenth of the
+    horizon to the loss; ``grad_clip`` bounds the gradient norm (0: off). ``clamp_limiters``
+    clamps the imitator's predicted states to the limiter bounds in the rollouts;
+    ``model_spread`` (fraction) scales each training trajectory's predicted increments by a factor
+    drawn uniform in [1 - spread, 1 + spread], for robustness to the imitator's errors.
     """
 
     mode: str = "regulation"
@@ -146,6 +150,10 @@ class ControllerConfig:
     batch_size: int = 64
     learning_rate: float = 3e-3
     warm_start: str = "lqr"
+    terminal_weight: float = 0.0
+    grad_clip: float = 1.0
+    clamp_limiters: bool = True
+    model_spread: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,508 @@
+"""Neural controller trained by backpropagation through the frozen imitator (paper section 5, item 4).
+
+The controller maps ``state`` (batch, n_x) (and, in tracking mode, ``reference`` (batch, n_y)) to
+``u`` (batch, n_u) in physical units; the input normalization and the bound to the actuator limits
+live inside the network, so its checkpoint and its ONNX graph are the whole controller.
+
+Training rolls the closed loop controller -> imitator forward over the horizon from a batch of
+initial states and backpropagates the loss through time; the imitator is frozen (no gradient
+flows into its weights, it is never stepped). The checkpoint kept is the one with the lowest loss on
+held-out initial states, drawn from the same ranges with another stream of the seed, never the test
+case.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from cosim.errors import TrainingError
+from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
+
+__all__ = [
+    "Controller",
+    "ControllerResult",
+    "build_controller",
+    "initial_ranges",
+    "sample_initial_states",
+    "rollout",
+    "limiter_bounds",
+    "draw_spread",
+    "rollout_loss",
+    "fit_linear_gain",
+    "train_controller",
+    "load_controller",
+]
+
+FORMAT = "cosim.controller/1"
+FINAL_NAME = "controller.pt"
+_ACTIVATIONS = {"leaky_relu": lambda: nn.LeakyReLU(0.01), "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+class Controller(nn.Module):
+    """MLP controller with its normalization and actuator bound inside.
+
+    ``forward(state, reference=None) -> u``: ``state`` (batch, n_x), ``reference`` (batch, n_ref)
+    in tracking mode (n_ref > 0), ``u`` (batch, n_u), every value in physical units. The inputs are
+    scaled by ``state_scale`` / ``reference_scale`` (buffers); the raw output ``z`` is bounded as
+    ``u = c + h tanh(z)`` to [u_min, u_max]. With ``zero_at_origin`` the network's value at the
+    origin (state 0, reference 0) is subtracted from z and each side of zero is scaled to its own
+    limit, so u(0) = 0 exactly (the origin is an equilibrium of a plant with f(0, 0) = 0).
+    """
+
+    def __init__(self, n_x: int, n_u: int, *, u_min, u_max, state_scale, n_ref: int = 0,
+                 reference_scale=None, hidden=(24, 8), activation: str = "leaky_relu",
+                 zero_at_origin: bool = True, dtype: torch.dtype = torch.float64):
+        super().__init__()
+        if activation not in _ACTIVATIONS:
+            raise TrainingError(f"activation must be one of {', '.join(_ACTIVATIONS)}, got {activation!r}")
+        u_min = torch.as_tensor(u_min, dtype=dtype).reshape(n_u)
+        u_max = torch.as_tensor(u_max, dtype=dtype).reshape(n_u)
+        if torch.any(u_max <= u_min):
+            raise TrainingError(f"actuator limits must satisfy input_min < input_max, got "
+                                f"{u_min.tolist()} and {u_max.tolist()}")
+        if zero_at_origin and (torch.any(u_min >= 0) or torch.any(u_max <= 0)):
+            raise TrainingError("zero_at_origin needs input_min < 0 < input_max for every input")
+        self.n_x, self.n_u, self.n_ref = int(n_x), int(n_u), int(n_ref)
+        self.hidden = tuple(int(h) for h in hidden)
+        self.activation = activation
+        self.zero_at_origin = bool(zero_at_origin)
+        self.register_buffer("u_min", u_min)
+        self.register_buffer("u_max", u_max)
+        self.register_buffer("state_scale", torch.as_tensor(state_scale, dtype=dtype).reshape(n_x))
+        rs = torch.ones(self.n_ref, dtype=dtype) if reference_scale is None else \
+            torch.as_tensor(reference_scale, dtype=dtype).reshape(self.n_ref)
+        self.register_buffer("reference_scale", rs)
+        layers: list[nn.Module] = []
+        width = self.n_x + self.n_ref
+        for h in self.hidden:
+            layers += [nn.Linear(width, h, dtype=dtype), _ACTIVATIONS[activation]()]
+            width = h
+        layers.append(nn.Linear(width, self.n_u, dtype=dtype))
+        self.net = nn.Sequential(*layers)
+        self.info: dict = {}
+
+    def raw(self, state: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+        """The unbounded network output z (batch, n_u), before the origin shift."""
+        z = state / self.state_scale
+        if self.n_ref:
+            if reference is None:
+                raise TrainingError("a tracking controller needs the reference input")
+            z = torch.cat([reference / self.reference_scale, z], dim=-1)
+        return self.net(z)
+
+    def forward(self, state: torch.Tensor, reference: torch.Tensor | None = None) -> torch.Tensor:
+        z = self.raw(state, reference)
+        if self.zero_at_origin:
+            origin = torch.zeros(1, self.n_x + self.n_ref, dtype=z.dtype, device=z.device)
+            z = z - self.net(origin)
+            side = torch.where(z >= 0, self.u_max, -self.u_min)
+            return side * torch.tanh(z)
+        center = 0.5 * (self.u_max + self.u_min)
+        half = 0.5 * (self.u_max - self.u_min)
+        return center + half * torch.tanh(z)
+
+    def spec(self) -> dict:
+        """Constructor arguments (JSON-ready) that rebuild this network's shape."""
+        return {
+            "n_x": self.n_x, "n_u": self.n_u, "n_ref": self.n_ref, "hidden": list(self.hidden),
+            "activation": self.activation, "zero_at_origin": self.zero_at_origin,
+            "u_min": self.u_min.tolist(), "u_max": self.u_max.tolist(),
+            "state_scale": self.state_scale.tolist(), "reference_scale": self.reference_scale.tolist(),
+            "dtype": str(self.u_min.dtype).replace("torch.", ""),
+        }
+
+    def input_ranges(self, factor: float = 10.0) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(low, high) per ONNX input for the exporter's parity check: +-``factor`` times the
+        input scales, wide enough to cover whole closed-loop trajectories."""
+        ranges = [(-factor * self.state_scale.numpy(), factor * self.state_scale.numpy())]
+        if self.n_ref:
+            ranges.append((-self.reference_scale.numpy(), self.reference_scale.numpy()))
+        return ranges
+
+    def onnx_metadata(self) -> dict:
+        """The design's ``cosim.*`` metadata props for this controller's ONNX file (from
+        ``info``: names, ts, structure, training figures, scenario hash, seed)."""
+        info = self.info or {}
+        meta = info.get("meta", {}) or {}
+        names = {"state": info.get("states", []), "output": info.get("inputs", [])}
+        if self.n_ref:
+            names["reference"] = info.get("outputs", [])
+        return {
+            "cosim.kind": "controller",
+            "cosim.variables": {role: [{"name": n} for n in v] for role, v in names.items()},
+            "cosim.ts": info.get("ts"),
+            "cosim.structure": {**self.spec(), "layers": [self.n_x + self.n_ref, *self.hidden, self.n_u]},
+            "cosim.metrics": {k: info.get(k) for k in ("best_epoch", "best_holdout_loss",
+                                                       "warm_start_error", "train_time_s")},
+            "cosim.scenario_hash": meta.get("scenario_hash", ""),
+            "cosim.seed": info.get("seed"),
+        }
+
+    def onnx_signature(self) -> dict:
+        """Names and widths of the ONNX inputs and output (docs/design.md)."""
+        if self.n_ref:
+            return {"input_names": ("state", "reference"), "output_names": ("u",),
+                    "input_dims": (self.n_x, self.n_ref)}
+        return {"input_names": ("state",), "output_names": ("u",), "input_dims": (self.n_x,)}
+
+
+@dataclass
+class ControllerResult:
+    """A trained controller: the model (best held-out epoch), its checkpoint, the per-epoch history
+    (``epoch``, ``train_loss``, ``holdout_loss``, ``lr``, ``time_s``), the best epoch and loss, the
+    warm-start fit error and the wall-clock training time (s)."""
+
+    model: Controller
+    path: Path
+    history: list[dict] = field(default_factory=list)
+    best_epoch: int = -1
+    best_holdout_loss: float = math.inf
+    warm_start_error: float | None = None
+    train_time_s: float = 0.0
+
+
+def initial_ranges(plant: PlantConfig, config: ControllerConfig,
+                   validation: ValidationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) (n_x each) of the training initial states: the controller's ranges, else the
+    validation's random ranges."""
+    lo, hi = config.initial_min, config.initial_max
+    key = "controller.initial_min"
+    if not lo or not hi:
+        lo, hi = validation.random_min, validation.random_max
+        key = "validation.random_min"
+    if not lo or not hi:
+        raise TrainingError("no range for the initial states: give controller.initial_min/max or "
+                            "validation.random_min/max")
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    if lo.shape != (len(plant.states),) or np.any(hi < lo):
+        raise TrainingError(f"{key}: need {len(plant.states)} values with min <= max")
+    return lo, hi
+
+
+def sample_initial_states(low, high, n: int, generator: torch.Generator,
+                          dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``n`` states (n, n_x) uniform in the box [low, high]."""
+    low = torch.as_tensor(low, dtype=dtype)
+    high = torch.as_tensor(high, dtype=dtype)
+    return low + (high - low) * torch.rand(n, low.numel(), generator=generator, dtype=dtype)
+
+
+def _state_scale(plant: PlantConfig, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    scale = np.maximum(np.abs(low), np.abs(high))
+    for lim in plant.limiters:
+        if lim.variable in plant.states:
+            i = plant.states.index(lim.variable)
+            scale[i] = max(scale[i], abs(lim.lower), abs(lim.upper))
+    # a state that starts at zero and has no limiter still needs a finite scale
+    return np.where(scale > 0, scale, 1.0)
+
+
+def build_controller(plant: PlantConfig, config: ControllerConfig, low, high,
+                     dtype: torch.dtype = torch.float64, reference_scale=None) -> Controller:
+    """A fresh controller for ``plant``: scales from the initial-state box and the limiter bounds."""
+    n_ref = len(plant.outputs) if config.mode == "tracking" else 0
+    if n_ref and reference_scale is None:
+        reference_scale = [max(abs(config.reference_min), abs(config.reference_max), 1e-12)] * n_ref
+    return Controller(len(plant.states), len(plant.inputs), u_min=plant.input_min,
+                      u_max=plant.input_max, state_scale=_state_scale(plant, low, high),
+                      n_ref=n_ref, reference_scale=reference_scale, hidden=config.hidden,
+                      activation=config.activation, zero_at_origin=config.zero_at_origin,
+                      dtype=dtype)
+
+
+def rollout(controller: Controller, imitator: Callable, x0: torch.Tensor, steps: int,
+            reference: torch.Tensor | None = None, *, lower: torch.Tensor | None = None,
+            upper: torch.Tensor | None = None,
+            spread: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed loop controller -> imitator: ``x0`` (batch, n_x) -> states (batch, steps+1, n_x)
+    and controls (batch, steps, n_u).
+
+    ``lower``/``upper`` (n_x, +-inf where a state has no limiter) clamp each predicted state to
+    the plant's declared limiter bounds, so the imitator's small excursions beyond a bound do not
+    feed back into states it never saw. ``spread`` (batch, n_x) scales each trajectory's predicted
+    increment x[k+1] - x[k]: a model-uncertainty draw that makes the controller robust to the
+    imitator's gain errors."""
+    x = x0
+    xs, us = [x0], []
+    for _ in range(steps):
+        u = controller(x, reference)
+        x_next = imitator(x, u)
+        if spread is not None:
+            x_next = x + spread * (x_next - x)
+        if lower is not None:
+            x_next = torch.maximum(torch.minimum(x_next, upper), lower)
+        x = x_next
+        xs.append(x)
+        us.append(u)
+    return torch.stack(xs, 1), torch.stack(us, 1)
+
+
+def limiter_bounds(plant: PlantConfig, dtype: torch.dtype = torch.float64
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(lower, upper) (n_x each) of the plant's limited states, +-inf for the free ones."""
+    lower = torch.full((len(plant.states),), -math.inf, dtype=dtype)
+    upper = torch.full((len(plant.states),), math.inf, dtype=dtype)
+    for lim in plant.limiters:
+        if lim.variable in plant.states:
+            i = plant.states.index(lim.variable)
+            lower[i], upper[i] = lim.lower, lim.upper
+    return lower, upper
+
+
+def draw_spread(n: int, n_x: int, spread: float, generator: torch.Generator,
+                dtype: torch.dtype = torch.float64) -> torch.Tensor | None:
+    """Per-trajectory increment scales (n, n_x), each uniform in [1 - spread, 1 + spread] and
+    drawn for every state on its own: a common factor would only rescale time, which leaves the
+    geometry of the trajectories (the braking distance at a given speed) unchanged. None when
+    ``spread`` is 0."""
+    if spread <= 0:
+        return None
+    return 1.0 + spread * (2.0 * torch.rand(n, n_x, generator=generator, dtype=dtype) - 1.0)
+
+
+def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_scale: float,
+                 state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
+                 effort_weight: float = 0.0, terminal_weight: float = 0.0,
+                 reference: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean loss of a batch of rollouts (dimensionless, about 1 for an error of ``y_scale`` held
+    over the horizon).
+
+    ``itae``: time-weighted |y - r|, normalized by its value for a constant error; ``iae``: plain
+    |y - r|; ``mse``: (y - r)^2. ``effort_weight`` adds the mean (u / u_scale)^2;
+    ``terminal_weight`` adds the mean |x_end| / state_scale over the last tenth of the horizon, so
+    that the states that settle the output (speed, pressure) are brought to rest, not only y.
+    """
+    y = xs[:, 1:, output_index]
+    r = 0.0 if reference is None else reference[:, :1]
+    e = (y - r) / y_scale
+    n = e.shape[1]
+    if loss == "itae":
+        w = torch.arange(1, n + 1, dtype=e.dtype) * ts
+        total = (e.abs() * w).sum(1) / w.sum()
+    elif loss == "iae":
+        total = e.abs().mean(1)
+    elif loss == "mse":
+        total = (e**2).mean(1)
+    else:
+        raise TrainingError(f"unknown loss {loss!r}; one of itae, iae, mse")
+    if effort_weight:
+        total = total + effort_weight * ((us / u_scale) ** 2).mean((1, 2))
+    if terminal_weight:
+        tail = max(1, n // 10)
+        total = total + terminal_weight * (xs[:, -tail:, :].abs() / state_scale).mean((1, 2))
+    return total.mean()
+
+
+def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 1500,
+                    batch: int = 256, lr: float = 3e-3, generator: torch.Generator) -> float:
+    """Warm start: fit the controller to u = clip(-gain x) on states uniform in [low, high].
+
+    ``gain`` (n_u, n_x). Returns the final RMS error divided by the actuator range."""
+    dtype = controller.u_min.dtype
+    k = torch.as_tensor(np.asarray(gain, dtype=float), dtype=dtype).reshape(controller.n_u, controller.n_x)
+    span = controller.u_max - controller.u_min
+    opt = torch.optim.Adam(controller.parameters(), lr=lr)
+    err = math.nan
+    for _ in range(steps):
+        x = sample_initial_states(low, high, batch, generator, dtype)
+        target = torch.clamp(-(x @ k.T), controller.u_min, controller.u_max)
+        ref = torch.zeros(batch, controller.n_ref, dtype=dtype) if controller.n_ref else None
+        loss = (((controller(x, ref) - target) / span) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        err = math.sqrt(loss.item())
+    return err
+
+
+def _versions() -> dict:
+    import cosim
+
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "numpy": np.__version__, "cosim": getattr(cosim, "__version__", "")}
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_controller(path: str | Path) -> Controller:
+    """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrainingError(f"controller checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:
+        raise TrainingError(f"{path}: not a readable checkpoint ({err})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise TrainingError(f"{path}: not a controller checkpoint (expected format {FORMAT!r})")
+    spec = dict(ckpt["spec"])
+    dtype = getattr(torch, spec.pop("dtype"))
+    model = Controller(dtype=dtype, **spec)
+    model.load_state_dict(ckpt["state_dict"])
+    model.info = dict(ckpt.get("info", {}))
+    return model
+
+
+def _imitator_dtype(imitator: nn.Module) -> torch.dtype:
+    for p in imitator.parameters():
+        return p.dtype
+    for b in imitator.buffers():
+        return b.dtype
+    return torch.float64
+
+
+def train_controller(
+    imitator: nn.Module,
+    plant: PlantConfig,
+    config: ControllerConfig,
+    validation: ValidationConfig,
+    *,
+    lqr_gain=None,
+    out_dir: str | Path,
+    seed: int = 0,
+    meta: dict | None = None,
+    progress: bool = True,
+) -> ControllerResult:
+    """Train a controller by backpropagation through time through the frozen ``imitator``.
+
+    ``imitator(state (batch, n_x), input (batch, n_u)) -> next_state (batch, n_x)`` in physical
+    units, a step of ``plant.ts``; its parameters get ``requires_grad`` off and are never changed.
+    Initial states (``config.n_train`` for training, ``config.n_holdout`` held out) are uniform in
+    :func:`initial_ranges`; each epoch runs ``n_train / batch_size`` rollouts of ``horizon`` s,
+    Adam with a cosine decay of the learning rate to a tenth and the gradient norm clipped to
+    ``config.grad_clip``. With ``warm_start="lqr"`` the controller first fits u = clip(-K x) for
+    ``lqr_gain`` K (n_u, n_x). The epoch of lowest held-out loss is kept, saved to
+    ``out_dir/controller.pt`` (atomic, with the config, names, seed, versions and ``meta``).
+    """
+    t_start = time.perf_counter()
+    if config.mode not in ("regulation", "tracking"):
+        raise TrainingError(f"unknown controller mode {config.mode!r}")
+    if plant.outputs[0] not in plant.states:
+        raise TrainingError(f"the controlled output {plant.outputs[0]!r} must be one of the states "
+                            f"{list(plant.states)}: the imitator predicts states")
+    out_dir = Path(out_dir)
+    dtype = _imitator_dtype(imitator)
+    imitator.eval()
+    imitator.requires_grad_(False)
+    torch.manual_seed(seed)
+    low, high = initial_ranges(plant, config, validation)
+    tracking = config.mode == "tracking"
+    if tracking and config.reference_max <= config.reference_min:
+        raise TrainingError("tracking needs controller.reference_min < reference_max")
+    controller = build_controller(plant, config, low, high, dtype=dtype)
+    g_train = torch.Generator().manual_seed(seed)
+    g_hold = torch.Generator().manual_seed(seed + 7_919)
+    x_train = sample_initial_states(low, high, config.n_train, g_train, dtype)
+    x_hold = sample_initial_states(low, high, config.n_holdout, g_hold, dtype)
+    n_ref = controller.n_ref
+    if tracking:
+        def refs(n, g):
+            return config.reference_min + (config.reference_max - config.reference_min) * \
+                torch.rand(n, n_ref, generator=g, dtype=dtype)
+        r_train, r_hold = refs(config.n_train, g_train), refs(config.n_holdout, g_hold)
+    else:
+        r_train = r_hold = None
+
+    warm_err = None
+    if config.warm_start == "lqr":
+        if lqr_gain is None:
+            raise TrainingError("warm_start = 'lqr' needs the LQR gain (lqr_gain)")
+        warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=g_train)
+    elif config.warm_start != "none":
+        raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")
+
+    steps = max(1, int(round(config.horizon / plant.ts)))
+    out_idx = plant.states.index(plant.outputs[0])
+    y_scale = float(controller.state_scale[out_idx])
+    if tracking:
+        y_scale = float(max(abs(config.reference_min), abs(config.reference_max), y_scale))
+    loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
+                   u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
+                   ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
+                   terminal_weight=config.terminal_weight)
+    batch = max(1, min(config.batch_size, config.n_train))
+    n_batches = max(1, config.n_train // batch)
+    total = max(1, config.epochs * n_batches)
+    opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+
+    lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
+    clamp = dict(lower=lower, upper=upper)
+
+    def holdout_loss() -> float:
+        with torch.no_grad():
+            xs, us = rollout(controller, imitator, x_hold, steps, r_hold, **clamp)
+            return float(rollout_loss(xs, us, reference=r_hold, **loss_kw))
+
+    best_loss = holdout_loss()
+    best_state = {k: v.clone() for k, v in controller.state_dict().items()}
+    best_epoch = -1
+    history: list[dict] = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
+                            "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
+    from tqdm import tqdm
+
+    bar = tqdm(range(config.epochs), desc="controller", disable=not progress, leave=False)
+    for epoch in bar:
+        perm = torch.randperm(config.n_train, generator=g_train)
+        running = 0.0
+        for b in range(n_batches):
+            idx = perm[b * batch:(b + 1) * batch]
+            r = r_train[idx] if tracking else None
+            spread = draw_spread(len(idx), controller.n_x, config.model_spread, g_train, dtype)
+            xs, us = rollout(controller, imitator, x_train[idx], steps, r, spread=spread, **clamp)
+            loss = rollout_loss(xs, us, reference=r, **loss_kw)
+            if not torch.isfinite(loss):
+                raise TrainingError(f"controller loss diverged at epoch {epoch} ({loss.item()}); "
+                                    "lower controller.learning_rate or shorten the horizon")
+            opt.zero_grad()
+            loss.backward()
+            if config.grad_clip > 0:
+                nn.utils.clip_grad_norm_(controller.parameters(), config.grad_clip)
+            opt.step()
+            sched.step()
+            running += loss.item()
+        h_loss = holdout_loss()
+        history.append({"epoch": epoch, "train_loss": running / n_batches, "holdout_loss": h_loss,
+                        "lr": opt.param_groups[0]["lr"], "time_s": time.perf_counter() - t_start})
+        if h_loss < best_loss:
+            best_loss, best_epoch = h_loss, epoch
+            best_state = {k: v.clone() for k, v in controller.state_dict().items()}
+        bar.set_postfix(train=f"{running / n_batches:.4g}", holdout=f"{h_loss:.4g}")
+    controller.load_state_dict(best_state)
+    train_time = time.perf_counter() - t_start
+    controller.info = {
+        "states": list(plant.states), "inputs": list(plant.inputs), "outputs": list(plant.outputs),
+        "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
+        "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
+        "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
+        "train_time_s": train_time, "versions": _versions(), "meta": dict(meta or {}),
+    }
+    path = out_dir / FINAL_NAME
+    _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
+                  "info": controller.info, "history": history}, path)
+    return ControllerResult(model=controller, path=path, history=history, best_epoch=best_epoch,
+                            best_holdout_loss=best_loss, warm_start_error=warm_err,
+                            train_time_s=train_time)
