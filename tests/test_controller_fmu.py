@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 import warnings
-import xml.etree.ElementTree as ET
 import zipfile
 
 import numpy as np
@@ -191,33 +189,31 @@ def test_model_description_declares_names_units_dependencies(built, version):
     assert info["scenario_hash"] == "abc123" and info["seed"] == 7 and info["ts"] == TS
 
 
-def test_rebuild_from_sources_gives_the_same_controller(built, tmp_path):
-    """The sources inside are complete: compiling them alone yields a working FMU."""
-    from cosim.packaging import fmi_headers_dir, platform_dir
+@pytest.mark.parametrize("version", [2, 3])
+def test_rebuild_from_sources_gives_the_same_controller(built, version, tmp_path):
+    """The sources inside are complete: FMPy's CMake route (no cosim involved) rebuilds the
+    binary from them alone, and the rebuilt FMU computes the same u."""
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake not installed")
+    from fmpy.build import build_platform_binary
 
     _, fmus = built
     unzipped = tmp_path / "fmu"
-    with zipfile.ZipFile(fmus[3]) as zf:
+    with zipfile.ZipFile(fmus[version]) as zf:
         zf.extractall(unzipped)
-    build = ET.parse(unzipped / "sources" / "buildDescription.xml").getroot()
-    files = [unzipped / "sources" / f.get("name") for f in build.iter("SourceFile")]
-    defines = [f"-D{d.get('name')}" + (f"={d.get('value')}" if d.get("value") else "")
-               for d in build.iter("PreprocessorDefinition")]
-    library = next((unzipped / "binaries" / platform_dir(3)).iterdir())
-    library.unlink()
-    cc = shutil.which("gcc") or shutil.which("cc")
-    subprocess.run([cc, "-shared", "-fPIC", "-O2", "-std=c99", *defines,
-                    f"-I{unzipped / 'sources'}", f"-I{fmi_headers_dir()}", *map(str, files),
-                    "-o", str(library), "-lm"], check=True, capture_output=True)
+    shutil.rmtree(unzipped / "binaries")
+    (tmp_path / "build").mkdir()
+    build_platform_binary(unzipped, build_dir=tmp_path / "build")
     rebuilt = tmp_path / "rebuilt.fmu"
     with zipfile.ZipFile(rebuilt, "w") as zf:
         for path in unzipped.rglob("*"):
             if path.is_file():
                 zf.write(path, path.relative_to(unzipped).as_posix())
     x0 = {"gamma": 0.05, "p": -3.0, "omega": 20.0, "phi": 2.0}
-    a = fmpy.simulate_fmu(str(fmus[3]), stop_time=0.02, start_values=x0)["u"]
+    a = fmpy.simulate_fmu(str(fmus[version]), stop_time=0.02, start_values=x0)["u"]
     b = fmpy.simulate_fmu(str(rebuilt), stop_time=0.02, start_values=x0)["u"]
-    np.testing.assert_array_equal(a, b)  # same sources, same compiler: the same numbers
+    # another compiler invocation (CMake's flags): the same network up to double rounding
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
 
 
 def test_tracking_controller_gets_reference_inputs(tmp_path):
