@@ -194,11 +194,27 @@ class ValidationConfig:
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """Monte-Carlo robustness sweep: parameter spreads in percent, by FMU parameter name."""
+    """Monte-Carlo robustness sweep: parameter spreads in percent, by FMU parameter name.
+
+    A parameter varies uniformly within +-``spread_percent`` of its nominal value (the plant's
+    override, else the FMU's start value), or within [``range_min``, ``range_max``] (both given,
+    plant units). ``initial``: ``"random"`` draws each variation's initial state from the
+    validation's random ranges (else the controller's), ``"test_case"`` starts every variation from
+    ``validation.initial_state``. ``duration`` 0 takes the validation's; ``scheduler`` empty runs a
+    local Dask cluster of ``workers`` processes; ``chunk_size`` variations per task; a failed task
+    is retried ``retries`` times.
+    """
 
     n_variations: int = 100
     spread_percent: dict[str, float] = field(default_factory=dict)
     scheduler: str = ""
+    range_min: dict[str, float] = field(default_factory=dict)
+    range_max: dict[str, float] = field(default_factory=dict)
+    initial: str = "random"
+    duration: float = 0.0
+    workers: int = 2
+    chunk_size: int = 32
+    retries: int = 2
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,908 @@
+"""Monte-Carlo robustness sweeps on Dask: the network and the LQR on many plant variations.
+
+Each variation is an initial state and a set of plant parameters (each a spread in percent around
+its nominal value, or a range), drawn from the scenario's seed. Variations run in chunks, one
+Dask task per chunk; a task runs its variations in lockstep on FMU instances of its worker (one
+instance per variation of the chunk, kept open by the worker between tasks and reset between
+runs), the controller being called once per sample for the whole chunk.
+
+Workers need not share a disk with the client: the FMU (and the controller's ONNX file) travel as
+bytes, scattered once to every worker, and each worker writes them once into its own cache,
+content-addressed by sha256 (``worker_cache_dir()``). A task that fails is retried (Dask
+``retries``); one that still fails is reported in the result and its variations are missing,
+while every other result is kept. An FMU that fails in one variation fails only that run.
+
+The same tasks run serially in this process when no client or executor is given: that is the
+reference the distributed runs are checked against.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+import os
+import tempfile
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from cosim.errors import CosimError, FMUError, ScenarioError
+from cosim.metrics import band_label, compute_metrics
+from cosim.scenario import PlantConfig, Scenario
+
+__all__ = [
+    "SweepResult",
+    "make_executor",
+    "worker_cache_dir",
+    "ship_fmu",
+    "nominal_parameters",
+    "sample_variations",
+    "run_sweep",
+    "summarize_sweep",
+    "plot_sweep",
+    "format_sweep",
+    "add_cli_commands",
+]
+
+FORMAT = "cosim.sweep/1"
+_BOUND_RTOL = 1e-9  # as cosim.closed_loop: our plants clamp exactly onto the bound
+_STREAM = 0x5EE9  # the sweep's own stream of the scenario seed
+_LABELS = ("network", "lqr")
+
+
+# ---------------------------------------------------------------------------------------------
+# Dask
+
+
+@contextlib.contextmanager
+def make_executor(scheduler: str = "", workers: int = 2, *, timeout: float = 30.0) -> Iterator[Any]:
+    """A ``distributed.Client``: connected to ``scheduler`` (``"tcp://host:port"``) or, when empty,
+    to a ``LocalCluster`` of ``workers`` processes with one thread each, closed on exit.
+
+    ``client.get_executor(retries=..., pure=False)`` is a ``concurrent.futures.Executor`` that
+    ``record_excitation(executor=...)`` accepts (ship the FMU first with :func:`ship_fmu` when the
+    workers do not share this disk). Raises ``CosimError`` when the scheduler cannot be reached.
+    """
+    from distributed import Client, LocalCluster
+
+    cluster = None
+    try:
+        if scheduler:
+            client = Client(scheduler, timeout=timeout)
+        else:
+            if workers < 1:
+                raise ScenarioError(f"need at least one worker, got {workers}", "sweep.workers")
+            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)
+            client = Client(cluster, timeout=timeout)
+    except (OSError, TimeoutError) as err:
+        if cluster is not None:
+            cluster.close()
+        where = scheduler or f"a local cluster of {workers} workers"
+        raise CosimError(f"cannot reach the Dask scheduler {where}: {err}") from None
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def worker_cache_dir() -> Path:
+    """Where a process keeps the files shipped to it: env ``COSIM_WORKER_CACHE`` or
+    ``<tempdir>/cosim-files``; one folder per sha256."""
+    env = os.environ.get("COSIM_WORKER_CACHE")
+    return Path(env) if env else Path(tempfile.gettempdir()) / "cosim-files"
+
+
+@dataclass(frozen=True)
+class _File:
+    """A file that travels with tasks: its name, sha256 and bytes."""
+
+    name: str
+    sha256: str
+    data: bytes = field(repr=False)
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> "_File":
+        data = Path(path).read_bytes()
+        return cls(Path(path).name, hashlib.sha256(data).hexdigest(), data)
+
+    def materialize(self, root: Path | None = None) -> Path:
+        """This file in the process's cache (written once, atomically); returns its path."""
+        target = (root or worker_cache_dir()) / self.sha256 / self.name
+        if target.is_file():
+            return target
+        if hashlib.sha256(self.data).hexdigest() != self.sha256:
+            raise CosimError(f"{self.name}: the shipped bytes do not match their sha256")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{self.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(self.data)
+            os.replace(tmp, target)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return target
+
+
+class _ShipFile:
+    """Dask worker plugin writing one file into a fixed path on every worker, present and future."""
+
+    def __init__(self, file: _File, target: str):
+        self.file = file
+        self.target = target
+
+    def setup(self, worker=None) -> None:
+        self.file.materialize(Path(self.target).parent.parent)
+
+
+def ship_fmu(client, path: str | os.PathLike) -> Path:
+    """Put the FMU ``path`` on every worker of ``client`` (and those that join later) at the same
+    content-addressed path, ``worker_cache_dir()/<sha256>/<name>`` of this process, and here too;
+    returns that path. Give it as ``plant.fmu`` to ``record_excitation`` on the cluster's executor,
+    whose tasks name the FMU by path. Workers must be able to write that path."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    file = _File.read(path)
+    local = file.materialize()
+    plugin = type("ShipFile", (_ShipFile, WorkerPlugin), {})(file, str(local))
+    client.register_plugin(plugin, name=f"cosim-file-{file.sha256[:16]}")
+    return local
+
+
+# ---------------------------------------------------------------------------------------------
+# Variations
+
+
+def nominal_parameters(model, plant: PlantConfig, names: Sequence[str]) -> dict[str, float]:
+    """The nominal value of each parameter in ``names``: the plant's override, else the FMU's
+    start value. Raises ``ScenarioError`` for a name that is not a parameter with a start."""
+    from cosim.fmu import require_variables
+
+    out = {}
+    for name in names:
+        (var,) = require_variables(model, [name], f"sweep.spread_percent.{name}")
+        if var.causality != "parameter":
+            raise ScenarioError(f"{name!r} has causality {var.causality!r}, expected 'parameter'",
+                                f"sweep.spread_percent.{name}")
+        value = plant.parameters.get(name, var.start)
+        if value is None:
+            raise ScenarioError(f"parameter {name!r} has no start value: give it in "
+                                "plant.parameters", f"sweep.spread_percent.{name}")
+        out[name] = float(value)
+    return out
+
+
+def sample_variations(n: int, seed: int, *, x_low, x_high, nominal: Mapping[str, float],
+                      spread_percent: Mapping[str, float] | None = None,
+                      ranges: Mapping[str, tuple[float, float]] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """``n`` variations: initial states (n, n_x) uniform in [x_low, x_high] and parameters
+    (n, n_p) uniform within +-spread percent of ``nominal`` or within ``ranges`` (lo, hi).
+
+    Returns (x0, parameters, parameter names: the spread ones, then the ranged ones, each sorted).
+    Variation i is the same whatever the chunking or the number of workers.
+    """
+    spread = dict(spread_percent or {})
+    ranges = dict(ranges or {})
+    both = sorted(set(spread) & set(ranges))
+    if both:
+        raise ScenarioError(f"parameter {both[0]!r} has both a spread and a range",
+                            f"sweep.spread_percent.{both[0]}")
+    low, high = [], []
+    names = tuple(sorted(spread)) + tuple(sorted(ranges))
+    for name in sorted(spread):
+        if not spread[name] >= 0:
+            raise ScenarioError(f"a spread must be >= 0 percent, got {spread[name]}",
+                                f"sweep.spread_percent.{name}")
+        a, b = (nominal[name] * (1.0 - spread[name] / 100.0), nominal[name] * (1.0 + spread[name] / 100.0))
+        low.append(min(a, b))
+        high.append(max(a, b))
+    for name in sorted(ranges):
+        lo, hi = map(float, ranges[name])
+        if not hi >= lo:
+            raise ScenarioError(f"range_min {lo} is above range_max {hi}", f"sweep.range_min.{name}")
+        low.append(lo)
+        high.append(hi)
+    x_low, x_high = np.asarray(x_low, dtype=float), np.asarray(x_high, dtype=float)
+    rng = np.random.default_rng([int(seed), _STREAM])
+    x0 = x_low + (x_high - x_low) * rng.random((int(n), x_low.size))
+    p_low, p_high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    params = p_low + (p_high - p_low) * rng.random((int(n), len(names)))
+    return x0, params, names
+
+
+# ---------------------------------------------------------------------------------------------
+# Tasks (top level and picklable: they run on the workers)
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """Variations ``rows`` of a sweep: initial states (m, n_x), parameter values (m, n_p)."""
+
+    index: int
+    rows: tuple[int, ...]
+    x0: np.ndarray
+    params: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """What every task of a sweep shares."""
+
+    plant: PlantConfig
+    base_parameters: tuple[tuple[str, float], ...]
+    parameter_names: tuple[str, ...]
+    lqr_gain: np.ndarray
+    duration: float
+    bands: tuple[float, ...]
+
+
+_LOCAL = threading.local()
+
+
+def _open_sessions(path: str, setup: _Setup, read: list[str], n: int) -> list:
+    """``n`` open CoSimSessions of this thread for the FMU at ``path``, kept between tasks:
+    opening one costs about half a closed-loop run."""
+    from cosim.fmu import CoSimSession
+
+    plant = setup.plant
+    key = (path, plant.inputs, tuple(read), plant.ts, setup.base_parameters)
+    pool = getattr(_LOCAL, "sessions", None)
+    if pool is None or pool[0] != key:
+        for s in (pool[1] if pool else []):
+            s.close()
+        pool = (key, [])
+        _LOCAL.sessions = pool
+    while len(pool[1]) < n:
+        pool[1].append(CoSimSession(path, plant.inputs, read, plant.ts,
+                                    parameters=dict(setup.base_parameters),
+                                    instance_name=f"sweep_{len(pool[1])}"))
+    return pool[1][:n]
+
+
+def _drop_session(session) -> None:
+    pool = getattr(_LOCAL, "sessions", None)
+    if pool is not None and session in pool[1]:
+        pool[1].remove(session)
+    session.close()
+
+
+def _network(spec) -> Callable:
+    if not isinstance(spec, _File):
+        return spec
+    from cosim.closed_loop import OnnxController
+
+    cache = getattr(_LOCAL, "networks", None)
+    if cache is None:
+        cache = _LOCAL.networks = {}
+    if spec.sha256 not in cache:
+        cache[spec.sha256] = OnnxController(spec.materialize())
+    return cache[spec.sha256]
+
+
+def _lockstep(path: str, setup: _Setup, controller: Callable, chunk: _Chunk
+              ) -> tuple[list[dict | None], dict[int, str]]:
+    """Closed loops of ``controller`` on every variation of ``chunk``, one session each, stepped
+    together. Returns the metrics per variation (None where the FMU failed) and the failures
+    (row -> message)."""
+    plant = setup.plant
+    read = list(dict.fromkeys([*plant.states, *plant.outputs,
+                               *[lim.activity or lim.variable for lim in plant.limiters]]))
+    cols_x = [read.index(v) for v in plant.states]
+    col_y = read.index(plant.outputs[0])
+    steps = int(round(setup.duration / plant.ts))
+    u_min = np.asarray(plant.input_min, dtype=float)
+    u_max = np.asarray(plant.input_max, dtype=float)
+    m, n_u = len(chunk.rows), u_min.size
+    raw = np.full((m, steps + 1, len(read)), np.nan)
+    u_all = np.full((m, steps, n_u), np.nan)
+    sessions = _open_sessions(path, setup, read, m)
+    errors: dict[int, str] = {}
+    alive = []
+    for j, s in enumerate(sessions):
+        start = dict(zip(setup.parameter_names, map(float, chunk.params[j])))
+        start.update(zip(plant.states, map(float, chunk.x0[j])))
+        try:
+            raw[j, 0] = s.reset(start)
+            alive.append(j)
+        except FMUError as err:
+            errors[chunk.rows[j]] = f"reset: {err}"
+            _drop_session(s)
+    for k in range(steps):
+        if not alive:
+            break
+        x = raw[alive, k][:, cols_x]
+        u = np.clip(np.asarray(controller(x), dtype=float).reshape(len(alive), n_u), u_min, u_max)
+        still = []
+        for j, u_j in zip(alive, u):
+            u_all[j, k] = u_j
+            try:
+                raw[j, k + 1] = sessions[j].step(u_j)
+                still.append(j)
+            except FMUError as err:
+                errors[chunk.rows[j]] = f"step {k} (t = {k * plant.ts:g} s): {err}"
+                _drop_session(sessions[j])
+        alive = still
+    t = np.arange(steps + 1) * plant.ts
+    names = tuple(lim.name for lim in plant.limiters)
+    out: list[dict | None] = []
+    for j in range(m):
+        if chunk.rows[j] in errors:
+            out.append(None)
+            continue
+        active = np.zeros((steps + 1, len(plant.limiters)), dtype=bool)
+        for i, lim in enumerate(plant.limiters):
+            v = raw[j, :, read.index(lim.activity or lim.variable)]
+            if lim.activity:
+                active[:, i] = v != 0
+            else:
+                tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
+                active[:, i] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+        metrics = compute_metrics(t, raw[j, :, col_y], u_all[j], active, bands=setup.bands,
+                                  limiter_names=names)
+        metrics["final_state"] = raw[j, -1, cols_x].tolist()
+        out.append(metrics)
+    return out, errors
+
+
+def _run_chunk(setup: _Setup, fmu: _File, network, chunk: _Chunk) -> dict:
+    """One task: the network and the LQR on every variation of ``chunk``."""
+    from cosim.closed_loop import LinearController
+
+    path = str(fmu.materialize())
+    lqr = LinearController(setup.lqr_gain, setup.plant.input_min, setup.plant.input_max)
+    result: dict = {"index": chunk.index, "rows": list(chunk.rows), "errors": {}}
+    for label, ctl in (("network", _network(network)), ("lqr", lqr)):
+        metrics, errors = _lockstep(path, setup, ctl, chunk)
+        result[label] = metrics
+        result["errors"].update({row: f"{label}: {msg}" for row, msg in errors.items()})
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Sweep
+
+
+@dataclass
+class SweepResult:
+    """A robustness sweep: variation i started from ``x0[i]`` (n, n_x) with parameters
+    ``parameters[i]`` (n, n_p, named ``parameter_names``). ``metrics[label][i]`` (label
+    ``"network"`` or ``"lqr"``) is the run's ``compute_metrics`` dict, or None when its task failed
+    for good (``failures``: chunk index, rows, attempts, error) or its FMU failed (``errors``: row
+    -> message). ``summary`` as written to ``json_path``; ``wall_s`` the time the runs took and
+    ``runs_per_s`` closed-loop runs (two per variation) per second of it."""
+
+    x0: np.ndarray
+    parameters: np.ndarray
+    parameter_names: tuple[str, ...]
+    state_names: tuple[str, ...]
+    bands: tuple[float, ...]
+    metrics: dict[str, list]
+    failures: list[dict]
+    errors: dict[int, str]
+    summary: dict
+    wall_s: float
+    runs_per_s: float
+    json_path: Path | None = None
+    plot_path: Path | None = None
+
+    def settling(self, label: str, band: float) -> np.ndarray:
+        """(n,) settling times (s) of ``label`` in ``band``: inf unsettled, nan where it did not run."""
+        key = band_label(band)
+        return np.array([m["settling_time"][key] if m is not None else math.nan
+                         for m in self.metrics[label]], dtype=float)
+
+    def values(self, label: str, name: str) -> np.ndarray:
+        """(n,) one scalar metric (``"overshoot"``, ``"iae"``...), nan where it did not run."""
+        return np.array([m[name] if m is not None else math.nan for m in self.metrics[label]],
+                        dtype=float)
+
+
+def _quantile(a: np.ndarray, q: float) -> float:
+    # a sample value, not an interpolation: settling times may be infinite
+    return float(np.quantile(a, q, method="inverted_cdf")) if a.size else math.nan
+
+
+def _distribution(a: np.ndarray) -> dict:
+    a = a[~np.isnan(a)]
+    finite = a[np.isfinite(a)]
+    return {"n": int(a.size), "median": _quantile(a, 0.5), "p95": _quantile(a, 0.95),
+            "worst": float(a.max()) if a.size else math.nan,
+            "worst_settled": float(finite.max()) if finite.size else math.nan,
+            "share_unsettled": float(np.mean(~np.isfinite(a))) if a.size else math.nan}
+
+
+def summarize_sweep(result: SweepResult) -> dict:
+    """Distributions per controller: settling per band, overshoot, IAE, ITAE (median, 95th
+    percentile, worst, share unsettled; quantiles are sample values, so an infinite settling time
+    counts as the slowest) and, per band, the share of variations where the network settles
+    faster than the LQR (an unsettled LQR run counts as slower than any settled one)."""
+    out: dict = {"n_variations": int(result.x0.shape[0]), "failed_tasks": len(result.failures),
+                 "failed_runs": len(result.errors)}
+    for label in _LABELS:
+        entry = {band_label(b): _distribution(result.settling(label, b)) for b in result.bands}
+        for name in ("overshoot", "iae", "itae", "max_abs_u"):
+            d = _distribution(result.values(label, name))
+            entry[name] = {k: d[k] for k in ("n", "median", "p95", "worst")}
+        out[label] = entry
+    comparison = {}
+    for b in result.bands:
+        sn, sl = result.settling("network", b), result.settling("lqr", b)
+        both = ~np.isnan(sn) & ~np.isnan(sl)
+        sn, sl = sn[both], sl[both]
+        finite = np.isfinite(sn) & np.isfinite(sl) & (sl > 0)
+        comparison[band_label(b)] = {
+            "n": int(both.sum()),
+            "share_network_faster": float(np.mean(sn < sl)) if both.any() else math.nan,
+            "share_network_slower": float(np.mean(sn > sl)) if both.any() else math.nan,
+            "median_ratio": float(np.median(sn[finite] / sl[finite])) if finite.any() else math.nan,
+        }
+    out["comparison"] = comparison
+    return out
+
+
+def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
+    """Histograms and CDFs of the settling times, network vs LQR, and the overshoot histogram;
+    a PNG (matplotlib Agg) written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    band = result.bands[0]
+    colors = {"network": "C0", "lqr": "C1"}
+    finite_all = np.concatenate([s[np.isfinite(s)] for s in
+                                 (result.settling(lb, band) for lb in _LABELS)] or [np.zeros(0)])
+    bins = np.linspace(0.0, finite_all.max() if finite_all.size else 1.0, 41)
+    for label in _LABELS:
+        s = result.settling(label, band)
+        s = s[~np.isnan(s)]
+        unsettled = np.mean(~np.isfinite(s)) if s.size else 0.0
+        axes[0, 0].hist(s[np.isfinite(s)], bins=bins, alpha=0.55, color=colors[label],
+                        label=f"{label} ({100 * unsettled:.1f} % unsettled)")
+        for b, style in zip(result.bands, ("-", "--", ":")):
+            sb = np.sort(result.settling(label, b))
+            sb = sb[~np.isnan(sb)]
+            if sb.size:
+                cdf = np.arange(1, sb.size + 1) / sb.size
+                keep = np.isfinite(sb)
+                axes[0, 1].step(sb[keep], cdf[keep], where="post", ls=style, color=colors[label],
+                                label=f"{label}, {band_label(b)}")
+        o = result.values(label, "overshoot")
+        o = o[np.isfinite(o)]
+        axes[1, 0].hist(100.0 * o, bins=40, alpha=0.55, color=colors[label], label=label)
+    axes[0, 0].set_xlabel(f"settling time {band_label(band)} (s)")
+    axes[0, 0].set_ylabel("variations")
+    axes[0, 0].legend()
+    axes[0, 1].set_xlabel("settling time (s)")
+    axes[0, 1].set_ylabel("share settled")
+    axes[0, 1].set_ylim(0.0, 1.02)
+    axes[0, 1].legend(fontsize="small")
+    axes[1, 0].set_xlabel("overshoot (% of the initial deviation)")
+    axes[1, 0].set_ylabel("variations")
+    axes[1, 0].legend()
+    sn, sl = result.settling("network", band), result.settling("lqr", band)
+    ok = np.isfinite(sn) & np.isfinite(sl)
+    axes[1, 1].scatter(sl[ok], sn[ok], s=4, alpha=0.5)
+    if ok.any():
+        top = float(max(sl[ok].max(), sn[ok].max()))
+        axes[1, 1].plot([0, top], [0, top], "k", lw=0.7)
+    axes[1, 1].set_xlabel(f"LQR settling {band_label(band)} (s)")
+    axes[1, 1].set_ylabel(f"network settling {band_label(band)} (s)")
+    fig.suptitle(f"{result.x0.shape[0]} variations of {', '.join(result.parameter_names) or 'the initial state'}")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=100, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+def _versions() -> dict:
+    import importlib.metadata
+    import platform
+
+    out = {"python": platform.python_version()}
+    for name in ("cosim", "numpy", "fmpy", "onnxruntime", "dask", "distributed"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = ""
+    return out
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def _write_json(obj: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(_jsonable(obj), f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _initial_box(scenario: Scenario, initial: str) -> tuple[np.ndarray, np.ndarray]:
+    v, c = scenario.validation, scenario.controller
+    if initial == "test_case":
+        if not v.initial_state:
+            raise ScenarioError("the test case is missing", "validation.initial_state")
+        x = np.asarray(v.initial_state, dtype=float)
+        return x, x
+    if initial != "random":
+        raise ScenarioError(f"expected 'random' or 'test_case', got {initial!r}", "sweep.initial")
+    lo, hi = v.random_min or c.initial_min, v.random_max or c.initial_max
+    if not lo or not hi:
+        raise ScenarioError("no range for the initial states: give validation.random_min/max or "
+                            "controller.initial_min/max", "validation.random_min")
+    return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+
+
+def _gather(fn: Callable, setup: _Setup, fmu: _File, network, chunks: list[_Chunk], *,
+            client, executor, retries: int, progress: bool) -> tuple[list[dict], list[dict]]:
+    """Run every chunk (on ``client``, ``executor`` or here); (results, failures)."""
+    from tqdm.auto import tqdm
+
+    results, failures = [], []
+    bar = tqdm(total=sum(len(c.rows) for c in chunks), desc="sweep", unit="variation",
+               disable=not progress, leave=False)
+
+    def failed(chunk: _Chunk, attempts: int, err: BaseException | str) -> None:
+        text = err if isinstance(err, str) else "".join(
+            traceback.format_exception_only(type(err), err)).strip()
+        failures.append({"chunk": chunk.index, "rows": list(chunk.rows), "attempts": attempts,
+                         "error": text})
+
+    try:
+        if client is not None:
+            from distributed import as_completed
+
+            shared = client.scatter([fmu, network], broadcast=True, hash=False)
+            futures = {client.submit(fn, setup, shared[0], shared[1], c, retries=retries,
+                                     pure=False, key=f"cosim-sweep-{c.index}-{os.urandom(4).hex()}"): c
+                       for c in chunks}
+            for fut in as_completed(futures):
+                chunk = futures[fut]
+                if fut.status == "error":
+                    failed(chunk, retries + 1, fut.exception())
+                else:
+                    results.append(fut.result())
+                bar.update(len(chunk.rows))
+                fut.release()
+        elif executor is not None:
+            import concurrent.futures as cf
+
+            attempts = {c.index: 1 for c in chunks}
+            pending = {executor.submit(fn, setup, fmu, network, c): c for c in chunks}
+            while pending:
+                done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    chunk = pending.pop(fut)
+                    err = fut.exception()
+                    if err is None:
+                        results.append(fut.result())
+                        bar.update(len(chunk.rows))
+                    elif attempts[chunk.index] <= retries:
+                        attempts[chunk.index] += 1
+                        pending[executor.submit(fn, setup, fmu, network, chunk)] = chunk
+                    else:
+                        failed(chunk, attempts[chunk.index], err)
+                        bar.update(len(chunk.rows))
+        else:
+            for chunk in chunks:
+                for attempt in range(1, retries + 2):
+                    try:
+                        results.append(fn(setup, fmu, network, chunk))
+                        break
+                    except Exception as err:  # noqa: BLE001 - a task's failure is reported, as on Dask
+                        if attempt == retries + 1:
+                            failed(chunk, attempt, err)
+                bar.update(len(chunk.rows))
+    finally:
+        bar.close()
+    return results, failures
+
+
+def run_sweep(
+    scenario: Scenario,
+    controller_onnx: str | os.PathLike | Callable,
+    lqr_gain,
+    *,
+    n_variations: int | None = None,
+    spread_percent: Mapping[str, float] | None = None,
+    ranges: Mapping[str, tuple[float, float]] | None = None,
+    seed: int | None = None,
+    initial: str | None = None,
+    duration: float | None = None,
+    client=None,
+    executor=None,
+    chunk_size: int | None = None,
+    retries: int | None = None,
+    out_dir: str | os.PathLike | None = None,
+    plot: bool = True,
+    progress: bool = False,
+) -> SweepResult:
+    """Run the network and the LQR on ``n_variations`` variations of the scenario's plant.
+
+    ``controller_onnx``: the controller's ONNX file (input ``state``, output ``u``), or any
+    picklable controller callable ``(batch, n_x) -> (batch, n_u)``. ``lqr_gain`` K (n_u, n_x):
+    u = clip(-K x). Unset keywords take the scenario's ``[sweep]`` section (``ranges`` its
+    ``range_min``/``range_max``; ``seed`` the scenario's). Tasks of ``chunk_size`` variations go to
+    ``client`` (a ``distributed.Client``, retried by Dask) or ``executor`` (any
+    ``concurrent.futures.Executor``, resubmitted), else run here; ``retries`` per task.
+
+    Writes ``sweep.json`` (summary, failures, per-variation inputs and metrics, infinities as
+    null, scenario hash, versions and seed), ``sweep.npz`` (x0, parameters, settling times) and,
+    with ``plot``, ``sweep.png`` into ``out_dir`` (default ``<run_dir>/sweep``). Only regulation.
+    """
+    from cosim.fmu import read_model
+    from cosim.plants import resolve_fmu
+
+    cfg = scenario.sweep
+    plant = scenario.plant
+    if scenario.controller.mode != "regulation":
+        raise ScenarioError("sweeps run regulation controllers only", "controller.mode")
+    n = int(cfg.n_variations if n_variations is None else n_variations)
+    if n < 1:
+        raise ScenarioError(f"need at least one variation, got {n}", "sweep.n_variations")
+    spread = dict(cfg.spread_percent if spread_percent is None else spread_percent)
+    if ranges is None:
+        missing = sorted(set(cfg.range_min) ^ set(cfg.range_max))
+        if missing:
+            raise ScenarioError(f"{missing[0]!r} needs both range_min and range_max", "sweep.range_min")
+        ranges = {k: (cfg.range_min[k], cfg.range_max[k]) for k in cfg.range_min}
+    seed = int(scenario.seed if seed is None else seed)
+    duration = float(duration or cfg.duration or scenario.validation.duration)
+    chunk_size = int(chunk_size or cfg.chunk_size)
+    retries = int(cfg.retries if retries is None else retries)
+    if chunk_size < 1 or retries < 0:
+        raise ScenarioError("chunk_size must be >= 1 and retries >= 0", "sweep.chunk_size")
+
+    fmu_path = resolve_fmu(plant.fmu, plant.fmi_version)
+    model = read_model(fmu_path)
+    nominal = nominal_parameters(model, plant, [*spread, *ranges])
+    x_low, x_high = _initial_box(scenario, initial or cfg.initial)
+    if x_low.size != len(plant.states):
+        raise ScenarioError(f"initial states have {x_low.size} values, the plant "
+                            f"{len(plant.states)} states", "validation.initial_state")
+    x0, params, names = sample_variations(n, seed, x_low=x_low, x_high=x_high, nominal=nominal,
+                                          spread_percent=spread, ranges=ranges)
+    gain = np.atleast_2d(np.asarray(lqr_gain, dtype=float))
+    if gain.shape != (len(plant.inputs), len(plant.states)):
+        raise ScenarioError(f"the LQR gain is {gain.shape}, expected "
+                            f"({len(plant.inputs)}, {len(plant.states)})", "baseline")
+    base = dict(plant.parameters)
+    if plant.step_size > 0 and "solver_step" in model.variables:
+        base["solver_step"] = plant.step_size
+    setup = _Setup(plant=dataclasses.replace(plant, fmu=str(fmu_path)),
+                   base_parameters=tuple(sorted(base.items())), parameter_names=names,
+                   lqr_gain=gain, duration=duration, bands=tuple(scenario.validation.bands))
+    network = controller_onnx if callable(controller_onnx) else _File.read(controller_onnx)
+    chunks = [_Chunk(index=i, rows=tuple(range(a, min(n, a + chunk_size))),
+                     x0=x0[a:a + chunk_size], params=params[a:a + chunk_size])
+              for i, a in enumerate(range(0, n, chunk_size))]
+
+    t0 = time.perf_counter()
+    results, failures = _gather(_run_chunk, setup, _File.read(fmu_path), network, chunks,
+                                client=client, executor=executor, retries=retries,
+                                progress=progress)
+    wall = time.perf_counter() - t0
+    metrics: dict[str, list] = {label: [None] * n for label in _LABELS}
+    errors: dict[int, str] = {}
+    for res in results:
+        for label in _LABELS:
+            for row, m in zip(res["rows"], res[label]):
+                metrics[label][row] = m
+        errors.update({int(k): v for k, v in res["errors"].items()})
+    n_runs = sum(m is not None for label in _LABELS for m in metrics[label])
+    result = SweepResult(x0=x0, parameters=params, parameter_names=names,
+                         state_names=tuple(plant.states), bands=setup.bands, metrics=metrics,
+                         failures=sorted(failures, key=lambda f: f["chunk"]), errors=errors,
+                         summary={}, wall_s=wall, runs_per_s=n_runs / wall if wall > 0 else math.nan)
+    result.summary = summarize_sweep(result)
+
+    out = Path(out_dir) if out_dir is not None else scenario.run_dir / "sweep"
+    doc = {"format": FORMAT, "scenario": scenario.name, "scenario_hash": scenario.hash,
+           "seed": seed, "versions": _versions(), "fmu_sha256": model.sha256,
+           "network": str(controller_onnx) if not callable(controller_onnx) else repr(controller_onnx),
+           "lqr_gain": gain.tolist(), "duration": duration, "ts": plant.ts,
+           "bands": list(setup.bands), "initial": initial or cfg.initial,
+           "initial_low": x_low.tolist(), "initial_high": x_high.tolist(),
+           "spread_percent": spread, "ranges": {k: list(v) for k, v in ranges.items()},
+           "nominal": nominal, "chunk_size": chunk_size, "retries": retries,
+           "wall_s": wall, "runs_per_s": result.runs_per_s, "summary": result.summary,
+           "failures": result.failures, "errors": errors,
+           "state_names": list(plant.states), "parameter_names": list(names),
+           "variations": [{"x0": x0[i].tolist(), "parameters": params[i].tolist(),
+                           "network": metrics["network"][i], "lqr": metrics["lqr"][i]}
+                          for i in range(n)]}
+    result.json_path = out / "sweep.json"
+    _write_json(doc, result.json_path)
+    arrays = {"x0": x0, "parameters": params}
+    for label in _LABELS:
+        for b in setup.bands:
+            arrays[f"{label}_settling_{band_label(b).rstrip('%')}"] = result.settling(label, b)
+        arrays[f"{label}_overshoot"] = result.values(label, "overshoot")
+    fd, tmp = tempfile.mkstemp(prefix=".sweep.npz.", suffix=".npz", dir=out)
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, out / "sweep.npz")
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if plot:
+        result.plot_path = plot_sweep(result, out / "sweep.png")
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (registered by cosim.cli through ``add_cli_commands``)
+
+
+def format_sweep(summary: dict) -> str:
+    """The summary of a sweep as a text table: settling per band (median, 95th percentile, worst
+    settled, share unsettled) of the network and the LQR, and the share where the network is faster."""
+    def fmt(v: float) -> str:
+        return "inf" if v == math.inf else ("-" if v is None or math.isnan(v) else f"{v:.3g}")
+
+    lines = [f"{summary['n_variations']} variations, {summary['failed_tasks']} failed tasks, "
+             f"{summary['failed_runs']} failed runs",
+             f"{'':8}{'band':>5} {'median':>8} {'p95':>8} {'worst':>8} {'unsettled':>10}"]
+    for label in _LABELS:
+        for band, d in summary[label].items():
+            if "share_unsettled" in d:
+                lines.append(f"{label:8}{band:>5} {fmt(d['median']):>8} {fmt(d['p95']):>8} "
+                             f"{fmt(d['worst_settled']):>8} {100 * d['share_unsettled']:>9.1f}%")
+    for band, c in summary["comparison"].items():
+        lines.append(f"network settles faster than the LQR ({band}): "
+                     f"{100 * c['share_network_faster']:.1f} % of {c['n']}")
+    return "\n".join(lines)
+
+
+def _lqr_gain(scenario: Scenario, fmu_path) -> np.ndarray:
+    """The run's LQR (``<run_dir>/controller/lqr.json``), else one designed now."""
+    saved = scenario.run_dir / "controller" / "lqr.json"
+    if saved.is_file():
+        return np.asarray(json.loads(saved.read_text())["K"], dtype=float)
+    from cosim.baseline import design_baseline
+
+    return design_baseline(scenario.plant, scenario.baseline, scenario.validation,
+                           fmu_path=fmu_path).K
+
+
+def _configure_cluster(parser) -> None:
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="Dask scheduler, e.g. tcp://host:8786 (default: the scenario's "
+                             "sweep.scheduler, else a local cluster)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes of the local cluster (default: sweep.workers)")
+
+
+def _configure_sweep(parser) -> None:
+    from cosim.cli import add_scenario_arguments
+
+    add_scenario_arguments(parser)
+    _configure_cluster(parser)
+    parser.add_argument("--variations", type=int, default=None, metavar="N",
+                        help="number of variations (default: sweep.n_variations)")
+    parser.add_argument("--controller", metavar="ONNX", default=None,
+                        help="controller ONNX file (default: <run_dir>/export/controller.onnx)")
+
+
+def _cmd_sweep(args) -> int:
+    import sys
+
+    from cosim.cli import load_checked_scenario
+    from cosim.plants import resolve_fmu
+
+    scenario = load_checked_scenario(args)
+    onnx = Path(args.controller) if args.controller else scenario.run_dir / "export" / "controller.onnx"
+    if not onnx.is_file():
+        raise CosimError(f"no controller ONNX at {onnx}: run `cosim export-fmu {args.scenario}` "
+                         "first, or give --controller")
+    gain = _lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
+    cfg = scenario.sweep
+    with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers) as client:
+        result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
+                           progress=not args.no_progress)
+    print(format_sweep(result.summary))
+    print(f"{result.runs_per_s:.1f} closed-loop runs/s; sweep: {result.json_path}")
+    for f in result.failures:
+        print(f"cosim: task {f['chunk']} (variations {f['rows'][0]}-{f['rows'][-1]}) failed after "
+              f"{f['attempts']} attempts: {f['error']}", file=sys.stderr)
+    return 1 if result.failures else 0
+
+
+def _parse_overrides(items: Sequence[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise ScenarioError(f"--set expects NAME=NUMBER, got {item!r}", "plant.parameters")
+    if not out:
+        raise ScenarioError("give the changed parameters: --set NAME=VALUE (repeatable)",
+                            "plant.parameters")
+    return out
+
+
+def _configure_adapt(parser) -> None:
+    from cosim.cli import add_scenario_arguments
+
+    add_scenario_arguments(parser)
+    _configure_cluster(parser)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
+                        help="a changed plant parameter, SI units (repeatable), e.g. J=1.3")
+    parser.add_argument("--imitator-epochs", type=int, default=None, metavar="N",
+                        help="fine-tuning epochs of the imitator (default: a fifth of imitator.epochs)")
+    parser.add_argument("--controller-epochs", type=int, default=None, metavar="N",
+                        help="fine-tuning epochs of the controller (default: a third of "
+                             "controller.epochs)")
+
+
+def _cmd_adapt(args) -> int:
+    from cosim.cli import load_checked_scenario
+
+    overrides = _parse_overrides(args.overrides)
+    scenario = load_checked_scenario(args)
+    from training.adaptation import adapt_plant, format_adaptation
+
+    cfg = scenario.sweep
+    scheduler = args.scheduler or cfg.scheduler
+    with contextlib.ExitStack() as stack:
+        client = None
+        if scheduler or args.workers:
+            client = stack.enter_context(make_executor(scheduler, args.workers or cfg.workers))
+        result = adapt_plant(scenario, overrides, imitator_epochs=args.imitator_epochs,
+                             controller_epochs=args.controller_epochs, client=client,
+                             progress=not args.no_progress)
+    print(format_adaptation(result.report))
+    print(f"adapted controller: {result.controller_onnx}; report: {result.json_path}")
+    return 0
+
+
+def add_cli_commands(register: Callable) -> None:
+    """Register ``cosim sweep`` and ``cosim adapt`` with the CLI."""
+    register("sweep", "Monte-Carlo robustness sweep of the network and the LQR over plant "
+             "variations, on Dask", _configure_sweep, _cmd_sweep)
+    register("adapt", "adapt to a changed plant: record it, fine-tune the imitator and the "
+             "controller from their checkpoints, compare before and after", _configure_adapt,
+             _cmd_adapt)

@@ -1,0 +1,225 @@
+"""Robustness sweeps: sampling, serial runs against an independent closed loop and the analytic
+discrete solution, a local Dask cluster of 2 worker processes against the serial runs, failed
+tasks retried and reported, FMU failures kept to their run, the FMU shipped for recording."""
+
+import dataclasses
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+import cloudpickle
+import numpy as np
+import pytest
+
+from cosim.closed_loop import LinearController, run_closed_loop
+from cosim.metrics import compute_metrics
+from cosim.plants import resolve_fmu
+from cosim.recording import record_excitation
+from cosim.scenario import ExcitationConfig, Limiter, PlantConfig, Scenario, SweepConfig, ValidationConfig
+from cosim.sweep import make_executor, run_sweep, sample_variations, ship_fmu
+
+# The test's controllers travel to the Dask workers by value: the workers cannot import this file.
+cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+K_LQR = [[0.5]]
+K_NET = [[2.0]]
+BANDS = (0.02, 0.05)
+
+
+def _scenario(tmp_path, **sweep) -> Scenario:
+    plant = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",),
+                        input_min=(-1.0,), input_max=(1.0,), ts=0.01,
+                        limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
+    cfg = {"n_variations": 20, "spread_percent": {"k": 20.0, "T": 30.0}, "chunk_size": 4,
+           "retries": 1, **sweep}
+    return Scenario(name="sat", plant=plant, seed=3, output=str(tmp_path),
+                    validation=ValidationConfig(initial_state=(0.8,), duration=0.6, bands=BANDS,
+                                                random_min=(-0.9,), random_max=(0.9,)),
+                    sweep=SweepConfig(**cfg))
+
+
+def _network():
+    return LinearController(K_NET, [-1.0], [1.0])
+
+
+def _onnx_gain(path: Path, gain: float) -> Path:
+    """A one-layer ONNX controller u = -gain x (float64), written without torch."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = numpy_helper.from_array(np.array([[-gain]]), name="w")
+    graph = helper.make_graph([helper.make_node("MatMul", ["state", "w"], ["u"])], "gain",
+                              [helper.make_tensor_value_info("state", TensorProto.DOUBLE, ["batch", 1])],
+                              [helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["batch", 1])],
+                              initializer=[w])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.save(model, path)
+    return path
+
+
+def _assert_same_metrics(a, b):
+    """Equal to the last bit: the same floating-point operations on the same batches."""
+    for label in ("network", "lqr"):
+        for band in BANDS:
+            np.testing.assert_array_equal(a.settling(label, band), b.settling(label, band))
+        for name in ("overshoot", "iae", "itae", "max_abs_u"):
+            np.testing.assert_array_equal(a.values(label, name), b.values(label, name))
+
+
+@pytest.fixture(scope="module")
+def client():
+    with make_executor(workers=2) as c:
+        yield c
+
+
+def test_variations_are_seeded_and_within_their_spread():
+    nominal = {"k": 2.0, "T": 0.1, "D": 1.0}
+    x0, p, names = sample_variations(500, 7, x_low=[-1.0], x_high=[1.0], nominal=nominal,
+                                     spread_percent={"k": 20.0, "T": 10.0}, ranges={"D": (0.5, 0.6)})
+    assert names == ("T", "k", "D")
+    again = sample_variations(500, 7, x_low=[-1.0], x_high=[1.0], nominal=nominal,
+                              spread_percent={"k": 20.0, "T": 10.0}, ranges={"D": (0.5, 0.6)})
+    np.testing.assert_array_equal(x0, again[0])
+    np.testing.assert_array_equal(p, again[1])
+    assert np.all((p[:, 0] >= 0.09) & (p[:, 0] <= 0.11))
+    assert np.all((p[:, 1] >= 1.6) & (p[:, 1] <= 2.4))
+    assert np.all((p[:, 2] >= 0.5) & (p[:, 2] <= 0.6)) and np.all(np.abs(x0) <= 1.0)
+    # 500 uniform draws over +-20 %: each tenth of the interval is visited
+    hist, _ = np.histogram(p[:, 1], bins=10, range=(1.6, 2.4))
+    assert hist.min() > 20
+    other = sample_variations(500, 8, x_low=[-1.0], x_high=[1.0], nominal=nominal,
+                              spread_percent={"k": 20.0})
+    assert not np.allclose(other[0], x0)
+
+
+def test_serial_sweep_matches_closed_loop_and_the_discrete_solution(tmp_path):
+    sc = _scenario(tmp_path)
+    res = run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "sweep")
+    assert not res.failures and not res.errors
+    fmu = resolve_fmu("SaturationLink")
+    names = res.parameter_names
+    for i in (0, 7, 19):
+        params = dict(zip(names, res.parameters[i]))
+        for label, ctl in (("network", _network()), ("lqr", LinearController(K_LQR, [-1.0], [1.0]))):
+            ref = run_closed_loop(fmu, sc.plant, ctl, res.x0[i:i + 1], 0.6, parameters=params)
+            m = ref.metrics(BANDS)[0]
+            got = res.metrics[label][i]
+            # the same FMU, controller and operations in another session: equal to the last bit
+            assert got["settling_time"] == m["settling_time"] and got["iae"] == m["iae"]
+            # Independent reference: below the limit the ZOH loop is x+ = a x + (1 - a) k u with
+            # a = exp(-ts/T). The FMU's own solver (1 ms steps) is accurate to about 1e-9 here.
+            k, T = params["k"], params["T"]
+            a = math.exp(-0.01 / T)
+            x = [res.x0[i, 0]]
+            u = []
+            for _ in range(60):
+                u.append(float(np.clip(-ctl.K[0, 0] * x[-1], -1.0, 1.0)))
+                x.append(a * x[-1] + (1 - a) * k * u[-1])
+            exact = compute_metrics(np.arange(61) * 0.01, np.array(x), np.array(u)[:, None],
+                                    np.zeros((61, 1), bool), bands=BANDS)
+            assert got["settling_time"] == exact["settling_time"]
+            assert got["iae"] == pytest.approx(exact["iae"], rel=1e-7)
+    doc = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert doc["seed"] == 3 and len(doc["variations"]) == 20 and doc["summary"]["n_variations"] == 20
+    assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 10_000
+    # the network (gain 2) settles faster than the LQR (gain 0.5) on every variation
+    assert res.summary["comparison"]["2%"]["share_network_faster"] == 1.0
+    s = res.summary["lqr"]["2%"]
+    finite = res.settling("lqr", 0.02)
+    assert s["median"] in finite and s["worst"] == finite.max() and s["share_unsettled"] == 0.0
+
+
+def test_dask_two_workers_equal_serial(tmp_path, client):
+    assert len(client.scheduler_info()["workers"]) == 2
+    sc = _scenario(tmp_path, n_variations=24)
+    onnx = _onnx_gain(tmp_path / "net.onnx", 2.0)
+    serial = run_sweep(sc, onnx, K_LQR, out_dir=tmp_path / "serial", plot=False)
+    dask = run_sweep(sc, onnx, K_LQR, client=client, out_dir=tmp_path / "dask", plot=False)
+    assert not serial.failures and not dask.failures
+    _assert_same_metrics(serial, dask)
+    # ONNX or the same gain in numpy: the same loop within rounding
+    np.testing.assert_allclose(dask.values("network", "iae"),
+                               run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "np",
+                                         plot=False).values("network", "iae"), rtol=1e-12)
+
+
+class FlakyController:
+    """The network gain, raising on a batch that holds ``marker`` for the first ``failures``
+    attempts; each failure appends a line to ``log`` (the workers share this disk in the test)."""
+
+    def __init__(self, marker: float, log: Path, failures: int):
+        self.inner = LinearController(K_NET, [-1.0], [1.0])
+        self.marker, self.log, self.failures = marker, Path(log), failures
+
+    def __call__(self, x):
+        if np.any(x[:, 0] == self.marker):
+            done = len(self.log.read_text().splitlines()) if self.log.exists() else 0
+            if done < self.failures:
+                with self.log.open("a") as f:
+                    f.write("failed\n")
+                raise RuntimeError("injected failure")
+        return self.inner(x)
+
+
+@pytest.mark.parametrize("where", ["dask", "serial"])
+def test_failed_task_is_retried_and_reported_the_others_kept(tmp_path, client, where):
+    sc = _scenario(tmp_path)
+    reference = run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "ref", plot=False)
+    marker = float(reference.x0[5, 0])  # variation 5: the second chunk of 4
+    kw = {"client": client} if where == "dask" else {}
+
+    once = FlakyController(marker, tmp_path / "once.log", failures=1)
+    res = run_sweep(sc, once, K_LQR, out_dir=tmp_path / "once", plot=False, **kw)
+    assert len((tmp_path / "once.log").read_text().splitlines()) == 1
+    assert not res.failures
+    _assert_same_metrics(reference, res)
+
+    always = FlakyController(marker, tmp_path / "always.log", failures=99)
+    res = run_sweep(sc, always, K_LQR, out_dir=tmp_path / "always", plot=False, **kw)
+    assert len((tmp_path / "always.log").read_text().splitlines()) == 2  # retries = 1
+    assert [f["chunk"] for f in res.failures] == [1] and res.failures[0]["rows"] == [4, 5, 6, 7]
+    assert "injected failure" in res.failures[0]["error"]
+    for label in ("network", "lqr"):
+        assert all(res.metrics[label][i] is None for i in range(4, 8))
+        kept = [i for i in range(20) if not 4 <= i < 8]
+        for i in kept:
+            assert res.metrics[label][i] == reference.metrics[label][i]
+    assert res.summary["failed_tasks"] == 1
+    doc = json.loads((tmp_path / "always" / "sweep.json").read_text())
+    assert doc["failures"][0]["rows"] == [4, 5, 6, 7]
+
+
+def test_fmu_failure_fails_only_its_run(tmp_path, client):
+    # T drawn in [-0.05, 0.15]: the FMU refuses T <= 0 at initialization
+    sc = _scenario(tmp_path, spread_percent={}, range_min={"T": -0.05}, range_max={"T": 0.15})
+    res = run_sweep(sc, _network(), K_LQR, client=client, out_dir=tmp_path / "s", plot=False)
+    bad = {i for i in range(20) if res.parameters[i, 0] <= 0}
+    assert bad and set(res.errors) == bad and not res.failures
+    assert "T" in next(iter(res.errors.values()))
+    for i in range(20):
+        assert (res.metrics["lqr"][i] is None) == (i in bad)
+    assert res.summary["lqr"]["2%"]["n"] == 20 - len(bad)
+
+
+# two amplitudes per frequency cannot balance the categories; balance is not what is tested here
+@pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")
+def test_recording_on_the_cluster_with_the_fmu_shipped(tmp_path, client):
+    copy = tmp_path / "copy" / "SaturationLink-fmi2.fmu"
+    copy.parent.mkdir()
+    shutil.copy(resolve_fmu("SaturationLink"), copy)
+    sc = _scenario(tmp_path)
+    excitation = ExcitationConfig(frequencies=(1.0, 3.0), amplitudes=(0.3, 0.8), duration=0.5,
+                                  runs_per_category=1, workers=1)
+    local = record_excitation(dataclasses.replace(sc.plant, fmu=str(copy)), excitation,
+                              tmp_path / "local.npz", seed=1, progress=False, reuse=False)
+    shipped = ship_fmu(client, copy)
+    copy.unlink()  # the workers read their own copy, put there by the plugin
+    remote = record_excitation(dataclasses.replace(sc.plant, fmu=str(shipped)), excitation,
+                               tmp_path / "remote.npz", seed=1, progress=False, reuse=False,
+                               executor=client.get_executor(retries=1, pure=False))
+    assert len(remote.runs) == len(local.runs) == 8
+    for a, b in zip(local.runs, remote.runs):
+        np.testing.assert_array_equal(a.x, b.x)
+        assert a.category == b.category
