@@ -234,8 +234,8 @@ class CoSimSession:
         self._fmu = None
         self._initialized = False
         self._instantiated = False
+        self._needs_reset = False
         self._k = 0
-        self._t0 = 0.0
         self._open(debug_logging, instance_name)
 
     # ---- lifecycle ----------------------------------------------------------------------------
@@ -359,7 +359,7 @@ class CoSimSession:
                        log=self._logger.text(), fmu=self.model.path.name)
 
     def close(self) -> None:
-        """Terminate (if initialized) and free the instance, remove the extracted files."""
+        """Terminate (if initialized), free the instance, unload the library, remove the files."""
         fmu, self._fmu = self._fmu, None
         try:
             if fmu is not None and self._instantiated:
@@ -367,11 +367,13 @@ class CoSimSession:
                     if self._initialized:
                         fmu.terminate()
                 except Exception:
-                    pass
+                    pass  # the FMU already failed; freeing it is all that is left to do
                 finally:
                     fmu.freeInstance()
                     self._instantiated = False
                     self._initialized = False
+            if fmu is not None:
+                fmu.freeLibrary()
         finally:
             if self._unzipdir:
                 shutil.rmtree(self._unzipdir, ignore_errors=True)
@@ -423,7 +425,7 @@ class CoSimSession:
             raise FMUError("session is closed", fmu=self.model.path.name)
         fmu = self._fmu
         self._logger.messages.clear()
-        if self._initialized or getattr(self, "_needs_reset", False):
+        if self._needs_reset:
             self._call(f"{self._prefix}Reset", fmu.reset)
         self._needs_reset = True
         self._initialized = False

@@ -4,7 +4,6 @@ of plants.md, bad values; and the plant registry of cosim.plants."""
 
 import ctypes
 import math
-import os
 import zipfile
 
 import numpy as np
