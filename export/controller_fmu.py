@@ -73,23 +73,31 @@ def _role_names(variables: dict, role: str) -> list[tuple[str, str]]:
 
 def controller_variables(model, network, input_names=None, output_names=None):
     """FMU inputs and outputs [(name, unit)] of a controller graph, in the ``in``/``out`` order of
-    its C function: from ``input_names``/``output_names`` when given, else ``cosim.variables``
-    (``state`` for the graph input ``state``, ``reference`` or ``<output>_ref`` for
-    ``reference``, ``input`` for the graph output ``u``)."""
+    its C function: from ``input_names``/``output_names`` when given, else ``cosim.variables``.
+
+    Two role conventions are read. Plant roles (``state``, ``input``, ``output``: the plant's
+    states, inputs and outputs): the graph input ``state`` takes ``state``, the output ``u`` takes
+    ``input``, ``reference`` takes ``<output>_ref``. Controller roles (no ``input`` role): ``u``
+    takes ``output`` and ``reference`` takes ``<reference>_ref``. A reference input is always
+    ``<name>_ref``, so it never shadows the state of the same name.
+    """
     variables = _metadata(model).get("cosim.variables", {}) or {}
     if not isinstance(variables, dict):
         variables = {}
+    plant_roles = "input" in variables
+    u_rows = _role_names(variables, "input" if plant_roles else "output")
+    ref_rows = _role_names(variables, "reference") or (
+        _role_names(variables, "output") if plant_roles else [])
     ins: list[tuple[str, str]] = []
     for graph_name, size in network.inputs:
         if graph_name == "reference":
-            rows = _role_names(variables, "reference") or [
-                (f"{n}_ref", u) for n, u in _role_names(variables, "output")]
+            rows = [(f"{n}_ref", u) for n, u in ref_rows]
         else:
             rows = _role_names(variables, graph_name)
         ins += rows if len(rows) == size else [("", "")] * size
     outs: list[tuple[str, str]] = []
     for graph_name, size in network.outputs:
-        rows = _role_names(variables, "input") if graph_name == "u" else []
+        rows = u_rows if graph_name == "u" else []
         outs += rows if len(rows) == size else [("", "")] * size
     for given, rows, what, n in ((input_names, ins, "input_names", network.n_in),
                                  (output_names, outs, "output_names", network.n_out)):

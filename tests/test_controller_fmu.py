@@ -225,6 +225,54 @@ def test_tracking_controller_gets_reference_inputs(tmp_path):
     assert read_controller_fmu_info(fmu)["parity"]["max_error"] <= TOLERANCE["float32"]
 
 
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_project_controller_with_its_own_metadata(dtype, tmp_path):
+    """training.controller.Controller (tracking, u(0) = 0, per-side bound) exported as torch
+    does it, with the metadata it writes itself (controller roles: ``output`` is u). onnxruntime
+    has no double LeakyRelu: a float64 graph is checked against the ONNX reference evaluator."""
+    import copy
+
+    from training.controller import Controller
+
+    torch.manual_seed(0)
+    controller = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=SCALE, n_ref=1,
+                            reference_scale=[5.0])
+    controller.info = {"states": [n for n, _ in STATES], "inputs": ["u"], "outputs": ["phi"],
+                       "ts": TS, "seed": 3, "meta": {"scenario_hash": "h"}}
+    graph_dtype = getattr(torch, dtype)
+    module = copy.deepcopy(controller).to(graph_dtype).eval()
+    path = tmp_path / "controller.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (torch.zeros(2, 4, dtype=graph_dtype),
+                                   torch.zeros(2, 1, dtype=graph_dtype)), str(path),
+                          input_names=["state", "reference"], output_names=["u"],
+                          dynamic_axes={n: {0: "b"} for n in ("state", "reference", "u")},
+                          dynamo=False)
+    model = onnx.load(str(path))
+    for key, value in controller.onnx_metadata().items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, json.dumps(value)
+    onnx.save(model, str(path))
+    box = np.concatenate([10 * SCALE, [5.0]])
+    fmu = export_controller_fmu(path, tmp_path / "c.fmu", fmi_version=3, n_check=2000,
+                                input_ranges=(-box, box))
+    info = read_controller_fmu_info(fmu)
+    assert [v["name"] for v in info["inputs"]] == ["gamma", "p", "omega", "phi", "phi_ref"]
+    assert [v["name"] for v in info["outputs"]] == ["u"]
+    assert info["parity"]["tolerance"] == TOLERANCE[dtype]
+    assert info["parity"]["max_error"] <= TOLERANCE[dtype]
+    assert info["parity"]["reference"] == ("onnxruntime" if dtype == "float32" else "onnx.reference")
+    # u(0) = 0 survives the translation (the zero branch is folded in double)
+    md = fmpy.read_model_description(str(fmu))
+    _, slave, set_values, get_values = open_slave(fmu, tmp_path / "unzip")
+    vrs = {v.name: v.valueReference for v in md.modelVariables}
+    set_values([vrs[n] for n in ("gamma", "p", "omega", "phi", "phi_ref")], [0.0] * 5)
+    assert abs(get_values([vrs["u"]])[0]) <= 1e-12
+    slave.terminate()
+    slave.freeInstance()
+
+
 def test_names_and_ts_can_be_given_when_metadata_lacks_them(tmp_path):
     path = make_onnx(tmp_path / "bare.onnx", metadata=False)
     with pytest.raises(ExportError, match="input_names"):
