@@ -74,8 +74,11 @@ def plant_sources(name: str, fmi_version: int = 2) -> tuple[Path, list[Path]]:
 
 
 def _source_hash(md: Path, sources: list[Path], fmi_version: int) -> str:
+    import cosim.packaging
+
     h = hashlib.sha256(f"fmi{fmi_version}".encode())
-    for path in [md, *sources]:
+    # the build route (flags, archive layout) is part of what is cached
+    for path in [md, *sources, Path(cosim.packaging.__file__)]:
         h.update(path.name.encode() + b"\0")
         h.update(path.read_bytes())
     return h.hexdigest()[:16]
@@ -148,6 +151,8 @@ def describe_fmu(path: str | os.PathLike) -> str:
         for v in group:
             unit = f" [{v.unit}]" if v.unit else ""
             start = f" start={v.start:g}" if v.start is not None else ""
+            if v.initial == "exact" and v.nominal is not None and causality == "output":
+                start += f" nominal={v.nominal:g} (state, initial exact)"
             lines.append(f"  {v.name:<{width}} {v.type}{unit}{start}  {v.description}".rstrip())
     if not model.variables:
         raise FMUError(f"{path}: no variables in the model description")
