@@ -60,6 +60,20 @@ def _metadata(model) -> dict:
     return out
 
 
+def _versions() -> dict:
+    import platform
+
+    import fmpy
+    import onnx
+    import onnxruntime
+
+    import cosim
+
+    return {"python": platform.python_version(), "numpy": np.__version__,
+            "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
+            "fmpy": fmpy.__version__, "cosim": getattr(cosim, "__version__", "")}
+
+
 def _role_names(variables: dict, role: str) -> list[tuple[str, str]]:
     """[(name, unit)] of one role of ``cosim.variables`` (entries are dicts or plain names)."""
     rows = []
@@ -389,6 +403,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
                       "outputs": [{"name": n, "unit": u} for n, u in outs],
                       "graph_inputs": network.inputs, "graph_outputs": network.outputs,
                       "operators": network.operators, "parity": check,
+                      "exported_with": _versions(),
                       **{k[len("cosim."):]: meta[k] for k in ("cosim.scenario_hash",
                          "cosim.seed", "cosim.versions", "cosim.kind") if k in meta}}
             with zipfile.ZipFile(staged, "a", zipfile.ZIP_DEFLATED) as zf:
