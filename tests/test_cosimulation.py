@@ -31,7 +31,7 @@ K = [[55.74, 0.4566, 0.8879, 6.524]]
 # Float32 onnxruntime (inputs rounded to float32 too) vs the double C network: u differs by ~1e-6
 # relative per call; integrated through the plant with both limiters switching, the measured
 # trajectory deviation is 1e-7 of each state's range. 1e-5 leaves margin and still catches a
-# wrong connection, a one-step delay (a 5 % deviation on this run) or a different network.
+# wrong connection, a one-step delay (1 to 16 % of the state ranges on this run) or another network.
 RTOL_TRAJECTORY = 1e-5
 
 
