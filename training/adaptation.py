@@ -1,0 +1,492 @@
+"""Adaptation to a changed plant (paper section 5, item 5): record the changed plant, fine-tune the
+imitator and then the controller from their checkpoints, and compare control quality on the
+changed FMU before and after.
+
+The changed plant is the scenario's plant with parameter overrides (``{"J": 1.3}``). Fine-tuning
+keeps each network's structure and normalization and starts from its trained weights, with fewer
+epochs and a lower learning rate than the first training: the plant changed a little, so the
+networks need a correction, not a new start. Each fine-tuning keeps the epoch of lowest held-out
+loss, the starting weights included, so it never hands back a network worse on its held-out data
+than the one it started from.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from cosim.errors import ScenarioError, TrainingError
+from cosim.metrics import band_label
+from cosim.scenario import ControllerConfig, PlantConfig, Scenario, ValidationConfig
+from training.controller import (Controller, initial_ranges, load_controller, rollout, rollout_loss,
+                                 sample_initial_states)
+from training.imitator import Imitator, load_imitator
+
+__all__ = [
+    "AdaptationResult",
+    "fine_tune_imitator",
+    "fine_tune_controller",
+    "evaluate_controllers",
+    "adapt_plant",
+    "format_adaptation",
+]
+
+FORMAT = "cosim.adaptation/1"
+
+
+@dataclass
+class AdaptationResult:
+    """What an adaptation produced: the changed parameters, the fine-tuned checkpoints and ONNX
+    file, and ``report`` (the dict written to ``json_path``: fine-tuning losses and closed-loop
+    quality on the changed FMU before and after)."""
+
+    overrides: dict[str, float]
+    out_dir: Path
+    imitator_path: Path
+    controller_path: Path
+    controller_onnx: Path
+    json_path: Path
+    report: dict
+
+
+# ---------------------------------------------------------------------------------------------
+# Imitator
+
+
+def _pair_tensors(model: Imitator, x: np.ndarray, y: np.ndarray):
+    """(state, input, target) tensors of pairs; the target is what ``model.normalized`` predicts."""
+    s = model.structure
+    dtype = next(model.parameters()).dtype
+    x = torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
+    y = torch.as_tensor(np.ascontiguousarray(y), dtype=dtype)
+    if s.mode == "state":
+        state, inp = x[:, :s.n_state], x[:, s.n_state:]
+    else:
+        state, inp = x[:, s.n_input:], x[:, :s.n_input]
+    base = state[:, :s.n_output] if s.residual else 0.0
+    return state, inp, (y - base - model.output_shift) / model.output_scale
+
+
+def _mse(model: Imitator, s, u, t) -> float:
+    with torch.no_grad():
+        return float(((model.normalized(s, u) - t) ** 2).mean())
+
+
+def fine_tune_imitator(imitator: Imitator, pairs, *, epochs: int, learning_rate: float,
+                       batch_size: int = 512, seed: int = 0, lbfgs: bool = True,
+                       progress: bool = False) -> tuple[Imitator, dict]:
+    """Continue training a copy of ``imitator`` on ``pairs`` (cosim.recording.Pairs of the changed
+    plant): mini-batch Adam on the MSE of the normalized targets (the loss of ``train_imitator``)
+    with a cosine decay of ``learning_rate`` over ``epochs``, then an optional full-batch L-BFGS
+    polish. The normalization stays the checkpoint's. Keeps the state of lowest test MSE.
+
+    Returns (model, metrics): ``test_loss_before``/``test_loss_after`` (normalized MSE on the
+    pairs' test part), ``epochs``, ``best_epoch`` (0: the start was best), ``time_s``.
+    """
+    if pairs.mode != imitator.structure.mode:
+        raise TrainingError(f"the pairs are in {pairs.mode!r} mode, the imitator in "
+                            f"{imitator.structure.mode!r}")
+    if len(pairs.x_train) == 0 or len(pairs.x_test) == 0:
+        raise TrainingError("the pairs of the changed plant have an empty training or test part")
+    t0 = time.perf_counter()
+    model = copy.deepcopy(imitator)
+    model.requires_grad_(True)
+    s, u, t = _pair_tensors(model, pairs.x_train, pairs.y_train)
+    s_te, u_te, t_te = _pair_tensors(model, pairs.x_test, pairs.y_test)
+    before = best = _mse(model, s_te, u_te, t_te)
+    best_state = copy.deepcopy(model.state_dict())
+    best_epoch = 0
+    opt = torch.optim.Adam(model.parameters(), lr=learning_rate)
+    n, batch = len(s), max(1, min(batch_size, len(s)))
+    from tqdm.auto import tqdm
+
+    for epoch in tqdm(range(epochs), desc="fine-tune imitator", disable=not progress, leave=False):
+        for group in opt.param_groups:
+            group["lr"] = learning_rate * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * epoch / epochs)))
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch))
+        model.train()
+        for i in range(0, n, batch):
+            idx = perm[i:i + batch]
+            loss = ((model.normalized(s[idx], u[idx]) - t[idx]) ** 2).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        if not math.isfinite(loss.item()):
+            raise TrainingError(f"imitator fine-tuning diverged at epoch {epoch}: lower its rate")
+        test = _mse(model, s_te, u_te, t_te)
+        if test < best:
+            best, best_epoch, best_state = test, epoch + 1, copy.deepcopy(model.state_dict())
+    model.load_state_dict(best_state)
+    if lbfgs:
+        opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=40, history_size=50,
+                                tolerance_grad=1e-14, tolerance_change=1e-16,
+                                line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            loss = ((model.normalized(s, u) - t) ** 2).mean()
+            loss.backward()
+            return loss
+
+        for _ in range(4):
+            if not torch.isfinite(opt.step(closure)):
+                break
+            test = _mse(model, s_te, u_te, t_te)
+            if not test < best:
+                break
+            best, best_state = test, copy.deepcopy(model.state_dict())
+        model.load_state_dict(best_state)
+    model.eval()
+    model.requires_grad_(False)
+    model.info = dict(getattr(imitator, "info", {}))
+    return model, {"test_loss_before": before, "test_loss_after": best, "epochs": int(epochs),
+                   "best_epoch": best_epoch, "time_s": time.perf_counter() - t0}
+
+
+def _save_imitator(model: Imitator, source: Path, path: Path, extra: dict) -> Path:
+    """The source checkpoint with the fine-tuned weights, metrics and ``extra`` in its meta."""
+    ckpt = torch.load(source, map_location="cpu", weights_only=True)
+    ckpt = {k: v for k, v in ckpt.items() if k not in ("optimizer", "best_model")}
+    ckpt["model"] = model.state_dict()
+    ckpt["meta"] = {**ckpt.get("meta", {}), "adaptation": json.loads(json.dumps(extra, default=str))}
+    ckpt["metrics"] = {**ckpt.get("metrics", {}), "adaptation": extra["imitator"]}
+    ckpt["fingerprint"] = f"adapted:{extra['source_sha256']}:{extra['overrides_key']}"
+    _torch_save_atomic(ckpt, path)
+    load_imitator(path)  # fails loudly here, not in the next stage, if the format drifted
+    return path
+
+
+def _torch_save_atomic(obj: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ---------------------------------------------------------------------------------------------
+# Controller
+
+
+def fine_tune_controller(controller: Controller, imitator: nn.Module, plant: PlantConfig,
+                         config: ControllerConfig, validation: ValidationConfig, *, epochs: int,
+                         learning_rate: float, seed: int = 0, progress: bool = False
+                         ) -> tuple[Controller, dict]:
+    """Continue training a copy of ``controller`` through the frozen ``imitator`` of the changed
+    plant, with the loss, horizon, initial-state ranges and held-out draws of ``train_controller``
+    (same seed streams), Adam at ``learning_rate`` decayed to a tenth over ``epochs``.
+
+    Returns (model, metrics): ``holdout_loss_before``/``holdout_loss_after`` (on the imitator of
+    the changed plant), ``epochs``, ``best_epoch`` (-1: the start was best), ``time_s``.
+    """
+    if config.mode != "regulation":
+        raise TrainingError("adaptation fine-tunes regulation controllers only")
+    t0 = time.perf_counter()
+    model = copy.deepcopy(controller)
+    model.requires_grad_(True)
+    imitator.eval()
+    imitator.requires_grad_(False)
+    dtype = model.u_min.dtype
+    low, high = initial_ranges(plant, config, validation)
+    g_train = torch.Generator().manual_seed(seed)
+    g_hold = torch.Generator().manual_seed(seed + 7_919)
+    x_train = sample_initial_states(low, high, config.n_train, g_train, dtype)
+    x_hold = sample_initial_states(low, high, config.n_holdout, g_hold, dtype)
+    steps = max(1, int(round(config.horizon / plant.ts)))
+    out_idx = plant.states.index(plant.outputs[0])
+    loss_kw = dict(output_index=out_idx, y_scale=float(model.state_scale[out_idx]),
+                   state_scale=model.state_scale,
+                   u_scale=torch.maximum(model.u_max.abs(), model.u_min.abs()), ts=plant.ts,
+                   loss=config.loss, effort_weight=config.effort_weight,
+                   terminal_weight=config.terminal_weight)
+
+    def holdout() -> float:
+        with torch.no_grad():
+            return float(rollout_loss(*rollout(model, imitator, x_hold, steps), **loss_kw))
+
+    before = best = holdout()
+    best_state, best_epoch = copy.deepcopy(model.state_dict()), -1
+    batch = max(1, min(config.batch_size, config.n_train))
+    n_batches = max(1, config.n_train // batch)
+    total = max(1, epochs * n_batches)
+    opt = torch.optim.Adam(model.parameters(), lr=learning_rate)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+    from tqdm.auto import tqdm
+
+    for epoch in tqdm(range(epochs), desc="fine-tune controller", disable=not progress, leave=False):
+        perm = torch.randperm(config.n_train, generator=g_train)
+        for b in range(n_batches):
+            xs, us = rollout(model, imitator, x_train[perm[b * batch:(b + 1) * batch]], steps)
+            loss = rollout_loss(xs, us, **loss_kw)
+            if not torch.isfinite(loss):
+                raise TrainingError(f"controller fine-tuning diverged at epoch {epoch}: lower its rate")
+            opt.zero_grad()
+            loss.backward()
+            if config.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            opt.step()
+            sched.step()
+        h = holdout()
+        if h < best:
+            best, best_epoch, best_state = h, epoch, copy.deepcopy(model.state_dict())
+    model.load_state_dict(best_state)
+    model.eval()
+    model.requires_grad_(False)
+    model.info = dict(getattr(controller, "info", {}))
+    return model, {"holdout_loss_before": before, "holdout_loss_after": best, "epochs": int(epochs),
+                   "best_epoch": best_epoch, "time_s": time.perf_counter() - t0}
+
+
+class _TorchPolicy:
+    """A torch controller as a numpy callable for cosim.closed_loop: (batch, n_x) -> (batch, n_u)."""
+
+    def __init__(self, model: Controller):
+        self.model = model
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.model(torch.as_tensor(x, dtype=self.model.u_min.dtype)).numpy()
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed-loop quality
+
+
+def _quality(metrics: list[dict], bands) -> dict:
+    """Test case (the first run) and the distribution over the others."""
+    test, rest = metrics[0], metrics[1:]
+    out = {"test_case": {"settling_time": test["settling_time"], "overshoot": test["overshoot"],
+                         "iae": test["iae"]}}
+    if rest:
+        random = {"n": len(rest), "median_overshoot": float(np.median([m["overshoot"] for m in rest]))}
+        for b in bands:
+            s = np.array([m["settling_time"][band_label(b)] for m in rest])
+            random[band_label(b)] = {
+                "median": float(np.quantile(s, 0.5, method="inverted_cdf")),
+                "p95": float(np.quantile(s, 0.95, method="inverted_cdf")),
+                "share_unsettled": float(np.mean(~np.isfinite(s)))}
+        out["random"] = random
+    return out
+
+
+def evaluate_controllers(fmu_path, plant: PlantConfig, controllers: Mapping[str, Callable],
+                         x0s: np.ndarray, duration: float, bands=(0.02, 0.05)) -> dict:
+    """Each controller (label -> callable) in closed loop with the FMU (``plant.parameters`` set)
+    from the rows of ``x0s`` (the test case first); their ``_quality`` by label."""
+    from cosim.closed_loop import run_closed_loop
+
+    out = {}
+    for label, ctl in controllers.items():
+        result = run_closed_loop(fmu_path, plant, ctl, x0s, duration)
+        out[label] = _quality(result.metrics(tuple(bands)), bands)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole adaptation
+
+
+def _overrides_key(overrides: Mapping[str, float]) -> str:
+    return ",".join(f"{k}={overrides[k]:g}" for k in sorted(overrides))
+
+
+def _write_json(obj: dict, path: Path) -> None:
+    def clean(v):
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, (float, np.floating)):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, np.integer):
+            return int(v)
+        return v
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(clean(obj), f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def adapt_plant(
+    scenario: Scenario,
+    overrides: Mapping[str, float],
+    *,
+    run_dir: str | os.PathLike | None = None,
+    out_dir: str | os.PathLike | None = None,
+    imitator_epochs: int | None = None,
+    controller_epochs: int | None = None,
+    rate_factor: float = 0.3,
+    n_random: int | None = None,
+    client=None,
+    progress: bool = True,
+) -> AdaptationResult:
+    """Adapt the scenario's trained networks to the plant with parameters ``overrides`` (FMU
+    parameter name -> value, SI units).
+
+    Reads ``<run_dir>/imitator/imitator.pt``, ``<run_dir>/controller/controller.pt`` and
+    ``lqr.json`` (``run_dir`` default: the scenario's). Records the changed plant with the
+    scenario's excitation (on ``client``, a ``distributed.Client``, the FMU shipped to its
+    workers; else the recorder's process pool), fine-tunes the imitator for ``imitator_epochs``
+    (default a fifth of ``imitator.epochs``) and then the controller through it for
+    ``controller_epochs`` (default a third of ``controller.epochs``), both at ``rate_factor``
+    times their learning rate, and runs on the changed FMU, from the test case and ``n_random``
+    (default ``validation.n_random``) random initial states: the controller before and after,
+    the scenario's LQR and the LQR redesigned for the changed plant. Writes into ``out_dir``
+    (default ``<run_dir>/adapt/<overrides>``) ``recording.npz``, ``imitator.pt``,
+    ``controller.pt``, ``controller.onnx`` and ``adaptation.json``.
+    """
+    from cosim.baseline import design_baseline
+    from cosim.closed_loop import LinearController, draw_initial_states
+    from cosim.fmu import read_model, require_variables
+    from cosim.plants import resolve_fmu
+    from cosim.recording import make_pairs, record_excitation
+    from export.network import export_onnx
+
+    t_start = time.perf_counter()
+    overrides = {str(k): float(v) for k, v in overrides.items()}
+    if not overrides:
+        raise ScenarioError("no parameter overrides: nothing to adapt to", "plant.parameters")
+    run_dir = Path(run_dir) if run_dir is not None else scenario.run_dir
+    key = _overrides_key(overrides)
+    out = Path(out_dir) if out_dir is not None else run_dir / "adapt" / key
+    src_imitator = run_dir / "imitator" / "imitator.pt"
+    src_controller = run_dir / "controller" / "controller.pt"
+    for p in (src_imitator, src_controller):
+        if not p.is_file():
+            raise TrainingError(f"checkpoint {p} not found: run `cosim train-controller` on the "
+                                "scenario first")
+    fmu_path = resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version)
+    model_info = read_model(fmu_path)
+    for name in overrides:
+        (var,) = require_variables(model_info, [name], f"plant.parameters.{name}")
+        if var.causality != "parameter":
+            raise ScenarioError(f"{name!r} has causality {var.causality!r}, expected 'parameter'",
+                                f"plant.parameters.{name}")
+    plant = dataclasses.replace(scenario.plant, fmu=str(fmu_path),
+                                parameters={**scenario.plant.parameters, **overrides})
+    s = scenario
+
+    executor = None
+    if client is not None:
+        from cosim.sweep import ship_fmu
+
+        plant = dataclasses.replace(plant, fmu=str(ship_fmu(client, fmu_path)))
+        executor = client.get_executor(retries=s.sweep.retries, pure=False)
+    recording = record_excitation(plant, s.excitation, out / "recording.npz", seed=s.seed,
+                                  scenario_hash=s.hash, executor=executor, progress=progress)
+    pairs = make_pairs(recording, mode=s.imitator.mode, test_fraction=s.excitation.test_fraction,
+                       seed=s.seed)
+
+    imitator = load_imitator(src_imitator)
+    tuned_imitator, imitator_metrics = fine_tune_imitator(
+        imitator, pairs, epochs=int(imitator_epochs or max(1, s.imitator.epochs // 5)),
+        learning_rate=rate_factor * s.imitator.learning_rate, batch_size=s.imitator.batch_size,
+        seed=s.seed, lbfgs=s.imitator.lbfgs, progress=progress)
+    controller = load_controller(src_controller)
+    tuned, controller_metrics = fine_tune_controller(
+        controller, tuned_imitator, plant, s.controller, s.validation,
+        epochs=int(controller_epochs or max(1, s.controller.epochs // 3)),
+        learning_rate=rate_factor * s.controller.learning_rate, seed=s.seed, progress=progress)
+
+    extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
+             "source_sha256": hashlib.sha256(src_imitator.read_bytes()).hexdigest(),
+             "imitator": imitator_metrics}
+    imitator_path = _save_imitator(tuned_imitator, src_imitator, out / "imitator.pt", extra)
+    tuned.info = {**tuned.info, "adaptation": {**extra, "controller": controller_metrics}}
+    controller_path = out / "controller.pt"
+    ckpt = torch.load(src_controller, map_location="cpu", weights_only=False)
+    _torch_save_atomic({"format": ckpt["format"], "spec": tuned.spec(), "state_dict": tuned.state_dict(),
+                        "info": tuned.info, "history": ckpt.get("history", [])}, controller_path)
+    load_controller(controller_path)
+    low, high = initial_ranges(plant, s.controller, s.validation)
+    onnx_path = export_onnx(tuned, out / "controller.onnx", input_names=("state",),
+                            output_names=("u",), input_ranges=[(low, high)], seed=s.seed,
+                            metadata={"cosim.kind": "controller", "cosim.ts": plant.ts,
+                                      "cosim.structure": dataclasses.asdict(s.controller),
+                                      "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
+                                      "cosim.adaptation": overrides})
+
+    lqr_file = run_dir / "controller" / "lqr.json"
+    gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file.is_file() else \
+        design_baseline(scenario.plant, s.baseline, s.validation, fmu_path=fmu_path).K
+    gain_new = design_baseline(plant, s.baseline, s.validation, fmu_path=fmu_path).K
+    n_random = s.validation.n_random if n_random is None else int(n_random)
+    lo, hi = s.validation.random_min or low.tolist(), s.validation.random_max or high.tolist()
+    x0s = np.vstack([np.asarray(s.validation.initial_state, dtype=float)[None, :],
+                     draw_initial_states(lo, hi, n_random, s.seed)])
+    u_min, u_max = plant.input_min, plant.input_max
+    # ``plant`` may name the shipped copy of the FMU; the closed loops run here on the original
+    quality = evaluate_controllers(
+        fmu_path, dataclasses.replace(plant, fmu=str(fmu_path)),
+        {"before": _TorchPolicy(controller), "after": _TorchPolicy(tuned),
+         "lqr": LinearController(gain, u_min, u_max),
+         "lqr_redesigned": LinearController(gain_new, u_min, u_max)},
+        x0s, s.validation.duration, s.validation.bands)
+    report = {"format": FORMAT, "scenario": s.name, "scenario_hash": s.hash, "seed": s.seed,
+              "overrides": overrides, "nominal": {k: scenario.plant.parameters.get(
+                  k, model_info.variables[k].start) for k in overrides},
+              "recording": {"runs": len(recording.runs), "pairs_train": int(len(pairs.x_train)),
+                            "pairs_test": int(len(pairs.x_test))},
+              "imitator": imitator_metrics, "controller": controller_metrics,
+              "quality": quality, "x0": x0s.tolist(), "duration": s.validation.duration,
+              "lqr_gain": np.atleast_2d(gain).tolist(), "lqr_gain_redesigned": gain_new.tolist(),
+              "versions": {"torch": torch.__version__, "numpy": np.__version__},
+              "sources": {"imitator": str(src_imitator), "controller": str(src_controller)},
+              "wall_s": time.perf_counter() - t_start}
+    json_path = out / "adaptation.json"
+    _write_json(report, json_path)
+    return AdaptationResult(overrides=overrides, out_dir=out, imitator_path=imitator_path,
+                            controller_path=controller_path, controller_onnx=Path(onnx_path),
+                            json_path=json_path, report=report)
+
+
+def format_adaptation(report: dict) -> str:
+    """Before/after table of an adaptation report: settling (per band) and overshoot on the test
+    case, median settling and share unsettled over the random initial states."""
+    def fmt(v) -> str:
+        return "inf" if v is None or v == math.inf else f"{v:.3g}"
+
+    quality = report["quality"]
+    bands = list(quality["before"]["test_case"]["settling_time"])
+    head = "".join(f"{'test ' + b:>10}" for b in bands) + f"{'overshoot':>10}"
+    if "random" in quality["before"]:
+        head += "".join(f"{'median ' + b:>11}{'unsettled':>10}" for b in bands)
+    lines = [f"changed plant: {_overrides_key(report['overrides'])}",
+             f"imitator test MSE (normalized) {report['imitator']['test_loss_before']:.3g} -> "
+             f"{report['imitator']['test_loss_after']:.3g}; controller held-out loss "
+             f"{report['controller']['holdout_loss_before']:.4g} -> "
+             f"{report['controller']['holdout_loss_after']:.4g}",
+             f"{'':15}{head}"]
+    for label, q in quality.items():
+        t = q["test_case"]
+        row = "".join(f"{fmt(t['settling_time'][b]):>10}" for b in bands)
+        row += f"{100 * t['overshoot']:>9.1f}%"
+        if "random" in q:
+            row += "".join(f"{fmt(q['random'][b]['median']):>11}"
+                           f"{100 * q['random'][b]['share_unsettled']:>9.1f}%" for b in bands)
+        lines.append(f"{label:15}{row}")
+    return "\n".join(lines)
