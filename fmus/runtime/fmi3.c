@@ -9,7 +9,7 @@
 
 static void fmi3_log(ModelInstance *m, Status status, const char *category, const char *message)
 {
-    fmi3LogMessageCallback log = (fmi3LogMessageCallback)m->callbacks;
+    fmi3LogMessageCallback log = (fmi3LogMessageCallback)m->log_callback;
     if (log != NULL) {
         log((fmi3InstanceEnvironment)m->environment, (fmi3Status)status, category, message);
     }
@@ -70,7 +70,10 @@ static fmi3Instance instantiate(fmi3String instanceName, InterfaceType type,
                                 fmi3LogMessageCallback logMessage)
 {
     ModelInstance *m = instance_create(instanceName, type, instantiationToken, loggingOn,
-                                       instanceEnvironment, (void *)logMessage, fmi3_log);
+                                       instanceEnvironment, NULL, fmi3_log);
+    if (m != NULL) {
+        m->log_callback = (void (*)(void))logMessage;
+    }
     if (m == NULL && logMessage != NULL) {
         logMessage(instanceEnvironment, fmi3Error, "logStatusError",
                    "fmi3Instantiate failed: wrong instantiationToken (expected " INSTANTIATION_TOKEN

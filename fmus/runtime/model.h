@@ -87,6 +87,7 @@ typedef struct ModelInstance {
     bool logging_on;
     void *environment;   /* fmi2ComponentEnvironment / fmi3InstanceEnvironment */
     void *callbacks;     /* the wrapper's callback record (fmi2CallbackFunctions*), or NULL */
+    void (*log_callback)(void);  /* the wrapper's logger function (fmi3LogMessageCallback) */
     LogFunction log;
     double time;
     double start_time;
