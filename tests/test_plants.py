@@ -214,6 +214,13 @@ def test_hard_stop_impact_resets_velocity_and_times_agree(fmus, version):
     assert t_me == pytest.approx(t_exact, abs=1e-7)  # CVode event location vs the closed form
     assert 0 <= t_cs - t_me <= h                     # within one solver step
     assert t_cs - t_exact < h
+    # the CS solver's own located event time (logged with debug logging): bisection to 1e-13 s
+    with CoSimSession(path, ["u"], ["x1"], TS, debug_logging=True) as s:
+        s.simulate(np.full((10, 1), 1.0))
+        events = [float(line.rsplit("=", 1)[1]) for line in s.log.splitlines() if "event at t" in line]
+    assert len(events) == 1
+    assert events[0] == pytest.approx(t_exact, abs=1e-9)  # brentq's xtol and RK4's error, not h
+    assert abs(events[0] - t_me) <= h
 
 
 @pytest.mark.parametrize("name, amplitude", [("SaturationLink", 1.0), ("HardStopLink", 0.8),
