@@ -1,0 +1,238 @@
+"""Imitator model, training, checkpoints, structure search and fidelity.
+
+Data: the SaturationLink T x' = k u - x, |x| <= D (plants.md section 1) under ZOH input. Its limited
+solution over one step is exactly clip(a x + k (1 - a) u, -D, D) with a = exp(-ts/T) (the free
+solution is monotone towards k u, so it crosses the bound at most once and stays there), which
+gives an analytic recording to train and judge on, independent of the code under test.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cosim.errors import TrainingError
+from cosim.recording import Recording, Run, make_pairs
+from cosim.scenario import ImitatorConfig
+from training.imitator import (
+    CHECKPOINT_NAME,
+    Imitator,
+    evaluate_imitator,
+    load_imitator,
+    plot_fidelity,
+    search_structure,
+    simulate_imitator,
+    train_imitator,
+)
+from training.structure import Structure, exact_first_order
+
+K, T, D, TS = 2.0, 0.1, 1.0, 0.01
+A = math.exp(-TS / T)
+B = K * (1 - A)
+
+
+def limited_step(x: float, u: float) -> float:
+    return min(max(A * x + B * u, -D), D)
+
+
+def saturation_recording(duration: float = 2.0) -> Recording:
+    """Sines and meanders, 4 amplitudes x 4 frequencies: half the runs stay below the limit."""
+    n = int(round(duration / TS))
+    t = np.arange(n + 1) * TS
+    runs = []
+    for kind in ("sine", "meander"):
+        for amp in (0.2, 0.4, 0.8, 1.0):
+            for freq in (0.5, 1.0, 2.0, 5.0):
+                s = np.sin(2 * np.pi * freq * t[:-1])
+                u = amp * (s if kind == "sine" else np.where(s >= 0, 1.0, -1.0))
+                x = np.zeros(n + 1)
+                for k in range(n):
+                    x[k + 1] = limited_step(x[k], u[k])
+                active = (np.abs(x) >= D)[:, None]
+                runs.append(Run(t=t, u=u[:, None], x=x[:, None], y=x[:, None], active=active,
+                                category="sat" if active.any() else "none",
+                                signal={"kind": kind, "amplitude": amp, "frequency": freq}))
+    meta = {"ts": TS, "scenario_hash": "test-hash",
+            "limiters": [{"name": "sat", "variable": "x", "lower": -D, "upper": D}]}
+    return Recording(runs=tuple(runs), input_names=("u",), state_names=("x",), output_names=("x",),
+                     limiter_names=("sat",), ts=TS, meta=meta)
+
+
+@pytest.fixture(scope="module")
+def recording() -> Recording:
+    return saturation_recording()
+
+
+@pytest.fixture(scope="module")
+def pairs(recording):
+    return make_pairs(recording, test_fraction=0.25, seed=0)
+
+
+SHORT = ImitatorConfig(epochs=8, batch_size=256, patience=100, lbfgs=True)
+
+
+def states_equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_forward_is_physical_with_normalization_inside(dtype):
+    s = Structure(mode="state", n_state=2, n_input=1, n_output=2, hidden=(6,), residual=True)
+    model = Imitator(s, dtype=dtype)
+    td = torch.float32 if dtype == "float32" else torch.float64
+    with torch.no_grad():
+        for layer in model.layers():
+            layer.weight.zero_()
+            layer.bias.zero_()
+        model.output_shift.copy_(torch.tensor([0.5, -1.0]))
+        model.output_scale.copy_(torch.tensor([2.0, 3.0]))
+    state, u = torch.tensor([[1.0, 2.0], [3.0, 4.0], [0.0, 0.0]], dtype=td), torch.ones(3, 1, dtype=td)
+    out = model(state, u)
+    assert out.shape == (3, 2) and out.dtype == td
+    # a zero network predicts the mean increment: next = state + output_shift
+    assert torch.allclose(out, state + torch.tensor([0.5, -1.0], dtype=td))
+
+
+def test_minimal_structure_reaches_target_on_held_out_runs(recording, pairs, tmp_path):
+    res = train_imitator(pairs, ImitatorConfig(epochs=60, batch_size=256), n_sat=1, n_lin=0,
+                         out_dir=tmp_path, meta=recording.meta, progress=False)
+    assert res.metrics["structure"] == "2-4-1"  # eq. 7: 4 n_sat neurons
+    ev = evaluate_imitator(res.model, recording, pairs.test_runs)
+    assert set(ev["categories"]) == {"none", "sat"}, "held-out runs at and below the limit"
+    # stated target: free-run NRMSE <= 0.1 % of the range for every held-out category; the limited
+    # linear link is exactly representable with 4 ReLUs, so float64 training reaches far below it
+    assert ev["worst_free_run"] <= 1e-3
+    assert ev["worst_one_step"] <= 1e-4
+
+
+def test_same_seed_same_result_other_seed_other_result(pairs, tmp_path):
+    cfg = dataclasses.replace(SHORT, epochs=4, lbfgs=False)
+    a = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "a", seed=3,
+                       progress=False, init="random")
+    b = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "b", seed=3,
+                       progress=False, init="random")
+    c = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "c", seed=4,
+                       progress=False, init="random")
+    assert states_equal(a.model, b.model)
+    assert [h["train_loss"] for h in a.history] == [h["train_loss"] for h in b.history]
+    assert not states_equal(a.model, c.model)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_interrupted_training_resumes_to_the_same_result(pairs, tmp_path):
+    cfg = dataclasses.replace(SHORT, epochs=10)
+    full = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "full", seed=1,
+                          progress=False, init="random")
+
+    def stop_at_4(epoch, record):
+        if epoch == 4:
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "cut", seed=1,
+                       progress=False, init="random", callback=stop_at_4)
+    assert (tmp_path / "cut" / CHECKPOINT_NAME).is_file()
+    resumed = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "cut", seed=1,
+                             progress=False, init="random")
+    assert resumed.metrics["resumed_from"] == 4
+    # same epochs in the same order with the same optimizer state: bit for bit the same weights
+    assert states_equal(full.model, resumed.model)
+    assert [h["test_loss"] for h in full.history] == [h["test_loss"] for h in resumed.history]
+    assert not (tmp_path / "cut" / CHECKPOINT_NAME).exists()
+
+
+def test_checkpoint_describes_itself_and_is_reused(recording, pairs, tmp_path):
+    res = train_imitator(pairs, SHORT, n_sat=1, n_lin=0, out_dir=tmp_path, seed=0,
+                         meta=recording.meta, progress=False)
+    ckpt = torch.load(res.path, weights_only=True)
+    for key in ("structure", "model", "config", "seed", "scenario_hash", "versions", "names",
+                "meta", "epoch", "metrics", "history", "data_hash"):
+        assert key in ckpt, key
+    assert ckpt["scenario_hash"] == "test-hash" and ckpt["meta"]["ts"] == TS
+    assert ckpt["names"] == {"state": ["x"], "input": ["u"], "output": ["x"]}
+    loaded = load_imitator(res.path)
+    x, u = torch.linspace(-1, 1, 7, dtype=torch.float64)[:, None], torch.full((7, 1), 0.7, dtype=torch.float64)
+    assert torch.equal(loaded(x, u), res.model(x, u))
+    assert loaded.info["ts"] == TS
+
+    def must_not_train(epoch, record):
+        raise AssertionError("a finished training with the same inputs is not redone")
+
+    again = train_imitator(pairs, SHORT, n_sat=1, n_lin=0, out_dir=tmp_path, seed=0,
+                           meta=recording.meta, progress=False, callback=must_not_train)
+    assert again.metrics == res.metrics
+    calls = []
+    train_imitator(pairs, dataclasses.replace(SHORT, learning_rate=1e-3), n_sat=1, n_lin=0,
+                   out_dir=tmp_path, seed=0, meta=recording.meta, progress=False,
+                   callback=lambda e, r: calls.append(e))
+    assert calls, "a changed configuration trains anew"
+
+
+def test_evaluate_matches_hand_computed_errors(recording):
+    # the exact network with an output offset c: every one-step error is exactly c
+    c = 1e-3
+    model = exact_first_order(-A, B, -D, D)
+    with torch.no_grad():
+        model.layers()[-1].bias.fill_(c)
+    runs = [0, 20]
+    ev = evaluate_imitator(model, recording, runs)
+    rng = np.ptp(np.concatenate([r.x[:, 0] for r in recording.runs]))
+    assert rng == pytest.approx(2 * D)
+    for i in runs:
+        run = recording.runs[i]
+        cat = ev["categories"][run.category]
+        # float64 rounding of the offset and the clip
+        assert cat["one_step"]["x"] == pytest.approx(c / rng, rel=1e-9)
+        x = np.zeros(len(run.u) + 1)
+        for k, uk in enumerate(run.u[:, 0]):
+            x[k + 1] = limited_step(x[k], uk) + c
+        ref = np.sqrt(np.mean((x[1:] - run.x[1:, 0]) ** 2)) / rng
+        assert cat["free_run"]["x"] == pytest.approx(ref, rel=1e-9)
+    free = simulate_imitator(model, np.zeros((1, 1)), recording.runs[0].u[None])
+    assert free.shape == (1, len(recording.runs[0].u) + 1, 1)
+
+
+def test_search_grows_until_the_target(recording, pairs, tmp_path):
+    cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False)
+    unmet = search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "a", target=0.0,
+                             recording=recording, steps=1, meta=recording.meta, progress=False)
+    assert [row["structure"] for row in unmet.table] == ["2-4-1", "2-8-1"]
+    assert not unmet.met and all(not row["meets"] for row in unmet.table)
+    met = search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "b", target=1e-3,
+                           recording=recording, steps=3, meta=recording.meta, progress=False)
+    assert met.met and len(met.table) == 1 and met.table[0]["free_run_nrmse_max"] <= 1e-3
+
+
+def test_plot_fidelity_writes_both_figures(recording, pairs, tmp_path):
+    model = exact_first_order(-A, B, -D, D)
+    paths = plot_fidelity(model, recording, pairs.test_runs, tmp_path)
+    assert [p.name for p in paths] == ["fidelity-linear.png", "fidelity-limiters.png"]
+    for p in paths:
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_delay_mode_trains_and_runs_free(recording, tmp_path):
+    dpairs = make_pairs(recording, mode="delay", n_delay=1, test_fraction=0.25, seed=0)
+    cfg = ImitatorConfig(mode="delay", hidden=(8,), epochs=30, batch_size=256)
+    res = train_imitator(dpairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path, progress=False)
+    assert res.metrics["structure"] == "2-8-1"
+    ev = evaluate_imitator(res.model, recording, dpairs.test_runs)
+    # a first-order link in delay form is the same map as in state form; a loose bound, since
+    # delay mode starts from random weights
+    assert ev["worst_one_step"] <= 0.05
+
+
+def test_training_errors_name_the_problem(pairs, tmp_path):
+    with pytest.raises(TrainingError, match="delay"):
+        train_imitator(pairs, ImitatorConfig(mode="delay"), n_sat=1, n_lin=0, out_dir=tmp_path,
+                       progress=False)
+    with pytest.raises(TrainingError, match="not found"):
+        load_imitator(tmp_path / "nothing.pt")
