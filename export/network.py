@@ -1,0 +1,231 @@
+"""ONNX export of a torch network, checked against the network before the file is written.
+
+``export_onnx`` works for any module of one or more tensor inputs (batch, n_i) and one or more
+outputs (batch, m_j): the imitator (``state``, ``input`` -> ``next_state``) and the controller
+(``state`` -> ``u``). Normalization is part of the module, so it is part of the graph. The batch
+axis is dynamic. Metadata props are JSON strings under the ``cosim.*`` keys of docs/design.md.
+
+The check: ``n_check`` inputs drawn uniformly over the given ranges (for the imitator: its
+training data range) go through onnxruntime and through the source module in its own precision;
+the error of output column j is ``max |onnx - torch| / max |torch|`` over the draws. Above
+``tolerance`` it is an ``ExportMismatchError`` and nothing is written.
+
+``read_onnx_metadata`` needs only ``onnx``: validation and reports read exported networks without
+torch.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import json
+import os
+import platform
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from cosim.errors import ExportError, ExportMismatchError
+
+__all__ = ["export_onnx", "export_imitator", "read_onnx_metadata", "check_onnx"]
+
+_TOLERANCE = {"float32": 1e-5, "float64": 1e-12}
+
+
+def _versions() -> dict:
+    import onnx
+    import onnxruntime
+    import torch
+
+    import cosim
+
+    return {"python": platform.python_version(), "torch": str(torch.__version__),
+            "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
+            "numpy": np.__version__, "cosim": cosim.__version__}
+
+
+def _draw(ranges: Sequence[tuple[np.ndarray, np.ndarray]], n: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for low, high in ranges:
+        low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        out.append(low + (high - low) * rng.random((n, low.size)))
+    return out
+
+
+def _as_list(y) -> list:
+    return list(y) if isinstance(y, (tuple, list)) else [y]
+
+
+def check_onnx(data: bytes, reference: list[np.ndarray], inputs: dict[str, np.ndarray],
+               output_names: Sequence[str]) -> float:
+    """Run the ONNX model in ``data`` on ``inputs`` with onnxruntime; return the largest column
+    error ``max |onnx - reference| / max |reference|`` over every output."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    try:
+        session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
+        got = session.run(list(output_names), inputs)
+    except Exception as err:
+        raise ExportError(f"onnxruntime cannot run the exported graph: {err}") from err
+    worst = 0.0
+    for g, ref in zip(got, reference):
+        g, ref = np.asarray(g, dtype=np.float64), np.asarray(ref, dtype=np.float64)
+        if g.shape != ref.shape:
+            raise ExportMismatchError(f"onnxruntime returned shape {g.shape}, torch {ref.shape}")
+        scale = np.maximum(np.abs(ref).max(axis=0), np.finfo(np.float64).tiny)
+        err = (np.abs(g - ref).max(axis=0) / scale).max()
+        worst = max(worst, float(err) if np.isfinite(err) else np.inf)
+    return worst
+
+
+def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_names: Sequence[str],
+                input_ranges: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                input_dims: Sequence[int] | None = None, metadata: dict | None = None,
+                tolerance: float | None = None, n_check: int = 10000, seed: int = 0,
+                dtype: str = "float32", opset: int = 17) -> Path:
+    """Export ``model`` (a torch module of len(input_names) inputs) to the ONNX file ``path``.
+
+    ``input_ranges``: (low, high) per input, arrays of that input's width (n_i,), to draw the
+    check inputs from; without them the model's own ``input_ranges()`` (the imitator's training
+    range) or, given ``input_dims``, [-1, 1]. ``dtype``: the graph's float type (float32 for
+    deployment; float64 keeps the source precision). ``tolerance`` (default 1e-5 for float32,
+    1e-12 for float64) bounds the relative column error of the check. ``metadata``: values
+    stored as JSON strings, key ``cosim.`` prefixed when it is not; ``cosim.versions`` and
+    ``cosim.check`` (n, max error, tolerance, dtype) are added. Returns ``path``.
+    """
+    import onnx
+    import torch
+
+    if dtype not in _TOLERANCE:
+        raise ExportError(f"dtype must be float32 or float64, got {dtype!r}")
+    tolerance = _TOLERANCE[dtype] if tolerance is None else float(tolerance)
+    path = Path(path)
+    if input_ranges is None:
+        if hasattr(model, "input_ranges"):
+            input_ranges = model.input_ranges()
+        elif input_dims is not None:
+            input_ranges = [(-np.ones(d), np.ones(d)) for d in input_dims]
+        else:
+            raise ExportError("export_onnx needs input_ranges or input_dims to shape the inputs")
+    if len(input_ranges) != len(input_names):
+        raise ExportError(f"{len(input_names)} input names for {len(input_ranges)} inputs")
+    if input_dims is not None and [np.asarray(lo).size for lo, _ in input_ranges] != list(input_dims):
+        raise ExportError(f"input_dims {list(input_dims)} disagree with the input ranges")
+
+    source_dtype = next(iter(model.parameters())).dtype
+    samples = _draw(input_ranges, n_check, seed)
+    was_training = model.training
+    model.eval()
+    with torch.no_grad():
+        reference = [y.detach().cpu().numpy() for y in
+                     _as_list(model(*(torch.as_tensor(x, dtype=source_dtype) for x in samples)))]
+    model.train(was_training)
+    if len(reference) != len(output_names):
+        raise ExportError(f"the model returns {len(reference)} outputs, {len(output_names)} names given")
+
+    tdt = torch.float32 if dtype == "float32" else torch.float64
+    graph_model = copy.deepcopy(model).to(tdt).eval()
+    dummy = tuple(torch.as_tensor(x[:2], dtype=tdt) for x in samples)
+    axes = {name: {0: "batch"} for name in (*input_names, *output_names)}
+    buf = io.BytesIO()
+    try:
+        with warnings.catch_warnings():
+            # the TorchScript exporter is the one that needs no onnxscript; its deprecation
+            # notice is not the user's business
+            warnings.simplefilter("ignore")
+            torch.onnx.export(graph_model, dummy, buf, input_names=list(input_names),
+                              output_names=list(output_names), dynamic_axes=axes,
+                              opset_version=opset, do_constant_folding=True, dynamo=False)
+    except Exception as err:
+        raise ExportError(f"torch.onnx.export failed for {path.name}: {err}") from err
+    proto = onnx.load_from_string(buf.getvalue())
+    proto.producer_name = "cosim"
+    np_dtype = np.float32 if dtype == "float32" else np.float64
+    inputs = {name: x.astype(np_dtype) for name, x in zip(input_names, samples)}
+    max_error = check_onnx(proto.SerializeToString(), reference, inputs, output_names)
+    if not max_error <= tolerance:
+        raise ExportMismatchError(
+            f"onnxruntime and torch disagree on {path.name}: largest relative column error "
+            f"{max_error:.3g} over {n_check} draws exceeds the tolerance {tolerance:.3g}",
+            max_error=max_error, tolerance=tolerance)
+    props = {(k if k.startswith("cosim.") else f"cosim.{k}"): v for k, v in (metadata or {}).items()}
+    props.setdefault("cosim.versions", _versions())
+    props["cosim.check"] = {"n": int(n_check), "max_error": max_error, "tolerance": tolerance,
+                            "dtype": dtype, "seed": int(seed)}
+    del proto.metadata_props[:]
+    for key, value in props.items():
+        entry = proto.metadata_props.add()
+        entry.key = key
+        entry.value = json.dumps(value, sort_keys=True, default=str)
+    try:
+        onnx.checker.check_model(proto, full_check=True)
+    except Exception as err:
+        raise ExportError(f"onnx.checker rejects {path.name}: {err}") from err
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(proto.SerializeToString())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def export_imitator(model, path: str | Path, *, units: dict[str, str] | None = None,
+                    metadata: dict | None = None, **kwargs) -> Path:
+    """Export a ``training.imitator.Imitator`` with the design's names and metadata.
+
+    Inputs ``state`` (batch, n_x) and ``input`` (batch, n_u), output ``next_state`` (batch, n_x);
+    metadata from ``model.info`` (names, ts, metrics, scenario hash, seed) and the structure.
+    ``units`` maps variable names to units (default ``model.info["meta"]["units"]``).
+    """
+    info = getattr(model, "info", {}) or {}
+    meta = info.get("meta", {}) or {}
+    names = info.get("names", {})
+    units = dict(meta.get("units", {}) if units is None else units)
+    # docs/design.md: each tensor name -> the variable names (and units) of its columns
+    variables = {tensor: list(names.get(role, [])) for tensor, role in
+                 (("state", "state"), ("input", "input"), ("next_state", "output"))}
+    unit_lists = {tensor: [units.get(n, "") for n in cols] for tensor, cols in variables.items()}
+    structure = model.structure.to_dict()
+    structure["layers"] = model.structure.describe()
+    props = {"cosim.kind": "imitator", "cosim.variables": variables, "cosim.units": unit_lists,
+             "cosim.ts": meta.get("ts"),
+             "cosim.structure": structure, "cosim.metrics": info.get("metrics", {}),
+             "cosim.scenario_hash": info.get("scenario_hash", meta.get("scenario_hash", "")),
+             "cosim.seed": info.get("seed")}
+    if "versions" in info:
+        props["cosim.versions"] = {**_versions(), "training": info["versions"]}
+    props.update(metadata or {})
+    return export_onnx(model, path, input_names=("state", "input"), output_names=("next_state",),
+                       metadata=props, **kwargs)
+
+
+def read_onnx_metadata(path: str | Path) -> dict:
+    """The metadata props of an ONNX file, JSON values decoded (a value that is not JSON stays a
+    string). Needs only ``onnx``. Raises ``ExportError`` for a missing or unreadable file."""
+    import onnx
+
+    path = Path(path)
+    if not path.is_file():
+        raise ExportError(f"ONNX file not found: {path}")
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception as err:
+        raise ExportError(f"cannot read ONNX file {path}: {err}") from err
+    out = {}
+    for entry in proto.metadata_props:
+        try:
+            out[entry.key] = json.loads(entry.value)
+        except json.JSONDecodeError:
+            out[entry.key] = entry.value
+    return out
