@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -35,21 +37,33 @@ _STAGE_COMMANDS = {
 }
 
 
+_UPSTREAM_NOTE = ("Stages before it that are not up to date run first; a stage whose inputs did not "
+                  "change is skipped unless --force.")
+
+
 @dataclass(frozen=True)
 class Command:
     """A subcommand: ``configure(parser)`` adds its arguments, ``handler(args)`` runs it.
 
-    ``handler`` is None for a command whose ``configure`` adds subcommands with handlers of their own.
+    ``handler`` is None for a command whose ``configure`` adds subcommands with handlers of their
+    own. ``description`` is the longer text of ``cosim NAME --help`` (default: ``help``).
     """
 
     name: str
     help: str
     configure: Callable[[argparse.ArgumentParser], None]
     handler: Callable[[argparse.Namespace], int] | None
+    description: str = ""
 
 
 def _say(message: str) -> None:
     print(f"[cosim] {message}", file=sys.stderr, flush=True)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    # The library's warnings (an unbalanced dataset, say) are meant for the user, not as source
+    # locations: one line each.
+    print(f"cosim: warning: {message}", file=sys.stderr, flush=True)
 
 
 def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
@@ -129,24 +143,26 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _cmd_fmus_list(args: argparse.Namespace) -> int:
     from cosim.plants import list_plants
 
-    for name in list_plants():
-        print(name)
+    plants = list_plants()
+    width = max(len(p["name"]) for p in plants)
+    for p in plants:
+        print(f"{p['name']:<{width}}  {p['description']}".rstrip())
     return 0
 
 
 def _cmd_fmus_build(args: argparse.Namespace) -> int:
     from cosim.plants import build_plant, list_plants
 
-    for name in args.names or list_plants():
+    for name in args.names or [p["name"] for p in list_plants()]:
         for version in args.fmi_version or (2, 3):
-            print(build_plant(name, fmi_version=version))
+            print(build_plant(name, fmi_version=version, out_dir=args.out_dir))
     return 0
 
 
 def _cmd_fmus_info(args: argparse.Namespace) -> int:
-    from cosim.plants import describe_fmu
+    from cosim.plants import describe_fmu, resolve_fmu
 
-    print(describe_fmu(args.fmu))
+    print(describe_fmu(resolve_fmu(args.fmu, fmi_version=args.fmi_version)))
     return 0
 
 
@@ -159,10 +175,14 @@ def _configure_fmus(parser: argparse.ArgumentParser) -> None:
     p.add_argument("names", nargs="*", help="plants to build (default: all)")
     p.add_argument("--fmi-version", type=int, choices=(2, 3), action="append",
                    help="FMI version (repeatable; default: 2 and 3)")
+    p.add_argument("--out-dir", metavar="DIR",
+                   help="write the FMUs there (always rebuilt); default: the build cache")
     p.set_defaults(handler=_cmd_fmus_build)
     p = sub.add_parser("info", help="describe an FMU: interfaces and variables",
                        description="Describe an FMU (one of ours by name, or a file).")
     p.add_argument("fmu", help="plant name or .fmu file")
+    p.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
+                   help="FMI version of one of our plants (default: 2)")
     p.set_defaults(handler=_cmd_fmus_info)
 
 
@@ -184,10 +204,12 @@ def _builtin_commands() -> list[Command]:
                 add_scenario_arguments, _cmd_check),
     ]
     for name, (stage, text) in _STAGE_COMMANDS.items():
-        commands.append(Command(name, f"{text} (and the stages before it, if needed)",
-                                configure_stage, _stage_handler(stage)))
+        commands.append(Command(name, text, configure_stage, _stage_handler(stage),
+                                f"{text[:1].upper()}{text[1:]}. {_UPSTREAM_NOTE}"))
     commands.append(Command("report", "write the HTML report of a scenario (or of a run folder)",
-                            configure_stage, _cmd_report))
+                            configure_stage, _cmd_report,
+                            "Write the HTML report of a scenario (or of a run folder, given "
+                            f"instead of the scenario file). {_UPSTREAM_NOTE}"))
     commands.append(Command("fmus", "our plant FMUs: list, build, info", _configure_fmus, None))
     return commands
 
@@ -223,7 +245,8 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cosim {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for cmd in _builtin_commands() + _extension_commands():
-        p = sub.add_parser(cmd.name, help=cmd.help, description=cmd.help[:1].upper() + cmd.help[1:] + ".")
+        description = cmd.description or f"{cmd.help[:1].upper()}{cmd.help[1:]}."
+        p = sub.add_parser(cmd.name, help=cmd.help, description=description)
         cmd.configure(p)
         if cmd.handler is not None:
             p.set_defaults(handler=cmd.handler)
@@ -240,10 +263,16 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exit_:
         return int(exit_.code or 0)
     try:
-        return int(args.handler(args))
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return int(args.handler(args))
     except CosimError as err:
         print(f"cosim: error: {err}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader went away (`cosim fmus info X | head`): stop quietly, as other tools do.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except KeyboardInterrupt:
         print("cosim: interrupted. Nothing complete is lost: run the same command again to resume "
               "where it stopped.", file=sys.stderr)

@@ -92,7 +92,8 @@ class StageResult:
 
 @dataclass
 class RunContext:
-    """What the stages share: the scenario, the run folder and the manifests of finished stages.
+    """What the stages share: the scenario, its plant's ``ModelInfo`` (``model.path`` the FMU
+    file, ``model.sha256`` its hash), the run folder and the manifests of finished stages.
 
     ``resuming`` is true inside a stage's run function when it continues an interrupted run of
     itself. ``notify`` receives one-line messages meant for a person (the CLI prints them).
@@ -100,11 +101,11 @@ class RunContext:
 
     run_dir: Path
     scenario: Any = None
+    model: Any = None
     progress: bool = True
     notify: Callable[[str], None] | None = None
     manifests: dict[str, dict] = field(default_factory=dict)
     resuming: bool = False
-    cache: dict[str, Any] = field(default_factory=dict)
 
     def stage_dir(self, name: str) -> Path:
         return self.run_dir / name
@@ -344,7 +345,7 @@ def _plant_inputs(ctx: RunContext) -> dict:
 
     plant = dataclasses.replace(ctx.scenario.plant, fmu="")
     # The cosim version stands for the code of the stages: an upgrade redoes the run.
-    return {"plant": section_hash(plant), "fmu_sha256": ctx.cache["fmu_sha256"],
+    return {"plant": section_hash(plant), "fmu_sha256": ctx.model.sha256,
             "cosim": __version__}
 
 
@@ -357,16 +358,16 @@ def _section(ctx: RunContext, name: str) -> str:
 def _meta(ctx: RunContext) -> dict:
     s = ctx.scenario
     return {"scenario": s.name, "scenario_hash": s.hash, "seed": s.seed, "ts": s.plant.ts,
-            "fmu_sha256": ctx.cache["fmu_sha256"], "versions": collect_versions()}
+            "fmu_sha256": ctx.model.sha256, "versions": collect_versions()}
 
 
 def _resolved_plant(ctx: RunContext):
     """The plant section with ``fmu`` the resolved FMU file."""
-    return dataclasses.replace(ctx.scenario.plant, fmu=str(ctx.cache["fmu_path"]))
+    return dataclasses.replace(ctx.scenario.plant, fmu=str(ctx.model.path))
 
 
 def _units(ctx: RunContext) -> dict[str, str]:
-    model = ctx.cache["model"]
+    model = ctx.model
     p = ctx.scenario.plant
     return {n: model.variables[n].unit for n in (*p.inputs, *p.states, *p.outputs)}
 
@@ -476,7 +477,7 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
     from training.imitator import load_imitator
 
     s = ctx.scenario
-    lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.cache["fmu_path"])
+    lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path)
     write_atomic(d / "lqr.json", json.dumps(lqr.to_dict(), indent=2) + "\n")
     imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
     result = train_controller(imitator, s.plant, s.controller, s.validation, lqr_gain=lqr.K,
@@ -548,7 +549,7 @@ def _validate_run(ctx: RunContext, d: Path) -> dict:
     s = ctx.scenario
     lqr = json.loads(ctx.artifact("controller", "lqr.json").read_text())
     result = validate_closed_loop(
-        ctx.cache["fmu_path"], s.plant, s.validation, ctx.artifact("export", "controller.onnx"),
+        ctx.model.path, s.plant, s.validation, ctx.artifact("export", "controller.onnx"),
         LinearController(lqr["K"], s.plant.input_min, s.plant.input_max), d,
         controller_config=s.controller, seed=s.seed, meta=_meta(ctx), progress=ctx.progress)
     test = result["test_case"]
@@ -617,8 +618,8 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     model = check_scenario(scenario)
-    ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, progress=progress, notify=notify)
-    ctx.cache.update(model=model, fmu_path=model.path, fmu_sha256=model.sha256)
+    ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
+                     notify=notify)
     return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
 
 
