@@ -50,6 +50,7 @@ __all__ = [
     "summarize_sweep",
     "plot_sweep",
     "format_sweep",
+    "load_lqr_gain",
     "add_cli_commands",
 ]
 
@@ -468,6 +469,11 @@ def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
     finite_all = np.concatenate([s[np.isfinite(s)] for s in
                                  (result.settling(lb, band) for lb in _LABELS)] or [np.zeros(0)])
     bins = np.linspace(0.0, finite_all.max() if finite_all.size else 1.0, 41)
+    # overshoot is relative to |y0|: a variation starting next to zero can have an enormous one,
+    # so the axis stops at the 99th percentile
+    o_all = 100.0 * np.concatenate([result.values(lb, "overshoot") for lb in _LABELS])
+    o_all = o_all[np.isfinite(o_all)]
+    o_top = float(np.quantile(o_all, 0.99)) if o_all.size and np.quantile(o_all, 0.99) > 0 else 1.0
     for label in _LABELS:
         s = result.settling(label, band)
         s = s[~np.isnan(s)]
@@ -482,9 +488,12 @@ def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
                 keep = np.isfinite(sb)
                 axes[0, 1].step(sb[keep], cdf[keep], where="post", ls=style, color=colors[label],
                                 label=f"{label}, {band_label(b)}")
-        o = result.values(label, "overshoot")
+        o = 100.0 * result.values(label, "overshoot")
         o = o[np.isfinite(o)]
-        axes[1, 0].hist(100.0 * o, bins=40, alpha=0.55, color=colors[label], label=label)
+        beyond = int(np.sum(o > o_top))
+        axes[1, 0].hist(np.minimum(o, o_top), bins=40, range=(0.0, o_top), alpha=0.55,
+                        color=colors[label],
+                        label=f"{label} ({beyond} beyond, in the last bin)" if beyond else label)
     axes[0, 0].set_xlabel(f"settling time {band_label(band)} (s)")
     axes[0, 0].set_ylabel("variations")
     axes[0, 0].legend()
@@ -794,8 +803,9 @@ def format_sweep(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def _lqr_gain(scenario: Scenario, fmu_path) -> np.ndarray:
-    """The run's LQR (``<run_dir>/controller/lqr.json``), else one designed now."""
+def load_lqr_gain(scenario: Scenario, fmu_path) -> np.ndarray:
+    """K (n_u, n_x) of the run's LQR (``<run_dir>/controller/lqr.json``), else of one designed
+    now on the FMU at ``fmu_path``."""
     saved = scenario.run_dir / "controller" / "lqr.json"
     if saved.is_file():
         return np.asarray(json.loads(saved.read_text())["K"], dtype=float)
@@ -827,15 +837,17 @@ def _configure_sweep(parser) -> None:
 def _cmd_sweep(args) -> int:
     import sys
 
-    from cosim.cli import load_checked_scenario
+    from cosim.cli import load_scenario_args
     from cosim.plants import resolve_fmu
+    from cosim.scenario import check_scenario
 
-    scenario = load_checked_scenario(args)
+    scenario = load_scenario_args(args)
+    check_scenario(scenario)
     onnx = Path(args.controller) if args.controller else scenario.run_dir / "export" / "controller.onnx"
     if not onnx.is_file():
         raise CosimError(f"no controller ONNX at {onnx}: run `cosim export-fmu {args.scenario}` "
                          "first, or give --controller")
-    gain = _lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
+    gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
     cfg = scenario.sweep
     with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers) as client:
         result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
@@ -879,10 +891,12 @@ def _configure_adapt(parser) -> None:
 
 
 def _cmd_adapt(args) -> int:
-    from cosim.cli import load_checked_scenario
+    from cosim.cli import load_scenario_args
+    from cosim.scenario import check_scenario
 
     overrides = _parse_overrides(args.overrides)
-    scenario = load_checked_scenario(args)
+    scenario = load_scenario_args(args)
+    check_scenario(scenario)
     from training.adaptation import adapt_plant, format_adaptation
 
     cfg = scenario.sweep

@@ -223,3 +223,23 @@ def test_recording_on_the_cluster_with_the_fmu_shipped(tmp_path, client):
     for a, b in zip(local.runs, remote.runs):
         np.testing.assert_array_equal(a.x, b.x)
         assert a.category == b.category
+
+
+def test_cosim_sweep_command(tmp_path, capsys):
+    from cosim.cli import main
+
+    text = (Path(__file__).resolve().parent.parent / "scenarios" / "saturation_link.toml").read_text()
+    text = text.replace('output = "runs"', f'output = "{tmp_path}"')
+    text += '\n[sweep]\nn_variations = 8\nchunk_size = 4\nspread_percent = { k = 10.0 }\n'
+    (tmp_path / "sat.toml").write_text(text)
+    onnx = _onnx_gain(tmp_path / "net.onnx", 2.0)
+    code = main(["sweep", str(tmp_path / "sat.toml"), "--workers", "1", "--controller", str(onnx),
+                 "--no-progress"])
+    out = capsys.readouterr().out
+    assert code == 0 and "8 variations, 0 failed tasks" in out
+    doc = json.loads((tmp_path / "saturation_link" / "sweep" / "sweep.json").read_text())
+    assert doc["spread_percent"] == {"k": 10.0} and len(doc["variations"]) == 8
+    assert main(["sweep", str(tmp_path / "sat.toml"), "--no-progress"]) == 2  # no trained controller
+    assert "cosim export-fmu" in capsys.readouterr().err
+    assert main(["adapt", str(tmp_path / "sat.toml"), "--set", "k"]) == 2
+    assert "NAME=NUMBER" in capsys.readouterr().err
