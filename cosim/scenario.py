@@ -131,6 +131,8 @@ class ControllerConfig:
     clamps the imitator's predicted states to the limiter bounds in the rollouts;
     ``model_spread`` (fraction) scales each training trajectory's predicted increments by a factor
     drawn uniform in [1 - spread, 1 + spread], for robustness to the imitator's errors.
+    ``soft_band`` (units of the output) > 0 makes the error term b log(1 + |e| / b): linear in the
+    band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
     """
 
     mode: str = "regulation"
@@ -154,6 +156,7 @@ class ControllerConfig:
     grad_clip: float = 1.0
     clamp_limiters: bool = True
     model_spread: float = 0.0
+    soft_band: float = 0.0
 
 
 @dataclass(frozen=True)

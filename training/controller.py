@@ -21,7 +21,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -275,12 +275,13 @@ def draw_spread(n: int, n_x: int, spread: float, generator: torch.Generator,
 def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_scale: float,
                  state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
                  effort_weight: float = 0.0, terminal_weight: float = 0.0,
-                 reference: torch.Tensor | None = None) -> torch.Tensor:
+                 soft_band: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
     """Mean loss of a batch of rollouts (dimensionless, about 1 for an error of ``y_scale`` held
     over the horizon).
 
     ``itae``: time-weighted |y - r|, normalized by its value for a constant error; ``iae``: plain
-    |y - r|; ``mse``: (y - r)^2. ``effort_weight`` adds the mean (u / u_scale)^2;
+    |y - r|; ``mse``: (y - r)^2. With ``soft_band`` (units of y) > 0, |y - r| is replaced by
+    b log(1 + |y - r| / b) for itae and iae. ``effort_weight`` adds the mean (u / u_scale)^2;
     ``terminal_weight`` adds the mean |x_end| / state_scale over the last tenth of the horizon, so
     that the states that settle the output (speed, pressure) are brought to rest, not only y.
     """
@@ -288,11 +289,17 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
     r = 0.0 if reference is None else reference[:, :1]
     e = (y - r) / y_scale
     n = e.shape[1]
+    a = e.abs()
+    if soft_band > 0:
+        # about |e| inside the band, logarithmic beyond: a large unavoidable excursion no longer
+        # drowns the small errors that decide the settling time
+        band = soft_band / y_scale
+        a = band * torch.log1p(a / band)
     if loss == "itae":
         w = torch.arange(1, n + 1, dtype=e.dtype) * ts
-        total = (e.abs() * w).sum(1) / w.sum()
+        total = (a * w).sum(1) / w.sum()
     elif loss == "iae":
-        total = e.abs().mean(1)
+        total = a.mean(1)
     elif loss == "mse":
         total = (e**2).mean(1)
     else:
@@ -374,7 +381,7 @@ def _imitator_dtype(imitator: nn.Module) -> torch.dtype:
 
 
 def train_controller(
-    imitator: nn.Module,
+    imitator: nn.Module | Sequence[nn.Module],
     plant: PlantConfig,
     config: ControllerConfig,
     validation: ValidationConfig,
@@ -389,6 +396,9 @@ def train_controller(
 
     ``imitator(state (batch, n_x), input (batch, n_u)) -> next_state (batch, n_x)`` in physical
     units, a step of ``plant.ts``; its parameters get ``requires_grad`` off and are never changed.
+    A sequence of imitators (an ensemble, e.g. trained with different seeds) makes each training
+    batch run through one member in turn and the held-out loss the mean over the members, so the
+    controller cannot exploit one imitator's particular errors.
     Initial states (``config.n_train`` for training, ``config.n_holdout`` held out) are uniform in
     :func:`initial_ranges`; each epoch runs ``n_train / batch_size`` rollouts of ``horizon`` s,
     Adam with a cosine decay of the learning rate to a tenth and the gradient norm clipped to
@@ -403,9 +413,13 @@ def train_controller(
         raise TrainingError(f"the controlled output {plant.outputs[0]!r} must be one of the states "
                             f"{list(plant.states)}: the imitator predicts states")
     out_dir = Path(out_dir)
-    dtype = _imitator_dtype(imitator)
-    imitator.eval()
-    imitator.requires_grad_(False)
+    members = list(imitator) if isinstance(imitator, (list, tuple)) else [imitator]
+    if not members:
+        raise TrainingError("train_controller needs at least one imitator")
+    dtype = _imitator_dtype(members[0])
+    for m in members:
+        m.eval()
+        m.requires_grad_(False)
     torch.manual_seed(seed)
     low, high = initial_ranges(plant, config, validation)
     tracking = config.mode == "tracking"
@@ -441,7 +455,7 @@ def train_controller(
     loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
                    u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
                    ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
-                   terminal_weight=config.terminal_weight)
+                   terminal_weight=config.terminal_weight, soft_band=config.soft_band)
     batch = max(1, min(config.batch_size, config.n_train))
     n_batches = max(1, config.n_train // batch)
     total = max(1, config.epochs * n_batches)
@@ -454,8 +468,11 @@ def train_controller(
 
     def holdout_loss() -> float:
         with torch.no_grad():
-            xs, us = rollout(controller, imitator, x_hold, steps, r_hold, **clamp)
-            return float(rollout_loss(xs, us, reference=r_hold, **loss_kw))
+            total = 0.0
+            for m in members:
+                xs, us = rollout(controller, m, x_hold, steps, r_hold, **clamp)
+                total += float(rollout_loss(xs, us, reference=r_hold, **loss_kw))
+            return total / len(members)
 
     best_loss = holdout_loss()
     best_state = {k: v.clone() for k, v in controller.state_dict().items()}
@@ -472,7 +489,8 @@ def train_controller(
             idx = perm[b * batch:(b + 1) * batch]
             r = r_train[idx] if tracking else None
             spread = draw_spread(len(idx), controller.n_x, config.model_spread, g_train, dtype)
-            xs, us = rollout(controller, imitator, x_train[idx], steps, r, spread=spread, **clamp)
+            member = members[(epoch * n_batches + b) % len(members)]
+            xs, us = rollout(controller, member, x_train[idx], steps, r, spread=spread, **clamp)
             loss = rollout_loss(xs, us, reference=r, **loss_kw)
             if not torch.isfinite(loss):
                 raise TrainingError(f"controller loss diverged at epoch {epoch} ({loss.item()}); "
@@ -498,7 +516,8 @@ def train_controller(
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
-        "train_time_s": train_time, "versions": _versions(), "meta": dict(meta or {}),
+        "train_time_s": train_time, "n_imitators": len(members), "versions": _versions(),
+        "meta": dict(meta or {}),
     }
     path = out_dir / FINAL_NAME
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
