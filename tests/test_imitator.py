@@ -211,6 +211,15 @@ def test_search_grows_until_the_target(recording, pairs, tmp_path):
     assert met.met and len(met.table) == 1 and met.table[0]["free_run_nrmse_max"] <= 1e-3
 
 
+def test_train_with_search_keeps_the_chosen_network(recording, pairs, tmp_path):
+    cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False, search=True, search_steps=2)
+    res = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path, meta=recording.meta,
+                         progress=False, recording=recording)
+    assert res.path == tmp_path / "imitator.pt" and res.path.is_file()
+    assert res.metrics["search_met"] and [r["structure"] for r in res.metrics["search"]] == ["2-4-1"]
+    assert load_imitator(tmp_path).structure.describe() == "2-4-1"
+
+
 def test_plot_fidelity_writes_both_figures(recording, pairs, tmp_path):
     model = exact_first_order(-A, B, -D, D)
     paths = plot_fidelity(model, recording, pairs.test_runs, tmp_path)

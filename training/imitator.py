@@ -479,7 +479,7 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
                    meta: dict | None = None, progress: bool = True, resume: bool = True,
                    callback: Callable[[int, dict], None] | None = None,
                    residual: bool | None = None, init: str = "structured",
-                   threads: int = 1) -> ImitatorResult:
+                   threads: int = 1, recording=None) -> ImitatorResult:
     """Train an imitator on ``pairs`` (cosim.recording.Pairs) with ``config`` (ImitatorConfig).
 
     Mini-batch Adam on the MSE of the normalized targets (the increment with ``config.residual``),
@@ -496,7 +496,22 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     ``init``: ``"structured"`` starts from the exact construction of a least-squares fit (see
     ``_structured_init``), ``"random"`` from PyTorch's default. ``threads``: torch threads while
     training (restored after).
+
+    With ``config.search`` the structure is searched instead (``search_structure``, target
+    ``config.search_target`` where the config has it, else 0.01, judged on the free run of
+    ``recording``'s held-out runs when it is given); the chosen network is copied to
+    ``out_dir/imitator.pt`` with the search table in ``metrics["search"]``.
     """
+    if getattr(config, "search", False):
+        found = search_structure(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
+                                 target=float(getattr(config, "search_target", 0.01)),
+                                 recording=recording, seed=seed, meta=meta, progress=progress)
+        ckpt = _load(found.result.path)
+        ckpt["metrics"] = {**ckpt["metrics"], "search": found.table, "search_met": found.met,
+                           "search_criterion": found.criterion}
+        final = Path(out_dir) / FINAL_NAME
+        _save_atomic(ckpt, final)
+        return ImitatorResult(load_imitator(final), final, ckpt["metrics"], found.result.history)
     with _threads(threads):
         return _train(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir, seed=seed,
                       meta=meta, progress=progress, resume=resume, callback=callback,
@@ -809,7 +824,7 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
         else "worst one-step NRMSE on the test pairs"
     table, best = [], None
     for step in range(steps + 1):
-        cfg = dataclasses.replace(config, hidden=grow_structure(base, step))
+        cfg = dataclasses.replace(config, hidden=grow_structure(base, step), search=False)
         res = train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir / f"search-{step}",
                              seed=seed, meta=meta, progress=progress)
         row = {"step": step, "structure": res.metrics["structure"], "hidden": list(cfg.hidden),
