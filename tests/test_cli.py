@@ -74,3 +74,77 @@ def test_registered_extension_commands_appear(monkeypatch, tmp_path, capsys):
     monkeypatch.setattr("cosim.cli.COMMAND_MODULES", ("cosim_fake_ext", "cosim_absent_module"))
     assert main(["twice", "21"]) == 0
     assert capsys.readouterr().out.strip() == "42"
+
+
+GOOD = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+
+
+@pytest.mark.parametrize("edit, expect", [
+    (("[plant]\n", "[plant]\nstatez = [\"x\"]\n"), "[plant.statez] unknown key 'statez'; did you mean 'states'?"),
+    (("ts = 0.01", "ts = \"fast\""), "[plant.ts] expected a number, got 'fast'"),
+    (('states = ["x"]', 'states = ["xx"]'), "[plant.states[0]] SaturationLink-fmi2.fmu has no variable 'xx'; nearest: x"),
+    (('fmu = "SaturationLink"', 'fmu = "plants/Missing.fmu"'), "[plant.fmu] FMU file not found:"),
+    (('fmu = "SaturationLink"', 'fmu = "SaturatonLink"'), "did you mean 'SaturationLink'"),
+])
+@pytest.mark.parametrize("command", ["run", "check", "record"])
+def test_a_broken_scenario_is_one_line_naming_it_and_exit_2(tmp_path, capsys, edit, expect, command):
+    old, new = edit
+    assert old in GOOD
+    # The variable check runs against the FMU before anything else: `xx` also has to be the
+    # limited variable for the file to parse.
+    text = GOOD.replace(old, new, 1)
+    if new == 'states = ["xx"]':
+        text = text.replace('variable = "x"', 'variable = "xx"')
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    code = main([command, str(bad), "--output", str(tmp_path / "runs"), "--no-progress"])
+    out, err = capsys.readouterr()
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith(f"cosim: error: {bad}: ")
+    assert expect in err
+    assert not (tmp_path / "runs").exists()  # nothing ran
+
+
+@pytest.mark.parametrize("name, plant", [("saturation_link", "SaturationLink"),
+                                         ("hard_stop_link", "HardStopLink"),
+                                         ("hydraulic_drive", "HydraulicDrive")])
+def test_check_accepts_the_ready_scenarios(capsys, name, plant):
+    assert main(["check", str(ROOT / "scenarios" / f"{name}.toml")]) == 0
+    assert capsys.readouterr().out.strip().endswith(f"(scenario '{name}', plant {plant})")
+
+
+def test_unknown_stage_for_from_is_exit_2(capsys):
+    code = main(["run", str(ROOT / "scenarios" / "saturation_link.toml"), "--from", "training"])
+    assert code == 2
+    assert "unknown stage 'training'" in capsys.readouterr().err
+
+
+def test_an_interrupt_exits_130_and_says_the_run_resumes(monkeypatch, capsys):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("cosim.pipeline.run_pipeline", interrupted)
+    assert main(["run", str(ROOT / "scenarios" / "saturation_link.toml")]) == 130
+    assert "resume" in capsys.readouterr().err
+
+
+def test_fmus_list_and_info(capsys):
+    assert main(["fmus", "list"]) == 0
+    names = [line.split()[0] for line in capsys.readouterr().out.splitlines()]
+    assert names == ["SaturationLink", "HardStopLink", "HydraulicDrive"]
+    assert main(["fmus", "info", "HydraulicDrive"]) == 0
+    out = capsys.readouterr().out
+    for var in ("gamma", "p", "omega", "phi", "gamma_limited", "p_limited", "solver_step"):
+        assert var in out
+
+
+def test_report_of_a_run_folder(tmp_path, capsys):
+    stage = tmp_path / "run" / "record"
+    stage.mkdir(parents=True)
+    (stage / "manifest.json").write_text(
+        '{"stage": "record", "scenario": "s", "artifacts": {}, "summary": {"tables": [{"title": '
+        '"category balance", "columns": ["category", "runs"], "rows": [["none", 3]]}]}}')
+    assert main(["report", str(tmp_path / "run")]) == 0
+    page = tmp_path / "run" / "report" / "report.html"
+    assert capsys.readouterr().out.strip() == f"report: {page.resolve()}"
+    assert "<td>none</td><td>3</td>" in page.read_text()
