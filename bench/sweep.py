@@ -11,7 +11,7 @@
 2. ``--variations`` HydraulicDrive variations, +-``--spread`` % on J, b, L and E, initial states
    drawn from the scenario's ranges (``--initial test_case``: all from the test case), on the
    2-worker cluster: the share of variations where the network settles faster than the LQR, and
-   the distributions. ``--variations 0`` skips it.
+   the distributions. ``--variations 0`` skips it, ``--rate-variations 0`` the rates.
 
 The controller is the pipeline's ``<run_dir>/export/controller.onnx`` (``cosim run
 scenarios/hydraulic_drive.toml``), the LQR its ``controller/lqr.json`` (else designed now). The
@@ -30,7 +30,8 @@ import numpy as np
 
 from cosim.plants import resolve_fmu
 from cosim.scenario import load_scenario
-from cosim.sweep import load_lqr_gain, format_sweep, make_executor, run_sweep
+from cosim.cluster import make_executor
+from cosim.sweep import format_sweep, load_lqr_gain, run_sweep
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "hydraulic_drive.toml"
 SPREAD = ("J", "b", "L", "E")
@@ -73,36 +74,39 @@ def main() -> None:
           f"{', '.join(SPREAD)}, {args.initial} initial states, {args.chunk} variations per task")
 
     n = args.rate_variations
-    warm = {"n_variations": args.chunk, "plot": False}
-    run_sweep(scenario, onnx, gain, out_dir=out / "warm", **warm)
-    serial = min((run_sweep(scenario, onnx, gain, n_variations=n, out_dir=out / "serial", plot=False)
-                  for _ in range(args.repeat)), key=lambda r: r.wall_s)
-    print(f"serial (this process): {serial.runs_per_s:7.1f} runs/s ({2 * n} runs in "
-          f"{serial.wall_s:.1f} s; {_load()})")
     rates = {}
-    for workers in (1, 2):
-        t0 = time.perf_counter()
-        with make_executor(workers=workers) as client:
-            start = time.perf_counter() - t0
-            run_sweep(scenario, onnx, gain, client=client, out_dir=out / "warm",
-                      **{**warm, "n_variations": args.chunk * workers})
-            res = min((run_sweep(scenario, onnx, gain, n_variations=n, client=client,
-                                 out_dir=out / f"dask{workers}", plot=False)
-                       for _ in range(args.repeat)), key=lambda r: r.wall_s)
-        rates[workers] = res.runs_per_s
-        same = all(np.array_equal(serial.settling(lb, 0.02), res.settling(lb, 0.02), equal_nan=True)
-                   for lb in ("network", "lqr"))
-        print(f"Dask, {workers} worker{'s' if workers > 1 else ' '}:  {res.runs_per_s:7.1f} runs/s "
-              f"({2 * n} runs in {res.wall_s:.1f} s, cluster start {start:.1f} s; results equal "
-              f"to serial: {same}; {_load()})")
-    print(f"ratio 2 workers / 1 worker: {rates[2] / rates[1]:.2f} (2 cores shared with other work)")
+    if n > 0:
+        warm = {"n_variations": args.chunk, "plot": False}
+        run_sweep(scenario, onnx, gain, out_dir=out / "warm", **warm)
+        serial = min((run_sweep(scenario, onnx, gain, n_variations=n, out_dir=out / "serial",
+                                plot=False) for _ in range(args.repeat)), key=lambda r: r.wall_s)
+        print(f"serial (this process): {serial.runs_per_s:7.1f} runs/s ({2 * n} runs in "
+              f"{serial.wall_s:.1f} s; {_load()})")
+        for workers in (1, 2):
+            t0 = time.perf_counter()
+            with make_executor(workers=workers) as client:
+                start = time.perf_counter() - t0
+                run_sweep(scenario, onnx, gain, client=client, out_dir=out / "warm",
+                          **{**warm, "n_variations": args.chunk * workers})
+                res = min((run_sweep(scenario, onnx, gain, n_variations=n, client=client,
+                                     out_dir=out / f"dask{workers}", plot=False)
+                           for _ in range(args.repeat)), key=lambda r: r.wall_s)
+            rates[workers] = res.runs_per_s
+            same = all(np.array_equal(serial.settling(lb, 0.02), res.settling(lb, 0.02),
+                                      equal_nan=True) for lb in ("network", "lqr"))
+            plural = "s" if workers > 1 else " "
+            print(f"Dask, {workers} worker{plural}:  {res.runs_per_s:7.1f} runs/s "
+                  f"({2 * n} runs in {res.wall_s:.1f} s, cluster start {start:.1f} s; results equal "
+                  f"to serial: {same}; {_load()})")
+        print(f"ratio 2 workers / 1 worker: {rates[2] / rates[1]:.2f} (2 cores shared with other work)")
 
     if args.variations > 0:
         n = args.variations
-        print(f"\n{n} variations on 2 workers: expect about {2 * n / rates[2] / 60:.0f} min")
+        if rates:
+            print(f"\n{n} variations on 2 workers: expect about {2 * n / rates[2] / 60:.0f} min")
         with make_executor(workers=2) as client:
             res = run_sweep(scenario, onnx, gain, n_variations=n, client=client,
-                            out_dir=out / "big", progress=True)
+                            out_dir=out / f"big-{args.initial}", progress=True)
         print(format_sweep(res.summary))
         print(f"{2 * n} runs in {res.wall_s:.0f} s ({res.runs_per_s:.1f} runs/s; {_load()})")
         for f in res.failures:
@@ -111,7 +115,8 @@ def main() -> None:
         phi0 = np.abs(res.x0[:, scenario.plant.states.index(scenario.plant.outputs[0])])
         split = float(np.median(phi0))
         sn, sl = res.settling("network", 0.02), res.settling("lqr", 0.02)
-        for name, part in (("above", phi0 >= split), ("below", phi0 < split)):
+        parts = (("above", phi0 >= split), ("below", phi0 < split)) if np.ptp(phi0) > 0 else ()
+        for name, part in parts:
             print(f"|phi0| {name} its median {split:.2f} rad: network faster (2 %) in "
                   f"{100 * np.mean(sn[part] < sl[part]):.1f} %, unsettled network "
                   f"{100 * np.mean(~np.isfinite(sn[part])):.1f} %, LQR "

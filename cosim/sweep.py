@@ -1,16 +1,15 @@
 """Monte-Carlo robustness sweeps on Dask: the network and the LQR on many plant variations.
 
 Each variation is an initial state and a set of plant parameters (each a spread in percent around
-its nominal value, or a range), drawn from the scenario's seed. Variations run in chunks, one
-Dask task per chunk; a task runs its variations in lockstep on FMU instances of its worker (one
-instance per variation of the chunk, kept open by the worker between tasks and reset between
-runs), the controller being called once per sample for the whole chunk.
+its nominal value, or a range), drawn from the scenario's seed (``cosim.variations``). Variations
+run in chunks, one Dask task per chunk (``cosim.cluster.run_tasks``); a task runs the network and
+then the LQR on its variations in lockstep on FMU instances of its worker.
 
-Workers need not share a disk with the client: the FMU (and the controller's ONNX file) travel as
+Workers need not share a disk with the client: the FMU and the controller's ONNX file travel as
 bytes, scattered once to every worker, and each worker writes them once into its own cache,
-content-addressed by sha256 (``worker_cache_dir()``). A task that fails is retried (Dask
-``retries``); one that still fails is reported in the result and its variations are missing,
-while every other result is kept. An FMU that fails in one variation fails only that run.
+content-addressed by sha256. A task that fails is retried (Dask ``retries``); one that still
+fails is reported in the result and its variations are missing, while every other result is
+kept. An FMU that fails in one variation fails only that run.
 
 The same tasks run serially in this process when no client or executor is given: that is the
 reference the distributed runs are checked against.
@@ -20,32 +19,25 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import json
-import logging
 import math
 import os
 import tempfile
-import threading
 import time
-import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from cosim.errors import CosimError, FMUError, ScenarioError
-from cosim.metrics import band_label, compute_metrics
+from cosim.cluster import ShippedFile, make_executor, run_tasks
+from cosim.errors import CosimError, ScenarioError
+from cosim.metrics import band_label
 from cosim.scenario import PlantConfig, Scenario
+from cosim.variations import nominal_parameters, run_variations, sample_variations
 
 __all__ = [
     "SweepResult",
-    "make_executor",
-    "worker_cache_dir",
-    "ship_fmu",
-    "nominal_parameters",
-    "sample_variations",
     "run_sweep",
     "summarize_sweep",
     "plot_sweep",
@@ -55,175 +47,7 @@ __all__ = [
 ]
 
 FORMAT = "cosim.sweep/1"
-_BOUND_RTOL = 1e-9  # as cosim.closed_loop: our plants clamp exactly onto the bound
-_STREAM = 0x5EE9  # the sweep's own stream of the scenario seed
 _LABELS = ("network", "lqr")
-
-
-# ---------------------------------------------------------------------------------------------
-# Dask
-
-
-@contextlib.contextmanager
-def make_executor(scheduler: str = "", workers: int = 2, *, timeout: float = 30.0) -> Iterator[Any]:
-    """A ``distributed.Client``: connected to ``scheduler`` (``"tcp://host:port"``) or, when empty,
-    to a ``LocalCluster`` of ``workers`` processes with one thread each, closed on exit.
-
-    ``client.get_executor(retries=..., pure=False)`` is a ``concurrent.futures.Executor`` that
-    ``record_excitation(executor=...)`` accepts (ship the FMU first with :func:`ship_fmu` when the
-    workers do not share this disk). Raises ``CosimError`` when the scheduler cannot be reached.
-    """
-    from distributed import Client, LocalCluster
-
-    cluster = None
-    try:
-        if scheduler:
-            client = Client(scheduler, timeout=timeout)
-        else:
-            if workers < 1:
-                raise ScenarioError(f"need at least one worker, got {workers}", "sweep.workers")
-            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
-            client = Client(cluster, timeout=timeout)
-    except (OSError, TimeoutError) as err:
-        if cluster is not None:
-            cluster.close()
-        where = scheduler or f"a local cluster of {workers} workers"
-        raise CosimError(f"cannot reach the Dask scheduler {where}: {err}") from None
-    try:
-        yield client
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-
-
-def worker_cache_dir() -> Path:
-    """Where a process keeps the files shipped to it: env ``COSIM_WORKER_CACHE`` or
-    ``<tempdir>/cosim-files``; one folder per sha256."""
-    env = os.environ.get("COSIM_WORKER_CACHE")
-    return Path(env) if env else Path(tempfile.gettempdir()) / "cosim-files"
-
-
-@dataclass(frozen=True)
-class _File:
-    """A file that travels with tasks: its name, sha256 and bytes."""
-
-    name: str
-    sha256: str
-    data: bytes = field(repr=False)
-
-    @classmethod
-    def read(cls, path: str | os.PathLike) -> "_File":
-        data = Path(path).read_bytes()
-        return cls(Path(path).name, hashlib.sha256(data).hexdigest(), data)
-
-    def materialize(self, root: Path | None = None) -> Path:
-        """This file in the process's cache (written once, atomically); returns its path."""
-        target = (root or worker_cache_dir()) / self.sha256 / self.name
-        if target.is_file():
-            return target
-        if hashlib.sha256(self.data).hexdigest() != self.sha256:
-            raise CosimError(f"{self.name}: the shipped bytes do not match their sha256")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{self.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(self.data)
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return target
-
-
-class _ShipFile:
-    """Dask worker plugin writing one file into a fixed path on every worker, present and future."""
-
-    def __init__(self, file: _File, target: str):
-        self.file = file
-        self.target = target
-
-    def setup(self, worker=None) -> None:
-        self.file.materialize(Path(self.target).parent.parent)
-
-
-def ship_fmu(client, path: str | os.PathLike) -> Path:
-    """Put the FMU ``path`` on every worker of ``client`` (and those that join later) at the same
-    content-addressed path, ``worker_cache_dir()/<sha256>/<name>`` of this process, and here too;
-    returns that path. Give it as ``plant.fmu`` to ``record_excitation`` on the cluster's executor,
-    whose tasks name the FMU by path. Workers must be able to write that path."""
-    from distributed.diagnostics.plugin import WorkerPlugin
-
-    file = _File.read(path)
-    local = file.materialize()
-    plugin = type("ShipFile", (_ShipFile, WorkerPlugin), {})(file, str(local))
-    client.register_plugin(plugin, name=f"cosim-file-{file.sha256[:16]}")
-    return local
-
-
-# ---------------------------------------------------------------------------------------------
-# Variations
-
-
-def nominal_parameters(model, plant: PlantConfig, names: Sequence[str]) -> dict[str, float]:
-    """The nominal value of each parameter in ``names``: the plant's override, else the FMU's
-    start value. Raises ``ScenarioError`` for a name that is not a parameter with a start."""
-    from cosim.fmu import require_variables
-
-    out = {}
-    for name in names:
-        (var,) = require_variables(model, [name], f"sweep.spread_percent.{name}")
-        if var.causality != "parameter":
-            raise ScenarioError(f"{name!r} has causality {var.causality!r}, expected 'parameter'",
-                                f"sweep.spread_percent.{name}")
-        value = plant.parameters.get(name, var.start)
-        if value is None:
-            raise ScenarioError(f"parameter {name!r} has no start value: give it in "
-                                "plant.parameters", f"sweep.spread_percent.{name}")
-        out[name] = float(value)
-    return out
-
-
-def sample_variations(n: int, seed: int, *, x_low, x_high, nominal: Mapping[str, float],
-                      spread_percent: Mapping[str, float] | None = None,
-                      ranges: Mapping[str, tuple[float, float]] | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """``n`` variations: initial states (n, n_x) uniform in [x_low, x_high] and parameters
-    (n, n_p) uniform within +-spread percent of ``nominal`` or within ``ranges`` (lo, hi).
-
-    Returns (x0, parameters, parameter names: the spread ones, then the ranged ones, each sorted).
-    Variation i is the same whatever the chunking or the number of workers.
-    """
-    spread = dict(spread_percent or {})
-    ranges = dict(ranges or {})
-    both = sorted(set(spread) & set(ranges))
-    if both:
-        raise ScenarioError(f"parameter {both[0]!r} has both a spread and a range",
-                            f"sweep.spread_percent.{both[0]}")
-    low, high = [], []
-    names = tuple(sorted(spread)) + tuple(sorted(ranges))
-    for name in sorted(spread):
-        if not spread[name] >= 0:
-            raise ScenarioError(f"a spread must be >= 0 percent, got {spread[name]}",
-                                f"sweep.spread_percent.{name}")
-        a, b = (nominal[name] * (1.0 - spread[name] / 100.0), nominal[name] * (1.0 + spread[name] / 100.0))
-        low.append(min(a, b))
-        high.append(max(a, b))
-    for name in sorted(ranges):
-        lo, hi = map(float, ranges[name])
-        if not hi >= lo:
-            raise ScenarioError(f"range_min {lo} is above range_max {hi}", f"sweep.range_min.{name}")
-        low.append(lo)
-        high.append(hi)
-    x_low, x_high = np.asarray(x_low, dtype=float), np.asarray(x_high, dtype=float)
-    rng = np.random.default_rng([int(seed), _STREAM])
-    x0 = x_low + (x_high - x_low) * rng.random((int(n), x_low.size))
-    p_low, p_high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
-    params = p_low + (p_high - p_low) * rng.random((int(n), len(names)))
-    return x0, params, names
-
-
 # ---------------------------------------------------------------------------------------------
 # Tasks (top level and picklable: they run on the workers)
 
@@ -243,122 +67,27 @@ class _Setup:
     """What every task of a sweep shares."""
 
     plant: PlantConfig
-    base_parameters: tuple[tuple[str, float], ...]
     parameter_names: tuple[str, ...]
     lqr_gain: np.ndarray
     duration: float
     bands: tuple[float, ...]
 
 
-_LOCAL = threading.local()
-
-
-def _open_sessions(path: str, setup: _Setup, read: list[str], n: int) -> list:
-    """``n`` open CoSimSessions of this thread for the FMU at ``path``, kept between tasks:
-    opening one costs about half a closed-loop run."""
-    from cosim.fmu import CoSimSession
-
-    plant = setup.plant
-    key = (path, plant.inputs, tuple(read), plant.ts, setup.base_parameters)
-    pool = getattr(_LOCAL, "sessions", None)
-    if pool is None or pool[0] != key:
-        for s in (pool[1] if pool else []):
-            s.close()
-        pool = (key, [])
-        _LOCAL.sessions = pool
-    while len(pool[1]) < n:
-        pool[1].append(CoSimSession(path, plant.inputs, read, plant.ts,
-                                    parameters=dict(setup.base_parameters),
-                                    instance_name=f"sweep_{len(pool[1])}"))
-    return pool[1][:n]
-
-
-def _drop_session(session) -> None:
-    pool = getattr(_LOCAL, "sessions", None)
-    if pool is not None and session in pool[1]:
-        pool[1].remove(session)
-    session.close()
+_NETWORKS: dict = {}
 
 
 def _network(spec) -> Callable:
-    if not isinstance(spec, _File):
+    """The network of a task: a shipped ONNX file (loaded once per process) or a callable."""
+    if not isinstance(spec, ShippedFile):
         return spec
     from cosim.closed_loop import OnnxController
 
-    cache = getattr(_LOCAL, "networks", None)
-    if cache is None:
-        cache = _LOCAL.networks = {}
-    if spec.sha256 not in cache:
-        cache[spec.sha256] = OnnxController(spec.materialize())
-    return cache[spec.sha256]
+    if spec.sha256 not in _NETWORKS:
+        _NETWORKS[spec.sha256] = OnnxController(spec.materialize())
+    return _NETWORKS[spec.sha256]
 
 
-def _lockstep(path: str, setup: _Setup, controller: Callable, chunk: _Chunk
-              ) -> tuple[list[dict | None], dict[int, str]]:
-    """Closed loops of ``controller`` on every variation of ``chunk``, one session each, stepped
-    together. Returns the metrics per variation (None where the FMU failed) and the failures
-    (row -> message)."""
-    plant = setup.plant
-    read = list(dict.fromkeys([*plant.states, *plant.outputs,
-                               *[lim.activity or lim.variable for lim in plant.limiters]]))
-    cols_x = [read.index(v) for v in plant.states]
-    col_y = read.index(plant.outputs[0])
-    steps = int(round(setup.duration / plant.ts))
-    u_min = np.asarray(plant.input_min, dtype=float)
-    u_max = np.asarray(plant.input_max, dtype=float)
-    m, n_u = len(chunk.rows), u_min.size
-    raw = np.full((m, steps + 1, len(read)), np.nan)
-    u_all = np.full((m, steps, n_u), np.nan)
-    sessions = _open_sessions(path, setup, read, m)
-    errors: dict[int, str] = {}
-    alive = []
-    for j, s in enumerate(sessions):
-        start = dict(zip(setup.parameter_names, map(float, chunk.params[j])))
-        start.update(zip(plant.states, map(float, chunk.x0[j])))
-        try:
-            raw[j, 0] = s.reset(start)
-            alive.append(j)
-        except FMUError as err:
-            errors[chunk.rows[j]] = f"reset: {err}"
-            _drop_session(s)
-    for k in range(steps):
-        if not alive:
-            break
-        x = raw[alive, k][:, cols_x]
-        u = np.clip(np.asarray(controller(x), dtype=float).reshape(len(alive), n_u), u_min, u_max)
-        still = []
-        for j, u_j in zip(alive, u):
-            u_all[j, k] = u_j
-            try:
-                raw[j, k + 1] = sessions[j].step(u_j)
-                still.append(j)
-            except FMUError as err:
-                errors[chunk.rows[j]] = f"step {k} (t = {k * plant.ts:g} s): {err}"
-                _drop_session(sessions[j])
-        alive = still
-    t = np.arange(steps + 1) * plant.ts
-    names = tuple(lim.name for lim in plant.limiters)
-    out: list[dict | None] = []
-    for j in range(m):
-        if chunk.rows[j] in errors:
-            out.append(None)
-            continue
-        active = np.zeros((steps + 1, len(plant.limiters)), dtype=bool)
-        for i, lim in enumerate(plant.limiters):
-            v = raw[j, :, read.index(lim.activity or lim.variable)]
-            if lim.activity:
-                active[:, i] = v != 0
-            else:
-                tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-                active[:, i] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
-        metrics = compute_metrics(t, raw[j, :, col_y], u_all[j], active, bands=setup.bands,
-                                  limiter_names=names)
-        metrics["final_state"] = raw[j, -1, cols_x].tolist()
-        out.append(metrics)
-    return out, errors
-
-
-def _run_chunk(setup: _Setup, fmu: _File, network, chunk: _Chunk) -> dict:
+def _run_chunk(setup: _Setup, fmu: ShippedFile, network, chunk: _Chunk) -> dict:
     """One task: the network and the LQR on every variation of ``chunk``."""
     from cosim.closed_loop import LinearController
 
@@ -366,9 +95,10 @@ def _run_chunk(setup: _Setup, fmu: _File, network, chunk: _Chunk) -> dict:
     lqr = LinearController(setup.lqr_gain, setup.plant.input_min, setup.plant.input_max)
     result: dict = {"index": chunk.index, "rows": list(chunk.rows), "errors": {}}
     for label, ctl in (("network", _network(network)), ("lqr", lqr)):
-        metrics, errors = _lockstep(path, setup, ctl, chunk)
+        metrics, errors = run_variations(path, setup.plant, ctl, chunk.x0, chunk.params,
+                                         setup.parameter_names, setup.duration, bands=setup.bands)
         result[label] = metrics
-        result["errors"].update({row: f"{label}: {msg}" for row, msg in errors.items()})
+        result["errors"].update({chunk.rows[j]: f"{label}: {msg}" for j, msg in errors.items()})
     return result
 
 
@@ -581,71 +311,6 @@ def _initial_box(scenario: Scenario, initial: str) -> tuple[np.ndarray, np.ndarr
     return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
 
 
-def _gather(fn: Callable, setup: _Setup, fmu: _File, network, chunks: list[_Chunk], *,
-            client, executor, retries: int, progress: bool) -> tuple[list[dict], list[dict]]:
-    """Run every chunk (on ``client``, ``executor`` or here); (results, failures)."""
-    from tqdm.auto import tqdm
-
-    results, failures = [], []
-    bar = tqdm(total=sum(len(c.rows) for c in chunks), desc="sweep", unit="variation",
-               disable=not progress, leave=False)
-
-    def failed(chunk: _Chunk, attempts: int, err: BaseException | str) -> None:
-        text = err if isinstance(err, str) else "".join(
-            traceback.format_exception_only(type(err), err)).strip()
-        failures.append({"chunk": chunk.index, "rows": list(chunk.rows), "attempts": attempts,
-                         "error": text})
-
-    try:
-        if client is not None:
-            from distributed import as_completed
-
-            shared = client.scatter([fmu, network], broadcast=True, hash=False)
-            futures = {client.submit(fn, setup, shared[0], shared[1], c, retries=retries,
-                                     pure=False, key=f"cosim-sweep-{c.index}-{os.urandom(4).hex()}"): c
-                       for c in chunks}
-            for fut in as_completed(futures):
-                chunk = futures[fut]
-                if fut.status == "error":
-                    failed(chunk, retries + 1, fut.exception())
-                else:
-                    results.append(fut.result())
-                bar.update(len(chunk.rows))
-                fut.release()
-        elif executor is not None:
-            import concurrent.futures as cf
-
-            attempts = {c.index: 1 for c in chunks}
-            pending = {executor.submit(fn, setup, fmu, network, c): c for c in chunks}
-            while pending:
-                done, _ = cf.wait(pending, return_when=cf.FIRST_COMPLETED)
-                for fut in done:
-                    chunk = pending.pop(fut)
-                    err = fut.exception()
-                    if err is None:
-                        results.append(fut.result())
-                        bar.update(len(chunk.rows))
-                    elif attempts[chunk.index] <= retries:
-                        attempts[chunk.index] += 1
-                        pending[executor.submit(fn, setup, fmu, network, chunk)] = chunk
-                    else:
-                        failed(chunk, attempts[chunk.index], err)
-                        bar.update(len(chunk.rows))
-        else:
-            for chunk in chunks:
-                for attempt in range(1, retries + 2):
-                    try:
-                        results.append(fn(setup, fmu, network, chunk))
-                        break
-                    except Exception as err:  # noqa: BLE001 - a task's failure is reported, as on Dask
-                        if attempt == retries + 1:
-                            failed(chunk, attempt, err)
-                bar.update(len(chunk.rows))
-    finally:
-        bar.close()
-    return results, failures
-
-
 def run_sweep(
     scenario: Scenario,
     controller_onnx: str | os.PathLike | Callable,
@@ -714,25 +379,25 @@ def run_sweep(
     if gain.shape != (len(plant.inputs), len(plant.states)):
         raise ScenarioError(f"the LQR gain is {gain.shape}, expected "
                             f"({len(plant.inputs)}, {len(plant.states)})", "baseline")
-    base = dict(plant.parameters)
-    if plant.step_size > 0 and "solver_step" in model.variables:
-        base["solver_step"] = plant.step_size
-    setup = _Setup(plant=dataclasses.replace(plant, fmu=str(fmu_path)),
-                   base_parameters=tuple(sorted(base.items())), parameter_names=names,
+    setup = _Setup(plant=dataclasses.replace(plant, fmu=str(fmu_path)), parameter_names=names,
                    lqr_gain=gain, duration=duration, bands=tuple(scenario.validation.bands))
-    network = controller_onnx if callable(controller_onnx) else _File.read(controller_onnx)
+    network = controller_onnx if callable(controller_onnx) else ShippedFile.read(controller_onnx)
     chunks = [_Chunk(index=i, rows=tuple(range(a, min(n, a + chunk_size))),
                      x0=x0[a:a + chunk_size], params=params[a:a + chunk_size])
               for i, a in enumerate(range(0, n, chunk_size))]
 
     t0 = time.perf_counter()
-    results, failures = _gather(_run_chunk, setup, _File.read(fmu_path), network, chunks,
+    results, failed = run_tasks(_run_chunk, chunks,
+                                shared=(setup, ShippedFile.read(fmu_path), network),
                                 client=client, executor=executor, retries=retries,
-                                progress=progress)
+                                weights=[len(c.rows) for c in chunks], progress=progress,
+                                desc="sweep", unit="variation")
     wall = time.perf_counter() - t0
+    failures = [{"chunk": f["task"], "rows": list(chunks[f["task"]].rows),
+                 "attempts": f["attempts"], "error": f["error"]} for f in failed]
     metrics: dict[str, list] = {label: [None] * n for label in _LABELS}
     errors: dict[int, str] = {}
-    for res in results:
+    for res in (r for r in results if r is not None):
         for label in _LABELS:
             for row, m in zip(res["rows"], res[label]):
                 metrics[label][row] = m
@@ -740,7 +405,7 @@ def run_sweep(
     n_runs = sum(m is not None for label in _LABELS for m in metrics[label])
     result = SweepResult(x0=x0, parameters=params, parameter_names=names,
                          state_names=tuple(plant.states), bands=setup.bands, metrics=metrics,
-                         failures=sorted(failures, key=lambda f: f["chunk"]), errors=errors,
+                         failures=failures, errors=errors,
                          summary={}, wall_s=wall, runs_per_s=n_runs / wall if wall > 0 else math.nan)
     result.summary = summarize_sweep(result)
 

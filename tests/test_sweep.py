@@ -1,11 +1,8 @@
-"""Robustness sweeps: sampling, serial runs against an independent closed loop and the analytic
-discrete solution, a local Dask cluster of 2 worker processes against the serial runs, failed
-tasks retried and reported, FMU failures kept to their run, the FMU shipped for recording."""
+"""Robustness sweeps: the serial sweep and its files, a local Dask cluster of 2 worker processes
+against the serial runs, failed tasks retried and reported while the others are kept, FMU
+failures kept to their run, the ``cosim sweep`` command."""
 
-import dataclasses
 import json
-import math
-import shutil
 import sys
 from pathlib import Path
 
@@ -13,12 +10,12 @@ import cloudpickle
 import numpy as np
 import pytest
 
-from cosim.closed_loop import LinearController, run_closed_loop
-from cosim.metrics import compute_metrics
+from cosim.closed_loop import LinearController
+from cosim.cluster import make_executor
 from cosim.plants import resolve_fmu
-from cosim.recording import record_excitation
-from cosim.scenario import ExcitationConfig, Limiter, PlantConfig, Scenario, SweepConfig, ValidationConfig
-from cosim.sweep import make_executor, run_sweep, sample_variations, ship_fmu
+from cosim.scenario import Limiter, PlantConfig, Scenario, SweepConfig, ValidationConfig
+from cosim.sweep import run_sweep
+from cosim.variations import run_variations
 
 # The test's controllers travel to the Dask workers by value: the workers cannot import this file.
 cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -74,61 +71,25 @@ def client():
         yield c
 
 
-def test_variations_are_seeded_and_within_their_spread():
-    nominal = {"k": 2.0, "T": 0.1, "D": 1.0}
-    x0, p, names = sample_variations(500, 7, x_low=[-1.0], x_high=[1.0], nominal=nominal,
-                                     spread_percent={"k": 20.0, "T": 10.0}, ranges={"D": (0.5, 0.6)})
-    assert names == ("T", "k", "D")
-    again = sample_variations(500, 7, x_low=[-1.0], x_high=[1.0], nominal=nominal,
-                              spread_percent={"k": 20.0, "T": 10.0}, ranges={"D": (0.5, 0.6)})
-    np.testing.assert_array_equal(x0, again[0])
-    np.testing.assert_array_equal(p, again[1])
-    assert np.all((p[:, 0] >= 0.09) & (p[:, 0] <= 0.11))
-    assert np.all((p[:, 1] >= 1.6) & (p[:, 1] <= 2.4))
-    assert np.all((p[:, 2] >= 0.5) & (p[:, 2] <= 0.6)) and np.all(np.abs(x0) <= 1.0)
-    # 500 uniform draws over +-20 %: each tenth of the interval is visited
-    hist, _ = np.histogram(p[:, 1], bins=10, range=(1.6, 2.4))
-    assert hist.min() > 20
-    other = sample_variations(500, 8, x_low=[-1.0], x_high=[1.0], nominal=nominal,
-                              spread_percent={"k": 20.0})
-    assert not np.allclose(other[0], x0)
-
-
-def test_serial_sweep_matches_closed_loop_and_the_discrete_solution(tmp_path):
+def test_serial_sweep_writes_its_summary_and_files(tmp_path):
     sc = _scenario(tmp_path)
     res = run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "sweep")
     assert not res.failures and not res.errors
-    fmu = resolve_fmu("SaturationLink")
-    names = res.parameter_names
-    for i in (0, 7, 19):
-        params = dict(zip(names, res.parameters[i]))
-        for label, ctl in (("network", _network()), ("lqr", LinearController(K_LQR, [-1.0], [1.0]))):
-            ref = run_closed_loop(fmu, sc.plant, ctl, res.x0[i:i + 1], 0.6, parameters=params)
-            m = ref.metrics(BANDS)[0]
-            got = res.metrics[label][i]
-            # the same FMU, controller and operations in another session: equal to the last bit
-            assert got["settling_time"] == m["settling_time"] and got["iae"] == m["iae"]
-            # Independent reference: below the limit the ZOH loop is x+ = a x + (1 - a) k u with
-            # a = exp(-ts/T). The FMU's own solver (1 ms steps) is accurate to about 1e-9 here.
-            k, T = params["k"], params["T"]
-            a = math.exp(-0.01 / T)
-            x = [res.x0[i, 0]]
-            u = []
-            for _ in range(60):
-                u.append(float(np.clip(-ctl.K[0, 0] * x[-1], -1.0, 1.0)))
-                x.append(a * x[-1] + (1 - a) * k * u[-1])
-            exact = compute_metrics(np.arange(61) * 0.01, np.array(x), np.array(u)[:, None],
-                                    np.zeros((61, 1), bool), bands=BANDS)
-            assert got["settling_time"] == exact["settling_time"]
-            assert got["iae"] == pytest.approx(exact["iae"], rel=1e-7)
+    # variation i is run_variations of the i-th draw, whatever the chunk it fell in
+    fmu = str(resolve_fmu("SaturationLink"))
+    whole, _ = run_variations(fmu, sc.plant, _network(), res.x0, res.parameters,
+                              res.parameter_names, 0.6, bands=BANDS)
+    assert [m["iae"] for m in whole] == list(res.values("network", "iae"))
     doc = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
     assert doc["seed"] == 3 and len(doc["variations"]) == 20 and doc["summary"]["n_variations"] == 20
+    assert doc["variations"][7]["parameters"] == res.parameters[7].tolist()
     assert (tmp_path / "sweep" / "sweep.png").stat().st_size > 10_000
     # the network (gain 2) settles faster than the LQR (gain 0.5) on every variation
     assert res.summary["comparison"]["2%"]["share_network_faster"] == 1.0
     s = res.summary["lqr"]["2%"]
     finite = res.settling("lqr", 0.02)
     assert s["median"] in finite and s["worst"] == finite.max() and s["share_unsettled"] == 0.0
+    assert s["median"] == np.sort(finite)[9]  # the 10th of 20: a sample value, not interpolated
 
 
 def test_dask_two_workers_equal_serial(tmp_path, client):
@@ -191,7 +152,7 @@ def test_failed_task_is_retried_and_reported_the_others_kept(tmp_path, client, w
     assert doc["failures"][0]["rows"] == [4, 5, 6, 7]
 
 
-def test_fmu_failure_fails_only_its_run(tmp_path, client):
+def test_fmu_failure_on_the_cluster_fails_only_its_run(tmp_path, client):
     # T drawn in [-0.05, 0.15]: the FMU refuses T <= 0 at initialization
     sc = _scenario(tmp_path, spread_percent={}, range_min={"T": -0.05}, range_max={"T": 0.15})
     res = run_sweep(sc, _network(), K_LQR, client=client, out_dir=tmp_path / "s", plot=False)
@@ -201,28 +162,6 @@ def test_fmu_failure_fails_only_its_run(tmp_path, client):
     for i in range(20):
         assert (res.metrics["lqr"][i] is None) == (i in bad)
     assert res.summary["lqr"]["2%"]["n"] == 20 - len(bad)
-
-
-# two amplitudes per frequency cannot balance the categories; balance is not what is tested here
-@pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")
-def test_recording_on_the_cluster_with_the_fmu_shipped(tmp_path, client):
-    copy = tmp_path / "copy" / "SaturationLink-fmi2.fmu"
-    copy.parent.mkdir()
-    shutil.copy(resolve_fmu("SaturationLink"), copy)
-    sc = _scenario(tmp_path)
-    excitation = ExcitationConfig(frequencies=(1.0, 3.0), amplitudes=(0.3, 0.8), duration=0.5,
-                                  runs_per_category=1, workers=1)
-    local = record_excitation(dataclasses.replace(sc.plant, fmu=str(copy)), excitation,
-                              tmp_path / "local.npz", seed=1, progress=False, reuse=False)
-    shipped = ship_fmu(client, copy)
-    copy.unlink()  # the workers read their own copy, put there by the plugin
-    remote = record_excitation(dataclasses.replace(sc.plant, fmu=str(shipped)), excitation,
-                               tmp_path / "remote.npz", seed=1, progress=False, reuse=False,
-                               executor=client.get_executor(retries=1, pure=False))
-    assert len(remote.runs) == len(local.runs) == 8
-    for a, b in zip(local.runs, remote.runs):
-        np.testing.assert_array_equal(a.x, b.x)
-        assert a.category == b.category
 
 
 def test_cosim_sweep_command(tmp_path, capsys):

@@ -392,7 +392,7 @@ def adapt_plant(
 
     executor = None
     if client is not None:
-        from cosim.sweep import ship_fmu
+        from cosim.cluster import ship_fmu
 
         plant = dataclasses.replace(plant, fmu=str(ship_fmu(client, fmu_path)))
         executor = client.get_executor(retries=s.sweep.retries, pure=False)
