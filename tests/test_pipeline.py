@@ -7,6 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -236,3 +240,48 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     # --from redoes that stage and the later ones only.
     again = run_pipeline(scenario, from_stage="validate", progress=False)
     assert again.ran == ["validate", "report"]
+
+
+KILLED_CHILD = """
+import sys, time
+from pathlib import Path
+from cosim.pipeline import RunContext, Stage, run_stages, write_atomic
+
+def run_a(ctx, d):
+    write_atomic(d / "a.txt", "a")
+    return {}
+
+def run_b(ctx, d):
+    write_atomic(d / "checkpoint.txt", "1")
+    time.sleep(60)  # killed here
+    return {}
+
+run_stages([Stage("a", lambda ctx: {}, run_a, ("a.txt",)),
+            Stage("b", lambda ctx: {}, run_b)], RunContext(run_dir=Path(sys.argv[1])))
+"""
+
+
+def test_a_killed_run_keeps_what_was_complete_and_resumes(tmp_path):
+    run_dir = tmp_path / "run"
+    child = subprocess.Popen([sys.executable, "-c", KILLED_CHILD, str(run_dir)])
+    try:
+        deadline = time.monotonic() + 30
+        while not (run_dir / "b" / "checkpoint.txt").exists():
+            assert time.monotonic() < deadline and child.poll() is None
+            time.sleep(0.05)
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    assert read_manifest(run_dir / "a") is not None and read_manifest(run_dir / "b") is None
+
+    seen = {}
+
+    def run_b(ctx, d):
+        seen["checkpoint"] = (d / "checkpoint.txt").read_text()
+        seen["resuming"] = ctx.resuming
+        return {}
+
+    result = run_stages([Stage("a", lambda ctx: {}, lambda ctx, d: {}, ("a.txt",)),
+                         Stage("b", lambda ctx: {}, run_b)], RunContext(run_dir=run_dir))
+    assert [s.status for s in result.stages.values()] == ["skipped", "resumed"]
+    assert seen == {"checkpoint": "1", "resuming": True}
