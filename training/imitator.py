@@ -24,14 +24,20 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
 from cosim.errors import DatasetError, TrainingError
-from training.structure import Structure, grow_structure, resolve_structure
+from training.initial_weights import (
+    build_structured_start,
+    draw_default_weights,
+    find_limited_states,
+    revive_dead_relus,
+)
+from training.structure import Structure, resolve_structure
 
 __all__ = [
     "Imitator",
@@ -39,6 +45,8 @@ __all__ = [
     "SearchResult",
     "train_imitator",
     "load_imitator",
+    "split_columns",
+    "limit_threads",
     "search_structure",
     "simulate_imitator",
     "evaluate_imitator",
@@ -55,7 +63,7 @@ REVIVE_UNTIL = 0.7
 
 
 @contextlib.contextmanager
-def _threads(n: int):
+def limit_threads(n: int):
     """Run torch on ``n`` intra-op threads, then restore. These networks are tiny: on a loaded
     machine a second thread waiting for a core makes each step tens of times slower, not faster."""
     before = torch.get_num_threads()
@@ -105,12 +113,15 @@ class Imitator(nn.Module):
         """The affine layers in order (the linear one first when there is one)."""
         return [m for m in self.net if isinstance(m, nn.Linear)]
 
-    def normalized(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
-        """The network's raw output (batch, n_output): the normalized target."""
+    def features(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
+        """The normalized network input (batch, n_state + n_input), in the pairs' column order."""
         zs = (state - self.state_shift) / self.state_scale
         zu = (input - self.input_shift) / self.input_scale
-        z = torch.cat([zs, zu], dim=-1) if self.structure.mode == "state" else torch.cat([zu, zs], dim=-1)
-        return self.net(z)
+        return torch.cat([zs, zu], dim=-1) if self.structure.mode == "state" else torch.cat([zu, zs], dim=-1)
+
+    def normalized(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
+        """The network's raw output (batch, n_output): the normalized target."""
+        return self.net(self.features(state, input))
 
     def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
         out = self.normalized(state, input) * self.output_scale + self.output_shift
@@ -138,17 +149,7 @@ class ImitatorResult:
     history: list[dict] = field(default_factory=list)
 
 
-@dataclass
-class SearchResult:
-    """Structure search: one row per structure tried, the chosen result, whether it met the target."""
-
-    table: list[dict]
-    result: ImitatorResult
-    met: bool
-    criterion: str
-
-
-def _split_columns(pairs) -> tuple[int, int]:
+def split_columns(pairs) -> tuple[int, int]:
     """(n_state, n_input) of the pairs' input columns (state mode: states then inputs; delay mode:
     control history then output history)."""
     n_in, n_out = pairs.x_train.shape[1], pairs.y_train.shape[1]
@@ -188,179 +189,6 @@ def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndar
         for name, a in (("state", s), ("input", u)):
             getattr(model, f"{name}_low").copy_(torch.as_tensor(a.min(axis=0)))
             getattr(model, f"{name}_high").copy_(torch.as_tensor(a.max(axis=0)))
-
-
-def _features(model: Imitator, s: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    zs = (s - model.state_shift) / model.state_scale
-    zu = (u - model.input_shift) / model.input_scale
-    return torch.cat([zs, zu], dim=-1) if model.structure.mode == "state" else torch.cat([zu, zs], dim=-1)
-
-
-def _aim_kinks(layer: nn.Linear, h: torch.Tensor, rows: torch.Tensor, g: torch.Generator) -> None:
-    """Put the kink of each ReLU in ``rows`` through a random point of its input ``h``."""
-    pick = torch.randint(len(h), (len(rows),), generator=g)
-    layer.bias[rows] = -(layer.weight[rows] * h[pick]).sum(dim=1)
-
-
-def _init_weights(model: Imitator, seed: int, s: torch.Tensor, u: torch.Tensor) -> None:
-    """PyTorch's default Linear init, drawn from a generator of our own so the seed alone decides,
-    except that each ReLU's kink is put through a random training point: with a dozen neurons a
-    kink outside the data is a neuron lost, and the limiter's corner is where the kinks must go."""
-    g = torch.Generator().manual_seed(int(seed))
-    with torch.no_grad():
-        h = _features(model, s, u)
-        modules = list(model.net)
-        for i, layer in enumerate(modules):
-            if isinstance(layer, nn.Linear):
-                bound = 1.0 / math.sqrt(layer.in_features)
-                layer.weight.copy_(torch.rand(layer.weight.shape, generator=g, dtype=torch.float64)
-                                   .mul(2 * bound).sub(bound))
-                if layer.bias is not None:
-                    layer.bias.copy_(torch.rand(layer.bias.shape, generator=g, dtype=torch.float64)
-                                     .mul(2 * bound).sub(bound))
-                    if i + 1 < len(modules) and isinstance(modules[i + 1], nn.ReLU):
-                        _aim_kinks(layer, h, torch.arange(layer.out_features), g)
-            h = layer(h)
-
-
-def _limited_states(names: Sequence[str], y: np.ndarray, n_sat: int, meta: dict) -> dict[int, tuple[float, float]]:
-    """{output index: (lower, upper)} of the limited states: from ``meta["limiters"]`` (the
-    recording's list of {variable, lower, upper}) when it names them, else the ``n_sat`` outputs
-    that sit longest on their extreme values (a limited state rests on its bound)."""
-    found = {}
-    for lim in meta.get("limiters", []) or []:
-        if isinstance(lim, dict) and lim.get("variable") in names:
-            found[list(names).index(lim["variable"])] = (float(lim["lower"]), float(lim["upper"]))
-    if found or n_sat == 0:
-        return found
-    lo, hi = y.min(axis=0), y.max(axis=0)
-    tol = 1e-9 * np.maximum(hi - lo, 1e-300)
-    resting = ((y <= lo + tol) | (y >= hi - tol)).mean(axis=0)
-    order = [j for j in np.argsort(-resting, kind="stable") if resting[j] > 0.01][:n_sat]
-    return {int(j): (float(lo[j]), float(hi[j])) for j in order}
-
-
-def _structured_init(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray,
-                     limited: dict[int, tuple[float, float]], g: torch.Generator) -> bool:
-    """Start from the exact construction (training/structure.py) of the linear law fitted by
-    least squares to the pairs off the limits, with the limits at their bounds: 2 ReLUs per free
-    state, 4 per limited one (eq. 7), the rest of the neurons aimed at the data with zero output
-    weight, a linear layer spanning the directions the ReLUs need, further layers passing through.
-    For a limited linear plant this is already the answer; otherwise a start in the right basin.
-    Returns False (nothing changed) where the structure has fewer neurons than eq. 7 needs."""
-    st = model.structure
-    if st.mode != "state" or min(st.hidden) < 2 * st.n_output + 2 * len(limited):
-        return False
-    with torch.no_grad():
-        f = _features(model, torch.as_tensor(s, dtype=model.state_shift.dtype),
-                      torch.as_tensor(u, dtype=model.state_shift.dtype)).double().numpy()
-    s_shift, s_scale = model.state_shift.double().numpy(), model.state_scale.double().numpy()
-    o_shift, o_scale = model.output_shift.double().numpy(), model.output_scale.double().numpy()
-    inside = np.ones(len(y), dtype=bool)
-    for j, (lo, hi) in limited.items():
-        margin = 1e-6 * (hi - lo)
-        inside &= (y[:, j] > lo + margin) & (y[:, j] < hi - margin)
-        inside &= (s[:, j] > lo + margin) & (s[:, j] < hi - margin)
-    if inside.sum() <= f.shape[1] + 1:
-        inside[:] = True
-    design = np.hstack([f[inside], np.ones((inside.sum(), 1))])
-    coef, *_ = np.linalg.lstsq(design, y[inside], rcond=None)
-    neurons = []  # (q (n_f,), r, output index, output weight): relu(q.f + r) * weight
-    for j in range(st.n_output):
-        alpha, beta = coef[:-1, j].copy(), coef[-1, j]
-        lin_q, lin_r = alpha.copy(), beta - o_shift[j]
-        if st.residual:  # the increment: Z_j - x_j with x_j = s_shift + s_scale f_j
-            lin_q[j] -= s_scale[j]
-            lin_r -= s_shift[j]
-        lin_q, lin_r = lin_q / o_scale[j], lin_r / o_scale[j]
-        neurons += [(lin_q, lin_r, j, 1.0), (-lin_q, -lin_r, j, -1.0)]
-        if j in limited:
-            lo, hi = limited[j]
-            c = s_scale[j]
-            neurons += [(alpha / c, (beta - hi) / c, j, -c / o_scale[j]),
-                        (-alpha / c, (lo - beta) / c, j, c / o_scale[j])]
-    q = np.array([n[0] for n in neurons])
-    r = np.array([n[1] for n in neurons])
-    k_used = len(neurons)
-    layers = model.layers()
-    with torch.no_grad():
-        h = torch.as_tensor(f)
-        first = 0
-        if st.linear:
-            # the leading right singular vectors of the ReLU directions: with as many linear
-            # neurons as those directions' rank, the projection loses nothing
-            _, _, vt = np.linalg.svd(q, full_matrices=True)
-            m = min(st.linear, vt.shape[0])
-            basis = np.vstack([vt[:m], np.zeros((st.linear - m, vt.shape[1]))])
-            if st.linear > m:
-                extra = torch.rand((st.linear - m, vt.shape[1]), generator=g, dtype=torch.float64)
-                basis[m:] = (extra.numpy() * 2 - 1) / math.sqrt(vt.shape[1])
-            layers[0].weight.copy_(torch.as_tensor(basis))
-            q = np.hstack([q @ vt[:m].T, np.zeros((len(q), st.linear - m))])
-            h = h @ torch.as_tensor(basis).T
-            first = 1
-        for li, width in enumerate(st.hidden):
-            layer = layers[first + li]
-            w = (torch.rand((width, layer.in_features), generator=g, dtype=torch.float64) * 2 - 1) \
-                / math.sqrt(layer.in_features)
-            b = torch.zeros(width, dtype=torch.float64)
-            if li == 0:
-                w[:k_used] = torch.as_tensor(q)
-                b[:k_used] = torch.as_tensor(r)
-            else:
-                # the eq. 7 neurons pass through (they are >= 0); only the extra ones read the rest
-                w[:k_used] = 0.0
-                w[:k_used, :k_used] = torch.eye(k_used, dtype=torch.float64)
-            layer.weight.copy_(w)
-            layer.bias.copy_(b)
-            if width > k_used:
-                _aim_kinks(layer, h.to(layer.weight.dtype), torch.arange(k_used, width), g)
-            h = torch.relu(layer(h.to(layer.weight.dtype))).double()
-        out = layers[-1]
-        w_out = torch.zeros_like(out.weight, dtype=torch.float64)
-        for k, (_, _, j, v) in enumerate(neurons):
-            w_out[j, k] = v
-        out.weight.copy_(w_out)
-        out.bias.zero_()
-    return True
-
-
-def _revive_dead(model: Imitator, opt: torch.optim.Adam, s: torch.Tensor, u: torch.Tensor,
-                 g: torch.Generator) -> int:
-    """Re-aim the ReLUs that are off on every training pair (Adam kills a few of a small layer,
-    and a dead one never comes back, leaving the structure below eq. 7): fresh input weights, the
-    kink through a data point, zero output weights, so the network's function does not change and
-    the neuron learns again. Their Adam moments are cleared. Returns how many were revived."""
-    revived = 0
-    with torch.no_grad():
-        h = _features(model, s, u)
-        modules = list(model.net)
-        i = 0
-        while i < len(modules):
-            layer = modules[i]
-            if not (isinstance(layer, nn.Linear) and i + 1 < len(modules)
-                    and isinstance(modules[i + 1], nn.ReLU)):
-                h = layer(h)
-                i += 1
-                continue
-            dead = torch.nonzero((layer(h) > 0).sum(dim=0) == 0).flatten()
-            if len(dead):
-                nxt = next(m for m in modules[i + 1:] if isinstance(m, nn.Linear))
-                bound = 1.0 / math.sqrt(layer.in_features)
-                layer.weight[dead] = (torch.rand((len(dead), layer.in_features), generator=g,
-                                                 dtype=torch.float64) * 2 * bound - bound).to(layer.weight.dtype)
-                _aim_kinks(layer, h, dead, g)
-                nxt.weight[:, dead] = 0.0
-                for p, index in ((layer.weight, (dead,)), (layer.bias, (dead,)),
-                                 (nxt.weight, (slice(None), dead))):
-                    state = opt.state.get(p, {})
-                    for key in ("exp_avg", "exp_avg_sq"):
-                        if key in state:
-                            state[key][index] = 0.0
-                revived += len(dead)
-            h = torch.relu(layer(h))
-            i += 2
-    return revived
 
 
 def _versions() -> dict:
@@ -512,7 +340,7 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
         final = Path(out_dir) / FINAL_NAME
         _save_atomic(ckpt, final)
         return ImitatorResult(load_imitator(final), final, ckpt["metrics"], found.result.history)
-    with _threads(threads):
+    with limit_threads(threads):
         return _train(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir, seed=seed,
                       meta=meta, progress=progress, resume=resume, callback=callback,
                       residual=residual, init=init)
@@ -528,7 +356,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     out_dir = Path(out_dir)
     # plain JSON types only: the checkpoint is read back with torch.load(weights_only=True)
     meta = json.loads(json.dumps(meta or {}, default=str))
-    n_state, n_input = _split_columns(pairs)
+    n_state, n_input = split_columns(pairs)
     if residual is None:
         residual = bool(getattr(config, "residual", True))
     structure = resolve_structure(config, n_state=n_state, n_input=n_input,
@@ -561,11 +389,11 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
 
     s, u, y, t = tensors(s_np, u_np, pairs.y_train)
     s_te, u_te, y_te, t_te = tensors(s_te_np, u_te_np, pairs.y_test)
-    _init_weights(model, seed, s, u)
+    draw_default_weights(model, seed, s, u)
     structured = False
     if init == "structured":
-        limited = _limited_states(pairs.output_names, pairs.y_train, n_sat, meta)
-        structured = _structured_init(model, s_np, u_np, pairs.y_train, limited,
+        limited = find_limited_states(pairs.output_names, pairs.y_train, n_sat, meta)
+        structured = build_structured_start(model, s_np, u_np, pairs.y_train, limited,
                                       torch.Generator().manual_seed(int(seed) + 1))
     elif init != "random":
         raise TrainingError(f"init must be 'structured' or 'random', got {init!r}")
@@ -627,7 +455,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
         train_loss = total / n
         revived = 0
         if epoch < config.epochs * REVIVE_UNTIL:
-            revived = _revive_dead(model, opt, s, u, torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch + 7))
+            revived = revive_dead_relus(model, opt, s, u, torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch + 7))
         if not math.isfinite(train_loss):
             raise TrainingError(f"the training loss diverged at epoch {epoch} (lr {lr:g}); "
                                 "lower imitator.learning_rate")
@@ -685,218 +513,12 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     return ImitatorResult(model, final_path, metrics, history)
 
 
-def simulate_imitator(model: Imitator, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Free run of a state-mode imitator fed only its own predictions.
-
-    ``x0`` (R, n_x) initial states, ``u`` (R, N, n_u) controls -> (R, N+1, n_x) states, numpy.
-    """
-    if model.structure.mode != "state":
-        raise TrainingError("simulate_imitator needs a state-mode imitator")
-    td = next(model.parameters()).dtype
-    with torch.no_grad():
-        x = torch.as_tensor(np.asarray(x0), dtype=td)
-        U = torch.as_tensor(np.asarray(u), dtype=td)
-        out = [x]
-        for k in range(U.shape[1]):
-            x = model(x, U[:, k])
-            out.append(x)
-        return torch.stack(out, dim=1).cpu().numpy()
-
-
-def _delay_runs(model: Imitator, runs: Sequence) -> tuple[list[np.ndarray], list[np.ndarray], int]:
-    """One-step and free-run predictions of a delay-mode imitator over each run's y, from k = n-1."""
-    s = model.structure
-    n_y = s.n_output
-    n = s.n_state // n_y
-    td = next(model.parameters()).dtype
-    one, free = [], []
-    with torch.no_grad():
-        for run in runs:
-            y, u = np.asarray(run.y)[:, :n_y], np.asarray(run.u)
-            N = len(u)
-
-            def hist(a, k):
-                return np.concatenate([a[k - j] for j in range(n)])
-
-            ks = range(n - 1, N)
-            ys = torch.as_tensor(np.array([hist(y, k) for k in ks]), dtype=td)
-            us = torch.as_tensor(np.array([hist(u, k) for k in ks]), dtype=td)
-            one.append(np.vstack([y[: n], model(ys, us).cpu().numpy()]))
-            pred = list(y[:n])
-            for k in ks:
-                yh = torch.as_tensor(np.concatenate([pred[k - j] for j in range(n)])[None], dtype=td)
-                pred.append(model(yh, us[k - n + 1: k - n + 2])[0].cpu().numpy())
-            free.append(np.array(pred))
-    return one, free, n - 1
-
-
-def evaluate_imitator(model: Imitator, recording, runs: Sequence[int] | None = None, *,
-                      horizon: float | None = None) -> dict:
-    """One-step and free-run normalized RMS error per state, per run category.
-
-    ``recording`` is a cosim.recording.Recording, ``runs`` the run indices to judge (default all;
-    pass ``pairs.test_runs`` for held-out runs). Free run: from each run's recorded initial state,
-    fed the recorded inputs and only its own predictions, over ``horizon`` s (default the whole run).
-    NRMSE = RMS error / range of that variable over the whole recording (max - min).
-    Returns ``{"ranges", "categories": {cat: {"runs", "one_step": {name: e}, "free_run": {...}}},
-    "worst_one_step", "worst_free_run", "worst_free_run_limiters"}`` (limiters: categories other
-    than ``none``).
-    """
-    runs = list(range(len(recording.runs)) if runs is None else runs)
-    if not runs:
-        raise DatasetError("no runs to evaluate the imitator on")
-    with _threads(1):
-        return _evaluate(model, recording, runs, horizon)
-
-
-def _evaluate(model: Imitator, recording, runs: list[int], horizon: float | None) -> dict:
-    delay = model.structure.mode == "delay"
-    names = tuple(recording.output_names[: model.structure.n_output]) if delay else tuple(recording.state_names)
-    field_of = (lambda r: np.asarray(r.y)[:, : model.structure.n_output]) if delay else (lambda r: np.asarray(r.x))
-    every = np.concatenate([field_of(r) for r in recording.runs])
-    ranges = np.ptp(every, axis=0)
-    ranges = np.where(ranges > 0, ranges, 1.0)
-    selected = [recording.runs[i] for i in runs]
-    steps = None if horizon is None else max(1, int(round(horizon / recording.ts)))
-    if steps is not None:
-        selected = [dataclasses.replace(r, t=r.t[: steps + 1], x=r.x[: steps + 1], y=r.y[: steps + 1],
-                                        u=r.u[:steps], active=r.active[: steps + 1]) for r in selected]
-    if delay:
-        one, free, k0 = _delay_runs(model, selected)
-    else:
-        k0 = 0
-        one, free = [], []
-        td = next(model.parameters()).dtype
-        with torch.no_grad():
-            for r in selected:
-                x = torch.as_tensor(np.asarray(r.x[:-1]), dtype=td)
-                uu = torch.as_tensor(np.asarray(r.u), dtype=td)
-                one.append(np.vstack([r.x[:1], model(x, uu).cpu().numpy()]))
-        by_len: dict[int, list[int]] = {}
-        for j, r in enumerate(selected):
-            by_len.setdefault(len(r.u), []).append(j)
-        free = [None] * len(selected)
-        for idx in by_len.values():
-            x0 = np.stack([selected[j].x[0] for j in idx])
-            U = np.stack([selected[j].u for j in idx])
-            for j, xs in zip(idx, simulate_imitator(model, x0, U)):
-                free[j] = xs
-    cats: dict[str, dict] = {}
-    for j, r in enumerate(selected):
-        ref = field_of(r)[k0 + 1:]
-        c = cats.setdefault(r.category, {"runs": 0, "se1": 0.0, "sef": 0.0, "n": 0})
-        c["runs"] += 1
-        c["se1"] = c["se1"] + ((one[j][k0 + 1:] - ref) ** 2).sum(axis=0)
-        c["sef"] = c["sef"] + ((free[j][k0 + 1:] - ref) ** 2).sum(axis=0)
-        c["n"] += len(ref)
-    out_cats = {}
-    for cat, c in sorted(cats.items()):
-        e1 = np.sqrt(c["se1"] / c["n"]) / ranges
-        ef = np.sqrt(c["sef"] / c["n"]) / ranges
-        out_cats[cat] = {"runs": c["runs"], "one_step": dict(zip(names, map(float, e1))),
-                         "free_run": dict(zip(names, map(float, ef)))}
-    worst = lambda key, keep: max((max(v[key].values()) for k, v in out_cats.items() if keep(k)), default=0.0)
-    return {"ranges": dict(zip(names, map(float, ranges))), "categories": out_cats,
-            "worst_one_step": worst("one_step", lambda k: True),
-            "worst_free_run": worst("free_run", lambda k: True),
-            "worst_free_run_limiters": worst("free_run", lambda k: k != "none"),
-            "horizon_s": (steps if steps is not None else max(len(r.u) for r in selected)) * recording.ts}
-
-
-def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, target: float,
-                     recording=None, seed: int = 0, meta: dict | None = None, steps: int | None = None,
-                     progress: bool = True) -> SearchResult:
-    """Step-by-step growth of the hidden part (paper section 3) until the requirement is met.
-
-    Starts at ``config.hidden`` or eq. 7 and grows as ``grow_structure`` (width doubled, then a
-    layer added), ``steps`` (default ``config.search_steps``) times at most. The requirement: with a
-    ``recording``, the worst free-run NRMSE over states and categories on ``pairs.test_runs`` is
-    <= ``target``; without one, the worst one-step NRMSE on the test pairs. Each structure trains
-    into ``out_dir/search-<i>``. Returns the table (structure vs test error) and the first result
-    meeting the target, or the best one with ``met`` False.
-    """
-    out_dir = Path(out_dir)
-    steps = config.search_steps if steps is None else steps
-    n_state, n_input = _split_columns(pairs)
-    base = resolve_structure(config, n_state=n_state, n_input=n_input,
-                             n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin).hidden
-    criterion = "worst free-run NRMSE on held-out runs" if recording is not None \
-        else "worst one-step NRMSE on the test pairs"
-    table, best = [], None
-    for step in range(steps + 1):
-        cfg = dataclasses.replace(config, hidden=grow_structure(base, step), search=False)
-        res = train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir / f"search-{step}",
-                             seed=seed, meta=meta, progress=progress)
-        row = {"step": step, "structure": res.metrics["structure"], "hidden": list(cfg.hidden),
-               "parameters": res.metrics["parameters"], "test_loss": res.metrics["test_loss"],
-               "one_step_nrmse_max": max(res.metrics["test_one_step_nrmse"].values()),
-               "epochs": res.metrics["epochs"], "train_time_s": res.metrics["train_time_s"]}
-        if recording is not None:
-            ev = evaluate_imitator(res.model, recording, pairs.test_runs)
-            row["free_run_nrmse_max"] = ev["worst_free_run"]
-            row["free_run_nrmse_limiters"] = ev["worst_free_run_limiters"]
-            error = ev["worst_free_run"]
-        else:
-            error = row["one_step_nrmse_max"]
-        row["error"] = error
-        row["meets"] = bool(error <= target)
-        table.append(row)
-        if best is None or error < best[0]:
-            best = (error, res)
-        if row["meets"]:
-            return SearchResult(table, res, True, criterion)
-    return SearchResult(table, best[1], False, criterion)
-
-
-def _pick_runs(recording, runs: Sequence[int]) -> list[tuple[str, int]]:
-    """A run in the linear zone and the run with the most limiter activity among ``runs``."""
-    chosen = []
-    linear = [i for i in runs if recording.runs[i].category == "none"]
-    if linear:
-        chosen.append(("linear zone", linear[0]))
-    limited = [i for i in runs if recording.runs[i].category != "none"]
-    if limited:
-        i = max(limited, key=lambda i: (np.asarray(recording.runs[i].active).any(axis=1).mean(), -i))
-        chosen.append(("at the limiters", i))
-    return chosen
-
-
-def plot_fidelity(model: Imitator, recording, runs: Sequence[int], out_dir: str | Path) -> list[Path]:
-    """Paper Figs. 6-7 style: FMU (solid grey) vs imitator free run (dashed) for one run in the
-    linear zone and one at the limiters among ``runs``; one PNG per run, every state stacked.
-    Returns the files written (``fidelity-linear.png``, ``fidelity-limiters.png``)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if model.structure.mode != "state":
-        raise TrainingError("plot_fidelity draws state-mode imitators")
-    written = []
-    for label, i in _pick_runs(recording, list(runs)):
-        run = recording.runs[i]
-        pred = simulate_imitator(model, np.asarray(run.x[:1]), np.asarray(run.u)[None])[0]
-        n_x = run.x.shape[1]
-        fig = Figure(figsize=(7.0, 1.8 * (n_x + 1)), constrained_layout=True)
-        FigureCanvasAgg(fig)
-        axes = fig.subplots(n_x + 1, 1, sharex=True, squeeze=False)[:, 0]
-        for j, ax in enumerate(axes[:n_x]):
-            ax.plot(run.t, run.x[:, j], color="0.6", lw=2.2, label="FMU")
-            ax.plot(run.t, pred[:, j], "k--", lw=1.0, label="imitator")
-            ax.set_ylabel(recording.state_names[j])
-        axes[0].legend(loc="best", fontsize=8)
-        axes[n_x].step(run.t[:-1], np.asarray(run.u), where="post", color="C0", lw=1.0)
-        axes[n_x].set_ylabel(", ".join(recording.input_names))
-        axes[n_x].set_xlabel("t (s)")
-        fig.suptitle(f"{label}: run {i} ({run.category}), free run from x[0]")
-        path = out_dir / ("fidelity-linear.png" if label == "linear zone" else "fidelity-limiters.png")
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".png", dir=out_dir)
-        os.close(fd)
-        try:
-            fig.savefig(tmp, dpi=110)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        written.append(path)
-    return written
+# The fidelity functions live in training/fidelity.py; they are re-exported here, the module the
+# pipeline imports them from. Placed last because fidelity imports this module lazily.
+from training.fidelity import (  # noqa: E402
+    SearchResult,
+    evaluate_imitator,
+    plot_fidelity,
+    search_structure,
+    simulate_imitator,
+)
