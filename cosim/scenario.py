@@ -255,6 +255,7 @@ _CHOICES = {
     "controller.loss": ("itae", "iae", "mse"),
     "controller.warm_start": ("lqr", "none"),
     "baseline.linear_model": ("linearize", "given"),
+    "sweep.initial": ("random", "test_case"),
 }
 _SIGNALS = ("sine", "meander")
 
