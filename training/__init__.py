@@ -1,7 +1,9 @@
 """Network stages of cosim: the plant imitator and the controller trained through it.
 
-Importing the package is cheap; ``training.imitator`` and ``training.controller`` import torch.
-``training.structure`` holds the structure rule (paper eq. 7) and the exact ReLU construction.
+Importing the package is cheap; its modules import torch. ``training.structure`` holds the
+structure rule (paper eq. 7) and the exact ReLU construction, ``training.imitator`` the imitator
+model, its training and checkpoints, ``training.initial_weights`` its starting weights,
+``training.fidelity`` its evaluation against the plant and the structure search.
 """
 
 from __future__ import annotations
