@@ -126,7 +126,7 @@ def bench_scenario(name: str, args) -> None:
         t_search = time.perf_counter() - t0
         print(f"  structure search from eq. 7 (target: {search.criterion} <= {pct(args.target)}), "
               f"{t_search:.1f} s:")
-        print(f"    {'structure':<18} {'params':>6} {'epochs':>6} {'test loss':>10} {'1-step max':>11} "
+        print(f"    {'structure':<18} {'params':>6} {'epochs':>6} {'test loss':>10} {'1-step pool':>11} "
               f"{'free, limiter':>13} {'free, all':>10} {'train':>7}  meets")
         for row in search.table:
             print(f"    {row['structure']:<18} {row['parameters']:>6} {row['epochs']:>6} "
