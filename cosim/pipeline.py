@@ -24,7 +24,6 @@ import json
 import os
 import platform
 import shutil
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -32,9 +31,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
-from cosim.errors import CosimError, ScenarioError
+from cosim.errors import CosimError
 
 __all__ = [
+    "MANIFEST",
+    "MARKER",
     "Stage",
     "StageResult",
     "RunContext",

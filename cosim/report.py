@@ -15,18 +15,16 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import math
 import os
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 
-import numpy as np
+# The run folder's layout and its atomic writes are the pipeline's (a light module: it loads the
+# stages' heavy code only when a stage runs).
+from cosim.pipeline import STAGE_NAMES, read_manifest, write_atomic
 
 __all__ = ["write_report", "format_comparison", "comparison_rows"]
-
-STAGE_ORDER = ("record", "imitator", "controller", "export", "validate", "report")
 
 _CSS = """
 body { font-family: system-ui, sans-serif; max-width: 70rem; margin: 2rem auto; padding: 0 1rem;
@@ -44,11 +42,13 @@ code { font-size: 0.85rem; word-break: break-all; }
 
 
 def _fmt(value, digits: int = 3) -> str:
+    if value is None:
+        return "n/a"
     if isinstance(value, bool):
         return "yes" if value else "no"
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, (float, np.floating)):
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
         if math.isinf(value):
             return "never" if value > 0 else "-inf"
         if math.isnan(value):
@@ -116,15 +116,11 @@ def _figure(path: Path, caption: str) -> str:
 
 
 def _read_manifests(run_dir: Path) -> dict[str, dict]:
-    manifests = {}
-    names = list(STAGE_ORDER) + sorted(p.name for p in run_dir.iterdir()
-                                       if p.is_dir() and p.name not in STAGE_ORDER)
-    for name in names:
-        try:
-            manifests[name] = json.loads((run_dir / name / "manifest.json").read_text())
-        except (OSError, ValueError):
-            continue
-    return manifests
+    """Manifests of the finished stages, in chain order, then any other folder that has one."""
+    names = list(STAGE_NAMES) + sorted(p.name for p in run_dir.iterdir()
+                                       if p.is_dir() and p.name not in STAGE_NAMES)
+    manifests = {name: read_manifest(run_dir / name) for name in names}
+    return {name: m for name, m in manifests.items() if m is not None}
 
 
 def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
@@ -198,13 +194,5 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{html.escape(name)}</title><style>{_CSS}</style></head><body>"
             + "\n".join(parts) + "</body></html>\n")
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out_path.parent, prefix=f".{out_path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(page)
-        os.replace(tmp, out_path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(out_path, page)
     return out_path
