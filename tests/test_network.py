@@ -77,7 +77,8 @@ def test_imitator_export_names_batch_and_parity(tmp_path, dtype, atol):
     assert meta["cosim.structure"]["layers"] == "2-4-1"
     assert meta["cosim.metrics"] == {"test_loss": 1e-9}
     assert {"onnx", "onnxruntime", "torch"} <= set(meta["cosim.versions"])
-    assert meta["cosim.check"]["n"] == 10000 and meta["cosim.check"]["max_error"] <= meta["cosim.check"]["tolerance"]
+    check = meta["cosim.check"]
+    assert check["n"] == 10000 and check["max_error"] <= check["tolerance"]
 
 
 class TwoInTwoOut(nn.Module):

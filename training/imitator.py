@@ -1,5 +1,4 @@
-"""Neural imitator of the plant (paper sections 3 and 5, items 2-3): model, training, checkpoints,
-structure search and fidelity.
+"""Neural imitator of the plant (paper sections 3 and 5, items 2-3): model, training, checkpoints.
 
 The model maps ``(state (batch, n_x), input (batch, n_u)) -> next_state (batch, n_x)`` in physical
 units (docs/design.md); the input and output scaling fitted on the training pairs are buffers of the
@@ -8,7 +7,8 @@ predicts the normalized increment ``x[k+1] - x[k]``.
 
 Training is deterministic for a given seed: the initial weights come from a generator seeded by
 ``seed`` and the mini-batch order of epoch e from one seeded by ``(seed, e)``, so a training resumed
-from its checkpoint reproduces the uninterrupted one.
+from its checkpoint reproduces the uninterrupted one. Starting weights: training/initial_weights.py;
+fidelity, plots and the structure search: training/fidelity.py (re-exported here).
 """
 
 from __future__ import annotations
@@ -272,7 +272,8 @@ def _one_step_nrmse(model: Imitator, s, u, y, ranges: np.ndarray) -> np.ndarray:
     return np.sqrt(((pred - y.cpu().numpy()) ** 2).mean(axis=0)) / ranges
 
 
-def _polish_lbfgs(model: Imitator, s, u, t, s_te, u_te, t_te, rounds: int = 8, max_iter: int = 40) -> tuple[float, int]:
+def _polish_lbfgs(model: Imitator, s, u, t, s_te, u_te, t_te, rounds: int = 8,
+                  max_iter: int = 40) -> tuple[float, int]:
     """Full-batch L-BFGS from the Adam result; keeps the best state on the test part.
     Returns (test loss, rounds that improved it)."""
     best = _mse(model, s_te, u_te, t_te)
@@ -322,8 +323,8 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     increment ``x[k+1] - x[k]``; with the paper's 4-neuron linear layer it is needed, since five
     inputs through four linear neurons cannot carry phi to phi[k+1] but its increment needs no phi.
     ``init``: ``"structured"`` starts from the exact construction of a least-squares fit (see
-    ``_structured_init``), ``"random"`` from PyTorch's default. ``threads``: torch threads while
-    training (restored after).
+    ``training.initial_weights.build_structured_start``), ``"random"`` from PyTorch's default.
+    ``threads``: torch threads while training (restored after).
 
     With ``config.search`` the structure is searched instead (``search_structure``, target
     ``config.search_target`` where the config has it, else 0.01, judged on the free run of
@@ -394,7 +395,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     if init == "structured":
         limited = find_limited_states(pairs.output_names, pairs.y_train, n_sat, meta)
         structured = build_structured_start(model, s_np, u_np, pairs.y_train, limited,
-                                      torch.Generator().manual_seed(int(seed) + 1))
+                                            torch.Generator().manual_seed(int(seed) + 1))
     elif init != "random":
         raise TrainingError(f"init must be 'structured' or 'random', got {init!r}")
     all_y = np.concatenate([pairs.y_train, pairs.y_test])
@@ -453,12 +454,13 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
             opt.step()
             total += loss.item() * len(idx)
         train_loss = total / n
-        revived = 0
-        if epoch < config.epochs * REVIVE_UNTIL:
-            revived = revive_dead_relus(model, opt, s, u, torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch + 7))
         if not math.isfinite(train_loss):
             raise TrainingError(f"the training loss diverged at epoch {epoch} (lr {lr:g}); "
                                 "lower imitator.learning_rate")
+        revived = 0
+        if epoch < config.epochs * REVIVE_UNTIL:
+            g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch + 7)
+            revived = revive_dead_relus(model, opt, s, u, g)
         test_loss = _mse(model, s_te, u_te, t_te)
         epoch += 1
         elapsed = train_time + time.perf_counter() - t0

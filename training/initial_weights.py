@@ -2,8 +2,8 @@
 
 The minimal structure of eq. 7 has no neuron to spare: from PyTorch's default start, Adam often
 parks a kink outside the data or kills a ReLU, and the network settles in a basin well above what
-the structure can represent (measured on the SaturationLink with 4 ReLUs: four of six seeds stuck at a one-step error of
-1.3-1.7 % of the range at the limit, where an exact answer exists). So:
+the structure can represent (measured on the SaturationLink with 4 ReLUs: four of six seeds stuck
+at a one-step error of 1.3-1.7 % of the range at the limit, where an exact answer exists). So:
 
 - ``draw_default_weights``: PyTorch's default init from our own seeded generator, every kink put
   through a training point;
@@ -55,7 +55,8 @@ def draw_default_weights(model, seed: int, s: torch.Tensor, u: torch.Tensor) -> 
             h = layer(h)
 
 
-def find_limited_states(names: Sequence[str], y: np.ndarray, n_sat: int, meta: dict) -> dict[int, tuple[float, float]]:
+def find_limited_states(names: Sequence[str], y: np.ndarray, n_sat: int,
+                        meta: dict) -> dict[int, tuple[float, float]]:
     """{output index: (lower, upper)} of the limited states: from ``meta["limiters"]`` (the
     recording's list of {variable, lower, upper}) when it names them, else the ``n_sat`` outputs
     that sit longest on their extreme values (a limited state rests on its bound)."""
