@@ -475,15 +475,18 @@ def _controller_inputs(ctx: RunContext) -> dict:
 def _controller_run(ctx: RunContext, d: Path) -> dict:
     from cosim.baseline import design_baseline
     from training.controller import train_controller
-    from training.imitator import load_imitator
+    from training.imitator import limit_threads, load_imitator
 
     s = ctx.scenario
     lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path)
     write_atomic(d / "lqr.json", json.dumps(lqr.to_dict(), indent=2) + "\n")
     imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
-    result = train_controller(imitator, s.plant, s.controller, s.validation, lqr_gain=lqr.K,
-                              out_dir=d, seed=s.seed, meta={**_meta(ctx), "units": _units(ctx)},
-                              progress=ctx.progress)
+    # One torch thread, as the imitator trains: with tiny networks a second thread that waits for
+    # a busy core made this stage five times slower on the 2-core machine (4.4 s against 23 s).
+    with limit_threads(1):
+        result = train_controller(imitator, s.plant, s.controller, s.validation, lqr_gain=lqr.K,
+                                  out_dir=d, seed=s.seed,
+                                  meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress)
     return {
         "lqr_gain": lqr.K.tolist(),
         "best_epoch": result.best_epoch,
