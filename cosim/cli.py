@@ -87,6 +87,7 @@ def load_scenario_args(args: argparse.Namespace):
 
 
 def _print_outcome(result) -> None:
+    """The summary table (once validated), then where the last stage's artifacts are."""
     from cosim.report import format_comparison
 
     validate = result.stages.get("validate")
@@ -94,9 +95,9 @@ def _print_outcome(result) -> None:
         table = format_comparison(validate.manifest.get("summary", {}))
         if table:
             print(table)
-    report = result.stages.get("report")
-    if report is not None:
-        print(f"report: {report.directory / 'report.html'}")
+    last = list(result.stages.values())[-1]
+    for label, rel in last.manifest.get("summary", {}).get("artifacts", {}).items():
+        print(f"{label}: {last.directory / rel}")
     print(f"run folder: {result.run_dir}")
 
 

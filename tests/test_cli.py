@@ -14,10 +14,10 @@ from cosim.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_importing_the_cli_and_printing_help_loads_no_heavy_package():
+def test_importing_the_cli_and_the_pipeline_and_printing_help_loads_no_heavy_package():
     code = (
         "import sys, contextlib, io\n"
-        "import cosim.cli\n"
+        "import cosim.cli, cosim.pipeline, cosim.report, cosim.scenario\n"
         "with contextlib.redirect_stdout(io.StringIO()):\n"
         "    assert cosim.cli.main(['--help']) == 0\n"
         "    assert cosim.cli.main(['run', '--help']) == 0\n"

@@ -236,6 +236,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     out, err = capsys.readouterr()
     assert err.count("up to date, skipped") == len(STAGE_NAMES) and "running" not in err
     assert "network" in out and "LQR" in out and "settling 2% (s)" in out
+    assert f"report: {run_dir / 'report' / 'report.html'}" in out.splitlines()
 
     # --from redoes that stage and the later ones only.
     again = run_pipeline(scenario, from_stage="validate", progress=False)
