@@ -8,8 +8,9 @@ matches its current inputs and its files are intact; it runs again when an input
 
 A manifest is written only after the stage's artifacts are complete, so a run killed midway loses
 nothing complete. A stage that was interrupted leaves a ``.running.json`` marker carrying its inputs
-hash: with the same inputs the next run resumes it in place (the training stages continue from their
-checkpoints); with other inputs, or when forced, the folder is cleared first.
+hash: with the same inputs the next run resumes it in place, so that a trainer that checkpoints
+continues from its checkpoint (the imitator's does; the controller's starts over); with other
+inputs, or when forced, the folder is cleared first.
 
 The stages import ``training`` and ``export`` only inside their run functions, so importing this
 module stays light (no torch, fmpy or onnxruntime).
@@ -31,7 +32,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
-from cosim.errors import CosimError
+from cosim.errors import CosimError, ScenarioError
 
 __all__ = [
     "MANIFEST",
@@ -622,6 +623,12 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     model = check_scenario(scenario)
+    if scenario.controller.mode != "regulation":
+        # The validation compares with an LQR regulating to zero, and the exports name only the
+        # state input: a tracking controller has no counterpart in this chain yet.
+        raise ScenarioError("the pipeline runs regulation controllers only; train a tracking "
+                            "controller with training.controller.train_controller",
+                            "controller.mode", scenario.path or None)
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
     return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)

@@ -26,6 +26,10 @@ from cosim.pipeline import STAGE_NAMES, read_manifest, write_atomic
 
 __all__ = ["write_report", "format_comparison", "comparison_rows"]
 
+_TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
+           "controller": "Controller and LQR baseline", "export": "Export",
+           "validate": "Closed-loop validation on the FMU", "report": "Report"}
+
 _CSS = """
 body { font-family: system-ui, sans-serif; max-width: 70rem; margin: 2rem auto; padding: 0 1rem;
        color: #222; }
@@ -163,7 +167,7 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
         for fig in summary.get("figures", []):
             section.append(_figure(stage_dir / fig["file"], fig.get("caption", fig["file"])))
         if section:
-            parts.append(f"<h2>{html.escape(stage)}</h2>")
+            parts.append(f"<h2>{html.escape(_TITLES.get(stage, stage))}</h2>")
             parts.extend(section)
 
     parts.append("<h2>Where the artifacts are</h2>")

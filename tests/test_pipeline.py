@@ -286,3 +286,18 @@ def test_a_killed_run_keeps_what_was_complete_and_resumes(tmp_path):
                          Stage("b", lambda ctx: {}, run_b)], RunContext(run_dir=run_dir))
     assert [s.status for s in result.stages.values()] == ["skipped", "resumed"]
     assert seen == {"checkpoint": "1", "resuming": True}
+
+
+def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
+    from cosim.errors import ScenarioError
+    from cosim.pipeline import run_pipeline
+    from cosim.scenario import load_scenario
+
+    scenario = load_scenario(ROOT / "scenarios" / "saturation_link.toml")
+    scenario = dataclasses.replace(
+        scenario, output=str(tmp_path),
+        controller=dataclasses.replace(scenario.controller, mode="tracking"))
+    with pytest.raises(ScenarioError) as info:
+        run_pipeline(scenario, progress=False)
+    assert info.value.key == "controller.mode"
+    assert not (tmp_path / "saturation_link").exists()
