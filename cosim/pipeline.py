@@ -32,7 +32,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
+from cosim import __version__
 from cosim.errors import CosimError, ScenarioError
+from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
 
 __all__ = [
     "MANIFEST",
@@ -341,10 +343,6 @@ STAGE_NAMES = ("record", "imitator", "controller", "export", "validate", "report
 def _plant_inputs(ctx: RunContext) -> dict:
     """What every stage touching the plant reads: its section (the FMU by content, not by path,
     so that moving the project keeps the run valid), the FMU's hash and the cosim version."""
-    from cosim.scenario import section_hash
-
-    from cosim import __version__
-
     plant = dataclasses.replace(ctx.scenario.plant, fmu="")
     # The cosim version stands for the code of the stages: an upgrade redoes the run.
     return {"plant": section_hash(plant), "fmu_sha256": ctx.model.sha256,
@@ -352,8 +350,6 @@ def _plant_inputs(ctx: RunContext) -> dict:
 
 
 def _section(ctx: RunContext, name: str) -> str:
-    from cosim.scenario import section_hash
-
     return section_hash(getattr(ctx.scenario, name))
 
 
@@ -618,8 +614,6 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     first (``check_scenario``): nothing runs on a bad scenario. ``from_stage`` forces that stage and
     all later ones; ``until`` stops after that stage; ``notify`` receives one line per stage event.
     """
-    from cosim.scenario import Scenario, check_scenario, load_scenario
-
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     model = check_scenario(scenario)
