@@ -296,8 +296,8 @@ def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLi
     rows = 2 + (speed is not None) + (n_lim > 0)
     fig, axes = plt.subplots(rows, 1, figsize=(7.5, 2.0 * rows + 0.6), sharex=True)
     axes = np.atleast_1d(axes)
-    for label, r in results.items():
-        axes[0].plot(r.t, r.y[index, :, 0], label=label)
+    for i, (label, r) in enumerate(results.items()):
+        axes[0].plot(r.t, r.y[index, :, 0], label=label, color=f"C{i}")
     axes[0].set_ylabel(y_name)
     axes[0].axhline(0.0, color="k", lw=0.5)
     axes[0].legend(loc="upper right")
@@ -312,12 +312,16 @@ def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLi
     axes[row].set_ylabel("u")
     row += 1
     if n_lim:
-        for label, r in results.items():
+        # one color per controller as above, one line style per limiter, each controller's
+        # activity lifted a little so that the curves do not hide each other
+        styles = ["-", "--", ":", "-."]
+        for i, (label, r) in enumerate(results.items()):
             for j, name in enumerate(r.limiter_names):
-                axes[row].step(r.t, r.active[index, :, j] * (1.0 + 0.1 * j), where="post",
-                               label=f"{label}: {name}")
+                axes[row].step(r.t, r.active[index, :, j] * (1.0 + 0.15 * i), where="post",
+                               color=f"C{i}", ls=styles[j % len(styles)], label=f"{label}: {name}")
         axes[row].set_ylabel("limiter active")
-        axes[row].legend(loc="upper right", fontsize="small")
+        axes[row].set_ylim(-0.1, 1.2 + 0.15 * len(results))
+        axes[row].legend(loc="upper right", fontsize="small", ncol=len(results))
     axes[-1].set_xlabel("t (s)")
     if title:
         fig.suptitle(title)

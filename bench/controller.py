@@ -1,0 +1,230 @@
+"""Acceptance of issue 5: a controller trained only through the imitator beats the LQR on the FMU.
+
+    python bench/controller.py [scenarios/hydraulic_drive.toml] [--out DIR] [--n-random 200]
+                               [--imitator PATH] [--recording PATH] [--seed N] [--threads 1]
+
+Runs the chain on the real HydraulicDrive FMU: LQR design (linearized FMU, Bryson weights),
+excitation recording, imitator, controller training through the frozen imitator, ONNX export, and
+the onnxruntime closed loop against the FMU from the test case [0, 0, 50, 1] and from
+``--n-random`` held-out random initial states. Prints every figure and the acceptance checks:
+
+- LQR: 2 % / 5 % settling and overshoot within 2 % of plants.md (1.58 s / 1.47 s / 138 %);
+- network: 2 % settling <= 1.10 s and <= 0.71 x the LQR's; overshoot <= 15 % of phi0 and
+  <= 1/10 of the LQR's;
+- random states: median per-state settling ratio network / LQR < 1, none unsettled;
+
+then the wall time of each stage and the speed of batched against sequential FMU sessions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PLANTS_MD_LQR = {"2%": 1.58, "5%": 1.47, "overshoot": 1.38}
+
+# The recipe measured to meet the acceptance, applied over the scenario's sections unless
+# --scenario-only. The paper's imitator (4 linear + 12 ReLU neurons) misses the FMU by 1-2 % at
+# the limiter corners (the cradle leaving its stop, the relief valve closing), enough to push the
+# near-time-optimal switching off by a few samples on the real plant; 24 ReLU neurons in one layer
+# halve those errors. The soft band makes the loss count time outside the band rather than the
+# size of the unavoidable excursion.
+RECIPE = {
+    "imitator": {"linear": 0, "hidden": (24,)},
+    "controller": {"soft_band": 0.1, "horizon": 2.5},
+}
+
+
+def _check(label: str, ok: bool, detail: str) -> bool:
+    print(f"  [{'PASS' if ok else 'FAIL'}] {label}: {detail}")
+    return ok
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "hydraulic_drive.toml"))
+    parser.add_argument("--out", default="", help="work folder (default: a temporary one)")
+    parser.add_argument("--n-random", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=None, help="default: the scenario's seed")
+    parser.add_argument("--recording", default="", help="reuse this recording instead of recording")
+    parser.add_argument("--imitator", default="", help="reuse this imitator checkpoint")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--epochs", type=int, default=0, help="override controller.epochs")
+    parser.add_argument("--scenario-only", action="store_true",
+                        help="use the scenario as it is, without the RECIPE overrides")
+    args = parser.parse_args()
+
+    import tempfile
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from cosim.baseline import design_baseline
+    from cosim.closed_loop import LinearController, OnnxController, run_closed_loop, validate_closed_loop
+    from cosim.metrics import band_label
+    from cosim.plants import resolve_fmu
+    from cosim.recording import load_recording, make_pairs, record_excitation
+    from cosim.scenario import load_scenario
+    from export.network import export_onnx
+    from training.controller import initial_ranges, train_controller
+    from training.imitator import load_imitator, train_imitator
+
+    sc = load_scenario(args.scenario)
+    if not args.scenario_only:
+        applied = {}
+        for section, values in RECIPE.items():
+            current = getattr(sc, section)
+            changed = {k: v for k, v in values.items() if getattr(current, k) != v}
+            if changed:
+                sc = dataclasses.replace(sc, **{section: dataclasses.replace(current, **changed)})
+                applied[section] = changed
+        if applied:
+            from cosim.scenario import section_hash
+
+            # the artifacts record the hash of what actually ran
+            sc = dataclasses.replace(sc, hash=section_hash(dataclasses.replace(sc, path="", hash="")))
+        print(f"recipe over the scenario: {applied or 'none (the scenario has it)'}")
+    seed = sc.seed if args.seed is None else args.seed
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-controller-"))
+    out.mkdir(parents=True, exist_ok=True)
+    plant = sc.plant
+    controller_cfg = sc.controller if not args.epochs else dataclasses.replace(sc.controller, epochs=args.epochs)
+    validation = dataclasses.replace(sc.validation, n_random=args.n_random)
+    times: dict[str, float] = {}
+    print(f"scenario {sc.name} ({args.scenario}), seed {seed}, work folder {out}")
+
+    t0 = time.perf_counter()
+    fmu = resolve_fmu(plant.fmu, plant.fmi_version)
+    lqr_design = design_baseline(plant, sc.baseline, sc.validation, fmu)
+    times["LQR design"] = time.perf_counter() - t0
+    np.set_printoptions(precision=5, suppress=True)
+    print(f"LQR K = {lqr_design.K.ravel()}  (plants.md: [55.74, 0.4566, 0.8879, 6.524])")
+    lqr = LinearController(lqr_design.K, plant.input_min, plant.input_max)
+
+    t0 = time.perf_counter()
+    if args.recording:
+        rec = load_recording(args.recording)
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            rec = record_excitation(plant, sc.excitation, out / "recording.npz", seed=seed,
+                                    scenario_hash=sc.hash, progress=False, reuse=False)
+    times["record"] = time.perf_counter() - t0
+    print(f"recording: {len(rec.runs)} runs, categories "
+          f"{dict(zip(*np.unique([r.category for r in rec.runs], return_counts=True)))}")
+
+    t0 = time.perf_counter()
+    if args.imitator:
+        imitator = load_imitator(args.imitator)
+    else:
+        pairs = make_pairs(rec, sc.imitator.mode, test_fraction=sc.excitation.test_fraction, seed=seed)
+        n_sat = len(plant.limiters)
+        imitator = train_imitator(pairs, sc.imitator, n_sat=n_sat, n_lin=len(plant.states) - n_sat,
+                                  out_dir=out / "imitator", seed=seed, progress=False,
+                                  resume=False).model
+    times["imitator"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    result = train_controller(imitator, plant, controller_cfg, sc.validation, lqr_gain=lqr_design.K,
+                              out_dir=out / "controller", seed=seed, meta={"scenario_hash": sc.hash},
+                              progress=False)
+    times["controller"] = time.perf_counter() - t0
+    print(f"controller: best held-out epoch {result.best_epoch} of {controller_cfg.epochs}, "
+          f"held-out loss {result.best_holdout_loss:.5g}, warm-start error "
+          f"{result.warm_start_error}, training {result.train_time_s:.1f} s")
+
+    t0 = time.perf_counter()
+    model = result.model
+    sig = model.onnx_signature()
+    low, high = initial_ranges(plant, controller_cfg, sc.validation)
+    onnx_path = export_onnx(model, out / "controller.onnx", input_names=sig["input_names"],
+                            output_names=sig["output_names"], metadata=model.onnx_metadata())
+    times["export"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    val = validate_closed_loop(fmu, plant, validation, onnx_path, lqr, out / "validation",
+                               controller_config=controller_cfg, seed=seed + 1,
+                               meta={"scenario_hash": sc.hash})
+    times["validate"] = time.perf_counter() - t0
+
+    test = val["test_case"]
+    net_m, lqr_m = test["network"], test["lqr"]
+    print(f"\ntest case from {test['x0']} on the FMU (onnxruntime network vs clipped LQR):")
+    print(f"  {'':10s} {'settle 2%':>10s} {'settle 5%':>10s} {'overshoot':>10s} {'IAE':>8s} "
+          f"{'ITAE':>8s} {'peak':>8s}")
+    for label, m in (("network", net_m), ("LQR", lqr_m)):
+        print(f"  {label:10s} {m['settling_time']['2%']:10.3f} {m['settling_time']['5%']:10.3f} "
+              f"{100 * m['overshoot']:9.1f}% {m['iae']:8.3f} {m['itae']:8.3f} {m['peak']:8.3f}")
+    for label, m in (("network", net_m), ("LQR", lqr_m)):
+        print(f"  {label} limiter time: {m['limiter_time']}")
+
+    summary = val["random"]["summary"]
+    s2 = summary[band_label(0.02)]
+    print(f"\n{summary['n']} held-out random initial states in {val['random']['low']} .. "
+          f"{val['random']['high']}:")
+    for key in (band_label(b) for b in validation.bands):
+        s = summary[key]
+        print(f"  {key}: median ratio {s['median_ratio']:.3f}, worst {s['worst_ratio']:.3f}, "
+              f"network faster on {100 * s['fraction_faster']:.0f} %, unsettled network "
+              f"{s['unsettled_network']} / LQR {s['unsettled_lqr']}, median settling "
+              f"{s['median_network']:.3f} s vs {s['median_lqr']:.3f} s")
+    print(f"  median overshoot: network {100 * summary['median_overshoot_network']:.1f} %, "
+          f"LQR {100 * summary['median_overshoot_lqr']:.1f} %")
+
+    print("\nacceptance:")
+    ok = True
+    for key in ("2%", "5%"):
+        v = lqr_m["settling_time"][key]
+        ok &= _check(f"LQR {key} settling vs plants.md", abs(v / PLANTS_MD_LQR[key] - 1) <= 0.02,
+                     f"{v:.3f} s vs {PLANTS_MD_LQR[key]} s")
+    ok &= _check("LQR overshoot vs plants.md",
+                 abs(lqr_m["overshoot"] / PLANTS_MD_LQR["overshoot"] - 1) <= 0.02,
+                 f"{100 * lqr_m['overshoot']:.1f} % vs {100 * PLANTS_MD_LQR['overshoot']:.0f} %")
+    sn, sl = net_m["settling_time"]["2%"], lqr_m["settling_time"]["2%"]
+    ok &= _check("network 2 % settling <= 1.10 s", sn <= 1.10, f"{sn:.3f} s")
+    ok &= _check("network / LQR 2 % settling <= 0.71", sn / sl <= 0.71, f"{sn / sl:.3f}")
+    on, ol = net_m["overshoot"], lqr_m["overshoot"]
+    ok &= _check("network overshoot <= 15 %", on <= 0.15, f"{100 * on:.1f} %")
+    ok &= _check("network overshoot <= LQR's / 10", on <= ol / 10, f"{100 * on:.1f} % vs {100 * ol / 10:.1f} %")
+    med = s2["median_ratio"]
+    ok &= _check("random states: median 2 % settling ratio < 1", med < 1, f"{med:.3f}")
+    ok &= _check("random states: none unsettled (network)", s2["unsettled_network"] == 0,
+                 f"{s2['unsettled_network']} unsettled")
+
+    # batched sessions (one onnxruntime call per step for the whole chunk) against one session
+    # run state after state
+    net = OnnxController(onnx_path)
+    x0s = np.asarray(val["random"]["x0"][:32], dtype=float)
+    rates = {}
+    for label, n_sessions in (("batched, 32 sessions", 32), ("batched, 8 sessions", 8),
+                              ("sequential, 1 session", 1)):
+        t0 = time.perf_counter()
+        run_closed_loop(fmu, plant, net, x0s, validation.duration, max_sessions=n_sessions)
+        rates[label] = time.perf_counter() - t0
+    print(f"\nclosed-loop speed, {len(x0s)} runs of {validation.duration} s:")
+    for label, t in rates.items():
+        steps = len(x0s) * round(validation.duration / plant.ts)
+        print(f"  {label:24s} {t:6.2f} s  ({1e6 * t / steps:.1f} us per step)")
+
+    print("\nwall time per stage (s):")
+    for k, v in times.items():
+        print(f"  {k:12s} {v:7.1f}")
+    print(f"  {'total':12s} {sum(times.values()):7.1f}")
+    print(f"\nresults: {out / 'validation' / 'validation.json'}, plot: "
+          f"{out / 'validation' / 'closed_loop.png'}")
+    print("ALL PASS" if ok else "SOME CHECKS FAILED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
