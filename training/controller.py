@@ -14,6 +14,7 @@ case.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import platform
@@ -359,7 +360,7 @@ def load_controller(path: str | Path) -> Controller:
     if not path.is_file():
         raise TrainingError(f"controller checkpoint not found: {path}")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         raise TrainingError(f"{path}: not a readable checkpoint ({err})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
@@ -418,6 +419,10 @@ def train_controller(
         raise TrainingError("train_controller needs at least one imitator")
     dtype = _imitator_dtype(members[0])
     for m in members:
+        mode = getattr(getattr(m, "structure", None), "mode", "state")
+        if mode != "state":
+            raise TrainingError(f"the controller trains through a state-mode imitator "
+                                f"(x[k], u[k]) -> x[k+1]; this one is in {mode!r} mode")
         m.eval()
         m.requires_grad_(False)
     torch.manual_seed(seed)
@@ -468,11 +473,11 @@ def train_controller(
 
     def holdout_loss() -> float:
         with torch.no_grad():
-            total = 0.0
+            losses = []
             for m in members:
                 xs, us = rollout(controller, m, x_hold, steps, r_hold, **clamp)
-                total += float(rollout_loss(xs, us, reference=r_hold, **loss_kw))
-            return total / len(members)
+                losses.append(float(rollout_loss(xs, us, reference=r_hold, **loss_kw)))
+            return sum(losses) / len(losses)
 
     best_loss = holdout_loss()
     best_state = {k: v.clone() for k, v in controller.state_dict().items()}
@@ -511,14 +516,15 @@ def train_controller(
         bar.set_postfix(train=f"{running / n_batches:.4g}", holdout=f"{h_loss:.4g}")
     controller.load_state_dict(best_state)
     train_time = time.perf_counter() - t_start
-    controller.info = {
+    # plain JSON types only, so that load_controller can use torch.load(weights_only=True)
+    controller.info = json.loads(json.dumps({
         "states": list(plant.states), "inputs": list(plant.inputs), "outputs": list(plant.outputs),
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
         "train_time_s": train_time, "n_imitators": len(members), "versions": _versions(),
         "meta": dict(meta or {}),
-    }
+    }, default=str))
     path = out_dir / FINAL_NAME
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
                   "info": controller.info, "history": history}, path)
