@@ -119,6 +119,21 @@ def test_trained_controller_settles_the_stand_in(tmp_path):
     assert us.abs().max().item() <= 1.0
 
 
+def test_tracking_controller_follows_a_constant_reference(tmp_path):
+    cfg = _config(mode="tracking", loss="mse", warm_start="none", epochs=60, horizon=0.5,
+                  learning_rate=1e-2,
+                  reference_min=-0.5, reference_max=0.5, initial_min=(-0.5,), initial_max=(0.5,))
+    res = train_controller(SaturationStandIn(), SAT, cfg, ValidationConfig(), out_dir=tmp_path,
+                           progress=False)
+    assert res.model.n_ref == 1
+    r = torch.tensor([[-0.4], [0.0], [0.3]], dtype=torch.float64)
+    with torch.no_grad():
+        xs, _ = rollout(res.model, SaturationStandIn(), torch.zeros(3, 1, dtype=torch.float64), 100, r)
+    # x = r needs u = r / k inside the actuator range; a few percent of the reference range is
+    # what 60 short epochs of a small network reach
+    assert (xs[:, -1, :] - r).abs().max().item() < 0.05
+
+
 def test_errors_name_what_is_missing(tmp_path):
     with pytest.raises(TrainingError, match="initial"):
         train_controller(SaturationStandIn(), SAT, _config(initial_min=(), initial_max=()),
