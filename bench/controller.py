@@ -206,8 +206,8 @@ def main() -> int:
     net = OnnxController(onnx_path)
     x0s = np.asarray(val["random"]["x0"][:32], dtype=float)
     rates = {}
-    for label, n_sessions in (("batched, 32 sessions", 32), ("batched, 8 sessions", 8),
-                              ("sequential, 1 session", 1)):
+    for label, n_sessions in (("batched, 32 sessions", 32), ("batched, 16 sessions", 16),
+                              ("batched, 8 sessions", 8), ("sequential, 1 session", 1)):
         t0 = time.perf_counter()
         run_closed_loop(fmu, plant, net, x0s, validation.duration, max_sessions=n_sessions)
         rates[label] = time.perf_counter() - t0

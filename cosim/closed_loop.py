@@ -36,7 +36,10 @@ __all__ = [
 ]
 
 _BOUND_RTOL = 1e-9
-_MAX_SESSIONS = 64
+# 200 HydraulicDrive runs of 4 s with an onnxruntime controller on the 2-core machine: 2.2 s with
+# one session run state after state, 0.7 s with 8 to 32 sessions in lockstep, 1.0 s with 64 and
+# 1.3 s with 200 (opening an instance and its cache footprint outweigh the saved calls)
+_MAX_SESSIONS = 16
 
 
 class LinearController:
