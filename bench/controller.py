@@ -2,6 +2,7 @@
 
     python bench/controller.py [scenarios/hydraulic_drive.toml] [--out DIR] [--n-random 200]
                                [--imitator PATH] [--recording PATH] [--seed N] [--threads 1]
+                               [--epochs N] [--scenario-only] [--set SECTION.KEY=JSON ...]
 
 Runs the chain on the real HydraulicDrive FMU: LQR design (linearized FMU, Bryson weights),
 excitation recording, imitator, controller training through the frozen imitator, ONNX export, and
@@ -20,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 import time
 import warnings
@@ -62,6 +62,8 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=0, help="override controller.epochs")
     parser.add_argument("--scenario-only", action="store_true",
                         help="use the scenario as it is, without the RECIPE overrides")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
+                        help="override one scenario value, e.g. imitator.hidden=[12] (repeatable)")
     args = parser.parse_args()
 
     import tempfile
@@ -76,7 +78,7 @@ def main() -> int:
     from cosim.recording import load_recording, make_pairs, record_excitation
     from cosim.scenario import load_scenario
     from export.network import export_onnx
-    from training.controller import initial_ranges, train_controller
+    from training.controller import train_controller
     from training.imitator import load_imitator, train_imitator
 
     sc = load_scenario(args.scenario)
@@ -94,6 +96,20 @@ def main() -> int:
             # the artifacts record the hash of what actually ran
             sc = dataclasses.replace(sc, hash=section_hash(dataclasses.replace(sc, path="", hash="")))
         print(f"recipe over the scenario: {applied or 'none (the scenario has it)'}")
+    if args.set:
+        import json
+
+        for item in args.set:
+            key, _, text = item.partition("=")
+            section, _, name = key.partition(".")
+            value = json.loads(text)
+            value = tuple(value) if isinstance(value, list) else value
+            sc = dataclasses.replace(sc, **{section: dataclasses.replace(getattr(sc, section),
+                                                                         **{name: value})})
+        from cosim.scenario import section_hash
+
+        sc = dataclasses.replace(sc, hash=section_hash(dataclasses.replace(sc, path="", hash="")))
+        print(f"set: {args.set}")
     seed = sc.seed if args.seed is None else args.seed
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-controller-"))
     out.mkdir(parents=True, exist_ok=True)
@@ -146,7 +162,6 @@ def main() -> int:
     t0 = time.perf_counter()
     model = result.model
     sig = model.onnx_signature()
-    low, high = initial_ranges(plant, controller_cfg, sc.validation)
     onnx_path = export_onnx(model, out / "controller.onnx", input_names=sig["input_names"],
                             output_names=sig["output_names"], metadata=model.onnx_metadata())
     times["export"] = time.perf_counter() - t0
