@@ -45,6 +45,11 @@ RECIPE = {
 }
 
 
+def model_info_radius(result) -> str:
+    radii = result.model.info.get("local_radius")
+    return "n/a" if not radii else ", ".join(f"{r:.4f}" for r in radii)
+
+
 def _check(label: str, ok: bool, detail: str) -> bool:
     print(f"  [{'PASS' if ok else 'FAIL'}] {label}: {detail}")
     return ok
@@ -157,7 +162,8 @@ def main() -> int:
     times["controller"] = time.perf_counter() - t0
     print(f"controller: best held-out epoch {result.best_epoch} of {controller_cfg.epochs}, "
           f"held-out loss {result.best_holdout_loss:.5g}, warm-start error "
-          f"{result.warm_start_error}, training {result.train_time_s:.1f} s")
+          f"{result.warm_start_error}, training {result.train_time_s:.1f} s, spectral radius of "
+          f"the imitator loop at the origin {model_info_radius(result)}")
 
     t0 = time.perf_counter()
     model = result.model

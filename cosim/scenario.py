@@ -133,6 +133,8 @@ class ControllerConfig:
     drawn uniform in [1 - spread, 1 + spread], for robustness to the imitator's errors.
     ``soft_band`` (units of the output) > 0 makes the error term b log(1 + |e| / b): linear in the
     band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
+    ``local_radius`` in (0, 1) adds a hinge on the spectral radius of the imitator loop linearized
+    at the origin above that value (regulation only; 0: off).
     """
 
     mode: str = "regulation"
@@ -157,6 +159,7 @@ class ControllerConfig:
     clamp_limiters: bool = True
     model_spread: float = 0.0
     soft_band: float = 0.0
+    local_radius: float = 0.0
 
 
 @dataclass(frozen=True)

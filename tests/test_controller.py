@@ -7,8 +7,8 @@ import torch
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, Limiter, PlantConfig, ValidationConfig
 from training.controller import (Controller, draw_spread, fit_linear_gain, limiter_bounds,
-                                 load_controller, rollout, rollout_loss, sample_initial_states,
-                                 train_controller)
+                                 linearize_imitator, load_controller, local_spectral_radius,
+                                 rollout, rollout_loss, sample_initial_states, train_controller)
 
 torch.set_num_threads(1)
 
@@ -131,6 +131,31 @@ def test_tracking_controller_follows_a_constant_reference(tmp_path):
     # x = r needs u = r / k inside the actuator range; a few percent of the reference range is
     # what 60 short epochs of a small network reach
     assert (xs[:, -1, :] - r).abs().max().item() < 0.05
+
+
+def test_local_spectral_radius_of_the_linearized_loop(tmp_path):
+    imitator = SaturationStandIn()
+    a, b = linearize_imitator(imitator, 1, 1)
+    a_ref = math.exp(-0.1)
+    # the stand-in is linear inside the limits: its Jacobian is exact
+    assert a.item() == pytest.approx(a_ref, rel=1e-12)
+    assert b.item() == pytest.approx(2.0 * (1 - a_ref), rel=1e-12)
+    torch.manual_seed(1)
+    c = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], hidden=(8,))
+    h = 1e-7
+    x = torch.tensor([[h], [-h]], dtype=torch.float64)
+    with torch.no_grad():
+        u = c(x)
+    j = ((u[0] - u[1]) / (2 * h)).item()
+    # central difference of a piecewise-linear net through tanh at 0: exact to ~1e-8
+    rho = local_spectral_radius(c, a, b).item()
+    assert rho == pytest.approx(abs(a_ref + 2.0 * (1 - a_ref) * j), rel=1e-6)
+    # the hinge on a target well below what the loss alone reaches pulls the radius down
+    kw = dict(epochs=30, warm_start="none", learning_rate=1e-2)
+    radii = [train_controller(imitator, SAT, _config(local_radius=target, **kw), ValidationConfig(),
+                              out_dir=tmp_path / str(target), progress=False).model.info["local_radius"][0]
+             for target in (0.0, 0.4)]
+    assert radii[1] < radii[0] - 0.02
 
 
 def test_errors_name_what_is_missing(tmp_path):

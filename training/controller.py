@@ -42,6 +42,8 @@ __all__ = [
     "draw_spread",
     "rollout_loss",
     "fit_linear_gain",
+    "linearize_imitator",
+    "local_spectral_radius",
     "train_controller",
     "load_controller",
 ]
@@ -373,6 +375,25 @@ def load_controller(path: str | Path) -> Controller:
     return model
 
 
+def linearize_imitator(imitator: Callable, n_x: int, n_u: int,
+                       dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A (n_x, n_x), B (n_x, n_u)) of the imitator's step at the origin, x[k+1] ~ A x + B u."""
+    x0 = torch.zeros(1, n_x, dtype=dtype)
+    u0 = torch.zeros(1, n_u, dtype=dtype)
+    ja, jb = torch.autograd.functional.jacobian(lambda x, u: imitator(x, u), (x0, u0))
+    return ja.reshape(n_x, n_x).detach(), jb.reshape(n_x, n_u).detach()
+
+
+def local_spectral_radius(controller: Controller, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Spectral radius of the loop x+ = (A + B J) x linearized at the origin, J the controller's
+    Jacobian there (differentiable in the controller's weights)."""
+    x0 = torch.zeros(1, controller.n_x, dtype=a.dtype)
+    ref = torch.zeros(1, controller.n_ref, dtype=a.dtype) if controller.n_ref else None
+    j = torch.autograd.functional.jacobian(lambda x: controller(x, ref), x0, create_graph=True)
+    j = j.reshape(controller.n_u, controller.n_x)
+    return torch.linalg.eigvals(a + b @ j).abs().max()
+
+
 def _imitator_dtype(imitator: nn.Module) -> torch.dtype:
     for p in imitator.parameters():
         return p.dtype
@@ -470,6 +491,16 @@ def train_controller(
 
     lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
     clamp = dict(lower=lower, upper=upper)
+    local = []
+    if config.local_radius > 0 and not tracking:
+        local = [linearize_imitator(m, controller.n_x, controller.n_u, dtype) for m in members]
+
+    def stability_penalty() -> torch.Tensor:
+        """Hinge on the origin's local spectral radius in the imitator loop (worst member): a
+        controller that is near bang-bang far away can still leave the origin unstable, which
+        the loss barely sees (a limit cycle of a few mrad) but the settling bands do."""
+        rho = torch.stack([local_spectral_radius(controller, a, b) for a, b in local]).max()
+        return torch.relu(rho - config.local_radius)
 
     def holdout_loss() -> float:
         with torch.no_grad():
@@ -477,7 +508,8 @@ def train_controller(
             for m in members:
                 xs, us = rollout(controller, m, x_hold, steps, r_hold, **clamp)
                 losses.append(float(rollout_loss(xs, us, reference=r_hold, **loss_kw)))
-            return sum(losses) / len(losses)
+        penalty = stability_penalty().detach().item() if local else 0.0
+        return sum(losses) / len(losses) + penalty
 
     best_loss = holdout_loss()
     best_state = {k: v.clone() for k, v in controller.state_dict().items()}
@@ -497,6 +529,8 @@ def train_controller(
             member = members[(epoch * n_batches + b) % len(members)]
             xs, us = rollout(controller, member, x_train[idx], steps, r, spread=spread, **clamp)
             loss = rollout_loss(xs, us, reference=r, **loss_kw)
+            if local:
+                loss = loss + stability_penalty()
             if not torch.isfinite(loss):
                 raise TrainingError(f"controller loss diverged at epoch {epoch} ({loss.item()}); "
                                     "lower controller.learning_rate or shorten the horizon")
@@ -515,6 +549,10 @@ def train_controller(
             best_state = {k: v.clone() for k, v in controller.state_dict().items()}
         bar.set_postfix(train=f"{running / n_batches:.4g}", holdout=f"{h_loss:.4g}")
     controller.load_state_dict(best_state)
+    radii = None
+    if not tracking:
+        radii = [local_spectral_radius(controller, *linearize_imitator(
+            m, controller.n_x, controller.n_u, dtype)).detach().item() for m in members]
     train_time = time.perf_counter() - t_start
     # plain JSON types only, so that load_controller can use torch.load(weights_only=True)
     controller.info = json.loads(json.dumps({
@@ -522,7 +560,8 @@ def train_controller(
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
-        "train_time_s": train_time, "n_imitators": len(members), "versions": _versions(),
+        "train_time_s": train_time, "n_imitators": len(members), "local_radius": radii,
+        "versions": _versions(),
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
