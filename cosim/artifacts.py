@@ -1,0 +1,139 @@
+"""Writing artifacts safely and describing them: atomic files, JSON, hashes, versions.
+
+Every artifact goes through a temporary file in its own folder that is ``os.replace``d onto its
+name once complete, so a reader sees the old file or the new one, never half of one, and a
+killed writer leaves at worst a temporary (``is_temporary`` names them, so that listings skip
+them). The temporary keeps the artifact's suffix because writers pick the format from it
+(``np.savez`` appends ``.npz`` otherwise, matplotlib chooses PNG or SVG by it).
+
+Only the standard library is imported here: workers, the CLI and torch-free stages use it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib.metadata
+import json
+import math
+import os
+import platform
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator
+
+__all__ = [
+    "atomic_path",
+    "write_atomic",
+    "write_json",
+    "jsonable",
+    "hash_file",
+    "is_temporary",
+    "collect_versions",
+]
+
+# The tag every temporary carries: ".<name>.tmp-<random><suffix>".
+_TMP_TAG = ".tmp-"
+# Read once: os.umask can only be read by setting it, which is not safe to repeat among threads.
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+_VERSIONED = ("cosim", "numpy", "scipy", "fmpy", "torch", "onnx", "onnxruntime", "control")
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``, with its suffix, for the caller to write; on
+    success it gets the permissions ``open`` would give (``0o666 & ~umask``), is synced and
+    ``os.replace``d onto ``path``; on any exception (KeyboardInterrupt included) it is removed.
+
+    The temporary exists (empty) when yielded; writers that replace or truncate it are fine.
+    The parent folder is created if needed.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{_TMP_TAG}",
+                                suffix=path.suffix)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        # mkstemp creates the file private (0600); an artifact is meant to be read by others.
+        os.chmod(tmp, 0o666 & ~_UMASK)
+        _sync(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _sync(path: Path) -> None:
+    # The data must be on disk before the rename makes it visible, or a crash can leave the new
+    # name pointing to an empty file.
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Write ``data`` (str as UTF-8) to ``path`` atomically; returns ``path``."""
+    path = Path(path)
+    if isinstance(data, str):
+        data = data.encode()
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return path
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2,
+               sort_keys: bool = False) -> Path:
+    """Write ``obj`` as JSON (with a final newline) to ``path`` atomically; returns ``path``.
+
+    Values JSON does not know are written as ``str``; pass ``jsonable(obj)`` for numpy values
+    and non-finite floats (null). Key order is kept unless ``sort_keys``.
+    """
+    text = json.dumps(obj, indent=indent, sort_keys=sort_keys, default=str)
+    return write_atomic(path, text + "\n")
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with plain JSON values: numpy scalars and arrays as Python numbers and lists,
+    tuples as lists, keys as str, NaN and infinities as None (strict JSON has no such numbers)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if hasattr(obj, "tolist") and hasattr(obj, "dtype"):  # numpy array or scalar, not imported
+        return jsonable(obj.tolist())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    return obj
+
+
+def hash_file(path: str | os.PathLike) -> str:
+    """sha256 (hex) of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def is_temporary(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a temporary ``atomic_path`` made (left behind by a killed writer)."""
+    name = Path(path).name
+    return name.startswith(".") and _TMP_TAG in name
+
+
+def collect_versions() -> dict[str, str]:
+    """Versions of Python and of the packages artifacts depend on (cosim, numpy, scipy, fmpy,
+    torch, onnx, onnxruntime, control; those installed), read from the package metadata so that
+    nothing, torch least of all, is imported."""
+    versions = {"python": platform.python_version()}
+    for name in _VERSIONED:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    return versions
