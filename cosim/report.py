@@ -20,9 +20,11 @@ import os
 from datetime import datetime, timezone
 from pathlib import Path
 
-# The run folder's layout and its atomic writes are the pipeline's (a light module: it loads the
-# stages' heavy code only when a stage runs).
-from cosim.pipeline import STAGE_NAMES, read_manifest, write_atomic
+# The run folder's layout is the pipeline's (a light module: it loads the stages' heavy code only
+# when a stage runs).
+from cosim.artifacts import write_atomic
+from cosim.pipeline import STAGE_NAMES
+from cosim.stages import read_manifest
 
 __all__ = ["write_report", "format_comparison", "comparison_rows"]
 

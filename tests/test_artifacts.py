@@ -116,3 +116,11 @@ def test_write_atomic_returns_the_path_and_creates_folders(tmp_path):
     assert write_atomic(target, "text") == target
     assert target.read_text() == "text"
     assert isinstance(target, Path)
+
+
+def test_write_atomic_replaces_whole_files_and_leaves_no_temporaries(tmp_path):
+    target = tmp_path / "sub" / "f.json"
+    write_atomic(target, json.dumps({"x": 1}))
+    write_atomic(target, b"{}")
+    assert target.read_bytes() == b"{}"
+    assert [p.name for p in target.parent.iterdir()] == ["f.json"]
