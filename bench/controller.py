@@ -33,15 +33,14 @@ sys.path.insert(0, str(ROOT))
 
 PLANTS_MD_LQR = {"2%": 1.58, "5%": 1.47, "overshoot": 1.38}
 
-# The recipe measured to meet the acceptance, applied over the scenario's sections unless
-# --scenario-only. The paper's imitator (4 linear + 12 ReLU neurons) misses the FMU by 1-2 % at
-# the limiter corners (the cradle leaving its stop, the relief valve closing), enough to push the
-# near-time-optimal switching off by a few samples on the real plant; 24 ReLU neurons in one layer
-# halve those errors. The soft band makes the loss count time outside the band rather than the
-# size of the unavoidable excursion.
+# The recipe measured to meet the acceptance, applied over the scenario's controller section
+# unless --scenario-only. Plain ITAE lets the controller park a 2 % error (and, through the
+# imitator's slightly wrong small-signal gains, a limit cycle of ~10 mrad) beside the unavoidable
+# 10 rad excursion; the soft band makes the loss count time outside the band instead, and the hinge
+# on the spectral radius of the imitator loop at the origin keeps the equilibrium stable with a
+# margin the real plant inherits.
 RECIPE = {
-    "imitator": {"linear": 0, "hidden": (24,)},
-    "controller": {"soft_band": 0.1, "horizon": 2.5},
+    "controller": {"soft_band": 0.1, "horizon": 2.5, "local_radius": 0.95},
 }
 
 
