@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 
+from cosim.artifacts import atomic_path
 from cosim.signals import SignalSpec
 
 if TYPE_CHECKING:
@@ -265,12 +265,6 @@ def plot_coverage(recording: Recording, path: str | Path) -> Path:
         ax.set_yticks(range(len(cats)), cats)
         ax.set_xlabel(name + "".join(f"  (dashed: {lim['name']} bounds)" for lim in bounded))
     fig.suptitle("state range visited per category (dashed: limiter bounds)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=100)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path

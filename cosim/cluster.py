@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence
 
+from cosim.artifacts import write_atomic
 from cosim.errors import CosimError, ScenarioError
 
 __all__ = [
@@ -96,16 +97,7 @@ class ShippedFile:
             return target
         if hashlib.sha256(self.data).hexdigest() != self.sha256:
             raise CosimError(f"{self.name}: the shipped bytes do not match their sha256")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{self.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(self.data)
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return target
+        return write_atomic(target, self.data)
 
 
 class _ShipFile:

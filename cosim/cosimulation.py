@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cosim.artifacts import atomic_path
 from cosim.errors import FMUError, ScenarioError
 
 __all__ = ["CosimulationResult", "default_connections", "cosimulate", "write_container_fmu"]
@@ -390,8 +391,8 @@ def write_container_fmu(plant_fmu: str | os.PathLike, controller_fmu: str | os.P
         staged = tmp / "container.fmu"
         (tmp / "unzip").mkdir()
         create_container_fmu(config, tmp / "unzip", staged)
-        out_path.parent.mkdir(parents=True, exist_ok=True)
-        partial = out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")
-        shutil.copyfile(staged, partial)
-        os.replace(partial, out_path)
+        # fmpy renames its archive onto the name it is given, which fails across file systems:
+        # it is built in the temporary folder and copied next to out_path.
+        with atomic_path(out_path) as partial:
+            shutil.copyfile(staged, partial)
     return out_path

@@ -20,6 +20,7 @@ import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from cosim.artifacts import atomic_path
 from cosim.errors import BuildError
 
 __all__ = [
@@ -193,20 +194,15 @@ def build_fmu(
                 )
         if fmi_version == 2:
             md_text = _model_description_fmi2(md_text, c_names)
-        tmp_fmu = out_path.with_name(out_path.name + f".tmp{os.getpid()}")
-        try:
-            with zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as zf:
-                zf.writestr("modelDescription.xml", md_text)
-                zf.write(library, f"binaries/{platform_dir(fmi_version)}/{library.name}")
-                for src in source_paths:
-                    zf.write(src, f"sources/{src.name}")
-                if fmi_version == 3:
-                    zf.writestr("sources/buildDescription.xml",
-                                _build_description_fmi3(model_identifier, c_names, all_defines))
-                for res in resources:
-                    zf.write(res, f"resources/{Path(res).name}")
-            os.replace(tmp_fmu, out_path)
-        finally:
-            if tmp_fmu.exists():
-                tmp_fmu.unlink()
+        with (atomic_path(out_path) as tmp_fmu,
+              zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as zf):
+            zf.writestr("modelDescription.xml", md_text)
+            zf.write(library, f"binaries/{platform_dir(fmi_version)}/{library.name}")
+            for src in source_paths:
+                zf.write(src, f"sources/{src.name}")
+            if fmi_version == 3:
+                zf.writestr("sources/buildDescription.xml",
+                            _build_description_fmi3(model_identifier, c_names, all_defines))
+            for res in resources:
+                zf.write(res, f"resources/{Path(res).name}")
     return out_path
