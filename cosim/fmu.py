@@ -11,24 +11,28 @@ from __future__ import annotations
 import ctypes
 import difflib
 import functools
-import hashlib
 import os
 import shutil
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from cosim.artifacts import hash_file
 from cosim.errors import FMUError, ScenarioError
+
+if TYPE_CHECKING:
+    from cosim.scenario import PlantConfig
 
 __all__ = [
     "FMUVariable",
     "ModelInfo",
     "read_model",
     "require_variables",
+    "plant_parameters",
     "CoSimSession",
     "simulate_me",
 ]
@@ -109,10 +113,7 @@ def _float_or_none(value: Any) -> float | None:
 def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
     from fmpy import read_model_description
 
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
+    sha256 = hash_file(path)
     try:
         md = read_model_description(path, validate=False)
     except Exception as exc:
@@ -140,7 +141,7 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
     step = md.defaultExperiment.stepSize if md.defaultExperiment else None
     return ModelInfo(
         path=Path(path),
-        sha256=digest.hexdigest(),
+        sha256=sha256,
         fmi_version=version,
         name=md.modelName,
         description=md.description or "",
@@ -178,6 +179,16 @@ def require_variables(model: ModelInfo, names: Sequence[str], key: str) -> list[
             )
         found.append(var)
     return found
+
+
+def plant_parameters(plant: PlantConfig, model: ModelInfo) -> dict[str, float]:
+    """The parameter values a session of ``plant`` sets on ``model``: ``plant.parameters``, and
+    ``solver_step`` = ``plant.step_size`` (s, the Co-Simulation internal step) when that is
+    positive and the FMU has the parameter (an FMU without it keeps its own step)."""
+    values = dict(plant.parameters)
+    if plant.step_size > 0 and "solver_step" in model.variables:
+        values["solver_step"] = plant.step_size
+    return values
 
 
 class _Logger:

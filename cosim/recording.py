@@ -27,6 +27,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from cosim.artifacts import atomic_path, collect_versions
 from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, category_counts,
                               find_thresholds, format_balance, name_category, plan_amplitudes,
                               plot_coverage)
@@ -269,16 +270,6 @@ def _require(model, names: Sequence[str], key: str) -> None:
                             key=err.key) from None
 
 
-def _versions() -> dict:
-    import importlib.metadata
-    import platform
-
-    import fmpy
-
-    return {"numpy": np.__version__, "fmpy": fmpy.__version__, "python": platform.python_version(),
-            "cosim": importlib.metadata.version("cosim")}
-
-
 def _reuse_key(fmu_sha256: str, plant: PlantConfig, excitation: ExcitationConfig, interface: str,
                seed: int) -> str:
     # The FMU enters by content, not path; workers and the test split do not change the data.
@@ -349,7 +340,7 @@ def record_excitation(
     """
     from tqdm.auto import tqdm
 
-    from cosim.fmu import read_model
+    from cosim.fmu import plant_parameters, read_model
     from cosim.plants import resolve_fmu
 
     out_path = Path(out_path)
@@ -379,9 +370,8 @@ def record_excitation(
     read = list(dict.fromkeys([*plant.states, *plant.outputs,
                                *[lim.variable for lim in plant.limiters if not lim.activity],
                                *[lim.activity for lim in plant.limiters if lim.activity]]))
-    parameters = dict(plant.parameters)
-    if plant.step_size > 0 and interface == "cs" and "solver_step" in model.variables:
-        parameters["solver_step"] = plant.step_size
+    # solver_step is the Co-Simulation internal step: Model Exchange runs take CVode's own.
+    parameters = plant_parameters(plant, model) if interface == "cs" else dict(plant.parameters)
     job = _Job(path=path, interface=interface, inputs=tuple(plant.inputs), read=tuple(read), ts=plant.ts,
                duration=excitation.duration, parameters=tuple(sorted(parameters.items())),
                rest=tuple(float(np.clip(0.0, lo, hi)) for lo, hi in zip(plant.input_min, plant.input_max)),
@@ -430,7 +420,7 @@ def record_excitation(
         "format": FORMAT, "reuse_key": key, "fmu": path, "fmu_sha256": model.sha256,
         "fmi_version": model.fmi_version, "interface": interface, "ts": plant.ts,
         "duration": excitation.duration, "seed": seed, "scenario_hash": scenario_hash,
-        "versions": _versions(), "plant": dataclasses.asdict(plant), "excitation": dataclasses.asdict(excitation),
+        "versions": collect_versions(), "plant": dataclasses.asdict(plant), "excitation": dataclasses.asdict(excitation),
         "limiters": [dataclasses.asdict(lim) for lim in plant.limiters], "selection": selection,
         "target_runs_per_category": None if excitation.amplitudes else excitation.runs_per_category,
         "planned_categories": [planned[i] for i in kept],
@@ -467,7 +457,6 @@ def record_excitation(
 def save_recording(recording: Recording, path: str | Path) -> Path:
     """Write ``recording`` to ``path`` (.npz, per-run arrays and a JSON ``meta`` entry) atomically."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(recording.meta)
     meta.update(format=FORMAT, input_names=list(recording.input_names),
                 state_names=list(recording.state_names), output_names=list(recording.output_names),
@@ -477,16 +466,8 @@ def save_recording(recording: Recording, path: str | Path) -> Path:
     for i, run in enumerate(recording.runs):
         for name in ("t", "u", "x", "y", "active"):
             arrays[f"run{i:05d}_{name}"] = np.asarray(getattr(run, name))
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp:
+        np.savez(tmp, **arrays)
     return path
 
 

@@ -119,12 +119,9 @@ def close_sessions() -> None:
 
 
 def _base_parameters(path: str, plant: PlantConfig) -> tuple[tuple[str, float], ...]:
-    from cosim.fmu import read_model
+    from cosim.fmu import plant_parameters, read_model
 
-    base = dict(plant.parameters)
-    if plant.step_size > 0 and "solver_step" in read_model(path).variables:
-        base["solver_step"] = plant.step_size
-    return tuple(sorted(base.items()))
+    return tuple(sorted(plant_parameters(plant, read_model(path)).items()))
 
 
 def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.ndarray,

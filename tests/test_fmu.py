@@ -1,6 +1,7 @@
 """cosim.fmu: model descriptions, the Co-Simulation session (reset instead of re-instantiation,
 errors naming the FMI function with the FMU's log) and Model Exchange runs."""
 
+import dataclasses
 import hashlib
 import math
 
@@ -8,8 +9,9 @@ import numpy as np
 import pytest
 
 from cosim.errors import FMUError, ScenarioError
-from cosim.fmu import CoSimSession, read_model, require_variables, simulate_me
+from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables, simulate_me
 from cosim.plants import build_plant
+from cosim.scenario import PlantConfig
 
 TS = 0.01
 
@@ -52,6 +54,19 @@ def test_require_variables_names_key_and_nearest(fmus):
     with pytest.raises(ScenarioError) as info:
         require_variables(model, ["phi", "omgea"], "plant.states")
     assert info.value.key == "plant.states[1]" and "omega" in str(info.value)
+
+
+def test_plant_parameters_add_the_solver_step_where_the_fmu_has_it(fmus):
+    model = read_model(fmus["SaturationLink", 3])
+    plant = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",),
+                        input_min=(-1.0,), input_max=(1.0,), ts=TS, parameters={"k": 2.0})
+    assert plant_parameters(plant, model) == {"k": 2.0}  # step_size 0: the FMU keeps its step
+    fine = dataclasses.replace(plant, step_size=1e-4, parameters={"k": 2.0, "solver_step": 1e-3})
+    assert plant_parameters(fine, model) == {"k": 2.0, "solver_step": 1e-4}
+    foreign = dataclasses.replace(model, variables={n: v for n, v in model.variables.items()
+                                                    if n != "solver_step"})
+    assert plant_parameters(dataclasses.replace(fine, parameters={"k": 2.0}), foreign) == {"k": 2.0}
+    assert plant.parameters == {"k": 2.0}  # the plant's own table is left alone
 
 
 @pytest.mark.parametrize("version", [2, 3])
