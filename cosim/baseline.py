@@ -62,8 +62,6 @@ def _open_model_exchange(fmu_path: str, md, unzipdir: str, fmi_version: int):
     cls = FMU2Model if fmi_version == 2 else FMU3Model
     kwargs = dict(guid=md.guid, unzipDirectory=unzipdir,
                   modelIdentifier=md.modelExchange.modelIdentifier, instanceName="linearize")
-    if fmi_version == 3:
-        kwargs["instantiationToken"] = kwargs.pop("guid")
     return cls(**kwargs)
 
 

@@ -78,10 +78,11 @@ def test_design_baseline_given_model_and_explicit_weights():
     assert design_baseline(_plant(), heavy, val).K[0, 3] > design.K[0, 3]
 
 
-def test_linearized_hydraulic_drive_fmu_matches_plants_md():
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_linearized_hydraulic_drive_fmu_matches_plants_md(fmi_version):
     from cosim.plants import resolve_fmu
 
-    path = resolve_fmu("HydraulicDrive", fmi_version=2)
+    path = resolve_fmu("HydraulicDrive", fmi_version=fmi_version)
     a, b = linearize_fmu(path, STATES, ("u",))
     # plants.md's rounded coefficients (5833.3, 11.14) to their rounding
     np.testing.assert_allclose(a, A_HD, rtol=1e-4, atol=1e-9)
