@@ -126,12 +126,12 @@ def is_temporary(path: str | os.PathLike) -> bool:
     return name.startswith(".") and _TMP_TAG in name
 
 
-def collect_versions() -> dict[str, str]:
+def collect_versions(*extra: str) -> dict[str, str]:
     """Versions of Python and of the packages artifacts depend on (cosim, numpy, scipy, fmpy,
-    torch, onnx, onnxruntime, control; those installed), read from the package metadata so that
-    nothing, torch least of all, is imported."""
+    torch, onnx, onnxruntime, control, then the ``extra`` distribution names; those installed),
+    read from the package metadata so that nothing, torch least of all, is imported."""
     versions = {"python": platform.python_version()}
-    for name in _VERSIONED:
+    for name in dict.fromkeys((*_VERSIONED, *extra)):
         try:
             versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:

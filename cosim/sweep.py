@@ -22,7 +22,6 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from cosim.artifacts import atomic_path, collect_versions, jsonable, write_json
 from cosim.cluster import ShippedFile, make_executor, run_tasks
 from cosim.errors import CosimError, ScenarioError
 from cosim.metrics import band_label
@@ -244,55 +244,12 @@ def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
     axes[1, 1].set_ylabel(f"network settling {band_label(band)} (s)")
     fig.suptitle(f"{result.x0.shape[0]} variations of {', '.join(result.parameter_names) or 'the initial state'}")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=100, format="png")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=100, format="png")
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
     return path
-
-
-def _versions() -> dict:
-    import importlib.metadata
-    import platform
-
-    out = {"python": platform.python_version()}
-    for name in ("cosim", "numpy", "fmpy", "onnxruntime", "dask", "distributed"):
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            out[name] = ""
-    return out
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, (np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    return obj
-
-
-def _write_json(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(obj), f, indent=1, sort_keys=True)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _initial_box(scenario: Scenario, initial: str) -> tuple[np.ndarray, np.ndarray]:
@@ -411,7 +368,7 @@ def run_sweep(
 
     out = Path(out_dir) if out_dir is not None else scenario.run_dir / "sweep"
     doc = {"format": FORMAT, "scenario": scenario.name, "scenario_hash": scenario.hash,
-           "seed": seed, "versions": _versions(), "fmu_sha256": model.sha256,
+           "seed": seed, "versions": collect_versions("dask", "distributed"), "fmu_sha256": model.sha256,
            "network": str(controller_onnx) if not callable(controller_onnx) else repr(controller_onnx),
            "lqr_gain": gain.tolist(), "duration": duration, "ts": plant.ts,
            "bands": list(setup.bands), "initial": initial or cfg.initial,
@@ -425,20 +382,14 @@ def run_sweep(
                            "network": metrics["network"][i], "lqr": metrics["lqr"][i]}
                           for i in range(n)]}
     result.json_path = out / "sweep.json"
-    _write_json(doc, result.json_path)
+    write_json(result.json_path, jsonable(doc), indent=1, sort_keys=True)
     arrays = {"x0": x0, "parameters": params}
     for label in _LABELS:
         for b in setup.bands:
             arrays[f"{label}_settling_{band_label(b).rstrip('%')}"] = result.settling(label, b)
         arrays[f"{label}_overshoot"] = result.values(label, "overshoot")
-    fd, tmp = tempfile.mkstemp(prefix=".sweep.npz.", suffix=".npz", dir=out)
-    os.close(fd)
-    try:
+    with atomic_path(out / "sweep.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, out / "sweep.npz")
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     if plot:
         result.plot_path = plot_sweep(result, out / "sweep.png")
     return result

@@ -109,6 +109,10 @@ def test_collect_versions_reads_metadata_without_importing_torch():
     assert versions["torch"].split("+")[0] == torch.__version__.split("+")[0]
     assert {"python", "cosim", "fmpy", "onnx", "onnxruntime", "scipy"} <= set(versions)
     assert versions == collect_versions()
+    import dask
+
+    assert collect_versions("dask", "numpy")["dask"] == dask.__version__
+    assert "no-such-distribution" not in collect_versions("no-such-distribution")
 
 
 def test_write_atomic_returns_the_path_and_creates_folders(tmp_path):
