@@ -14,11 +14,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cosim.artifacts import atomic_path, collect_versions, hash_file, jsonable, write_json
 from cosim.errors import ScenarioError, TrainingError
 from cosim.metrics import band_label
 from cosim.scenario import ControllerConfig, PlantConfig, Scenario, ValidationConfig
@@ -164,21 +163,10 @@ def _save_imitator(model: Imitator, source: Path, path: Path, extra: dict) -> Pa
     ckpt["meta"] = {**ckpt.get("meta", {}), "adaptation": json.loads(json.dumps(extra, default=str))}
     ckpt["metrics"] = {**ckpt.get("metrics", {}), "adaptation": extra["imitator"]}
     ckpt["fingerprint"] = f"adapted:{extra['source_sha256']}:{extra['overrides_key']}"
-    _torch_save_atomic(ckpt, path)
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
     load_imitator(path)  # fails loudly here, not in the next stage, if the format drifted
     return path
-
-
-def _torch_save_atomic(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,29 +296,6 @@ def _overrides_key(overrides: Mapping[str, float]) -> str:
     return ",".join(f"{k}={overrides[k]:g}" for k in sorted(overrides))
 
 
-def _write_json(obj: dict, path: Path) -> None:
-    def clean(v):
-        if isinstance(v, dict):
-            return {str(k): clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        if isinstance(v, (float, np.floating)):
-            return float(v) if math.isfinite(v) else None
-        if isinstance(v, np.integer):
-            return int(v)
-        return v
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(clean(obj), f, indent=1, sort_keys=True)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def adapt_plant(
     scenario: Scenario,
     overrides: Mapping[str, float],
@@ -413,14 +378,15 @@ def adapt_plant(
         learning_rate=rate_factor * s.controller.learning_rate, seed=s.seed, progress=progress)
 
     extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
-             "source_sha256": hashlib.sha256(src_imitator.read_bytes()).hexdigest(),
+             "source_sha256": hash_file(src_imitator),
              "imitator": imitator_metrics}
     imitator_path = _save_imitator(tuned_imitator, src_imitator, out / "imitator.pt", extra)
     tuned.info = {**tuned.info, "adaptation": {**extra, "controller": controller_metrics}}
     controller_path = out / "controller.pt"
     ckpt = torch.load(src_controller, map_location="cpu", weights_only=False)
-    _torch_save_atomic({"format": ckpt["format"], "spec": tuned.spec(), "state_dict": tuned.state_dict(),
-                        "info": tuned.info, "history": ckpt.get("history", [])}, controller_path)
+    with atomic_path(controller_path) as tmp:
+        torch.save({"format": ckpt["format"], "spec": tuned.spec(), "state_dict": tuned.state_dict(),
+                    "info": tuned.info, "history": ckpt.get("history", [])}, tmp)
     load_controller(controller_path)
     low, high = initial_ranges(plant, s.controller, s.validation)
     onnx_path = export_onnx(tuned, out / "controller.onnx", input_names=("state",),
@@ -454,11 +420,11 @@ def adapt_plant(
               "imitator": imitator_metrics, "controller": controller_metrics,
               "quality": quality, "x0": x0s.tolist(), "duration": s.validation.duration,
               "lqr_gain": np.atleast_2d(gain).tolist(), "lqr_gain_redesigned": gain_new.tolist(),
-              "versions": {"torch": torch.__version__, "numpy": np.__version__},
+              "versions": collect_versions(),
               "sources": {"imitator": str(src_imitator), "controller": str(src_controller)},
               "wall_s": time.perf_counter() - t_start}
     json_path = out / "adaptation.json"
-    _write_json(report, json_path)
+    write_json(json_path, jsonable(report), indent=1, sort_keys=True)
     return AdaptationResult(overrides=overrides, out_dir=out, imitator_path=imitator_path,
                             controller_path=controller_path, controller_onnx=Path(onnx_path),
                             json_path=json_path, report=report)

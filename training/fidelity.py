@@ -11,8 +11,6 @@ growing structures and judges each by this fidelity.
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -20,6 +18,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from cosim.artifacts import atomic_path
 from cosim.errors import DatasetError, TrainingError
 from training.structure import grow_structure, resolve_structure
 
@@ -245,13 +244,7 @@ def plot_fidelity(model, recording, runs: Sequence[int], out_dir: str | Path) ->
         axes[n_x].set_xlabel("t (s)")
         fig.suptitle(f"{label}: run {i} ({run.category}), free run from x[0]")
         path = out_dir / ("fidelity-linear.png" if label == "linear zone" else "fidelity-limiters.png")
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".png", dir=out_dir)
-        os.close(fd)
-        try:
+        with atomic_path(path) as tmp:
             fig.savefig(tmp, dpi=110)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
         written.append(path)
     return written

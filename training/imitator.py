@@ -18,9 +18,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
-import platform
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import DatasetError, TrainingError
 from training.initial_weights import (
     build_structured_start,
@@ -191,13 +189,6 @@ def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndar
             getattr(model, f"{name}_high").copy_(torch.as_tensor(a.max(axis=0)))
 
 
-def _versions() -> dict:
-    import cosim
-
-    return {"python": platform.python_version(), "torch": str(torch.__version__),
-            "numpy": str(np.__version__), "cosim": str(cosim.__version__)}
-
-
 def _hash_data(pairs) -> str:
     h = hashlib.sha256()
     for a in (pairs.x_train, pairs.y_train, pairs.x_test, pairs.y_test):
@@ -209,15 +200,8 @@ def _hash_data(pairs) -> str:
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _load(path: Path) -> dict:
@@ -429,7 +413,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                           "input": list(pairs.input_names[n_state:]) if pairs.mode == "state"
                           else list(pairs.input_names[:n_input]),
                           "output": list(pairs.output_names)},
-                "meta": meta, "versions": _versions(), "history": history, **extra}
+                "meta": meta, "versions": collect_versions(), "history": history, **extra}
 
     n, batch = len(s), max(1, min(config.batch_size, len(s)))
     bar = None
