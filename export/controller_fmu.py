@@ -17,8 +17,8 @@ validation must find no problem.
 
 from __future__ import annotations
 
+import hashlib
 import json
-import os
 import re
 import string
 import tempfile
@@ -30,7 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import ExportError, ExportMismatchError
+from export.network import onnx_metadata
 
 __all__ = [
     "TOLERANCE",
@@ -48,30 +50,6 @@ TOLERANCE = {"float32": 1e-5, "float64": 1e-12}
 _TEMPLATES = Path(__file__).resolve().parent / "templates"
 _RUNTIME_FILES = ("model.h", "instance.c", "solver.c")
 _IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
-
-
-def _metadata(model) -> dict:
-    out = {}
-    for entry in model.metadata_props:
-        try:
-            out[entry.key] = json.loads(entry.value)
-        except json.JSONDecodeError:
-            out[entry.key] = entry.value
-    return out
-
-
-def _versions() -> dict:
-    import platform
-
-    import fmpy
-    import onnx
-    import onnxruntime
-
-    import cosim
-
-    return {"python": platform.python_version(), "numpy": np.__version__,
-            "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
-            "fmpy": fmpy.__version__, "cosim": getattr(cosim, "__version__", "")}
 
 
 def _role_names(variables: dict, role: str) -> list[tuple[str, str]]:
@@ -95,7 +73,7 @@ def controller_variables(model, network, input_names=None, output_names=None):
     takes ``output`` and ``reference`` takes ``<reference>_ref``. A reference input is always
     ``<name>_ref``, so it never shadows the state of the same name.
     """
-    variables = _metadata(model).get("cosim.variables", {}) or {}
+    variables = onnx_metadata(model).get("cosim.variables", {}) or {}
     if not isinstance(variables, dict):
         variables = {}
     plant_roles = "input" in variables
@@ -331,8 +309,6 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
     ``ExportMismatchError`` when the FMU and onnxruntime disagree beyond ``TOLERANCE``,
     ``BuildError`` when compiling fails. Writes atomically; returns ``out_path``.
     """
-    import hashlib
-
     import onnx
 
     from cosim.packaging import build_fmu
@@ -348,7 +324,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         raise ExportError(f"ONNX file not found: {onnx_path}")
     data = onnx_path.read_bytes()
     model = onnx.load_from_string(data)
-    meta = _metadata(model)
+    meta = onnx_metadata(model)
     network = generate_network_c(model, prefix=f"{model_identifier}_net")
     ins, outs = controller_variables(model, network, input_names, output_names)
     if ts is None:
@@ -386,8 +362,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         (tmp / "controller.onnx").write_bytes(data)
         sources = [runtime / f for f in _RUNTIME_FILES] + [runtime / f"fmi{fmi_version}.c"]
         sources += [tmp / "config.h", tmp / "controller_model.c", tmp / "controller_network.c"]
-        staged = out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp.fmu")
-        try:
+        with atomic_path(out_path) as staged:
             build_fmu(model_identifier, md, sources, staged, fmi_version,
                       resources=[tmp / "controller.onnx"])
             check = check_controller_fmu(staged, onnx_path, input_ranges=input_ranges,
@@ -403,7 +378,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
                       "outputs": [{"name": n, "unit": u} for n, u in outs],
                       "graph_inputs": network.inputs, "graph_outputs": network.outputs,
                       "operators": network.operators, "parity": check,
-                      "exported_with": _versions(),
+                      "exported_with": collect_versions(),
                       **{k[len("cosim."):]: meta[k] for k in ("cosim.scenario_hash",
                          "cosim.seed", "cosim.versions", "cosim.kind") if k in meta}}
             with zipfile.ZipFile(staged, "a", zipfile.ZIP_DEFLATED) as zf:
@@ -414,9 +389,6 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
                 problems = validate_fmu(str(staged))
                 if problems:
                     raise ExportError(f"FMPy finds problems in the controller FMU: {problems}")
-            os.replace(staged, out_path)
-        finally:
-            staged.unlink(missing_ok=True)
     return out_path
 
 

@@ -19,32 +19,18 @@ from __future__ import annotations
 import copy
 import io
 import json
-import os
-import platform
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
+from cosim.artifacts import collect_versions, write_atomic
 from cosim.errors import ExportError, ExportMismatchError
 
-__all__ = ["export_onnx", "export_imitator", "read_onnx_metadata", "check_onnx"]
+__all__ = ["export_onnx", "export_imitator", "read_onnx_metadata", "onnx_metadata", "check_onnx"]
 
 _TOLERANCE = {"float32": 1e-5, "float64": 1e-12}
-
-
-def _versions() -> dict:
-    import onnx
-    import onnxruntime
-    import torch
-
-    import cosim
-
-    return {"python": platform.python_version(), "torch": str(torch.__version__),
-            "onnx": onnx.__version__, "onnxruntime": onnxruntime.__version__,
-            "numpy": np.__version__, "cosim": cosim.__version__}
 
 
 def _draw(ranges: Sequence[tuple[np.ndarray, np.ndarray]], n: int, seed: int) -> list[np.ndarray]:
@@ -156,7 +142,7 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
             f"{max_error:.3g} over {n_check} draws exceeds the tolerance {tolerance:.3g}",
             max_error=max_error, tolerance=tolerance)
     props = {(k if k.startswith("cosim.") else f"cosim.{k}"): v for k, v in (metadata or {}).items()}
-    props.setdefault("cosim.versions", _versions())
+    props.setdefault("cosim.versions", collect_versions())
     props["cosim.check"] = {"n": int(n_check), "max_error": max_error, "tolerance": tolerance,
                             "dtype": dtype, "seed": int(seed)}
     del proto.metadata_props[:]
@@ -168,16 +154,7 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
         onnx.checker.check_model(proto, full_check=True)
     except Exception as err:
         raise ExportError(f"onnx.checker rejects {path.name}: {err}") from err
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(proto.SerializeToString())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, proto.SerializeToString())
 
 
 def export_imitator(model, path: str | Path, *, units: dict[str, str] | None = None,
@@ -204,7 +181,7 @@ def export_imitator(model, path: str | Path, *, units: dict[str, str] | None = N
              "cosim.scenario_hash": info.get("scenario_hash", meta.get("scenario_hash", "")),
              "cosim.seed": info.get("seed")}
     if "versions" in info:
-        props["cosim.versions"] = {**_versions(), "training": info["versions"]}
+        props["cosim.versions"] = {**collect_versions(), "training": info["versions"]}
     props.update(metadata or {})
     return export_onnx(model, path, input_names=("state", "input"), output_names=("next_state",),
                        metadata=props, **kwargs)
@@ -222,6 +199,12 @@ def read_onnx_metadata(path: str | Path) -> dict:
         proto = onnx.load(str(path), load_external_data=False)
     except Exception as err:
         raise ExportError(f"cannot read ONNX file {path}: {err}") from err
+    return onnx_metadata(proto)
+
+
+def onnx_metadata(proto) -> dict:
+    """The metadata props of a loaded ``onnx.ModelProto``, JSON values decoded (a value that is
+    not JSON stays a string)."""
     out = {}
     for entry in proto.metadata_props:
         try:
