@@ -107,6 +107,34 @@ def test_training_is_deterministic_for_a_seed(tmp_path):
         assert torch.equal(va, vb), k
 
 
+def test_interrupted_training_resumes_to_the_same_controller(tmp_path):
+    cfg = _config(epochs=6, warm_start="lqr")
+    kw = dict(seed=5, progress=False, lqr_gain=[[0.5]])
+    whole = train_controller(SaturationStandIn(), SAT, cfg, ValidationConfig(),
+                             out_dir=tmp_path / "whole", **kw)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(epoch, loss):
+        if epoch == 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train_controller(SaturationStandIn(), SAT, cfg, ValidationConfig(),
+                         out_dir=tmp_path / "cut", callback=stop_after_two, **kw)
+    assert (tmp_path / "cut" / "controller-checkpoint.pt").is_file()
+    seen = []
+    resumed = train_controller(SaturationStandIn(), SAT, cfg, ValidationConfig(),
+                               out_dir=tmp_path / "cut", callback=lambda e, l: seen.append(e), **kw)
+    assert seen == [3, 4, 5]  # only the epochs the interruption lost are trained again
+    # Bit-identical: the checkpoint holds the optimizer, schedule and random stream as well.
+    for (k, va), vb in zip(whole.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(va, vb), k
+    assert resumed.best_epoch == whole.best_epoch
+    assert not (tmp_path / "cut" / "controller-checkpoint.pt").exists()
+
+
 def test_trained_controller_settles_the_stand_in(tmp_path):
     res = train_controller(SaturationStandIn(), SAT, _config(epochs=15, warm_start="none"),
                            ValidationConfig(), out_dir=tmp_path, progress=False)

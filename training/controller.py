@@ -50,6 +50,7 @@ __all__ = [
 
 FORMAT = "cosim.controller/1"
 FINAL_NAME = "controller.pt"
+CHECKPOINT_NAME = "controller-checkpoint.pt"
 _ACTIVATIONS = {"leaky_relu": lambda: nn.LeakyReLU(0.01), "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -356,6 +357,34 @@ def _save_atomic(obj: dict, path: Path) -> None:
         raise
 
 
+def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
+    """sha256 of everything that decides the training, so a checkpoint is only resumed by the
+    very training that wrote it."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(json.dumps([dataclasses.asdict(config), dataclasses.asdict(plant), seed,
+                         np.asarray(low).tolist(), np.asarray(high).tolist(),
+                         None if lqr_gain is None else np.asarray(lqr_gain).tolist()],
+                        sort_keys=True, default=str).encode())
+    for m in members:
+        for name, tensor in sorted(m.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _load_checkpoint(path: Path, key: str) -> dict | None:
+    """The training checkpoint at ``path`` if it was written by the same training, else None."""
+    if not path.is_file():
+        return None
+    try:
+        ckpt = torch.load(path, weights_only=False)
+    except Exception:
+        return None
+    return ckpt if isinstance(ckpt, dict) and ckpt.get("key") == key else None
+
+
 def load_controller(path: str | Path) -> Controller:
     """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta."""
     path = Path(path)
@@ -413,6 +442,8 @@ def train_controller(
     seed: int = 0,
     meta: dict | None = None,
     progress: bool = True,
+    resume: bool = True,
+    callback: Callable[[int, float], None] | None = None,
 ) -> ControllerResult:
     """Train a controller by backpropagation through time through the frozen ``imitator``.
 
@@ -427,6 +458,10 @@ def train_controller(
     ``config.grad_clip``. With ``warm_start="lqr"`` the controller first fits u = clip(-K x) for
     ``lqr_gain`` K (n_u, n_x). The epoch of lowest held-out loss is kept, saved to
     ``out_dir/controller.pt`` (atomic, with the config, names, seed, versions and ``meta``).
+    After every epoch the whole training state goes to ``out_dir/controller-checkpoint.pt``; with
+    ``resume`` an interrupted training with the same inputs (config, seed, ranges, imitators)
+    continues from there and ends where an uninterrupted one would. ``callback(epoch,
+    holdout_loss)`` is called after each epoch (and may raise to stop the training).
     """
     t_start = time.perf_counter()
     if config.mode not in ("regulation", "tracking"):
@@ -465,13 +500,17 @@ def train_controller(
     else:
         r_train = r_hold = None
 
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    key = _training_key(config, plant, seed, low, high, members, lqr_gain)
+    ckpt = _load_checkpoint(ckpt_path, key) if resume else None
     warm_err = None
-    if config.warm_start == "lqr":
-        if lqr_gain is None:
-            raise TrainingError("warm_start = 'lqr' needs the LQR gain (lqr_gain)")
-        warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=g_train)
-    elif config.warm_start != "none":
+    if config.warm_start not in ("lqr", "none"):
         raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")
+    if config.warm_start == "lqr" and lqr_gain is None:
+        raise TrainingError("warm_start = 'lqr' needs the LQR gain (lqr_gain)")
+    # A resumed training takes the weights the warm start led to from its checkpoint.
+    if config.warm_start == "lqr" and ckpt is None:
+        warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=g_train)
 
     steps = max(1, int(round(config.horizon / plant.ts)))
     out_idx = plant.states.index(plant.outputs[0])
@@ -511,14 +550,25 @@ def train_controller(
         penalty = stability_penalty().detach().item() if local else 0.0
         return sum(losses) / len(losses) + penalty
 
-    best_loss = holdout_loss()
-    best_state = {k: v.clone() for k, v in controller.state_dict().items()}
-    best_epoch = -1
-    history: list[dict] = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
-                            "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
+    start_epoch = 0
+    if ckpt is not None:
+        controller.load_state_dict(ckpt["controller"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        g_train.set_state(ckpt["generator"])
+        best_loss, best_epoch, best_state = ckpt["best_loss"], ckpt["best_epoch"], ckpt["best_state"]
+        history, warm_err = ckpt["history"], ckpt["warm_start_error"]
+        start_epoch = ckpt["epoch"] + 1
+    else:
+        best_loss = holdout_loss()
+        best_state = {k: v.clone() for k, v in controller.state_dict().items()}
+        best_epoch = -1
+        history = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
+                    "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
     from tqdm import tqdm
 
-    bar = tqdm(range(config.epochs), desc="controller", disable=not progress, leave=False)
+    bar = tqdm(range(start_epoch, config.epochs), desc="controller", disable=not progress,
+               leave=False, initial=start_epoch, total=config.epochs)
     for epoch in bar:
         perm = torch.randperm(config.n_train, generator=g_train)
         running = 0.0
@@ -548,6 +598,13 @@ def train_controller(
             best_loss, best_epoch = h_loss, epoch
             best_state = {k: v.clone() for k, v in controller.state_dict().items()}
         bar.set_postfix(train=f"{running / n_batches:.4g}", holdout=f"{h_loss:.4g}")
+        _save_atomic({"key": key, "epoch": epoch, "controller": controller.state_dict(),
+                      "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                      "generator": g_train.get_state(), "best_loss": best_loss,
+                      "best_epoch": best_epoch, "best_state": best_state, "history": history,
+                      "warm_start_error": warm_err}, ckpt_path)
+        if callback is not None:
+            callback(epoch, h_loss)
     controller.load_state_dict(best_state)
     radii = None
     if not tracking:
@@ -567,6 +624,7 @@ def train_controller(
     path = out_dir / FINAL_NAME
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
                   "info": controller.info, "history": history}, path)
+    ckpt_path.unlink(missing_ok=True)
     return ControllerResult(model=controller, path=path, history=history, best_epoch=best_epoch,
                             best_holdout_loss=best_loss, warm_start_error=warm_err,
                             train_time_s=train_time)
