@@ -32,7 +32,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import ExportError, ExportMismatchError
-from export.network import onnx_metadata
+from export.network import decode_onnx_metadata
 
 __all__ = [
     "TOLERANCE",
@@ -73,7 +73,7 @@ def controller_variables(model, network, input_names=None, output_names=None):
     takes ``output`` and ``reference`` takes ``<reference>_ref``. A reference input is always
     ``<name>_ref``, so it never shadows the state of the same name.
     """
-    variables = onnx_metadata(model).get("cosim.variables", {}) or {}
+    variables = decode_onnx_metadata(model).get("cosim.variables", {}) or {}
     if not isinstance(variables, dict):
         variables = {}
     plant_roles = "input" in variables
@@ -324,7 +324,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         raise ExportError(f"ONNX file not found: {onnx_path}")
     data = onnx_path.read_bytes()
     model = onnx.load_from_string(data)
-    meta = onnx_metadata(model)
+    meta = decode_onnx_metadata(model)
     network = generate_network_c(model, prefix=f"{model_identifier}_net")
     ins, outs = controller_variables(model, network, input_names, output_names)
     if ts is None:

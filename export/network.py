@@ -28,7 +28,13 @@ import numpy as np
 from cosim.artifacts import collect_versions, write_atomic
 from cosim.errors import ExportError, ExportMismatchError
 
-__all__ = ["export_onnx", "export_imitator", "read_onnx_metadata", "onnx_metadata", "check_onnx"]
+__all__ = [
+    "export_onnx",
+    "export_imitator",
+    "read_onnx_metadata",
+    "decode_onnx_metadata",
+    "check_onnx",
+]
 
 _TOLERANCE = {"float32": 1e-5, "float64": 1e-12}
 
@@ -199,10 +205,10 @@ def read_onnx_metadata(path: str | Path) -> dict:
         proto = onnx.load(str(path), load_external_data=False)
     except Exception as err:
         raise ExportError(f"cannot read ONNX file {path}: {err}") from err
-    return onnx_metadata(proto)
+    return decode_onnx_metadata(proto)
 
 
-def onnx_metadata(proto) -> dict:
+def decode_onnx_metadata(proto) -> dict:
     """The metadata props of a loaded ``onnx.ModelProto``, JSON values decoded (a value that is
     not JSON stays a string)."""
     out = {}
