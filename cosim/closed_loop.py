@@ -11,16 +11,15 @@ Time grid (docs/design.md): ``t[k] = k ts``; ``x`` and ``y`` at t[k], ``u[k]`` h
 
 from __future__ import annotations
 
-import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
+from cosim.artifacts import atomic_path, jsonable, write_json
 from cosim.errors import ExportError, ScenarioError
 from cosim.metrics import band_label, compute_metrics
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
@@ -122,14 +121,6 @@ class ClosedLoopResult:
         return out
 
 
-def _session_parameters(plant: PlantConfig, parameters: dict | None, variables) -> dict:
-    merged = dict(plant.parameters)
-    if plant.step_size > 0 and "solver_step" in variables:
-        merged["solver_step"] = plant.step_size
-    merged.update(parameters or {})
-    return merged
-
-
 def run_closed_loop(
     fmu_path: str | os.PathLike,
     plant: PlantConfig,
@@ -150,7 +141,7 @@ def run_closed_loop(
     start values; ``duration`` s; ``parameters`` override ``plant.parameters``. The control is
     clipped to the actuator limits before it reaches the FMU.
     """
-    from cosim.fmu import CoSimSession, read_model, require_variables
+    from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables
 
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
     batch, n_x = x0s.shape
@@ -167,7 +158,7 @@ def run_closed_loop(
                                *[lim.activity or lim.variable for lim in plant.limiters]]))
     cols_x = [read.index(v) for v in plant.states]
     cols_y = [read.index(v) for v in plant.outputs]
-    params = _session_parameters(plant, parameters, model.variables)
+    params = {**plant_parameters(plant, model), **(parameters or {})}
     steps = int(round(duration / plant.ts))
     if steps < 1:
         raise ScenarioError(f"duration {duration} s is shorter than one sample", "validation.duration")
@@ -228,33 +219,6 @@ def draw_initial_states(low, high, n: int, seed: int) -> np.ndarray:
     low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
     rng = np.random.default_rng([int(seed), 0x5EED_7E57])
     return low + (high - low) * rng.random((int(n), low.size))
-
-
-def _finite_or_none(obj):
-    """JSON-ready copy: infinite and NaN floats become None (strict JSON has neither)."""
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite_or_none(v) for v in obj]
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
-def _write_json_atomic(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_finite_or_none(obj), f, indent=1, sort_keys=True)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _summarize(net: list[dict], lqr: list[dict], bands: Sequence[float]) -> dict:
@@ -329,15 +293,11 @@ def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLi
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
     return path
 
 
@@ -411,19 +371,13 @@ def validate_closed_loop(
     }
     if isinstance(network, OnnxController):
         result["network_onnx"] = str(network.path)
-    _write_json_atomic(result, out_dir / "validation.json")
+    write_json(out_dir / "validation.json", jsonable(result), indent=1, sort_keys=True)
     arrays = {"t": runs["network"].t, "x0": x0s}
     for label, r in runs.items():
         arrays.update({f"{label}_x": r.x, f"{label}_y": r.y, f"{label}_u": r.u,
                        f"{label}_active": r.active})
-    fd, tmp = tempfile.mkstemp(prefix="validation.npz.", suffix=".npz", dir=out_dir)
-    os.close(fd)
-    try:
+    with atomic_path(out_dir / "validation.npz") as tmp:
         np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, out_dir / "validation.npz")
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     if plot:
         plot_closed_loop(runs, out_dir / "closed_loop.png", index=0,
                          title=f"from {x_test[0].tolist()}: network vs LQR")

@@ -16,9 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import platform
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
@@ -338,23 +336,9 @@ def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 150
     return err
 
 
-def _versions() -> dict:
-    import cosim
-
-    return {"python": platform.python_version(), "torch": torch.__version__,
-            "numpy": np.__version__, "cosim": getattr(cosim, "__version__", "")}
-
-
 def _save_atomic(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
@@ -618,7 +602,7 @@ def train_controller(
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
         "train_time_s": train_time, "n_imitators": len(members), "local_radius": radii,
-        "versions": _versions(),
+        "versions": collect_versions(),
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
