@@ -91,13 +91,14 @@ def test_adaptation_records_and_evaluates_the_changed_plant(trained, tmp_path):
     assert "k=1.2" in text and "before" in text and "after" in text
 
 
-def test_fine_tuning_keeps_the_start_when_nothing_improves(trained):
+def test_fine_tuning_keeps_the_start_when_nothing_improves(trained, tmp_path):
     sc = trained
     rec = load_recording(sc.run_dir / "record" / "recording.npz")
     pairs = make_pairs(rec, mode="state", test_fraction=0.25, seed=1)
     imitator = load_imitator(sc.run_dir / "imitator" / "imitator.pt")
     # a learning rate of zero cannot improve anything: the start is kept, weights unchanged
-    tuned, metrics = fine_tune_imitator(imitator, pairs, epochs=2, learning_rate=0.0, lbfgs=False)
+    config = dataclasses.replace(sc.imitator, epochs=2, learning_rate=0.0, lbfgs=False)
+    tuned, metrics = fine_tune_imitator(imitator, pairs, config, out_dir=tmp_path, n_sat=1, n_lin=0)
     assert metrics["best_epoch"] == 0 and metrics["test_loss_after"] == metrics["test_loss_before"]
     for a, b in zip(imitator.state_dict().values(), tuned.state_dict().values()):
         assert torch.equal(a, b)

@@ -135,6 +135,50 @@ def test_interrupted_training_resumes_to_the_same_controller(tmp_path):
     assert not (tmp_path / "cut" / "controller-checkpoint.pt").exists()
 
 
+def test_training_from_an_initial_controller(tmp_path):
+    """``initial`` replaces building and warm start: the start is history[0], the imitator stays
+    frozen, and a checkpoint of one start is not resumed by a training from another."""
+    cfg = _config(epochs=4, warm_start="lqr")
+    first = train_controller(SaturationStandIn(), SAT, cfg, ValidationConfig(), lqr_gain=[[0.5]],
+                             out_dir=tmp_path / "first", seed=2, progress=False)
+    start = {k: v.clone() for k, v in first.model.state_dict().items()}
+    imitator = SaturationStandIn()
+    fine = dataclasses.replace(cfg, epochs=3, learning_rate=1e-3)
+    kw = dict(initial=first.model, seed=2, progress=False)
+    a = train_controller(imitator, SAT, fine, ValidationConfig(), out_dir=tmp_path / "a", **kw)
+    assert all(not p.requires_grad for p in imitator.parameters())
+    for k, v in first.model.state_dict().items():
+        assert torch.equal(v, start[k]), k  # the initial controller is copied, not trained
+    # the start's held-out loss is the one the first training ended on (same imitator and
+    # draws; rel 1e-12: equal but for float summation order)
+    assert a.history[0]["holdout_loss"] == pytest.approx(first.best_holdout_loss, rel=1e-12)
+    assert a.warm_start_error is None and a.best_holdout_loss <= a.history[0]["holdout_loss"]
+
+    class Stop(Exception):
+        pass
+
+    def stop(epoch, loss):
+        raise Stop
+
+    with pytest.raises(Stop):
+        train_controller(SaturationStandIn(), SAT, fine, ValidationConfig(), out_dir=tmp_path / "b",
+                         callback=stop, **kw)
+    other = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], hidden=(8,))
+    seen = []
+    train_controller(SaturationStandIn(), SAT, fine, ValidationConfig(), out_dir=tmp_path / "b",
+                     initial=other, seed=2, progress=False, callback=lambda e, l: seen.append(e))
+    assert seen == [0, 1, 2]  # another start: the checkpoint is not resumed
+    seen.clear()
+    with pytest.raises(Stop):
+        train_controller(SaturationStandIn(), SAT, fine, ValidationConfig(), out_dir=tmp_path / "c",
+                         callback=stop, **kw)
+    resumed = train_controller(SaturationStandIn(), SAT, fine, ValidationConfig(),
+                               out_dir=tmp_path / "c", callback=lambda e, l: seen.append(e), **kw)
+    assert seen == [1, 2]  # the same start resumes after its first epoch, to the same weights
+    for (k, va), vb in zip(a.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(va, vb), k
+
+
 def test_trained_controller_settles_the_stand_in(tmp_path):
     res = train_controller(SaturationStandIn(), SAT, _config(epochs=15, warm_start="none"),
                            ValidationConfig(), out_dir=tmp_path, progress=False)

@@ -123,6 +123,27 @@ def test_same_seed_same_result_other_seed_other_result(pairs, tmp_path):
     assert not states_equal(a.model, c.model)
 
 
+def test_training_from_a_given_imitator_keeps_its_normalization(recording, pairs, tmp_path):
+    cfg = dataclasses.replace(SHORT, epochs=4, lbfgs=False)
+    first = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "first", seed=3,
+                           progress=False, init="random").model
+    # other data (a 10 % higher gain): a refit would move every scale, fine-tuning keeps them
+    changed = dataclasses.replace(pairs, y_train=pairs.y_train * 1.1, y_test=pairs.y_test * 1.1)
+    tuned = train_imitator(changed, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "tuned", seed=3,
+                           progress=False, init=first)
+    buffers = dict(first.named_buffers())
+    for name, value in tuned.model.named_buffers():
+        assert torch.equal(value, buffers[name]), name
+    assert tuned.metrics["init"] == "given"
+    assert tuned.metrics["test_loss"] < tuned.metrics["initial_test_loss"]
+    # another start with the same data, config and seed is another training, not the cached one
+    other = train_imitator(changed, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "tuned", seed=3,
+                           progress=False, init=tuned.model)
+    # the same weights on the same test part: equal but for float summation order
+    assert other.metrics["initial_test_loss"] == pytest.approx(tuned.metrics["test_loss"], rel=1e-12)
+    assert not states_equal(other.model, tuned.model)
+
+
 class Interrupt(Exception):
     pass
 

@@ -12,7 +12,6 @@ than the one it started from.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -26,13 +25,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions, hash_file, jsonable, write_json
+from cosim.artifacts import collect_versions, hash_file, jsonable, write_json
 from cosim.errors import ScenarioError, TrainingError
 from cosim.metrics import band_label
-from cosim.scenario import ControllerConfig, PlantConfig, Scenario, ValidationConfig
-from training.controller import (Controller, initial_ranges, load_controller, rollout, rollout_loss,
-                                 sample_initial_states)
-from training.imitator import Imitator, load_imitator
+from cosim.scenario import ControllerConfig, ImitatorConfig, PlantConfig, Scenario, ValidationConfig
+from training.controller import Controller, initial_ranges, load_controller, train_controller
+from training.imitator import Imitator, load_imitator, train_imitator
 
 __all__ = [
     "AdaptationResult",
@@ -62,35 +60,16 @@ class AdaptationResult:
 
 
 # ---------------------------------------------------------------------------------------------
-# Imitator
+# Fine-tuning: the trainers started from the trained networks
 
 
-def _pair_tensors(model: Imitator, x: np.ndarray, y: np.ndarray):
-    """(state, input, target) tensors of pairs; the target is what ``model.normalized`` predicts."""
-    s = model.structure
-    dtype = next(model.parameters()).dtype
-    x = torch.as_tensor(np.ascontiguousarray(x), dtype=dtype)
-    y = torch.as_tensor(np.ascontiguousarray(y), dtype=dtype)
-    if s.mode == "state":
-        state, inp = x[:, :s.n_state], x[:, s.n_state:]
-    else:
-        state, inp = x[:, s.n_input:], x[:, :s.n_input]
-    base = state[:, :s.n_output] if s.residual else 0.0
-    return state, inp, (y - base - model.output_shift) / model.output_scale
-
-
-def _mse(model: Imitator, s, u, t) -> float:
-    with torch.no_grad():
-        return float(((model.normalized(s, u) - t) ** 2).mean())
-
-
-def fine_tune_imitator(imitator: Imitator, pairs, *, epochs: int, learning_rate: float,
-                       batch_size: int = 512, seed: int = 0, lbfgs: bool = True,
+def fine_tune_imitator(imitator: Imitator, pairs, config: ImitatorConfig, *, out_dir, n_sat: int,
+                       n_lin: int, seed: int = 0, meta: dict | None = None,
                        progress: bool = False) -> tuple[Imitator, dict]:
-    """Continue training a copy of ``imitator`` on ``pairs`` (cosim.recording.Pairs of the changed
-    plant): mini-batch Adam on the MSE of the normalized targets (the loss of ``train_imitator``)
-    with a cosine decay of ``learning_rate`` over ``epochs``, then an optional full-batch L-BFGS
-    polish. The normalization stays the checkpoint's. Keeps the state of lowest test MSE.
+    """Continue training ``imitator`` on ``pairs`` (cosim.recording.Pairs of the changed plant)
+    with ``train_imitator`` (``config`` gives the epochs and rate; the checkpoint and the resume
+    are the trainer's, in ``out_dir``). The normalization stays the model's and the state of
+    lowest test MSE is kept, the start included.
 
     Returns (model, metrics): ``test_loss_before``/``test_loss_after`` (normalized MSE on the
     pairs' test part), ``epochs``, ``best_epoch`` (0: the start was best), ``time_s``.
@@ -98,149 +77,35 @@ def fine_tune_imitator(imitator: Imitator, pairs, *, epochs: int, learning_rate:
     if pairs.mode != imitator.structure.mode:
         raise TrainingError(f"the pairs are in {pairs.mode!r} mode, the imitator in "
                             f"{imitator.structure.mode!r}")
-    if len(pairs.x_train) == 0 or len(pairs.x_test) == 0:
-        raise TrainingError("the pairs of the changed plant have an empty training or test part")
     t0 = time.perf_counter()
-    model = copy.deepcopy(imitator)
-    model.requires_grad_(True)
-    s, u, t = _pair_tensors(model, pairs.x_train, pairs.y_train)
-    s_te, u_te, t_te = _pair_tensors(model, pairs.x_test, pairs.y_test)
-    before = best = _mse(model, s_te, u_te, t_te)
-    best_state = copy.deepcopy(model.state_dict())
-    best_epoch = 0
-    opt = torch.optim.Adam(model.parameters(), lr=learning_rate)
-    n, batch = len(s), max(1, min(batch_size, len(s)))
-    from tqdm.auto import tqdm
-
-    for epoch in tqdm(range(epochs), desc="fine-tune imitator", disable=not progress, leave=False):
-        for group in opt.param_groups:
-            group["lr"] = learning_rate * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * epoch / epochs)))
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch))
-        model.train()
-        for i in range(0, n, batch):
-            idx = perm[i:i + batch]
-            loss = ((model.normalized(s[idx], u[idx]) - t[idx]) ** 2).mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-        if not math.isfinite(loss.item()):
-            raise TrainingError(f"imitator fine-tuning diverged at epoch {epoch}: lower its rate")
-        test = _mse(model, s_te, u_te, t_te)
-        if test < best:
-            best, best_epoch, best_state = test, epoch + 1, copy.deepcopy(model.state_dict())
-    model.load_state_dict(best_state)
-    if lbfgs:
-        opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=40, history_size=50,
-                                tolerance_grad=1e-14, tolerance_change=1e-16,
-                                line_search_fn="strong_wolfe")
-
-        def closure():
-            opt.zero_grad()
-            loss = ((model.normalized(s, u) - t) ** 2).mean()
-            loss.backward()
-            return loss
-
-        for _ in range(4):
-            if not torch.isfinite(opt.step(closure)):
-                break
-            test = _mse(model, s_te, u_te, t_te)
-            if not test < best:
-                break
-            best, best_state = test, copy.deepcopy(model.state_dict())
-        model.load_state_dict(best_state)
-    model.eval()
-    model.requires_grad_(False)
-    model.info = dict(getattr(imitator, "info", {}))
-    return model, {"test_loss_before": before, "test_loss_after": best, "epochs": int(epochs),
-                   "best_epoch": best_epoch, "time_s": time.perf_counter() - t0}
-
-
-def _save_imitator(model: Imitator, source: Path, path: Path, extra: dict) -> Path:
-    """The source checkpoint with the fine-tuned weights, metrics and ``extra`` in its meta."""
-    ckpt = torch.load(source, map_location="cpu", weights_only=True)
-    ckpt = {k: v for k, v in ckpt.items() if k not in ("optimizer", "best_model")}
-    ckpt["model"] = model.state_dict()
-    ckpt["meta"] = {**ckpt.get("meta", {}), "adaptation": json.loads(json.dumps(extra, default=str))}
-    ckpt["metrics"] = {**ckpt.get("metrics", {}), "adaptation": extra["imitator"]}
-    ckpt["fingerprint"] = f"adapted:{extra['source_sha256']}:{extra['overrides_key']}"
-    with atomic_path(path) as tmp:
-        torch.save(ckpt, tmp)
-    load_imitator(path)  # fails loudly here, not in the next stage, if the format drifted
-    return path
-
-
-# ---------------------------------------------------------------------------------------------
-# Controller
+    result = train_imitator(pairs, dataclasses.replace(config, search=False), n_sat=n_sat,
+                            n_lin=n_lin, out_dir=out_dir, seed=seed, meta=meta, progress=progress,
+                            init=imitator)
+    m = result.metrics
+    return result.model, {"test_loss_before": m["initial_test_loss"], "test_loss_after": m["test_loss"],
+                          "epochs": m["epochs"], "best_epoch": m["best_epoch"],
+                          "lbfgs_rounds": m["lbfgs_rounds"], "time_s": time.perf_counter() - t0}
 
 
 def fine_tune_controller(controller: Controller, imitator: nn.Module, plant: PlantConfig,
-                         config: ControllerConfig, validation: ValidationConfig, *, epochs: int,
-                         learning_rate: float, seed: int = 0, progress: bool = False
+                         config: ControllerConfig, validation: ValidationConfig, *, out_dir,
+                         seed: int = 0, meta: dict | None = None, progress: bool = False
                          ) -> tuple[Controller, dict]:
-    """Continue training a copy of ``controller`` through the frozen ``imitator`` of the changed
-    plant, with the loss, horizon, initial-state ranges and held-out draws of ``train_controller``
-    (same seed streams), Adam at ``learning_rate`` decayed to a tenth over ``epochs``.
+    """Continue training ``controller`` through the frozen ``imitator`` of the changed plant with
+    ``train_controller`` (``config`` gives the epochs and rate; the loss, horizon, initial-state
+    ranges and held-out draws are the trainer's; its checkpoint and resume in ``out_dir``).
 
     Returns (model, metrics): ``holdout_loss_before``/``holdout_loss_after`` (on the imitator of
     the changed plant), ``epochs``, ``best_epoch`` (-1: the start was best), ``time_s``.
     """
     if config.mode != "regulation":
         raise TrainingError("adaptation fine-tunes regulation controllers only")
-    t0 = time.perf_counter()
-    model = copy.deepcopy(controller)
-    model.requires_grad_(True)
-    imitator.eval()
-    imitator.requires_grad_(False)
-    dtype = model.u_min.dtype
-    low, high = initial_ranges(plant, config, validation)
-    g_train = torch.Generator().manual_seed(seed)
-    g_hold = torch.Generator().manual_seed(seed + 7_919)
-    x_train = sample_initial_states(low, high, config.n_train, g_train, dtype)
-    x_hold = sample_initial_states(low, high, config.n_holdout, g_hold, dtype)
-    steps = max(1, int(round(config.horizon / plant.ts)))
-    out_idx = plant.states.index(plant.outputs[0])
-    loss_kw = dict(output_index=out_idx, y_scale=float(model.state_scale[out_idx]),
-                   state_scale=model.state_scale,
-                   u_scale=torch.maximum(model.u_max.abs(), model.u_min.abs()), ts=plant.ts,
-                   loss=config.loss, effort_weight=config.effort_weight,
-                   terminal_weight=config.terminal_weight)
-
-    def holdout() -> float:
-        with torch.no_grad():
-            return float(rollout_loss(*rollout(model, imitator, x_hold, steps), **loss_kw))
-
-    before = best = holdout()
-    best_state, best_epoch = copy.deepcopy(model.state_dict()), -1
-    batch = max(1, min(config.batch_size, config.n_train))
-    n_batches = max(1, config.n_train // batch)
-    total = max(1, epochs * n_batches)
-    opt = torch.optim.Adam(model.parameters(), lr=learning_rate)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
-    from tqdm.auto import tqdm
-
-    for epoch in tqdm(range(epochs), desc="fine-tune controller", disable=not progress, leave=False):
-        perm = torch.randperm(config.n_train, generator=g_train)
-        for b in range(n_batches):
-            xs, us = rollout(model, imitator, x_train[perm[b * batch:(b + 1) * batch]], steps)
-            loss = rollout_loss(xs, us, **loss_kw)
-            if not torch.isfinite(loss):
-                raise TrainingError(f"controller fine-tuning diverged at epoch {epoch}: lower its rate")
-            opt.zero_grad()
-            loss.backward()
-            if config.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            opt.step()
-            sched.step()
-        h = holdout()
-        if h < best:
-            best, best_epoch, best_state = h, epoch, copy.deepcopy(model.state_dict())
-    model.load_state_dict(best_state)
-    model.eval()
-    model.requires_grad_(False)
-    model.info = dict(getattr(controller, "info", {}))
-    return model, {"holdout_loss_before": before, "holdout_loss_after": best, "epochs": int(epochs),
-                   "best_epoch": best_epoch, "time_s": time.perf_counter() - t0}
+    result = train_controller(imitator, plant, config, validation, initial=controller,
+                              out_dir=out_dir, seed=seed, meta=meta, progress=progress)
+    return result.model, {"holdout_loss_before": result.history[0]["holdout_loss"],
+                          "holdout_loss_after": result.best_holdout_loss,
+                          "epochs": len(result.history) - 1, "best_epoch": result.best_epoch,
+                          "time_s": result.train_time_s}
 
 
 class _TorchPolicy:
@@ -366,28 +231,26 @@ def adapt_plant(
     pairs = make_pairs(recording, mode=s.imitator.mode, test_fraction=s.excitation.test_fraction,
                        seed=s.seed)
 
+    extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
+             "source_sha256": hash_file(src_imitator)}
     imitator = load_imitator(src_imitator)
+    source = torch.load(src_imitator, map_location="cpu", weights_only=True)
     tuned_imitator, imitator_metrics = fine_tune_imitator(
-        imitator, pairs, epochs=int(imitator_epochs or max(1, s.imitator.epochs // 5)),
-        learning_rate=rate_factor * s.imitator.learning_rate, batch_size=s.imitator.batch_size,
-        seed=s.seed, lbfgs=s.imitator.lbfgs, progress=progress)
+        imitator, pairs, dataclasses.replace(
+            s.imitator, epochs=int(imitator_epochs or max(1, s.imitator.epochs // 5)),
+            learning_rate=rate_factor * s.imitator.learning_rate),
+        out_dir=out, n_sat=source["n_sat"], n_lin=source["n_lin"], seed=s.seed,
+        meta={**source.get("meta", {}), "adaptation": extra}, progress=progress)
+    imitator_path = out / "imitator.pt"
     controller = load_controller(src_controller)
     tuned, controller_metrics = fine_tune_controller(
-        controller, tuned_imitator, plant, s.controller, s.validation,
-        epochs=int(controller_epochs or max(1, s.controller.epochs // 3)),
-        learning_rate=rate_factor * s.controller.learning_rate, seed=s.seed, progress=progress)
-
-    extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
-             "source_sha256": hash_file(src_imitator),
-             "imitator": imitator_metrics}
-    imitator_path = _save_imitator(tuned_imitator, src_imitator, out / "imitator.pt", extra)
-    tuned.info = {**tuned.info, "adaptation": {**extra, "controller": controller_metrics}}
+        controller, tuned_imitator, plant, dataclasses.replace(
+            s.controller, epochs=int(controller_epochs or max(1, s.controller.epochs // 3)),
+            learning_rate=rate_factor * s.controller.learning_rate),
+        s.validation, out_dir=out, seed=s.seed,
+        meta={**controller.info.get("meta", {}), "adaptation": {**extra, "imitator": imitator_metrics}},
+        progress=progress)
     controller_path = out / "controller.pt"
-    ckpt = torch.load(src_controller, map_location="cpu", weights_only=False)
-    with atomic_path(controller_path) as tmp:
-        torch.save({"format": ckpt["format"], "spec": tuned.spec(), "state_dict": tuned.state_dict(),
-                    "info": tuned.info, "history": ckpt.get("history", [])}, tmp)
-    load_controller(controller_path)
     low, high = initial_ranges(plant, s.controller, s.validation)
     onnx_path = export_onnx(tuned, out / "controller.onnx", input_names=("state",),
                             output_names=("u",), input_ranges=[(low, high)], seed=s.seed,

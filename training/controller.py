@@ -13,6 +13,7 @@ case.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -422,6 +423,7 @@ def train_controller(
     validation: ValidationConfig,
     *,
     lqr_gain=None,
+    initial: Controller | None = None,
     out_dir: str | Path,
     seed: int = 0,
     meta: dict | None = None,
@@ -440,10 +442,13 @@ def train_controller(
     :func:`initial_ranges`; each epoch runs ``n_train / batch_size`` rollouts of ``horizon`` s,
     Adam with a cosine decay of the learning rate to a tenth and the gradient norm clipped to
     ``config.grad_clip``. With ``warm_start="lqr"`` the controller first fits u = clip(-K x) for
-    ``lqr_gain`` K (n_u, n_x). The epoch of lowest held-out loss is kept, saved to
+    ``lqr_gain`` K (n_u, n_x). ``initial``: continue training a copy of this controller instead
+    (fine-tuning): its shape and scales replace those of ``config`` and no warm start is fitted.
+    The epoch of lowest held-out loss is kept, saved to
     ``out_dir/controller.pt`` (atomic, with the config, names, seed, versions and ``meta``).
     After every epoch the whole training state goes to ``out_dir/controller-checkpoint.pt``; with
-    ``resume`` an interrupted training with the same inputs (config, seed, ranges, imitators)
+    ``resume`` an interrupted training with the same inputs (config, seed, ranges, imitators,
+    initial weights)
     continues from there and ends where an uninterrupted one would. ``callback(epoch,
     holdout_loss)`` is called after each epoch (and may raise to stop the training).
     """
@@ -470,7 +475,17 @@ def train_controller(
     tracking = config.mode == "tracking"
     if tracking and config.reference_max <= config.reference_min:
         raise TrainingError("tracking needs controller.reference_min < reference_max")
-    controller = build_controller(plant, config, low, high, dtype=dtype)
+    if initial is None:
+        controller = build_controller(plant, config, low, high, dtype=dtype)
+    else:
+        if (initial.n_x, initial.n_u) != (len(plant.states), len(plant.inputs)) or \
+                initial.n_ref != (len(plant.outputs) if tracking else 0):
+            raise TrainingError(f"the initial controller ({initial.n_x} states, {initial.n_ref} "
+                                f"references -> {initial.n_u} inputs) does not fit the plant and "
+                                f"mode {config.mode!r}")
+        controller = copy.deepcopy(initial).to(dtype)
+        controller.requires_grad_(True)
+        controller.train()
     g_train = torch.Generator().manual_seed(seed)
     g_hold = torch.Generator().manual_seed(seed + 7_919)
     x_train = sample_initial_states(low, high, config.n_train, g_train, dtype)
@@ -485,15 +500,16 @@ def train_controller(
         r_train = r_hold = None
 
     ckpt_path = out_dir / CHECKPOINT_NAME
-    key = _training_key(config, plant, seed, low, high, members, lqr_gain)
+    key = _training_key(config, plant, seed, low, high,
+                        members + ([] if initial is None else [controller]), lqr_gain)
     ckpt = _load_checkpoint(ckpt_path, key) if resume else None
     warm_err = None
     if config.warm_start not in ("lqr", "none"):
         raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")
-    if config.warm_start == "lqr" and lqr_gain is None:
+    if config.warm_start == "lqr" and lqr_gain is None and initial is None:
         raise TrainingError("warm_start = 'lqr' needs the LQR gain (lqr_gain)")
     # A resumed training takes the weights the warm start led to from its checkpoint.
-    if config.warm_start == "lqr" and ckpt is None:
+    if config.warm_start == "lqr" and ckpt is None and initial is None:
         warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=g_train)
 
     steps = max(1, int(round(config.horizon / plant.ts)))

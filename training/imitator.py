@@ -199,6 +199,14 @@ def _hash_data(pairs) -> str:
     return h.hexdigest()
 
 
+def _hash_state(model: nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def _save_atomic(obj: dict, path: Path) -> None:
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
@@ -291,7 +299,7 @@ def _polish_lbfgs(model: Imitator, s, u, t, s_te, u_te, t_te, rounds: int = 8,
 def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, seed: int = 0,
                    meta: dict | None = None, progress: bool = True, resume: bool = True,
                    callback: Callable[[int, dict], None] | None = None,
-                   residual: bool | None = None, init: str = "structured",
+                   residual: bool | None = None, init: str | Imitator = "structured",
                    threads: int = 1, recording=None) -> ImitatorResult:
     """Train an imitator on ``pairs`` (cosim.recording.Pairs) with ``config`` (ImitatorConfig).
 
@@ -307,15 +315,20 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     increment ``x[k+1] - x[k]``; with the paper's 4-neuron linear layer it is needed, since five
     inputs through four linear neurons cannot carry phi to phi[k+1] but its increment needs no phi.
     ``init``: ``"structured"`` starts from the exact construction of a least-squares fit (see
-    ``training.initial_weights.build_structured_start``), ``"random"`` from PyTorch's default.
-    ``threads``: torch threads while training (restored after).
+    ``training.initial_weights.build_structured_start``), ``"random"`` from PyTorch's default; an
+    ``Imitator`` continues training a copy of it (fine-tuning): its structure, dtype and
+    normalization are kept, not refitted to ``pairs`` (a controller trained through the model
+    saw its inputs through that scaling), ``config.hidden``/``linear``/``residual``/``dtype`` are
+    ignored, no dead ReLU is revived, and the start counts as epoch 0, so a training that finds
+    nothing better on the test part hands back the start's weights; ``metrics["initial_test_loss"]``
+    is the start's test loss. ``threads``: torch threads while training (restored after).
 
     With ``config.search`` the structure is searched instead (``search_structure``, target
     ``config.search_target`` where the config has it, else 0.01, judged on the free run of
     ``recording``'s held-out runs when it is given); the chosen network is copied to
     ``out_dir/imitator.pt`` with the search table in ``metrics["search"]``.
     """
-    if getattr(config, "search", False):
+    if getattr(config, "search", False) and not isinstance(init, Imitator):
         found = search_structure(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
                                  target=float(getattr(config, "search_target", 0.01)),
                                  recording=recording, seed=seed, meta=meta, progress=progress)
@@ -342,16 +355,31 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     # plain JSON types only: the checkpoint is read back with torch.load(weights_only=True)
     meta = json.loads(json.dumps(meta or {}, default=str))
     n_state, n_input = split_columns(pairs)
-    if residual is None:
-        residual = bool(getattr(config, "residual", True))
-    structure = resolve_structure(config, n_state=n_state, n_input=n_input,
-                                  n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
-                                  residual=residual)
-    td = _DTYPES[config.dtype]
+    given = init if isinstance(init, Imitator) else None
+    if given is not None:
+        structure, dtype_name = given.structure, given.dtype_name
+        if (structure.mode, structure.n_state, structure.n_input, structure.n_output) != \
+                (pairs.mode, n_state, n_input, pairs.y_train.shape[1]):
+            raise TrainingError(f"the initial imitator ({structure.mode} mode, {structure.n_state}"
+                                f"+{structure.n_input} -> {structure.n_output}) does not fit the "
+                                f"pairs ({pairs.mode} mode, {n_state}+{n_input} -> "
+                                f"{pairs.y_train.shape[1]})")
+        residual = structure.residual
+        init_key = ["given", _hash_state(given)]
+    else:
+        if init not in ("structured", "random"):
+            raise TrainingError(f"init must be 'structured', 'random' or an Imitator, got {init!r}")
+        if residual is None:
+            residual = bool(getattr(config, "residual", True))
+        structure = resolve_structure(config, n_state=n_state, n_input=n_input,
+                                      n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
+                                      residual=residual)
+        dtype_name, init_key = config.dtype, init
+    td = _DTYPES[dtype_name]
     data_hash = _hash_data(pairs)
     config_dict = dataclasses.asdict(config)
     fingerprint = hashlib.sha256(json.dumps(  # what makes two trainings the same one
-        [FORMAT, structure.to_dict(), config_dict, int(seed), data_hash, init,
+        [FORMAT, structure.to_dict(), config_dict, int(seed), data_hash, init_key,
          meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
     final_path, ckpt_path = out_dir / FINAL_NAME, out_dir / CHECKPOINT_NAME
 
@@ -364,8 +392,11 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
 
     s_np, u_np = _columns(pairs, pairs.x_train, n_state)
     s_te_np, u_te_np = _columns(pairs, pairs.x_test, n_state)
-    model = Imitator(structure, dtype=config.dtype)
-    _fit_normalization(model, s_np, u_np, pairs.y_train)
+    model = Imitator(structure, dtype=dtype_name)
+    if given is not None:
+        model.load_state_dict(given.state_dict())
+    else:
+        _fit_normalization(model, s_np, u_np, pairs.y_train)
 
     def tensors(s, u, y):
         s, u, y = (torch.as_tensor(np.ascontiguousarray(a), dtype=td) for a in (s, u, y))
@@ -374,14 +405,13 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
 
     s, u, y, t = tensors(s_np, u_np, pairs.y_train)
     s_te, u_te, y_te, t_te = tensors(s_te_np, u_te_np, pairs.y_test)
-    draw_default_weights(model, seed, s, u)
     structured = False
+    if given is None:
+        draw_default_weights(model, seed, s, u)
     if init == "structured":
         limited = find_limited_states(pairs.output_names, pairs.y_train, n_sat, meta)
         structured = build_structured_start(model, s_np, u_np, pairs.y_train, limited,
                                             torch.Generator().manual_seed(int(seed) + 1))
-    elif init != "random":
-        raise TrainingError(f"init must be 'structured' or 'random', got {init!r}")
     all_y = np.concatenate([pairs.y_train, pairs.y_test])
     ranges = np.ptp(all_y, axis=0)
     ranges = np.where(ranges > 0, ranges, 1.0)
@@ -389,7 +419,8 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     opt = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     start_epoch, history = 0, []
     # the start counts as epoch 0: a structured start may already beat what Adam finds
-    best_loss, best_epoch, since_best = _mse(model, s_te, u_te, t_te), 0, 0
+    initial_loss = _mse(model, s_te, u_te, t_te)
+    best_loss, best_epoch, since_best = initial_loss, 0, 0
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     phase, stop_reason, train_time = "adam", "epochs", 0.0
     resumed_from = None
@@ -406,7 +437,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
 
     def record(extra: dict) -> dict:
         return {"format": FORMAT, "fingerprint": fingerprint, "structure": structure.to_dict(),
-                "dtype": config.dtype, "config": config_dict, "seed": int(seed), "n_sat": n_sat,
+                "dtype": dtype_name, "config": config_dict, "seed": int(seed), "n_sat": n_sat,
                 "n_lin": n_lin, "data_hash": data_hash, "scenario_hash": meta.get("scenario_hash", ""),
                 "names": {"state": list(pairs.input_names[:n_state]) if pairs.mode == "state"
                           else list(pairs.input_names[n_input:]),
@@ -442,7 +473,8 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
             raise TrainingError(f"the training loss diverged at epoch {epoch} (lr {lr:g}); "
                                 "lower imitator.learning_rate")
         revived = 0
-        if epoch < config.epochs * REVIVE_UNTIL:
+        # a given model keeps its units: the controller trained through it relies on them
+        if given is None and epoch < config.epochs * REVIVE_UNTIL:
             g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch + 7)
             revived = revive_dead_relus(model, opt, s, u, g)
         test_loss = _mse(model, s_te, u_te, t_te)
@@ -490,7 +522,8 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                "epochs": len(history), "best_epoch": best_epoch, "stop_reason": stop_reason,
                "train_time_s": train_time, "parameters": model.parameter_count(),
                "structure": structure.describe(), "resumed_from": resumed_from,
-               "init": "structured" if structured else "random",
+               "init": "given" if given is not None else "structured" if structured else "random",
+               "initial_test_loss": initial_loss,
                "n_train": int(len(s)), "n_test": int(len(s_te))}
     _save_atomic(record({"phase": "done", "stop_reason": stop_reason, "model": model.state_dict(),
                          "epoch": len(history), "metrics": metrics}), final_path)
