@@ -6,9 +6,9 @@ import torch
 
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, Limiter, PlantConfig, ValidationConfig
-from training.controller import (Controller, draw_spread, fit_linear_gain, limiter_bounds,
-                                 linearize_imitator, load_controller, local_spectral_radius,
-                                 rollout, rollout_loss, sample_initial_states, train_controller)
+from training.controller import (Controller, fit_linear_gain, load_controller,
+                                 sample_initial_states, train_controller)
+from training.rollout import linearize_imitator, local_spectral_radius, rollout
 
 torch.set_num_threads(1)
 
@@ -243,48 +243,6 @@ def test_errors_name_what_is_missing(tmp_path):
     with pytest.raises(TrainingError, match="controlled output"):
         train_controller(SaturationStandIn(), plant, _config(), ValidationConfig(),
                          out_dir=tmp_path, progress=False)
-
-
-def test_loss_values_on_known_errors():
-    # one trajectory with a constant error e over n steps: itae = iae = |e|, mse = e^2
-    xs = torch.full((1, 11, 1), 0.5, dtype=torch.float64)
-    us = torch.zeros(1, 10, 1, dtype=torch.float64)
-    kw = dict(output_index=0, y_scale=1.0, state_scale=torch.ones(1, dtype=torch.float64),
-              u_scale=torch.ones(1, dtype=torch.float64), ts=0.01)
-    assert rollout_loss(xs, us, loss="itae", **kw).item() == pytest.approx(0.5, rel=1e-12)
-    assert rollout_loss(xs, us, loss="mse", **kw).item() == pytest.approx(0.25, rel=1e-12)
-    # soft band b: b log(1 + |e| / b)
-    soft = rollout_loss(xs, us, loss="iae", soft_band=0.1, **kw).item()
-    assert soft == pytest.approx(0.1 * math.log(1 + 5.0), rel=1e-12)
-    # effort and terminal terms add their means: (u/u_scale)^2 = 1, |x_end| = 0.5
-    us1 = torch.ones(1, 10, 1, dtype=torch.float64)
-    full = rollout_loss(xs, us1, loss="iae", effort_weight=2.0, terminal_weight=3.0, **kw).item()
-    assert full == pytest.approx(0.5 + 2.0 + 1.5, rel=1e-12)
-    # the time weighting counts a late error more than an early one
-    early, late = xs.clone(), xs.clone()
-    early[:, 6:] = 0.0
-    late[:, 1:6] = 0.0
-    assert rollout_loss(late, us, **kw) > rollout_loss(early, us, **kw)
-
-
-def test_rollout_clamps_to_limiter_bounds_and_spreads():
-    class Overshooting(torch.nn.Module):
-        def forward(self, state, input):
-            return state + 0.5
-
-    c = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0])
-    lower, upper = limiter_bounds(SAT)
-    assert lower.tolist() == [-1.0] and upper.tolist() == [1.0]
-    xs, _ = rollout(c, Overshooting(), torch.zeros(2, 1, dtype=torch.float64), 5,
-                    lower=lower, upper=upper)
-    assert xs.max().item() == 1.0
-    spread = torch.tensor([[0.5], [2.0]], dtype=torch.float64)
-    xs, _ = rollout(c, Overshooting(), torch.zeros(2, 1, dtype=torch.float64), 1, spread=spread)
-    assert xs[:, 1, 0].tolist() == [0.25, 1.0]
-    g = torch.Generator().manual_seed(0)
-    f = draw_spread(1000, 3, 0.1, g)
-    assert f.shape == (1000, 3) and f.min() >= 0.9 and f.max() <= 1.1
-    assert draw_spread(4, 3, 0.0, g) is None
 
 
 def test_ensemble_members_all_stay_frozen(tmp_path):

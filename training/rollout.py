@@ -1,0 +1,133 @@
+"""Closed-loop rollouts of a controller through the frozen imitator, their losses, and the local
+stability of the loop at the origin (paper section 5, item 4).
+
+Shapes: states (batch, steps+1, n_x), controls (batch, steps, n_u), physical units throughout.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+
+from cosim.errors import TrainingError
+from cosim.scenario import PlantConfig
+
+__all__ = [
+    "rollout",
+    "limiter_bounds",
+    "draw_spread",
+    "rollout_loss",
+    "linearize_imitator",
+    "local_spectral_radius",
+]
+
+
+def rollout(controller: torch.nn.Module, imitator: Callable, x0: torch.Tensor, steps: int,
+            reference: torch.Tensor | None = None, *, lower: torch.Tensor | None = None,
+            upper: torch.Tensor | None = None,
+            spread: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed loop controller -> imitator: ``x0`` (batch, n_x) -> states (batch, steps+1, n_x)
+    and controls (batch, steps, n_u).
+
+    ``lower``/``upper`` (n_x, +-inf where a state has no limiter) clamp each predicted state to
+    the plant's declared limiter bounds, so the imitator's small excursions beyond a bound do not
+    feed back into states it never saw. ``spread`` (batch, n_x) scales each trajectory's predicted
+    increment x[k+1] - x[k]: a model-uncertainty draw that makes the controller robust to the
+    imitator's gain errors."""
+    x = x0
+    xs, us = [x0], []
+    for _ in range(steps):
+        u = controller(x, reference)
+        x_next = imitator(x, u)
+        if spread is not None:
+            x_next = x + spread * (x_next - x)
+        if lower is not None:
+            x_next = torch.maximum(torch.minimum(x_next, upper), lower)
+        x = x_next
+        xs.append(x)
+        us.append(u)
+    return torch.stack(xs, 1), torch.stack(us, 1)
+
+
+def limiter_bounds(plant: PlantConfig, dtype: torch.dtype = torch.float64
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(lower, upper) (n_x each) of the plant's limited states, +-inf for the free ones."""
+    lower = torch.full((len(plant.states),), -math.inf, dtype=dtype)
+    upper = torch.full((len(plant.states),), math.inf, dtype=dtype)
+    for lim in plant.limiters:
+        if lim.variable in plant.states:
+            i = plant.states.index(lim.variable)
+            lower[i], upper[i] = lim.lower, lim.upper
+    return lower, upper
+
+
+def draw_spread(n: int, n_x: int, spread: float, generator: torch.Generator,
+                dtype: torch.dtype = torch.float64) -> torch.Tensor | None:
+    """Per-trajectory increment scales (n, n_x), each uniform in [1 - spread, 1 + spread] and
+    drawn for every state on its own: a common factor would only rescale time, which leaves the
+    geometry of the trajectories (the braking distance at a given speed) unchanged. None when
+    ``spread`` is 0."""
+    if spread <= 0:
+        return None
+    return 1.0 + spread * (2.0 * torch.rand(n, n_x, generator=generator, dtype=dtype) - 1.0)
+
+
+def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_scale: float,
+                 state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
+                 effort_weight: float = 0.0, terminal_weight: float = 0.0,
+                 soft_band: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean loss of a batch of rollouts (dimensionless, about 1 for an error of ``y_scale`` held
+    over the horizon).
+
+    ``itae``: time-weighted |y - r|, normalized by its value for a constant error; ``iae``: plain
+    |y - r|; ``mse``: (y - r)^2. With ``soft_band`` (units of y) > 0, |y - r| is replaced by
+    b log(1 + |y - r| / b) for itae and iae. ``effort_weight`` adds the mean (u / u_scale)^2;
+    ``terminal_weight`` adds the mean |x_end| / state_scale over the last tenth of the horizon, so
+    that the states that settle the output (speed, pressure) are brought to rest, not only y.
+    """
+    y = xs[:, 1:, output_index]
+    r = 0.0 if reference is None else reference[:, :1]
+    e = (y - r) / y_scale
+    n = e.shape[1]
+    a = e.abs()
+    if soft_band > 0:
+        # about |e| inside the band, logarithmic beyond: a large unavoidable excursion no longer
+        # drowns the small errors that decide the settling time
+        band = soft_band / y_scale
+        a = band * torch.log1p(a / band)
+    if loss == "itae":
+        w = torch.arange(1, n + 1, dtype=e.dtype) * ts
+        total = (a * w).sum(1) / w.sum()
+    elif loss == "iae":
+        total = a.mean(1)
+    elif loss == "mse":
+        total = (e**2).mean(1)
+    else:
+        raise TrainingError(f"unknown loss {loss!r}; one of itae, iae, mse")
+    if effort_weight:
+        total = total + effort_weight * ((us / u_scale) ** 2).mean((1, 2))
+    if terminal_weight:
+        tail = max(1, n // 10)
+        total = total + terminal_weight * (xs[:, -tail:, :].abs() / state_scale).mean((1, 2))
+    return total.mean()
+
+
+def linearize_imitator(imitator: Callable, n_x: int, n_u: int,
+                       dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A (n_x, n_x), B (n_x, n_u)) of the imitator's step at the origin, x[k+1] ~ A x + B u."""
+    x0 = torch.zeros(1, n_x, dtype=dtype)
+    u0 = torch.zeros(1, n_u, dtype=dtype)
+    ja, jb = torch.autograd.functional.jacobian(lambda x, u: imitator(x, u), (x0, u0))
+    return ja.reshape(n_x, n_x).detach(), jb.reshape(n_x, n_u).detach()
+
+
+def local_spectral_radius(controller: torch.nn.Module, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Spectral radius of the loop x+ = (A + B J) x linearized at the origin, J the controller's
+    Jacobian there (differentiable in the controller's weights)."""
+    x0 = torch.zeros(1, controller.n_x, dtype=a.dtype)
+    ref = torch.zeros(1, controller.n_ref, dtype=a.dtype) if controller.n_ref else None
+    j = torch.autograd.functional.jacobian(lambda x: controller(x, ref), x0, create_graph=True)
+    j = j.reshape(controller.n_u, controller.n_x)
+    return torch.linalg.eigvals(a + b @ j).abs().max()
