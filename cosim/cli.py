@@ -4,7 +4,7 @@ Importing this module is instant: argparse and the standard library only; each c
 what it needs when it runs. Library errors (``CosimError``) become one message on stderr and exit
 code 2; an interrupt exits with 130 and says that the run resumes where it stopped.
 
-Other modules add commands (``cosim sweep``, ``cosim adapt``) without editing this file: a module
+Other modules may add commands without editing this file: a module
 named in ``COMMAND_MODULES`` that defines ``add_cli_commands(register)`` is imported when the
 parser is built and calls ``register(name, help, configure, handler)`` once per command, where
 ``configure(parser)`` adds the arguments and ``handler(args) -> int`` runs it. Such a module must
@@ -25,7 +25,7 @@ from typing import Callable
 __all__ = ["main", "Command", "COMMAND_MODULES", "add_scenario_arguments", "load_scenario_args"]
 
 # Modules that may contribute subcommands; one that does not exist yet is skipped.
-COMMAND_MODULES = ("cosim.sweep",)
+COMMAND_MODULES: tuple[str, ...] = ()
 
 # CLI command -> pipeline stage it runs up to.
 _STAGE_COMMANDS = {
@@ -212,7 +212,110 @@ def _builtin_commands() -> list[Command]:
                             "Write the HTML report of a scenario (or of a run folder, given "
                             f"instead of the scenario file). {_UPSTREAM_NOTE}"))
     commands.append(Command("fmus", "our plant FMUs: list, build, info", _configure_fmus, None))
+    commands.append(Command("sweep", "Monte-Carlo robustness sweep of the network and the LQR over "
+                            "plant variations, on Dask", _configure_sweep, _cmd_sweep))
+    commands.append(Command("adapt", "adapt to a changed plant: record it, fine-tune the imitator "
+                            "and the controller from their checkpoints, compare before and after",
+                            _configure_adapt, _cmd_adapt))
     return commands
+
+
+def _configure_cluster(parser) -> None:
+    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                        help="Dask scheduler, e.g. tcp://host:8786 (default: the scenario's "
+                             "sweep.scheduler, else a local cluster)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="worker processes of the local cluster (default: sweep.workers)")
+
+
+def _configure_sweep(parser) -> None:
+    add_scenario_arguments(parser)
+    _configure_cluster(parser)
+    parser.add_argument("--variations", type=int, default=None, metavar="N",
+                        help="number of variations (default: sweep.n_variations)")
+    parser.add_argument("--controller", metavar="ONNX", default=None,
+                        help="controller ONNX file (default: <run_dir>/export/controller.onnx)")
+
+
+def _cmd_sweep(args) -> int:
+    from cosim.cluster import make_executor
+    from cosim.errors import CosimError
+    from cosim.plants import resolve_fmu
+    from cosim.scenario import check_scenario
+    from cosim.sweep import format_sweep, load_lqr_gain, run_sweep
+
+    scenario = load_scenario_args(args)
+    check_scenario(scenario)
+    onnx = Path(args.controller) if args.controller else scenario.run_dir / "export" / "controller.onnx"
+    if not onnx.is_file():
+        raise CosimError(f"no controller ONNX at {onnx}: run `cosim export-fmu {args.scenario}` "
+                         "first, or give --controller")
+    gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
+    cfg = scenario.sweep
+    with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers) as client:
+        result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
+                           progress=not args.no_progress)
+    print(format_sweep(result.summary))
+    print(f"{result.runs_per_s:.1f} closed-loop runs/s; sweep: {result.json_path}")
+    for f in result.failures:
+        print(f"cosim: task {f['chunk']} (variations {f['rows'][0]}-{f['rows'][-1]}) failed after "
+              f"{f['attempts']} attempts: {f['error']}", file=sys.stderr)
+    return 1 if result.failures else 0
+
+
+def _parse_overrides(items: list[str]) -> dict[str, float]:
+    from cosim.errors import ScenarioError
+
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name.strip():
+            raise ScenarioError(f"--set expects NAME=NUMBER, got {item!r}", "plant.parameters")
+    if not out:
+        raise ScenarioError("give the changed parameters: --set NAME=VALUE (repeatable)",
+                            "plant.parameters")
+    return out
+
+
+def _configure_adapt(parser) -> None:
+    add_scenario_arguments(parser)
+    _configure_cluster(parser)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
+                        help="a changed plant parameter, SI units (repeatable), e.g. J=1.3")
+    parser.add_argument("--imitator-epochs", type=int, default=None, metavar="N",
+                        help="fine-tuning epochs of the imitator (default: a fifth of imitator.epochs)")
+    parser.add_argument("--controller-epochs", type=int, default=None, metavar="N",
+                        help="fine-tuning epochs of the controller (default: a third of "
+                             "controller.epochs)")
+
+
+def _cmd_adapt(args) -> int:
+    import contextlib
+
+    from cosim.cluster import make_executor
+    from cosim.scenario import check_scenario
+
+    overrides = _parse_overrides(args.overrides)
+    scenario = load_scenario_args(args)
+    check_scenario(scenario)
+    from training.adaptation import adapt_plant, format_adaptation
+
+    cfg = scenario.sweep
+    scheduler = args.scheduler or cfg.scheduler
+    with contextlib.ExitStack() as stack:
+        client = None
+        if scheduler or args.workers:
+            client = stack.enter_context(make_executor(scheduler, args.workers or cfg.workers))
+        result = adapt_plant(scenario, overrides, imitator_epochs=args.imitator_epochs,
+                             controller_epochs=args.controller_epochs, client=client,
+                             progress=not args.no_progress)
+    print(format_adaptation(result.report))
+    print(f"adapted controller: {result.controller_onnx}; report: {result.json_path}")
+    return 0
 
 
 def _extension_commands() -> list[Command]:

@@ -17,7 +17,6 @@ reference the distributed runs are checked against.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import math
@@ -25,13 +24,13 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping
 
 import numpy as np
 
 from cosim.artifacts import atomic_path, collect_versions, jsonable, write_json
-from cosim.cluster import ShippedFile, make_executor, run_tasks
-from cosim.errors import CosimError, ScenarioError
+from cosim.cluster import ShippedFile, run_tasks
+from cosim.errors import ScenarioError
 from cosim.metrics import band_label
 from cosim.scenario import PlantConfig, Scenario
 from cosim.variations import nominal_parameters, run_variations, sample_variations
@@ -43,7 +42,6 @@ __all__ = [
     "plot_sweep",
     "format_sweep",
     "load_lqr_gain",
-    "add_cli_commands",
 ]
 
 FORMAT = "cosim.sweep/1"
@@ -429,110 +427,3 @@ def load_lqr_gain(scenario: Scenario, fmu_path) -> np.ndarray:
 
     return design_baseline(scenario.plant, scenario.baseline, scenario.validation,
                            fmu_path=fmu_path).K
-
-
-def _configure_cluster(parser) -> None:
-    parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                        help="Dask scheduler, e.g. tcp://host:8786 (default: the scenario's "
-                             "sweep.scheduler, else a local cluster)")
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
-                        help="worker processes of the local cluster (default: sweep.workers)")
-
-
-def _configure_sweep(parser) -> None:
-    from cosim.cli import add_scenario_arguments
-
-    add_scenario_arguments(parser)
-    _configure_cluster(parser)
-    parser.add_argument("--variations", type=int, default=None, metavar="N",
-                        help="number of variations (default: sweep.n_variations)")
-    parser.add_argument("--controller", metavar="ONNX", default=None,
-                        help="controller ONNX file (default: <run_dir>/export/controller.onnx)")
-
-
-def _cmd_sweep(args) -> int:
-    import sys
-
-    from cosim.cli import load_scenario_args
-    from cosim.plants import resolve_fmu
-    from cosim.scenario import check_scenario
-
-    scenario = load_scenario_args(args)
-    check_scenario(scenario)
-    onnx = Path(args.controller) if args.controller else scenario.run_dir / "export" / "controller.onnx"
-    if not onnx.is_file():
-        raise CosimError(f"no controller ONNX at {onnx}: run `cosim export-fmu {args.scenario}` "
-                         "first, or give --controller")
-    gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
-    cfg = scenario.sweep
-    with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers) as client:
-        result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
-                           progress=not args.no_progress)
-    print(format_sweep(result.summary))
-    print(f"{result.runs_per_s:.1f} closed-loop runs/s; sweep: {result.json_path}")
-    for f in result.failures:
-        print(f"cosim: task {f['chunk']} (variations {f['rows'][0]}-{f['rows'][-1]}) failed after "
-              f"{f['attempts']} attempts: {f['error']}", file=sys.stderr)
-    return 1 if result.failures else 0
-
-
-def _parse_overrides(items: Sequence[str]) -> dict[str, float]:
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep or not name.strip():
-            raise ScenarioError(f"--set expects NAME=NUMBER, got {item!r}", "plant.parameters")
-    if not out:
-        raise ScenarioError("give the changed parameters: --set NAME=VALUE (repeatable)",
-                            "plant.parameters")
-    return out
-
-
-def _configure_adapt(parser) -> None:
-    from cosim.cli import add_scenario_arguments
-
-    add_scenario_arguments(parser)
-    _configure_cluster(parser)
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
-                        help="a changed plant parameter, SI units (repeatable), e.g. J=1.3")
-    parser.add_argument("--imitator-epochs", type=int, default=None, metavar="N",
-                        help="fine-tuning epochs of the imitator (default: a fifth of imitator.epochs)")
-    parser.add_argument("--controller-epochs", type=int, default=None, metavar="N",
-                        help="fine-tuning epochs of the controller (default: a third of "
-                             "controller.epochs)")
-
-
-def _cmd_adapt(args) -> int:
-    from cosim.cli import load_scenario_args
-    from cosim.scenario import check_scenario
-
-    overrides = _parse_overrides(args.overrides)
-    scenario = load_scenario_args(args)
-    check_scenario(scenario)
-    from training.adaptation import adapt_plant, format_adaptation
-
-    cfg = scenario.sweep
-    scheduler = args.scheduler or cfg.scheduler
-    with contextlib.ExitStack() as stack:
-        client = None
-        if scheduler or args.workers:
-            client = stack.enter_context(make_executor(scheduler, args.workers or cfg.workers))
-        result = adapt_plant(scenario, overrides, imitator_epochs=args.imitator_epochs,
-                             controller_epochs=args.controller_epochs, client=client,
-                             progress=not args.no_progress)
-    print(format_adaptation(result.report))
-    print(f"adapted controller: {result.controller_onnx}; report: {result.json_path}")
-    return 0
-
-
-def add_cli_commands(register: Callable) -> None:
-    """Register ``cosim sweep`` and ``cosim adapt`` with the CLI."""
-    register("sweep", "Monte-Carlo robustness sweep of the network and the LQR over plant "
-             "variations, on Dask", _configure_sweep, _cmd_sweep)
-    register("adapt", "adapt to a changed plant: record it, fine-tune the imitator and the "
-             "controller from their checkpoints, compare before and after", _configure_adapt,
-             _cmd_adapt)

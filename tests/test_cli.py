@@ -29,6 +29,20 @@ def test_importing_the_cli_and_the_pipeline_and_printing_help_loads_no_heavy_pac
     assert out.stdout.strip() == ""
 
 
+def test_help_alone_imports_not_even_numpy():
+    # `cosim --help` should be instant: the CLI module itself stays on the standard library.
+    code = (
+        "import sys, contextlib, io\n"
+        "import cosim.cli\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        "    assert cosim.cli.main(['--help']) == 0\n"
+        "    assert cosim.cli.main(['sweep', '--help']) == 0\n"
+        "print('numpy' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 @pytest.mark.parametrize("argv", [
     ["--help"], ["run", "--help"], ["record", "--help"], ["train-imitator", "--help"],
     ["train-controller", "--help"], ["export-fmu", "--help"], ["validate", "--help"],
