@@ -133,7 +133,8 @@ def _imitator_run(ctx: RunContext, d: Path) -> dict:
     n_sat = len(s.plant.limiters)
     n_lin = max(len(s.plant.states) - n_sat, 0)
     result = train_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
-                            meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress)
+                            meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
+                            recording=recording)
     fidelity = evaluate_imitator(result.model, recording, pairs.test_runs)
     figures = plot_fidelity(result.model, recording, pairs.test_runs, d)
     captions = {"fidelity-linear.png": "Fig. 6: FMU (solid) and imitator free run (dashed) "

@@ -102,7 +102,9 @@ class ImitatorConfig:
 
     ``hidden`` empty takes eq. 7: 4 n_sat + 2 n_lin ReLU neurons in one layer. ``linear`` > 0 puts
     a first hidden layer of that many neurons without activation ahead of them (the paper's
-    HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``.
+    HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``. With ``search`` the structure
+    grows from eq. 7 for up to ``search_steps`` steps until the worst free-run NRMSE on held-out
+    runs is at most ``search_target``. ``residual`` predicts the increment x[k+1] - x[k].
     """
 
     mode: str = "state"
@@ -117,6 +119,8 @@ class ImitatorConfig:
     dtype: str = "float64"
     search: bool = False
     search_steps: int = 4
+    search_target: float = 0.01
+    residual: bool = True
 
 
 @dataclass(frozen=True)

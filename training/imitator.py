@@ -324,13 +324,13 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     is the start's test loss. ``threads``: torch threads while training (restored after).
 
     With ``config.search`` the structure is searched instead (``search_structure``, target
-    ``config.search_target`` where the config has it, else 0.01, judged on the free run of
+    ``config.search_target``, judged on the free run of
     ``recording``'s held-out runs when it is given); the chosen network is copied to
     ``out_dir/imitator.pt`` with the search table in ``metrics["search"]``.
     """
-    if getattr(config, "search", False) and not isinstance(init, Imitator):
+    if config.search and not isinstance(init, Imitator):
         found = search_structure(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
-                                 target=float(getattr(config, "search_target", 0.01)),
+                                 target=config.search_target,
                                  recording=recording, seed=seed, meta=meta, progress=progress)
         ckpt = _load(found.result.path)
         ckpt["metrics"] = {**ckpt["metrics"], "search": found.table, "search_met": found.met,
@@ -370,7 +370,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
         if init not in ("structured", "random"):
             raise TrainingError(f"init must be 'structured', 'random' or an Imitator, got {init!r}")
         if residual is None:
-            residual = bool(getattr(config, "residual", True))
+            residual = config.residual
         structure = resolve_structure(config, n_state=n_state, n_input=n_input,
                                       n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
                                       residual=residual)
