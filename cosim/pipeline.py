@@ -148,11 +148,20 @@ def _imitator_run(ctx: RunContext, d: Path) -> dict:
                     + [entry["free_run"][n] for n in names])
     columns = (["category", "runs"] + [f"one-step {n}" for n in names]
                + [f"free run {n}" for n in names])
+    tables = [{"title": "Imitator error on held-out runs (NRMSE: RMS error / range)",
+               "columns": columns, "rows": rows}]
+    if result.metrics.get("search"):
+        tables.append({
+            "title": "Structure search: grown from the eq. 7 minimum until the worst free-run "
+                     f"NRMSE on held-out runs is at most {s.imitator.search_target:g}",
+            "columns": ["structure", "parameters", "epochs", "test loss", "worst free-run NRMSE",
+                        "meets"],
+            "rows": [[r["structure"], r["parameters"], r["epochs"], r["test_loss"], r["error"],
+                      "yes" if r["meets"] else "no"] for r in result.metrics["search"]]})
     return {
         "metrics": result.metrics,
         "fidelity": fidelity,
-        "tables": [{"title": "Imitator error on held-out runs (NRMSE: RMS error / range)",
-                    "columns": columns, "rows": rows}],
+        "tables": tables,
         "figures": [{"file": Path(f).name, "caption": captions.get(Path(f).name, Path(f).name)}
                     for f in figures],
         "artifacts": {"imitator checkpoint": Path(result.path).name},
