@@ -249,10 +249,7 @@ def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLi
     """The paper's Fig. 11 for run ``index`` of each result (label -> result): the controlled
     output, the second state that drives it (the speed, when there is one), the control and the
     limiter states, one curve per controller. Written as a PNG (matplotlib Agg), atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     path = Path(path)
     first = next(iter(results.values()))
@@ -261,7 +258,8 @@ def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLi
     speed = x_idx[-1] if x_idx else None
     n_lim = len(first.limiter_names)
     rows = 2 + (speed is not None) + (n_lim > 0)
-    fig, axes = plt.subplots(rows, 1, figsize=(7.5, 2.0 * rows + 0.6), sharex=True)
+    fig = Figure(figsize=(7.5, 2.0 * rows + 0.6), layout="tight")
+    axes = fig.subplots(rows, 1, sharex=True)
     axes = np.atleast_1d(axes)
     for i, (label, r) in enumerate(results.items()):
         axes[0].plot(r.t, r.y[index, :, 0], label=label, color=f"C{i}")
@@ -292,12 +290,8 @@ def plot_closed_loop(results: dict[str, ClosedLoopResult], path: str | os.PathLi
     axes[-1].set_xlabel("t (s)")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=110, format="png")
-    finally:
-        plt.close(fig)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     return path
 
 

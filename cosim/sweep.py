@@ -185,13 +185,11 @@ def summarize_sweep(result: SweepResult) -> dict:
 def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
     """Histograms and CDFs of the settling times, network vs LQR, and the overshoot histogram;
     a PNG (matplotlib Agg) written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     path = Path(path)
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    fig = Figure(figsize=(10, 7), layout="tight")
+    axes = fig.subplots(2, 2)
     band = result.bands[0]
     colors = {"network": "C0", "lqr": "C1"}
     finite_all = np.concatenate([s[np.isfinite(s)] for s in
@@ -241,12 +239,8 @@ def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
     axes[1, 1].set_xlabel(f"LQR settling {band_label(band)} (s)")
     axes[1, 1].set_ylabel(f"network settling {band_label(band)} (s)")
     fig.suptitle(f"{result.x0.shape[0]} variations of {', '.join(result.parameter_names) or 'the initial state'}")
-    fig.tight_layout()
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, dpi=100, format="png")
-    finally:
-        plt.close(fig)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     return path
 
 
