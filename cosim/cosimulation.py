@@ -56,111 +56,6 @@ class CosimulationResult:
                        f"({', '.join(self.controller_names)})")
 
 
-class _DirectSlave:
-    """A Co-Simulation FMU driven through FMPy with set -> get -> doStep at each point (direct
-    feedthrough: outputs read for the inputs just set). Real (Float64) variables only."""
-
-    def __init__(self, model, inputs: Sequence[str], outputs: Sequence[str]):
-        from fmpy import extract
-
-        self.model = model
-        self._log: list[str] = []
-        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-ctl-"))
-        self._fmu = None
-        self.v3 = model.fmi_version == 3
-        try:
-            self._in = [model.variables[n].vr for n in inputs]
-            self._out = [model.variables[n].vr for n in outputs]
-            for name in [*inputs, *outputs]:
-                if model.variables[name].type not in ("Real", "Float64"):
-                    raise FMUError(f"{model.path.name}: {name} is of type "
-                                   f"{model.variables[name].type}; the master exchanges reals")
-            if self.v3:
-                from fmpy.fmi3 import FMU3Slave
-
-                self._fmu = FMU3Slave(guid=model.guid, unzipDirectory=self._unzipdir,
-                                      modelIdentifier=model.model_identifier_cs,
-                                      instanceName="controller")
-                self._call("fmi3InstantiateCoSimulation", self._fmu.instantiate,
-                           logMessage=lambda env, status, cat, msg: self._add(status, msg))
-                self._set, self._get = self._fmu.setFloat64, self._fmu.getFloat64
-            else:
-                from fmpy.fmi2 import (FMU2Slave, defaultCallbacks, fmi2CallbackFunctions,
-                                       fmi2CallbackLoggerTYPE)
-
-                self._fmu = FMU2Slave(guid=model.guid, unzipDirectory=self._unzipdir,
-                                      modelIdentifier=model.model_identifier_cs,
-                                      instanceName="controller")
-                callbacks = fmi2CallbackFunctions()
-                self._logger = fmi2CallbackLoggerTYPE(
-                    lambda env, name, status, cat, msg: self._add(status, msg))
-                callbacks.logger = self._logger
-                callbacks.allocateMemory = defaultCallbacks.allocateMemory
-                callbacks.freeMemory = defaultCallbacks.freeMemory
-                self._callbacks = callbacks
-                self._call("fmi2Instantiate", self._fmu.instantiate, callbacks=callbacks)
-                self._set, self._get = self._fmu.setReal, self._fmu.getReal
-        except BaseException:
-            self.close()
-            raise
-        self._initialized = False
-
-    def _add(self, status, message) -> None:
-        self._log.append(f"[{status}] {(message or b'').decode('utf-8', 'replace')}")
-        del self._log[:-100]
-
-    def _call(self, function: str, method, *args, **kwargs):
-        from fmpy.fmi1 import FMICallException
-
-        try:
-            return method(*args, **kwargs)
-        except FMICallException as exc:
-            raise FMUError("call failed", function=exc.function, status=str(exc.status),
-                           log="\n".join(self._log), fmu=self.model.path.name) from None
-        except FMUError:
-            raise
-        except Exception as exc:
-            raise FMUError(str(exc), function=function, log="\n".join(self._log),
-                           fmu=self.model.path.name) from None
-
-    def initialize(self, start: Mapping[str, float]) -> None:
-        fmu = self._fmu
-        prefix = "fmi3" if self.v3 else "fmi2"
-        if self._initialized:
-            self._call(f"{prefix}Reset", fmu.reset)
-        for name, value in start.items():
-            self._call(f"{prefix}Set", self._set, [self.model.variables[name].vr], [float(value)])
-        if self.v3:
-            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
-            self._call("fmi3ExitInitializationMode", fmu.exitInitializationMode)
-        else:
-            self._call("fmi2SetupExperiment", fmu.setupExperiment, startTime=0.0)
-            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
-            self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
-        self._initialized = True
-
-    def exchange(self, inputs: np.ndarray) -> np.ndarray:
-        """Set the inputs, return the outputs at the same communication point."""
-        prefix = "fmi3" if self.v3 else "fmi2"
-        self._call(f"{prefix}Set", self._set, self._in, list(inputs))
-        return np.asarray(self._call(f"{prefix}Get", self._get, self._out), dtype=float)
-
-    def step(self, t: float, h: float) -> None:
-        self._call(f"{'fmi3' if self.v3 else 'fmi2'}DoStep", self._fmu.doStep, t, h)
-
-    def close(self) -> None:
-        fmu, self._fmu = self._fmu, None
-        try:
-            if fmu is not None and getattr(fmu, "component", None) is not None:
-                try:
-                    if self._initialized:
-                        fmu.terminate()
-                finally:
-                    fmu.freeInstance()
-        finally:
-            shutil.rmtree(self._unzipdir, ignore_errors=True)
-
-
 def _split(name: str) -> tuple[str, str]:
     side, _, var = name.partition(".")
     if side not in ("plant", "controller") or not var:
@@ -255,19 +150,17 @@ def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
     c = np.empty((steps, len(ctl_outputs)))
     c_in = np.zeros(len(ctl_inputs))
     c_in[ext_dst] = list(external.values())
-    with CoSimSession(plant_fmu, plant_inputs, read, ts, parameters=parameters) as session:
-        controller = _DirectSlave(ctl, ctl_inputs, ctl_outputs)
-        try:
-            controller.initialize({n: c_in[i] for i, n in enumerate(ctl_inputs)})
-            y[0] = session.reset(start)
-            for k in tqdm(range(steps), desc="co-simulation", unit="step", disable=not progress,
-                          leave=False):
-                c_in[feed_dst] = y[k, feed_cols]
-                c[k] = controller.exchange(c_in)
-                y[k + 1] = session.step(c[k, drive_cols])
-                controller.step(k * ts, ts)
-        finally:
-            controller.close()
+    with CoSimSession(plant_fmu, plant_inputs, read, ts, parameters=parameters) as session, \
+            CoSimSession(ctl.path, ctl_inputs, ctl_outputs, ts,
+                         instance_name="controller") as controller:
+        controller.reset({n: c_in[i] for i, n in enumerate(ctl_inputs)})
+        y[0] = session.reset(start)
+        for k in tqdm(range(steps), desc="co-simulation", unit="step", disable=not progress,
+                      leave=False):
+            c_in[feed_dst] = y[k, feed_cols]
+            c[k] = controller.exchange(c_in)
+            y[k + 1] = session.step(c[k, drive_cols])
+            controller.advance()
     return CosimulationResult(t=np.arange(steps + 1) * ts, plant=y[:, rec_cols], controller=c,
                               plant_names=tuple(record), controller_names=tuple(ctl_outputs),
                               connections=links)

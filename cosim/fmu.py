@@ -463,10 +463,9 @@ class CoSimSession:
             y[idx] = view if view is not None else [float(x) for x in values]
         return y.copy()
 
-    def step(self, u: Sequence[float] | np.ndarray) -> np.ndarray:
-        """Hold ``u`` (n_in,) over one ts; returns the outputs (n_out,) at the end of the step."""
+    def _set_inputs(self, u: Sequence[float] | np.ndarray, caller: str) -> None:
         if not self._initialized:
-            raise FMUError("step() before reset() or after a failure", fmu=self.model.path.name)
+            raise FMUError(f"{caller}() before reset() or after a failure", fmu=self.model.path.name)
         u = np.asarray(u, dtype=float).reshape(-1)
         if u.shape[0] != len(self._in_vars):
             raise ValueError(f"u has {u.shape[0]} values, the session has {len(self._in_vars)} inputs")
@@ -480,11 +479,29 @@ class CoSimSession:
             status = func(*args)
             if status > 1:
                 self._fail(name, status, t)
+
+    def step(self, u: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Hold ``u`` (n_in,) over one ts; returns the outputs (n_out,) at the end of the step."""
+        self._set_inputs(u, "step")
+        self.advance()
+        return self._read_outputs(self._k * self.ts)
+
+    def exchange(self, u: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Set ``u`` (n_in,) and return the outputs (n_out,) at the same communication point,
+        without stepping: the read of an FMU with direct feedthrough (a controller FMU) in a
+        master that steps it afterwards with ``advance``."""
+        self._set_inputs(u, "exchange")
+        return self._read_outputs(self._k * self.ts)
+
+    def advance(self) -> None:
+        """doStep over one ts with the inputs last set."""
+        if not self._initialized:
+            raise FMUError("advance() before reset() or after a failure", fmu=self.model.path.name)
+        t = self._k * self.ts
         status = self._do_step(self._component, t, self.ts, True, *self._flag_refs)
         if status > 1:
             self._fail(f"{self._prefix}DoStep", status, t)
         self._k += 1
-        return self._read_outputs(self._k * self.ts)
 
     def simulate(self, U: np.ndarray, start: Mapping[str, float] | None = None) -> np.ndarray:
         """Run from reset(start) with inputs ``U`` (N, n_in); returns outputs (N+1, n_out)."""

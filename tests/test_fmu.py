@@ -89,6 +89,23 @@ def test_session_reset_step_simulate(fmus, version):
     assert set(np.unique(Y1[:, 4])) <= {-1.0, 0.0, 1.0} and Y1[:, 4].any()
 
 
+def test_exchange_then_advance_is_a_step(fmus):
+    outs = ["gamma", "p", "omega", "phi"]
+    path = fmus["HydraulicDrive", 2]
+    with CoSimSession(path, ["u"], outs, TS) as a, CoSimSession(path, ["u"], outs, TS) as b:
+        a.reset(start={"omega": 50.0})
+        b.reset(start={"omega": 50.0})
+        for u in (10.0, -3.0, 7.5):
+            y_a = a.step([u])
+            now = b.exchange([u])
+            # exchange reads at the same communication point: time and states do not move
+            assert b.time == pytest.approx(a.time - TS) and now[2] != y_a[2]
+            b.advance()
+            np.testing.assert_array_equal(b.exchange([u]), y_a)  # same arithmetic, bit for bit
+    with CoSimSession(path, ["u"], outs, TS) as c, pytest.raises(FMUError, match="before reset"):
+        c.advance()
+
+
 def test_many_resets_reuse_one_instance(fmus):
     U = np.full((20, 1), 1.0)
     with CoSimSession(fmus["SaturationLink", 2], ["u"], ["x"], TS) as s:
