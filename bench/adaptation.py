@@ -25,7 +25,7 @@ import torch
 
 from cosim.recording import BalanceWarning
 from cosim.scenario import load_scenario
-from training.adaptation import adapt_plant, format_adaptation
+from cosim.training.adaptation import adapt_plant, format_adaptation
 
 SCENARIO = Path(__file__).resolve().parent.parent / "scenarios" / "hydraulic_drive.toml"
 

@@ -81,9 +81,9 @@ def main() -> int:
     from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, make_pairs, record_excitation
     from cosim.scenario import load_scenario
-    from export.network import export_onnx
-    from training.controller import train_controller
-    from training.imitator import load_imitator, train_imitator
+    from cosim.export.network import export_onnx
+    from cosim.training.controller import train_controller
+    from cosim.training.imitator import load_imitator, train_imitator
 
     sc = load_scenario(args.scenario)
     if not args.scenario_only:

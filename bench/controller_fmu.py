@@ -123,8 +123,8 @@ def main() -> None:
     from fmpy.fmi2 import FMU2Slave
 
     from cosim.fmu import CoSimSession, read_model
-    from export.controller_fmu import export_controller_fmu
-    from export.network_c import compile_network, generate_network_c
+    from cosim.export.controller_fmu import export_controller_fmu
+    from cosim.export.network_c import compile_network, generate_network_c
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

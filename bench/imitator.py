@@ -27,8 +27,8 @@ import torch
 
 from cosim.recording import BalanceWarning, make_pairs, record_excitation
 from cosim.scenario import load_scenario
-from export.network import export_imitator, read_onnx_metadata
-from training.imitator import evaluate_imitator, plot_fidelity, search_structure, train_imitator
+from cosim.export.network import export_imitator, read_onnx_metadata
+from cosim.training.imitator import evaluate_imitator, plot_fidelity, search_structure, train_imitator
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / ".cache" / "bench-imitator"

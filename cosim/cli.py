@@ -302,7 +302,7 @@ def _cmd_adapt(args) -> int:
     overrides = _parse_overrides(args.overrides)
     scenario = load_scenario_args(args)
     check_scenario(scenario)
-    from training.adaptation import adapt_plant, format_adaptation
+    from cosim.training.adaptation import adapt_plant, format_adaptation
 
     cfg = scenario.sweep
     scheduler = args.scheduler or cfg.scheduler

@@ -125,7 +125,7 @@ def _imitator_pairs(ctx: RunContext):
 
 
 def _imitator_run(ctx: RunContext, d: Path) -> dict:
-    from training.imitator import evaluate_imitator, plot_fidelity, train_imitator
+    from cosim.training.imitator import evaluate_imitator, plot_fidelity, train_imitator
 
     s = ctx.scenario
     recording, pairs = _imitator_pairs(ctx)
@@ -180,8 +180,8 @@ def _controller_inputs(ctx: RunContext) -> dict:
 
 def _controller_run(ctx: RunContext, d: Path) -> dict:
     from cosim.baseline import design_baseline
-    from training.controller import train_controller
-    from training.imitator import limit_threads, load_imitator
+    from cosim.training.controller import train_controller
+    from cosim.training.imitator import limit_threads, load_imitator
 
     s = ctx.scenario
     lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path)
@@ -215,10 +215,10 @@ def _export_inputs(ctx: RunContext) -> dict:
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
-    from export.controller_fmu import export_controller_fmu
-    from export.network import export_imitator, export_onnx
-    from training.controller import initial_ranges, load_controller
-    from training.imitator import load_imitator
+    from cosim.export.controller_fmu import export_controller_fmu
+    from cosim.export.network import export_imitator, export_onnx
+    from cosim.training.controller import initial_ranges, load_controller
+    from cosim.training.imitator import load_imitator
 
     s = ctx.scenario
     units = _units(ctx)
@@ -330,7 +330,7 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
         # The validation compares with an LQR regulating to zero, and the exports name only the
         # state input: a tracking controller has no counterpart in this chain yet.
         raise ScenarioError("the pipeline runs regulation controllers only; train a tracking "
-                            "controller with training.controller.train_controller",
+                            "controller with cosim.training.controller.train_controller",
                             "controller.mode", scenario.path or None)
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)

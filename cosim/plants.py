@@ -29,9 +29,13 @@ _RUNTIME_COMMON = ("model.h", "instance.c", "solver.c")
 
 
 def fmus_dir() -> Path:
-    """The folder of plant sources: env ``COSIM_FMUS_DIR`` or the repository's ``fmus/``."""
+    """The folder of plant sources: env ``COSIM_FMUS_DIR`` or the installed ``cosim.fmus`` data."""
     env = os.environ.get("COSIM_FMUS_DIR")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "fmus"
+    if env:
+        return Path(env)
+    import cosim.fmus
+
+    return Path(cosim.fmus.__file__).resolve().parent
 
 
 def cache_dir() -> Path:

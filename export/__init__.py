@@ -1,6 +1,6 @@
-"""Export stages of cosim: networks to ONNX (``export.network``) and on to FMUs.
+"""Export stages of cosim: networks to ONNX (``cosim.export.network``) and on to FMUs.
 
-Importing the package is cheap; ``export.network.read_onnx_metadata`` needs only ``onnx``, so
+Importing the package is cheap; ``cosim.export.network.read_onnx_metadata`` needs only ``onnx``, so
 validation and reporting can read an exported network without torch.
 """
 

@@ -1,7 +1,7 @@
 """The trained controller as an FMU: ONNX -> plain C -> FMI 2.0 / 3.0 Co-Simulation FMU.
 
 The controller's ONNX file is the single source of truth: the network (weights, normalization and
-output bound) is translated to C by ``export.network_c``; the FMU variable names, units and the
+output bound) is translated to C by ``cosim.export.network_c``; the FMU variable names, units and the
 sample time come from its metadata props (``cosim.variables``, ``cosim.ts``, docs/design.md). The C
 model runs on the project's FMU runtime (``fmus/runtime``) with no continuous state: inputs are the
 plant variables the controller reads (``state`` names, then ``<output>_ref`` for each reference in
@@ -11,7 +11,7 @@ current inputs (declared in the model structure), the sample time is the default
 The FMU is a source FMU (runtime, model and network C inside) with the binary for this platform,
 the ONNX file and ``resources/controller.json`` (variables, ts, provenance, the parity check).
 Before it is written, its outputs are compared with onnxruntime on ``n_check`` inputs (relative
-column error, as ``export.network`` does: 1e-5 for a float32 graph, 1e-12 for float64) and FMPy's
+column error, as ``cosim.export.network`` does: 1e-5 for a float32 graph, 1e-12 for float64) and FMPy's
 validation must find no problem.
 """
 
@@ -32,7 +32,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import ExportError, ExportMismatchError
-from export.network import decode_onnx_metadata
+from cosim.export.network import decode_onnx_metadata
 
 __all__ = [
     "TOLERANCE",
@@ -260,7 +260,7 @@ def check_controller_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int
     import onnx
 
     from cosim.fmu import CoSimSession, read_model
-    from export.network_c import generate_network_c
+    from cosim.export.network_c import generate_network_c
 
     model = onnx.load(str(onnx_path))
     network = generate_network_c(model)
@@ -313,7 +313,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
 
     from cosim.packaging import build_fmu
     from cosim.plants import fmus_dir
-    from export.network_c import generate_network_c
+    from cosim.export.network_c import generate_network_c
 
     if fmi_version not in (2, 3):
         raise ExportError(f"fmi_version must be 2 or 3, got {fmi_version!r}")

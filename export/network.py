@@ -165,7 +165,7 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
 
 def export_imitator(model, path: str | Path, *, units: dict[str, str] | None = None,
                     metadata: dict | None = None, **kwargs) -> Path:
-    """Export a ``training.imitator.Imitator`` with the design's names and metadata.
+    """Export a ``cosim.training.imitator.Imitator`` with the design's names and metadata.
 
     Inputs ``state`` (batch, n_x) and ``input`` (batch, n_u), output ``next_state`` (batch, n_x);
     metadata from ``model.info`` (names, ts, metrics, scenario hash, seed) and the structure.

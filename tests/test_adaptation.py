@@ -15,9 +15,9 @@ from cosim.plants import resolve_fmu
 from cosim.recording import load_recording, make_pairs, record_excitation
 from cosim.scenario import (ControllerConfig, ExcitationConfig, ImitatorConfig, Limiter, PlantConfig,
                             Scenario, ValidationConfig)
-from training.adaptation import _TorchPolicy, adapt_plant, fine_tune_imitator, format_adaptation
-from training.controller import load_controller, train_controller
-from training.imitator import load_imitator, train_imitator
+from cosim.training.adaptation import _TorchPolicy, adapt_plant, fine_tune_imitator, format_adaptation
+from cosim.training.controller import load_controller, train_controller
+from cosim.training.imitator import load_imitator, train_imitator
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")

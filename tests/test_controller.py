@@ -6,9 +6,9 @@ import torch
 
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, Limiter, PlantConfig, ValidationConfig
-from training.controller import (Controller, fit_linear_gain, load_controller,
+from cosim.training.controller import (Controller, fit_linear_gain, load_controller,
                                  sample_initial_states, train_controller)
-from training.rollout import linearize_imitator, local_spectral_radius, rollout
+from cosim.training.rollout import linearize_imitator, local_spectral_radius, rollout
 
 torch.set_num_threads(1)
 
@@ -263,8 +263,8 @@ def test_whole_chain_on_saturation_link_settles(tmp_path):
     from cosim.plants import resolve_fmu
     from cosim.recording import make_pairs, record_excitation
     from cosim.scenario import ExcitationConfig, ImitatorConfig
-    from export.network import export_onnx
-    from training.imitator import train_imitator
+    from cosim.export.network import export_onnx
+    from cosim.training.imitator import train_imitator
 
     excitation = ExcitationConfig(frequencies=(0.5, 2.0, 5.0), duration=2.0, runs_per_category=3,
                                   workers=1, test_fraction=0.25)

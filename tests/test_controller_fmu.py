@@ -17,8 +17,8 @@ onnx = pytest.importorskip("onnx")
 fmpy = pytest.importorskip("fmpy")
 
 from cosim.errors import ExportError, ExportMismatchError  # noqa: E402
-from export import controller_fmu  # noqa: E402
-from export.controller_fmu import (  # noqa: E402
+from cosim.export import controller_fmu  # noqa: E402
+from cosim.export.controller_fmu import (  # noqa: E402
     TOLERANCE,
     export_controller_fmu,
     read_controller_fmu_info,
@@ -232,7 +232,7 @@ def test_project_controller_with_its_own_metadata(dtype, tmp_path):
     has no double LeakyRelu: a float64 graph is checked against the ONNX reference evaluator."""
     import copy
 
-    from training.controller import Controller
+    from cosim.training.controller import Controller
 
     torch.manual_seed(0)
     controller = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=SCALE, n_ref=1,

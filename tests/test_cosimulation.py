@@ -18,7 +18,7 @@ from cosim.errors import FMUError  # noqa: E402
 from cosim.errors import ScenarioError  # noqa: E402
 from cosim.fmu import CoSimSession, read_model  # noqa: E402
 from cosim.plants import resolve_fmu  # noqa: E402
-from export.controller_fmu import export_controller_fmu  # noqa: E402
+from cosim.export.controller_fmu import export_controller_fmu  # noqa: E402
 
 torch.set_num_threads(1)
 

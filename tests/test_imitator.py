@@ -18,7 +18,7 @@ import torch
 from cosim.errors import TrainingError
 from cosim.recording import Recording, Run, make_pairs
 from cosim.scenario import ImitatorConfig
-from training.imitator import (
+from cosim.training.imitator import (
     CHECKPOINT_NAME,
     Imitator,
     evaluate_imitator,
@@ -28,7 +28,7 @@ from training.imitator import (
     simulate_imitator,
     train_imitator,
 )
-from training.structure import Structure, exact_first_order
+from cosim.training.structure import Structure, exact_first_order
 
 K, T, D, TS = 2.0, 0.1, 1.0, 0.01
 A = math.exp(-TS / T)

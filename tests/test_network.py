@@ -18,8 +18,8 @@ import torch
 from torch import nn
 
 from cosim.errors import ExportError, ExportMismatchError
-from export.network import export_imitator, export_onnx, read_onnx_metadata
-from training.structure import exact_first_order
+from cosim.export.network import export_imitator, export_onnx, read_onnx_metadata
+from cosim.training.structure import exact_first_order
 
 A = math.exp(-0.1)
 
@@ -130,7 +130,7 @@ def test_bad_arguments_are_export_errors(tmp_path):
 def test_read_metadata_needs_no_torch(tmp_path):
     path = export_imitator(imitator_with_normalization(), tmp_path / "imitator.onnx")
     code = ("import sys; sys.modules['torch'] = None\n"
-            "from export.network import read_onnx_metadata\n"
+            "from cosim.export.network import read_onnx_metadata\n"
             f"m = read_onnx_metadata({str(path)!r})\n"
             "assert m['cosim.kind'] == 'imitator', m\n"
             "assert 'torch' not in [k for k, v in sys.modules.items() if v is not None]\n")

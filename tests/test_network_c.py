@@ -12,7 +12,7 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
 from cosim.errors import ExportError  # noqa: E402
-from export.network_c import compile_network, generate_network_c  # noqa: E402
+from cosim.export.network_c import compile_network, generate_network_c  # noqa: E402
 
 torch.set_num_threads(1)
 

@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, monkeypatch, capsys):
-    import training.imitator
+    import cosim.training.imitator
 
     from cosim.cli import main
     from cosim.pipeline import STAGE_NAMES, run_pipeline
@@ -21,7 +21,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
 
     path = ROOT / "scenarios" / "saturation_link.toml"
     scenario = dataclasses.replace(load_scenario(path), output=str(tmp_path))
-    real_train = training.imitator.train_imitator
+    real_train = cosim.training.imitator.train_imitator
 
     def interrupted_train(*args, **kwargs):
         def stop_at_epoch_5(epoch, record):
@@ -30,7 +30,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
 
         return real_train(*args, callback=stop_at_epoch_5, **kwargs)
 
-    monkeypatch.setattr(training.imitator, "train_imitator", interrupted_train)
+    monkeypatch.setattr(cosim.training.imitator, "train_imitator", interrupted_train)
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(scenario, progress=False)
     run_dir = tmp_path / "saturation_link"
@@ -38,7 +38,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     assert read_manifest(run_dir / "imitator") is None
     assert (run_dir / "imitator" / "imitator-checkpoint.pt").is_file()
 
-    monkeypatch.setattr(training.imitator, "train_imitator", real_train)
+    monkeypatch.setattr(cosim.training.imitator, "train_imitator", real_train)
     result = run_pipeline(scenario, progress=False)
     assert [s.status for s in result.stages.values()] == [
         "skipped", "resumed", "ran", "ran", "ran", "ran"]

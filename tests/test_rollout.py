@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from cosim.scenario import Limiter, PlantConfig
-from training.controller import Controller
-from training.rollout import draw_spread, limiter_bounds, rollout, rollout_loss
+from cosim.training.controller import Controller
+from cosim.training.rollout import draw_spread, limiter_bounds, rollout, rollout_loss
 
 torch.set_num_threads(1)
 

@@ -15,7 +15,7 @@ import torch
 from scipy import signal
 
 from cosim.scenario import ImitatorConfig
-from training.structure import (
+from cosim.training.structure import (
     Structure,
     exact_first_order,
     exact_network,

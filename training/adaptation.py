@@ -29,8 +29,8 @@ from cosim.artifacts import collect_versions, hash_file, jsonable, write_json
 from cosim.errors import ScenarioError, TrainingError
 from cosim.metrics import band_label
 from cosim.scenario import ControllerConfig, ImitatorConfig, PlantConfig, Scenario, ValidationConfig
-from training.controller import Controller, initial_ranges, load_controller, train_controller
-from training.imitator import Imitator, load_imitator, train_imitator
+from cosim.training.controller import Controller, initial_ranges, load_controller, train_controller
+from cosim.training.imitator import Imitator, load_imitator, train_imitator
 
 __all__ = [
     "AdaptationResult",
@@ -194,7 +194,7 @@ def adapt_plant(
     from cosim.fmu import read_model, require_variables
     from cosim.plants import resolve_fmu
     from cosim.recording import make_pairs, record_excitation
-    from export.network import export_onnx
+    from cosim.export.network import export_onnx
 
     t_start = time.perf_counter()
     overrides = {str(k): float(v) for k, v in overrides.items()}

@@ -29,7 +29,7 @@ from torch import nn
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
-from training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
+from cosim.training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
                               rollout, rollout_loss)
 
 __all__ = [

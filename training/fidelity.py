@@ -20,7 +20,7 @@ import torch
 
 from cosim.artifacts import atomic_path
 from cosim.errors import DatasetError, TrainingError
-from training.structure import grow_structure, resolve_structure
+from cosim.training.structure import grow_structure, resolve_structure
 
 __all__ = ["SearchResult", "simulate_imitator", "evaluate_imitator", "search_structure", "plot_fidelity"]
 
@@ -95,7 +95,7 @@ def evaluate_imitator(model, recording, runs: Sequence[int] | None = None, *,
     runs = list(range(len(recording.runs)) if runs is None else runs)
     if not runs:
         raise DatasetError("no runs to evaluate the imitator on")
-    from training.imitator import limit_threads
+    from cosim.training.imitator import limit_threads
 
     with limit_threads(1):
         return _evaluate(model, recording, runs, horizon)
@@ -169,7 +169,7 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
     """
     out_dir = Path(out_dir)
     steps = config.search_steps if steps is None else steps
-    from training.imitator import split_columns, train_imitator
+    from cosim.training.imitator import split_columns, train_imitator
 
     n_state, n_input = split_columns(pairs)
     base = resolve_structure(config, n_state=n_state, n_input=n_input,

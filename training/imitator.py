@@ -29,13 +29,13 @@ from torch import nn
 
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import DatasetError, TrainingError
-from training.initial_weights import (
+from cosim.training.initial_weights import (
     build_structured_start,
     draw_default_weights,
     find_limited_states,
     revive_dead_relus,
 )
-from training.structure import Structure, resolve_structure
+from cosim.training.structure import Structure, resolve_structure
 
 __all__ = [
     "Imitator",
@@ -315,7 +315,7 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     increment ``x[k+1] - x[k]``; with the paper's 4-neuron linear layer it is needed, since five
     inputs through four linear neurons cannot carry phi to phi[k+1] but its increment needs no phi.
     ``init``: ``"structured"`` starts from the exact construction of a least-squares fit (see
-    ``training.initial_weights.build_structured_start``), ``"random"`` from PyTorch's default; an
+    ``cosim.training.initial_weights.build_structured_start``), ``"random"`` from PyTorch's default; an
     ``Imitator`` continues training a copy of it (fine-tuning): its structure, dtype and
     normalization are kept, not refitted to ``pairs`` (a controller trained through the model
     saw its inputs through that scaling), ``config.hidden``/``linear``/``residual``/``dtype`` are
@@ -534,7 +534,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
 
 # The fidelity functions live in training/fidelity.py; they are re-exported here, the module the
 # pipeline imports them from. Placed last because fidelity imports this module lazily.
-from training.fidelity import (  # noqa: E402
+from cosim.training.fidelity import (  # noqa: E402
     SearchResult,
     evaluate_imitator,
     plot_fidelity,

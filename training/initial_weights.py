@@ -7,12 +7,12 @@ at a one-step error of 1.3-1.7 % of the range at the limit, where an exact answe
 
 - ``draw_default_weights``: PyTorch's default init from our own seeded generator, every kink put
   through a training point;
-- ``build_structured_start``: the exact construction of ``training.structure`` for the linear law
+- ``build_structured_start``: the exact construction of ``cosim.training.structure`` for the linear law
   fitted by least squares off the limits, clipped at the limiter bounds: for a limited linear
   plant the answer itself, for others a start in the right basin;
 - ``revive_dead_relus``: re-aim a ReLU that is off on every training pair.
 
-``model`` is a ``training.imitator.Imitator`` (its ``structure``, normalization buffers,
+``model`` is a ``cosim.training.imitator.Imitator`` (its ``structure``, normalization buffers,
 ``features`` and ``layers``).
 """
 

@@ -169,7 +169,7 @@ def exact_network(a, b, lower, upper, *, dtype: str = "float64"):
     equation of ``exact_weights`` in physical units: (batch, n_x), (batch, n_u) -> (batch, n_x)."""
     import torch
 
-    from training.imitator import Imitator
+    from cosim.training.imitator import Imitator
 
     w = exact_weights(a, b, lower, upper)
     n_x, n_in = w.w2.shape[0], w.w1.shape[1]
