@@ -208,7 +208,7 @@ def design_lqr(a, b, ts: float, q, r) -> LQRDesign:
 
 def default_state_max(plant: PlantConfig, validation: ValidationConfig) -> np.ndarray:
     """Bryson maxima per state (n_x): the larger of the limiter's bound on that state and the test
-    case's initial deviation (plants.md: 0.3 rad, 20 MPa, 50 rad/s, 1 rad)."""
+    case's initial deviation (docs/plants.md: 0.3 rad, 20 MPa, 50 rad/s, 1 rad)."""
     x0 = np.abs(np.asarray(validation.initial_state, dtype=float)) if validation.initial_state \
         else np.zeros(len(plant.states))
     out = x0.copy()

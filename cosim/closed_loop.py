@@ -112,7 +112,7 @@ class ClosedLoopResult:
     reference: np.ndarray | None = None
 
     def metrics(self, bands: Sequence[float] = (0.02, 0.05)) -> list[dict]:
-        """plants.md metrics of every run (of y - r in tracking mode)."""
+        """docs/plants.md metrics of every run (of y - r in tracking mode)."""
         out = []
         for i in range(self.x.shape[0]):
             e = self.y[i, :, 0] - (0.0 if self.reference is None else self.reference[i, 0])

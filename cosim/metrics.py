@@ -1,4 +1,4 @@
-"""Closed-loop quality figures of plants.md "Metrics", on the sample grid.
+"""Closed-loop quality figures of docs/plants.md "Metrics", on the sample grid.
 
 Every figure speaks of the first controlled output (phi for the HydraulicDrive). Bands are fractions
 of the initial deviation ``|y0|``; a run that ends outside a band never settled in it (infinite

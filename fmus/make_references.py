@@ -1,6 +1,6 @@
 """Write the reference results ``fmus/<Name>/reference.csv`` by an independent integration.
 
-The equations are re-implemented here from ../shared/plants.md (not from the C models) and
+The equations are re-implemented here from docs/plants.md (not from the C models) and
 integrated with scipy's DOP853 at rtol 1e-11, each limiter a hybrid automaton with located
 events: a free state stops at its bound when the push there points outward, a bound state leaves
 when the push turns inward, the hard stop resets the velocity at impact. The input is held (ZOH)

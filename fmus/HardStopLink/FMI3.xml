@@ -3,7 +3,7 @@
   fmiVersion="3.0"
   modelName="HardStopLink"
   instantiationToken="{9c4e1f70-2a6b-4d83-8e5f-3b7a1c0d6e92}"
-  description="Second-order link with a hard stop |x1| &lt;= D and inelastic impact (cosim plants.md section 2)"
+  description="Second-order link with a hard stop |x1| &lt;= D and inelastic impact (cosim docs/plants.md)"
   generationTool="cosim"
   variableNamingConvention="structured">
 

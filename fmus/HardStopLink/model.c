@@ -1,4 +1,4 @@
-/* HardStopLink (plants.md section 2, paper eqs. 4-5):
+/* HardStopLink (docs/plants.md, section 2, paper eqs. 4-5):
      x1' = x2
      x2' = (k u - x1) / T^2 - 2 xi x2 / T    free, or at the stop with the force pointing inward
      x2' = 0, x1 = +-D                       at the stop while (k u - x1) sign(x1) > 0

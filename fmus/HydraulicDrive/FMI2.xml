@@ -3,7 +3,7 @@
   fmiVersion="2.0"
   modelName="HydraulicDrive"
   guid="{6f1c2a8e-3b7d-4c52-9a0e-1d5f4b2c7e31}"
-  description="Variable-displacement pump, hydraulic motor and load with cradle limiter and relief valve (cosim plants.md section 3)"
+  description="Variable-displacement pump, hydraulic motor and load with cradle limiter and relief valve (cosim docs/plants.md)"
   generationTool="cosim"
   variableNamingConvention="structured"
   numberOfEventIndicators="2">

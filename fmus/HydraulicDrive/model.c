@@ -1,4 +1,4 @@
-/* HydraulicDrive (plants.md section 3): pump cradle, pressure with relief valve, motor, load.
+/* HydraulicDrive (docs/plants.md, section 3): pump cradle, pressure with relief valve, motor, load.
 
      T_g gamma' = k u - gamma                 cradle limiter |gamma| <= D1 (saturation type)
      (V/E) p'   = G gamma - q omega - L p     relief valve |p| <= D2, p in MPa here

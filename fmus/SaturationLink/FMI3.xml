@@ -3,7 +3,7 @@
   fmiVersion="3.0"
   modelName="SaturationLink"
   instantiationToken="{2d9b7c41-5e8a-4f36-b1c2-7a0e9d3f5b18}"
-  description="First-order link with saturation T x' = k u - x, |x| &lt;= D (cosim plants.md section 1)"
+  description="First-order link with saturation T x' = k u - x, |x| &lt;= D (cosim docs/plants.md)"
   generationTool="cosim"
   variableNamingConvention="structured">
 

@@ -1,4 +1,4 @@
-/* SaturationLink (plants.md section 1, paper eq. 3): T x' = k u - x with |x| <= D.
+/* SaturationLink (docs/plants.md, section 1, paper eq. 3): T x' = k u - x with |x| <= D.
    On a bound x' = 0 while k u - x pushes outward; it leaves as soon as the push turns inward. */
 
 #include <math.h>
