@@ -71,7 +71,8 @@ def _saturation_update(x, mode, bound, f_upper, f_lower):
     return x, mode
 
 
-def saturation_link(n_steps=200):
+def saturation_link(n_steps=200, u_of_k=None):
+    """``u_of_k(k)``: the input held over sample k (default: a 1 Hz sine of amplitude 1)."""
     k, T, D = 2.0, 0.1, 1.0
 
     def f(x, u):
@@ -91,14 +92,15 @@ def saturation_link(n_steps=200):
         x, m = _saturation_update(y[0], modes[0], D, f(D, u), f(-D, u))
         return np.array([x]), [m]
 
-    def u_of_k(i):
+    def sine(i):
         return 1.0 * math.sin(2 * math.pi * 1.0 * i * TS)
 
-    X, M, U = _integrate(rhs, indicators, update, [0.0], [0], u_of_k, n_steps)
+    X, M, U = _integrate(rhs, indicators, update, [0.0], [0], u_of_k or sine, n_steps)
     return {"u": U, "x": X[:, 0], "x_limited": M[:, 0]}
 
 
-def hard_stop_link(n_steps=200):
+def hard_stop_link(n_steps=200, u_of_k=None):
+    """``u_of_k(k)``: the input held over sample k (default: a 1 Hz sine of amplitude 0.8)."""
     k, T, xi, D = 1.0, 0.05, 0.3, 0.5
 
     def force(x, u):
@@ -136,10 +138,10 @@ def hard_stop_link(n_steps=200):
             x1, x2 = m * D, 0.0
         return np.array([x1, x2]), [m]
 
-    def u_of_k(i):
+    def sine(i):
         return 0.8 * math.sin(2 * math.pi * 1.0 * i * TS)
 
-    X, M, U = _integrate(rhs, indicators, update, [0.0, 0.0], [0], u_of_k, n_steps)
+    X, M, U = _integrate(rhs, indicators, update, [0.0, 0.0], [0], u_of_k or sine, n_steps)
     return {"u": U, "x1": X[:, 0], "x2": X[:, 1], "at_stop": M[:, 0]}
 
 

@@ -413,3 +413,33 @@ def test_resolve_fmu_and_listing(fmus, tmp_path):
     assert names == list(PLANT_NAMES)
     text = describe_fmu(fmus["HydraulicDrive", 2])
     assert "FMI 2" in text and "p" in text and "[MPa]" in text and "solver_step" in text
+
+
+# ---- the FMI reference importer (fmusim) ----------------------------------------------------------
+
+def _fmusim_bench():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "fmusim.py"
+    spec = importlib.util.spec_from_file_location("bench_fmusim", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_fmusim_runs_every_plant_in_cs_and_me_cvode(tmp_path):
+    """bench/fmusim.py's acceptance: all six FMUs finish in fmusim CS and ME with CVODE (the
+    ME run used to abort with "Root found at and very near t" after a limiter was left) and
+    stay within its limits of the scipy references."""
+    bench = _fmusim_bench()
+    fmusim = bench.find_fmusim()
+    if fmusim is None:
+        pytest.skip("fmusim not available: set FMUSIM to a Reference-FMUs fmusim binary built "
+                    "with CVODE (see bench/fmusim.py)")
+    results = bench.run_all(fmusim, tmp_path)
+    assert len(results) == 20  # 6 FMUs x CS/ME x the inputs (the HydraulicDrive has one)
+    failed = {key: r["error"] for key, r in results.items() if r["error"]}
+    assert not failed
+    out_of_limit = [key for key, r in results.items() if not r["ok"]]
+    assert not out_of_limit, bench.format_table(results)

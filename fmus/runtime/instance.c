@@ -355,11 +355,23 @@ Status instance_get_nominals(ModelInstance *m, const char *function, double x[],
     return STATUS_OK;
 }
 
+/* A mode switch changes the right-hand side, so it is reported as a change of the continuous
+   states too, not only a reset of their values: an importer restarts its integrator (and its root
+   finder's history) only on valuesOfContinuousStatesChanged. Without it CVODE, continuing its
+   multistep history across the switch, aborts with "root found at and very near t" once a
+   limiter is left (fmusim). */
 Status instance_update_discrete(ModelInstance *m, bool *states_changed)
 {
+    int before[N_MODES_ALLOC];
+    bool switched = false;
+    int i;
+    memcpy(before, m->modes, sizeof(before));
     m->states_changed = false;
     model_update_modes(m);
-    *states_changed = m->states_changed;
+    for (i = 0; i < N_MODES; i++) {
+        if (m->modes[i] != before[i]) switched = true;
+    }
+    *states_changed = m->states_changed || switched;
     m->states_changed = false;
     return STATUS_OK;
 }
