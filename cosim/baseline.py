@@ -7,13 +7,12 @@ actuator limits. No torch here.
 
 from __future__ import annotations
 
-import ctypes
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from cosim.errors import FMUError, ScenarioError
+from cosim.errors import ScenarioError
 from cosim.scenario import BaselineConfig, PlantConfig, ValidationConfig
 
 __all__ = [
@@ -52,19 +51,6 @@ class LQRDesign:
         }
 
 
-def _open_model_exchange(fmu_path: str, md, unzipdir: str, fmi_version: int):
-    from fmpy.fmi2 import FMU2Model
-    from fmpy.fmi3 import FMU3Model
-
-    if md.modelExchange is None:
-        raise FMUError("the FMU has no Model Exchange interface, needed to linearize it",
-                       fmu=fmu_path)
-    cls = FMU2Model if fmi_version == 2 else FMU3Model
-    kwargs = dict(guid=md.guid, unzipDirectory=unzipdir,
-                  modelIdentifier=md.modelExchange.modelIdentifier, instanceName="linearize")
-    return cls(**kwargs)
-
-
 def linearize_fmu(
     fmu_path: str | Path,
     states: tuple[str, ...],
@@ -77,83 +63,39 @@ def linearize_fmu(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Continuous-time (A, B) of the FMU at (x0, u0) from its Model Exchange derivatives.
 
-    Central finite differences of ``fmi*GetDerivatives`` with step ``rel_step * max(1, |x0_i|,
-    nominal_i)``; the operating point must keep every limiter inactive (the default, the origin with
-    zero input, does for our plants). ``states`` (n_x) name continuous states of the model, in the
-    order of A's rows and columns; ``inputs`` (n_u) name real inputs. Returns A (n_x, n_x) and B
+    Central finite differences of ``fmi*GetDerivatives`` (through
+    ``cosim.fmu.ModelExchangeInstance``) with step ``rel_step * max(1, |x0_i|, nominal_i)``; the
+    operating point must keep every limiter inactive (the default, the origin with zero input,
+    does for our plants). ``states`` (n_x) name continuous states of the model, in the order of
+    A's rows and columns; ``inputs`` (n_u) name real inputs. Returns A (n_x, n_x) and B
     (n_x, n_u) in the FMU's units per second.
     """
-    import shutil
+    from cosim.fmu import ModelExchangeInstance, read_model
 
-    from fmpy import extract, read_model_description
-
-    fmu_path = str(fmu_path)
-    md = read_model_description(fmu_path)
-    fmi_version = 3 if md.fmiVersion.startswith("3") else 2
-    variables = {v.name: v for v in md.modelVariables}
-    state_index = {}
-    for i, unknown in enumerate(md.derivatives):
-        state = unknown.variable.derivative
-        if state is not None:
-            state_index[state.name] = i
-    for key, names, pool in (("plant.states", states, state_index), ("plant.inputs", inputs, variables)):
+    model = read_model(fmu_path)
+    for key, names, pool, what in (("plant.states", states, model.states, "continuous state"),
+                                   ("plant.inputs", inputs, model.variables, "variable")):
         for j, name in enumerate(names):
             if name not in pool:
-                raise ScenarioError(
-                    f"{name!r} is not a {'continuous state' if pool is state_index else 'variable'}"
-                    f" of {Path(fmu_path).name}; those are: {', '.join(sorted(pool))}",
-                    f"{key}[{j}]")
+                raise ScenarioError(f"{name!r} is not a {what} of {model.path.name}; those are: "
+                                    f"{', '.join(sorted(pool))}", f"{key}[{j}]")
     for name in parameters or {}:
-        if name not in variables:
-            raise ScenarioError(f"{name!r} is not a variable of {Path(fmu_path).name}",
+        if name not in model.variables:
+            raise ScenarioError(f"{name!r} is not a variable of {model.path.name}",
                                 f"plant.parameters.{name}")
     n_x, n_u = len(states), len(inputs)
-    n_cont = len(md.derivatives)
     x0 = np.zeros(n_x) if x0 is None else np.asarray(x0, dtype=float)
     u0 = np.zeros(n_u) if u0 is None else np.asarray(u0, dtype=float)
-
-    unzipdir = extract(fmu_path)
-    fmu = _open_model_exchange(fmu_path, md, unzipdir, fmi_version)
-    try:
-        set_real = fmu.setReal if fmi_version == 2 else fmu.setFloat64
-        get_der = fmu.getDerivatives if fmi_version == 2 else fmu.getContinuousStateDerivatives
-        if fmi_version == 2:
-            fmu.instantiate()
-            fmu.setupExperiment(startTime=0.0)
-        else:
-            fmu.instantiate()
-        for name, value in (parameters or {}).items():
-            set_real([variables[name].valueReference], [float(value)])
-        for name, value in zip(states, x0):
-            set_real([variables[name].valueReference], [float(value)])
-        if fmi_version == 2:
-            fmu.enterInitializationMode()
-        else:
-            fmu.enterInitializationMode(startTime=0.0)
-        fmu.exitInitializationMode()
-        if fmi_version == 2:
-            fmu.newDiscreteStates()
-        else:
-            fmu.updateDiscreteStates()
-        fmu.enterContinuousTimeMode()
-        base = (ctypes.c_double * n_cont)()
-        fmu.getContinuousStates(base, n_cont)
-        base = np.array(base[:])
-        nominal = (ctypes.c_double * n_cont)()
-        fmu.getNominalsOfContinuousStates(nominal, n_cont)
-        nominal = np.abs(np.array(nominal[:]))
-        idx = np.array([state_index[s] for s in states])
+    idx = np.array([model.states.index(s) for s in states])
+    with ModelExchangeInstance(model.path, inputs, parameters, instance_name="linearize") as me:
+        base = me.state_vector()
         base[idx] = x0
-        u_vr = [variables[name].valueReference for name in inputs]
+        nominal = np.abs(me.nominals())
 
         def derivatives(x_sub: np.ndarray, u: np.ndarray) -> np.ndarray:
             full = base.copy()
             full[idx] = x_sub
-            fmu.setContinuousStates((ctypes.c_double * n_cont)(*full), n_cont)
-            set_real(u_vr, [float(v) for v in u])
-            out = (ctypes.c_double * n_cont)()
-            get_der(out, n_cont)
-            return np.array(out[:])[idx]
+            return me.derivatives(full, u)[idx]
 
         A = np.zeros((n_x, n_x))
         for j in range(n_x):
@@ -167,16 +109,6 @@ def linearize_fmu(
             e = np.zeros(n_u)
             e[j] = h
             B[:, j] = (derivatives(x0, u0 + e) - derivatives(x0, u0 - e)) / (2 * h)
-        fmu.terminate()
-    except FMUError:
-        raise
-    except Exception as err:
-        raise FMUError(f"linearization failed: {err}", fmu=fmu_path) from err
-    finally:
-        try:
-            fmu.freeInstance()
-        finally:
-            shutil.rmtree(unzipdir, ignore_errors=True)
     return A, B
 
 

@@ -1,6 +1,9 @@
 """Opening FMUs (FMI 2.0 and 3.0, ours or a user's), the Co-Simulation stepping session and Model
 Exchange runs through FMPy's CVode.
 
+``ModelExchangeInstance`` holds a Model Exchange instance in continuous-time mode to evaluate
+the right-hand side (the linearization in ``cosim.baseline``).
+
 ``CoSimSession`` instantiates once and resets between runs (``fmi2Reset`` / ``fmi3Reset``):
 re-instantiating thousands of times is slow and known to crash FMPy. Its hot path calls the FMU's
 C functions directly with value references and buffers prepared once.
@@ -34,6 +37,7 @@ __all__ = [
     "require_variables",
     "plant_parameters",
     "CoSimSession",
+    "ModelExchangeInstance",
     "simulate_me",
 ]
 
@@ -76,11 +80,20 @@ class FMUVariable:
     start: float | None = None
     nominal: float | None = None
     description: str = ""
+    shape: tuple[int, ...] = ()
+    dimensions: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
 class ModelInfo:
-    """What cosim needs from a model description. ``variables`` maps name -> FMUVariable."""
+    """What cosim needs from a model description. ``variables`` maps name -> FMUVariable.
+
+    ``interfaces``: ``"cs"``, ``"me"``, ``"se"`` (FMI 3.0 Scheduled Execution) as declared, with
+    their model identifiers in ``model_identifiers``; ``states`` the names of the continuous
+    states in the order of the FMU's state vector. A variable's ``shape`` is its array shape at
+    the start values (FMI 3.0; ``()`` for a scalar), ``dimensions`` each dimension as declared
+    (a number, or the name of the structural parameter that holds it).
+    """
 
     path: Path
     sha256: str
@@ -95,6 +108,8 @@ class ModelInfo:
     model_identifier_cs: str | None
     model_identifier_me: str | None
     default_step: float | None = None
+    states: tuple[str, ...] = ()
+    model_identifiers: dict[str, str] = field(default_factory=dict)
     raw: Any = field(default=None, repr=False, compare=False)
 
 
@@ -121,8 +136,13 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
     version = int(md.fmiVersion.split(".")[0])
     if version not in (2, 3):
         raise FMUError(f"{path}: FMI {md.fmiVersion} is not supported (2.0 and 3.0 are)")
+    by_vr = {v.valueReference: v for v in md.modelVariables}
     variables = {}
     for v in md.modelVariables:
+        dimensions = tuple(
+            str(d.start) if d.start is not None
+            else (by_vr[d.valueReference].name if d.valueReference in by_vr else f"vr {d.valueReference}")
+            for d in getattr(v, "dimensions", ()) or ())
         variables[v.name] = FMUVariable(
             name=v.name,
             vr=int(v.valueReference),
@@ -134,10 +154,14 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
             start=_float_or_none(v.start),
             nominal=_float_or_none(v.nominal),
             description=v.description or "",
+            shape=tuple(int(n) for n in (getattr(v, "shape", None) or ())),
+            dimensions=dimensions,
         )
-    interfaces = tuple(
-        name for name, element in (("cs", md.coSimulation), ("me", md.modelExchange)) if element
-    )
+    elements = (("cs", md.coSimulation), ("me", md.modelExchange),
+                ("se", getattr(md, "scheduledExecution", None)))
+    identifiers = {name: element.modelIdentifier for name, element in elements if element}
+    states = tuple(u.variable.derivative.name for u in md.derivatives
+                   if u.variable.derivative is not None)
     step = md.defaultExperiment.stepSize if md.defaultExperiment else None
     return ModelInfo(
         path=Path(path),
@@ -145,7 +169,7 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
         fmi_version=version,
         name=md.modelName,
         description=md.description or "",
-        interfaces=interfaces,
+        interfaces=tuple(identifiers),
         n_states=len(md.derivatives),
         n_event_indicators=int(md.numberOfEventIndicators or 0),
         variables=variables,
@@ -153,6 +177,8 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
         model_identifier_cs=md.coSimulation.modelIdentifier if md.coSimulation else None,
         model_identifier_me=md.modelExchange.modelIdentifier if md.modelExchange else None,
         default_step=_float_or_none(step),
+        states=states,
+        model_identifiers=identifiers,
         raw=md,
     )
 
@@ -207,6 +233,40 @@ class _Logger:
 
     def text(self) -> str:
         return "\n".join(self.messages)
+
+
+def _checked_call(model: ModelInfo, logger: _Logger, function: str, method, *args, **kwargs):
+    """``method(*args, **kwargs)`` of an FMPy FMU object; a failure becomes an FMUError naming the
+    FMI function and status, with the FMU's log."""
+    from fmpy.fmi1 import FMICallException
+
+    try:
+        return method(*args, **kwargs)
+    except FMICallException as exc:
+        status = _STATUS_NAMES[exc.status] if 0 <= exc.status < 6 else str(exc.status)
+        raise FMUError("call failed", function=exc.function, status=status,
+                       log=logger.text(), fmu=model.path.name) from None
+    except Exception as exc:
+        raise FMUError(str(exc), function=function, log=logger.text(),
+                       fmu=model.path.name) from None
+
+
+def _release(fmu, instantiated: bool, initialized: bool, unzipdir: str | None) -> None:
+    """Terminate (if initialized), free the instance, unload the library, remove the files."""
+    try:
+        if fmu is not None and instantiated:
+            try:
+                if initialized:
+                    fmu.terminate()
+            except Exception:
+                pass  # the FMU already failed; freeing it is all that is left to do
+            finally:
+                fmu.freeInstance()
+        if fmu is not None:
+            fmu.freeLibrary()
+    finally:
+        if unzipdir:
+            shutil.rmtree(unzipdir, ignore_errors=True)
 
 
 class CoSimSession:
@@ -351,17 +411,7 @@ class CoSimSession:
         return result
 
     def _call(self, function: str, method, *args, **kwargs):
-        from fmpy.fmi1 import FMICallException
-
-        try:
-            return method(*args, **kwargs)
-        except FMICallException as exc:
-            status = _STATUS_NAMES[exc.status] if 0 <= exc.status < 6 else str(exc.status)
-            raise FMUError("call failed", function=exc.function, status=status,
-                           log=self._logger.text(), fmu=self.model.path.name) from None
-        except Exception as exc:
-            raise FMUError(str(exc), function=function, log=self._logger.text(),
-                           fmu=self.model.path.name) from None
+        return _checked_call(self.model, self._logger, function, method, *args, **kwargs)
 
     def _fail(self, function: str, status: int, time: float) -> None:
         name = _STATUS_NAMES[status] if 0 <= status < 6 else str(status)
@@ -372,23 +422,10 @@ class CoSimSession:
     def close(self) -> None:
         """Terminate (if initialized), free the instance, unload the library, remove the files."""
         fmu, self._fmu = self._fmu, None
-        try:
-            if fmu is not None and self._instantiated:
-                try:
-                    if self._initialized:
-                        fmu.terminate()
-                except Exception:
-                    pass  # the FMU already failed; freeing it is all that is left to do
-                finally:
-                    fmu.freeInstance()
-                    self._instantiated = False
-                    self._initialized = False
-            if fmu is not None:
-                fmu.freeLibrary()
-        finally:
-            if self._unzipdir:
-                shutil.rmtree(self._unzipdir, ignore_errors=True)
-                self._unzipdir = None
+        unzipdir, self._unzipdir = self._unzipdir, None
+        instantiated, initialized = self._instantiated, self._initialized
+        self._instantiated = self._initialized = False
+        _release(fmu, instantiated, initialized, unzipdir)
 
     def __enter__(self) -> "CoSimSession":
         return self
@@ -527,6 +564,140 @@ def _to_c(values, x: float):
     if element in (ctypes.c_float, ctypes.c_double):
         return float(x)
     return int(round(x))
+
+
+class ModelExchangeInstance:
+    """A Model Exchange instance initialized and held in continuous-time mode, to evaluate the
+    right-hand side at chosen states and inputs (no integration, no events).
+
+    ``inputs`` (n_in names, real) are set by ``derivatives``; ``parameters`` and ``start`` (name ->
+    value) are set before initialization. ``states`` names the n_cont continuous states in the
+    order of the FMU's state vector. Use as a context manager; ``close()`` terminates, frees the
+    instance and removes the extracted files, also after a failure half-way through opening.
+    """
+
+    def __init__(self, path: str | os.PathLike, inputs: Sequence[str],
+                 parameters: Mapping[str, float] | None = None,
+                 start: Mapping[str, float] | None = None, *, instance_name: str = "cosim-me"):
+        self.model = read_model(path)
+        if "me" not in self.model.interfaces:
+            raise FMUError(f"{self.model.path.name} has no Model Exchange interface")
+        self.inputs = tuple(inputs)
+        self.states = self.model.states
+        self._in_vars = require_variables(self.model, self.inputs, "plant.inputs")
+        values = {**(parameters or {}), **(start or {})}
+        require_variables(self.model, list(values), "plant.parameters")
+        self._logger = _Logger()
+        self._unzipdir: str | None = None
+        self._fmu = None
+        self._instantiated = False
+        self._initialized = False
+        try:
+            self._open(values, instance_name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, values: Mapping[str, float], instance_name: str) -> None:
+        from fmpy import extract
+
+        model = self.model
+        v3 = model.fmi_version == 3
+        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-fmu-"))
+        if v3:
+            from fmpy.fmi3 import FMU3Model as cls
+        else:
+            from fmpy.fmi2 import FMU2Model as cls
+        self._fmu = fmu = cls(guid=model.guid, unzipDirectory=self._unzipdir,
+                              modelIdentifier=model.model_identifiers["me"],
+                              instanceName=instance_name)
+        prefix = "fmi3" if v3 else "fmi2"
+
+        def call(name, method, *args, **kwargs):
+            return _checked_call(model, self._logger, prefix + name, method, *args, **kwargs)
+
+        if v3:
+            def log3(env, status, category, message):
+                self._logger.add(status, category, message)
+
+            call("InstantiateModelExchange", fmu.instantiate, logMessage=log3)
+        else:
+            from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+
+            def log2(env, name, status, category, message):
+                self._logger.add(status, category, message)
+
+            cb = fmi2CallbackFunctions()
+            self._log_callback = fmi2CallbackLoggerTYPE(log2)
+            cb.logger = self._log_callback
+            cb.allocateMemory = defaultCallbacks.allocateMemory
+            cb.freeMemory = defaultCallbacks.freeMemory
+            self._callbacks = cb
+            call("Instantiate", fmu.instantiate, callbacks=cb)
+            call("SetupExperiment", fmu.setupExperiment, startTime=0.0)
+        self._instantiated = True
+        set_real = fmu.setFloat64 if v3 else fmu.setReal
+        for name, value in values.items():
+            call("SetFloat64" if v3 else "SetReal", set_real, [model.variables[name].vr],
+                 [float(value)])
+        if v3:
+            call("EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
+        else:
+            call("EnterInitializationMode", fmu.enterInitializationMode)
+        call("ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+        if v3:
+            call("UpdateDiscreteStates", fmu.updateDiscreteStates)
+        else:
+            call("NewDiscreteStates", fmu.newDiscreteStates)
+        call("EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+        n = len(self.states)
+        self._x = (ctypes.c_double * n)()
+        self._dx = (ctypes.c_double * n)()
+        self._set_real, self._call = set_real, call
+        self._suffix = "Float64" if v3 else "Real"
+        self._get_dx = (fmu.getContinuousStateDerivatives if v3 else fmu.getDerivatives,
+                        "GetContinuousStateDerivatives" if v3 else "GetDerivatives")
+        self._u_vr = [v.vr for v in self._in_vars]
+
+    def state_vector(self) -> np.ndarray:
+        """The continuous states (n_cont,) after initialization (or as last set)."""
+        self._call("GetContinuousStates", self._fmu.getContinuousStates, self._x, len(self._x))
+        return np.array(self._x[:])
+
+    def nominals(self) -> np.ndarray:
+        """The nominal value of each continuous state (n_cont,)."""
+        out = (ctypes.c_double * len(self._x))()
+        self._call("GetNominalsOfContinuousStates", self._fmu.getNominalsOfContinuousStates,
+                   out, len(out))
+        return np.array(out[:])
+
+    def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The state derivatives (n_cont,) at states ``x`` (n_cont,) and inputs ``u`` (n_in,), in
+        the FMU's units per second; the modes stay as initialized."""
+        if self._fmu is None:
+            raise FMUError("instance is closed", fmu=self.model.path.name)
+        self._x[:] = [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
+        self._call("SetContinuousStates", self._fmu.setContinuousStates, self._x, len(self._x))
+        self._call(f"Set{self._suffix}", self._set_real, self._u_vr,
+                   [float(v) for v in np.asarray(u, dtype=float).reshape(-1)])
+        method, name = self._get_dx
+        self._call(name, method, self._dx, len(self._dx))
+        return np.array(self._dx[:])
+
+    def close(self) -> None:
+        """Terminate (if initialized), free the instance, unload the library, remove the files."""
+        fmu, self._fmu = self._fmu, None
+        unzipdir, self._unzipdir = self._unzipdir, None
+        instantiated, initialized = self._instantiated, self._initialized
+        self._instantiated = self._initialized = False
+        _release(fmu, instantiated, initialized, unzipdir)
+
+    def __enter__(self) -> "ModelExchangeInstance":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def simulate_me(
