@@ -21,7 +21,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
 from cosim.errors import ExportError, ScenarioError
-from cosim.metrics import band_label, compute_metrics
+from cosim.metrics import band_label, compute_metrics, limiter_active
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
 __all__ = [
@@ -34,7 +34,6 @@ __all__ = [
     "plot_closed_loop",
 ]
 
-_BOUND_RTOL = 1e-9
 # 200 HydraulicDrive runs of 4 s with an onnxruntime controller on the 2-core machine: 2.2 s with
 # one session run state after state, 0.7 s with 8 to 32 sessions in lockstep, 1.0 s with 64 and
 # 1.3 s with 200 (opening an instance and its cache footprint outweigh the saved calls)
@@ -201,12 +200,8 @@ def run_closed_loop(
 
     active = np.zeros((batch, steps + 1, len(plant.limiters)), dtype=bool)
     for j, lim in enumerate(plant.limiters):
-        if lim.activity:
-            active[..., j] = raw[..., read.index(lim.activity)] != 0
-        else:
-            v = raw[..., read.index(lim.variable)]
-            tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-            active[..., j] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+        active[..., j] = limiter_active(raw[..., read.index(lim.activity or lim.variable)],
+                                        lim.lower, lim.upper, activity_output=bool(lim.activity))
     return ClosedLoopResult(
         t=np.arange(steps + 1) * plant.ts, x=raw[..., cols_x], y=raw[..., cols_y], u=u_all,
         active=active, x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),

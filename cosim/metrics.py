@@ -11,7 +11,28 @@ import math
 
 import numpy as np
 
-__all__ = ["band_label", "compute_metrics", "settling_time"]
+__all__ = ["LIMITER_BOUND_RTOL", "band_label", "compute_metrics", "limiter_active",
+           "settling_time"]
+
+# A limiter watched through its limited variable (no activity output) is active within this
+# fraction of its range (at least 1 unit) from a bound. Our plants clamp exactly onto the bound in
+# Co-Simulation, but a Model Exchange integration may leave the state a few ulps off it and an
+# importer's root finder stops a relative 1e-9 short (fmus/runtime/README.md), so the rule must
+# be looser than 1e-9; 1e-6 stays far below any free excursion the loop resolves.
+LIMITER_BOUND_RTOL = 1e-6
+
+
+def limiter_active(values: np.ndarray, lower: float, upper: float, *,
+                   activity_output: bool) -> np.ndarray:
+    """The one limiter activity rule: bool array of ``values``' shape (any, e.g. (N+1,) or
+    (batch, N+1)). ``values`` of the limiter's activity output (``activity_output=True``; Integer
+    -1/0/+1, active when non-zero) or of its limited variable (active within
+    ``LIMITER_BOUND_RTOL * max(upper - lower, 1)`` of ``lower`` or ``upper``, plant units)."""
+    values = np.asarray(values)
+    if activity_output:
+        return values != 0
+    tol = LIMITER_BOUND_RTOL * max(upper - lower, 1.0)
+    return (values >= upper - tol) | (values <= lower + tol)
 
 
 def band_label(band: float) -> str:

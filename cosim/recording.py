@@ -32,6 +32,7 @@ from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, ca
                               find_thresholds, format_balance, name_category, plan_amplitudes,
                               plot_coverage)
 from cosim.errors import DatasetError, FMUError, ScenarioError
+from cosim.metrics import limiter_active
 from cosim.scenario import ExcitationConfig, PlantConfig
 from cosim.signals import SignalSpec, count_samples, make_ladder
 
@@ -52,9 +53,6 @@ __all__ = [
 ]
 
 FORMAT = "cosim.recording/1"
-# A bounds-detected limiter is active within this fraction of its range from a bound: the plants
-# clamp exactly, but Model Exchange integration may leave the state a few ulps off the bound.
-_BOUND_RTOL = 1e-6
 # More chunks than workers keep the progress bar moving and balance uneven runs; each chunk opens
 # the FMU once and resets it between its runs, so a chunk costs one instantiation.
 _CHUNKS_PER_WORKER = 4
@@ -145,11 +143,8 @@ def _detect_activity(job: _Job, y: np.ndarray) -> np.ndarray:
     """(N+1, n_lim) bool: limiter j active at t[k], from its activity output or its bounds."""
     cols = []
     for col, lower, upper, act in job.limiters:
-        if act >= 0:
-            cols.append(y[:, act] != 0)
-        else:
-            tol = _BOUND_RTOL * max(upper - lower, 1.0)
-            cols.append((y[:, col] >= upper - tol) | (y[:, col] <= lower + tol))
+        cols.append(limiter_active(y[:, act if act >= 0 else col], lower, upper,
+                                   activity_output=act >= 0))
     return np.stack(cols, axis=1) if cols else np.zeros((len(y), 0), dtype=bool)
 
 

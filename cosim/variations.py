@@ -18,13 +18,12 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from cosim.errors import FMUError, ScenarioError
-from cosim.metrics import compute_metrics
+from cosim.metrics import compute_metrics, limiter_active
 from cosim.scenario import PlantConfig
 
 __all__ = ["nominal_parameters", "sample_variations", "run_variations", "close_sessions"]
 
 _STREAM = 0x5EE9  # the variations' own stream of the scenario seed
-_BOUND_RTOL = 1e-9  # as cosim.closed_loop: our plants clamp exactly onto the bound
 _LOCAL = threading.local()
 
 
@@ -185,12 +184,8 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
             continue
         active = np.zeros((steps + 1, len(plant.limiters)), dtype=bool)
         for i, lim in enumerate(plant.limiters):
-            v = raw[j, :, read.index(lim.activity or lim.variable)]
-            if lim.activity:
-                active[:, i] = v != 0
-            else:
-                tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-                active[:, i] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+            active[:, i] = limiter_active(raw[j, :, read.index(lim.activity or lim.variable)],
+                                          lim.lower, lim.upper, activity_output=bool(lim.activity))
         metrics = compute_metrics(t, raw[j, :, col_y], u_all[j], active, bands=tuple(bands),
                                   limiter_names=names)
         metrics["final_state"] = raw[j, -1, cols_x].tolist()
