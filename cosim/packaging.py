@@ -5,6 +5,12 @@ FMU. The FMI 2.0 / 3.0 headers come from FMPy's ``c-code`` folder (not vendored)
 the binary for this platform and its sources (with the file list in the model description for
 FMI 2.0, in ``sources/buildDescription.xml`` for FMI 3.0), so any platform can rebuild it, for
 example with ``fmpy.build.build_platform_binary``.
+
+Builds are reproducible: the same sources and compiler give a byte-identical FMU wherever it is
+built. The sources are copied flat into the build folder and compiled by relative name with
+``-ffile-prefix-map`` (no build path reaches the binary), and every zip entry has a fixed
+timestamp, fixed permissions and a fixed order. Stage caches key on the FMU's sha256, so a
+rebuilt FMU cache keeps every stage of an unchanged scenario up to date.
 """
 
 from __future__ import annotations
@@ -29,7 +35,12 @@ __all__ = [
     "platform_dir",
     "shared_library_suffix",
     "exported_symbols",
+    "zip_entry",
+    "write_zip_entry",
 ]
+
+# The DOS epoch, the earliest time a zip entry can carry: a build never records when it ran.
+_ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)
 
 # Functions every FMU of the version must export; checked after linking so a prefixed build
 # (FMI3_FUNCTION_PREFIX) never ships.
@@ -83,16 +94,39 @@ def exported_symbols(library: Path) -> set[str] | None:
     return {line.split()[-1] for line in proc.stdout.splitlines() if line.strip()}
 
 
+def zip_entry(name: str, *, executable: bool = False) -> zipfile.ZipInfo:
+    """A zip entry with fixed metadata: the DOS epoch as time, Unix regular file ``0o644``
+    (``0o755`` when ``executable``), deflated. Entries made this way do not depend on when or
+    where (umask, file times) the archive is written."""
+    info = zipfile.ZipInfo(name, date_time=_ZIP_DATE_TIME)
+    info.compress_type = zipfile.ZIP_DEFLATED
+    info.create_system = 3  # Unix, so that external_attr holds the permission bits
+    info.external_attr = (0o100000 | (0o755 if executable else 0o644)) << 16
+    return info
+
+
+def write_zip_entry(zf: zipfile.ZipFile, name: str, data: bytes | str, *,
+                    executable: bool = False) -> None:
+    """Write ``data`` (str as UTF-8) as entry ``name`` of ``zf`` with ``zip_entry`` metadata."""
+    zf.writestr(zip_entry(name, executable=executable),
+                data.encode("utf-8") if isinstance(data, str) else data)
+
+
 def _compile(model_identifier: str, sources: Sequence[Path], include_dirs: Sequence[Path],
-             defines: Mapping[str, str], out: Path, compiler: str, extra_flags: Sequence[str]) -> None:
+             defines: Mapping[str, str], build_dir: Path, out_name: str, compiler: str,
+             extra_flags: Sequence[str]) -> None:
+    """Compile the flat copies in ``build_dir`` (cwd, relative names) to ``build_dir/out_name``.
+    The prefix maps keep the build folder and FMPy's location out of debug info and __FILE__,
+    should ``extra_flags`` ask for them."""
     cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-fvisibility=hidden"]
-    cmd += [f"-I{d}" for d in include_dirs]
+    cmd += [f"-ffile-prefix-map={build_dir}=.", f"-ffile-prefix-map={fmi_headers_dir()}=fmi"]
+    cmd += ["-I."] + [f"-I{d}" for d in include_dirs]
     cmd += [f"-D{k}={v}" if v != "" else f"-D{k}" for k, v in defines.items()]
     cmd += list(extra_flags)
-    cmd += [str(s) for s in sources if s.suffix == ".c"]
-    cmd += ["-o", str(out), "-lm"]
+    cmd += [s.name for s in sources if s.suffix == ".c"]
+    cmd += ["-o", out_name, "-lm"]
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=build_dir)
     except FileNotFoundError as exc:
         raise BuildError(f"C compiler {compiler!r} not found; install gcc or set CC") from exc
     if proc.returncode != 0:
@@ -176,14 +210,15 @@ def build_fmu(
     c_names = [s.name for s in source_paths if s.suffix == ".c"]
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    include_dirs = list(dict.fromkeys(s.parent.resolve() for s in source_paths))
-    include_dirs.append(fmi_headers_dir())
-
     with tempfile.TemporaryDirectory(prefix="cosim-build-") as tmp:
-        tmp_path = Path(tmp)
-        library = tmp_path / (model_identifier + shared_library_suffix())
-        _compile(model_identifier, source_paths, include_dirs, all_defines, library,
-                 compiler or os.environ.get("CC", "gcc"), extra_flags)
+        build_dir = Path(tmp).resolve()
+        # Flat copies, as the FMU's sources/ folder has them: the compiler sees relative names
+        # only, so nothing of where the sources or the build folder lie enters the binary.
+        for src in source_paths:
+            shutil.copyfile(src, build_dir / src.name)
+        library = build_dir / (model_identifier + shared_library_suffix())
+        _compile(model_identifier, source_paths, [fmi_headers_dir()], all_defines, build_dir,
+                 library.name, compiler or os.environ.get("CC", "gcc"), extra_flags)
         symbols = exported_symbols(library)
         if symbols is not None:
             absent = [s for s in _REQUIRED_SYMBOLS[fmi_version] if s not in symbols]
@@ -196,13 +231,14 @@ def build_fmu(
             md_text = _model_description_fmi2(md_text, c_names)
         with (atomic_path(out_path) as tmp_fmu,
               zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as zf):
-            zf.writestr("modelDescription.xml", md_text)
-            zf.write(library, f"binaries/{platform_dir(fmi_version)}/{library.name}")
+            write_zip_entry(zf, "modelDescription.xml", md_text)
+            write_zip_entry(zf, f"binaries/{platform_dir(fmi_version)}/{library.name}",
+                            library.read_bytes(), executable=True)
             for src in source_paths:
-                zf.write(src, f"sources/{src.name}")
+                write_zip_entry(zf, f"sources/{src.name}", src.read_bytes())
             if fmi_version == 3:
-                zf.writestr("sources/buildDescription.xml",
-                            _build_description_fmi3(model_identifier, c_names, all_defines))
+                write_zip_entry(zf, "sources/buildDescription.xml",
+                                _build_description_fmi3(model_identifier, c_names, all_defines))
             for res in resources:
-                zf.write(res, f"resources/{Path(res).name}")
+                write_zip_entry(zf, f"resources/{Path(res).name}", Path(res).read_bytes())
     return out_path

@@ -311,7 +311,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
     """
     import onnx
 
-    from cosim.packaging import build_fmu
+    from cosim.packaging import build_fmu, write_zip_entry
     from cosim.plants import fmus_dir
     from cosim.export.network_c import generate_network_c
 
@@ -382,7 +382,8 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
                       **{k[len("cosim."):]: meta[k] for k in ("cosim.scenario_hash",
                          "cosim.seed", "cosim.versions", "cosim.kind") if k in meta}}
             with zipfile.ZipFile(staged, "a", zipfile.ZIP_DEFLATED) as zf:
-                zf.writestr("resources/controller.json", json.dumps(record, indent=2, default=str))
+                write_zip_entry(zf, "resources/controller.json",
+                                json.dumps(record, indent=2, default=str))
             if validate:
                 from fmpy.validation import validate_fmu
 

@@ -311,3 +311,15 @@ def test_unsupported_operator_is_named(tmp_path):
     with pytest.raises(ExportError, match="'Softmax'"):
         export_controller_fmu(path, tmp_path / "soft.fmu", input_names=["a", "b", "c", "d"],
                               output_names=["u"], ts=TS)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_exporting_twice_gives_a_byte_identical_fmu(built, version, tmp_path):
+    from cosim.artifacts import hash_file
+
+    onnx_path, fmus = built
+    again = export_controller_fmu(onnx_path, tmp_path / "elsewhere" / "again.fmu",
+                                  fmi_version=version, n_check=2000)
+    first = export_controller_fmu(onnx_path, tmp_path / "first.fmu", fmi_version=version,
+                                  n_check=2000)
+    assert hash_file(again) == hash_file(first)

@@ -110,3 +110,38 @@ def test_source_fmu_rebuilds_with_fmpy_cmake(tmp_path, version):
             results.append(s.simulate(U))
     # compiled with other flags (-O2 vs CMake Release -O3): the same arithmetic up to rounding
     np.testing.assert_allclose(results[0], results[1], rtol=0, atol=1e-12)
+
+
+# ---- reproducible builds ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_the_same_sources_give_a_byte_identical_fmu_wherever_built(tmp_path, version):
+    """Two builds of the HydraulicDrive from source copies in differently named folders, into
+    differently named folders, at different times: the same sha256, and no folder of either
+    build inside the binary (nor the umask's or the clock's mark in the zip)."""
+    import os
+    import time
+
+    from cosim.artifacts import hash_file
+
+    md, sources = plant_sources("HydraulicDrive", version)
+    builds = []
+    for i, where in enumerate(("first-place", "elsewhere-entirely")):
+        src = tmp_path / where / "src"
+        src.mkdir(parents=True)
+        copies = [Path(shutil.copy(s, src / s.name)) for s in sources]
+        os.utime(copies[0], (1e9 + i * 1e6, 1e9 + i * 1e6))  # source file times must not count
+        builds.append(build_fmu("HydraulicDrive", md, copies,
+                                tmp_path / where / "out" / "HydraulicDrive.fmu", version))
+        time.sleep(1.1)  # past the zip format's 2-second clock resolution between the builds
+    assert hash_file(builds[0]) == hash_file(builds[1])
+    with zipfile.ZipFile(builds[0]) as z:
+        infos = z.infolist()
+        binary = z.read(f"binaries/{platform_dir(version)}/HydraulicDrive.so")
+    assert [i.filename for i in infos][:2] == [
+        "modelDescription.xml", f"binaries/{platform_dir(version)}/HydraulicDrive.so"]
+    assert {i.date_time for i in infos} == {(1980, 1, 1, 0, 0, 0)}
+    assert {i.external_attr >> 16 for i in infos} == {0o100644, 0o100755}
+    for folder in (tmp_path, sources[0].parent, fmi_headers_dir()):
+        assert str(folder).encode() not in binary
+    assert b"cosim-build-" not in binary and b"/tmp" not in binary

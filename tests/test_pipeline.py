@@ -19,6 +19,8 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     from cosim.pipeline import STAGE_NAMES, run_pipeline
     from cosim.scenario import load_scenario
 
+    # a cache of our own, to delete below
+    monkeypatch.setenv("COSIM_CACHE", str(tmp_path / "cache"))
     path = ROOT / "scenarios" / "saturation_link.toml"
     scenario = dataclasses.replace(load_scenario(path), output=str(tmp_path))
     real_train = cosim.training.imitator.train_imitator
@@ -61,9 +63,39 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     assert "network" in out and "LQR" in out and "settling 2% (s)" in out
     assert f"report: {run_dir / 'report' / 'report.html'}" in out.splitlines()
 
+    # A plant FMU rebuilt from scratch is byte-identical (reproducible build), so a deleted FMU
+    # cache costs a compile and no stage.
+    import shutil
+
+    from cosim.fmu import read_model
+    from cosim.plants import resolve_fmu
+
+    fmu = read_model(resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
+    shutil.rmtree(tmp_path / "cache")
+    rebuilt = run_pipeline(scenario, progress=False)
+    assert [s.status for s in rebuilt.stages.values()] == ["skipped"] * len(STAGE_NAMES)
+    assert rebuilt.ran == []
+    assert read_model(fmu.path).sha256 == fmu.sha256 and fmu.path.is_file()
+
     # --from redoes that stage and the later ones only.
     again = run_pipeline(scenario, from_stage="validate", progress=False)
     assert again.ran == ["validate", "report"]
+
+    # export-fmu --fmi-version 3 re-exports the controller as an FMI 3.0 FMU, and only that stage
+    # (with validate and report downstream when they run); a second call finds it up to date.
+    from fmpy.validation import validate_fmu
+
+    capsys.readouterr()
+    argv = ["export-fmu", str(path), "--output", str(tmp_path), "--no-progress",
+            "--fmi-version", "3"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert err.count("up to date, skipped") == 3  # record, imitator, controller
+    controller_fmu = run_dir / "export" / "NeuralController.fmu"
+    assert read_model(controller_fmu).fmi_version == 3
+    assert validate_fmu(str(controller_fmu)) == []
+    assert main(argv) == 0
+    assert capsys.readouterr().err.count("up to date, skipped") == 4
 
 
 def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
