@@ -83,6 +83,9 @@ def load_scenario_args(args: argparse.Namespace):
     scenario = load_scenario(args.scenario)
     if getattr(args, "output", None):
         scenario = dataclasses.replace(scenario, output=args.output)
+    if getattr(args, "controller_fmi_version", None):
+        scenario = dataclasses.replace(scenario, export=dataclasses.replace(
+            scenario.export, fmi_version=args.controller_fmi_version))
     return scenario
 
 
@@ -198,6 +201,12 @@ def _builtin_commands() -> list[Command]:
         add_scenario_arguments(p)
         p.add_argument("--force", action="store_true", help="redo this stage even if up to date")
 
+    def configure_export(p: argparse.ArgumentParser) -> None:
+        configure_stage(p)
+        p.add_argument("--fmi-version", dest="controller_fmi_version", type=int, choices=(2, 3),
+                       default=None, help="FMI version of the controller FMU (default: the scenario's "
+                            "export.fmi_version, 2); a change reruns the export stage")
+
     commands = [
         Command("run", "run the whole chain of a scenario (skips what is up to date)",
                 configure_run, _cmd_run),
@@ -205,7 +214,9 @@ def _builtin_commands() -> list[Command]:
                 add_scenario_arguments, _cmd_check),
     ]
     for name, (stage, text) in _STAGE_COMMANDS.items():
-        commands.append(Command(name, text, configure_stage, _stage_handler(stage),
+        commands.append(Command(name, text,
+                                configure_export if stage == "export" else configure_stage,
+                                _stage_handler(stage),
                                 f"{text[:1].upper()}{text[1:]}. {_UPSTREAM_NOTE}"))
     commands.append(Command("report", "write the HTML report of a scenario (or of a run folder)",
                             configure_stage, _cmd_report,

@@ -211,7 +211,7 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
 
 def _export_inputs(ctx: RunContext) -> dict:
     return {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller")}
+            "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export")}
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
@@ -237,7 +237,8 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
                           "cosim.metrics": ctx.manifests["controller"]["summary"].get(
                               "best_holdout_loss")})
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
-                                input_ranges=(low, high), seed=s.seed)
+                                fmi_version=s.export.fmi_version, input_ranges=(low, high),
+                                seed=s.seed)
     return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",
                           "controller FMU": Path(fmu).name}}
 

@@ -133,31 +133,50 @@ def list_plants() -> list[dict[str, str]]:
     return entries
 
 
+_INTERFACE_NAMES = {"cs": "Co-Simulation", "me": "Model Exchange", "se": "Scheduled Execution"}
+# Capability flags of an interface element worth a user's eye (FMPy attribute names).
+_CAPABILITIES = ("canHandleVariableCommunicationStepSize", "canGetAndSetFMUstate",
+                 "canSerializeFMUstate", "providesDirectionalDerivative",
+                 "providesAdjointDerivatives", "hasEventMode", "canReturnEarlyAfterIntermediateUpdate",
+                 "needsCompletedIntegratorStep", "completedIntegratorStepNotNeeded")
+
+
 def describe_fmu(path: str | os.PathLike) -> str:
-    """Human-readable summary of an FMU: version, interfaces, variables with units and starts."""
+    """Human-readable summary of an FMU: version, every interface (Co-Simulation, Model Exchange,
+    FMI 3.0 Scheduled Execution) with its model identifier and capabilities, variables with types,
+    array dimensions, units and starts."""
     from cosim.fmu import read_model
 
     model = read_model(path)
-    lines = [
-        f"{Path(path).name}: {model.name}, FMI {model.fmi_version}, "
-        f"interfaces: {', '.join(model.interfaces)}",
-        f"sha256 {model.sha256}",
-        f"{model.n_states} continuous states, {model.n_event_indicators} event indicators",
-    ]
+    if not model.variables:
+        raise FMUError(f"{path}: no variables in the model description")
+    lines = [f"{Path(path).name}: {model.name}, FMI {model.fmi_version}",
+             f"sha256 {model.sha256}"]
+    elements = {"cs": model.raw.coSimulation, "me": model.raw.modelExchange,
+                "se": getattr(model.raw, "scheduledExecution", None)}
+    lines.append("interfaces:" if model.interfaces else "interfaces: none")
+    for kind in model.interfaces:
+        flags = [f for f in _CAPABILITIES if getattr(elements[kind], f, False) is True]
+        lines.append(f"  {_INTERFACE_NAMES[kind]} ({kind}): modelIdentifier "
+                     f"{model.model_identifiers[kind]}"
+                     + (f"; {', '.join(flags)}" if flags else ""))
+    lines.append(f"{model.n_states} continuous states, {model.n_event_indicators} event indicators")
     if model.description:
         lines.append(model.description)
-    width = max((len(n) for n in model.variables), default=4)
-    for causality in ("input", "output", "parameter"):
+    width = max(len(n) for n in model.variables)
+    causalities = ("input", "output", "parameter", "structuralParameter", "calculatedParameter")
+    for causality in causalities:
         group = [v for v in model.variables.values() if v.causality == causality]
         if not group:
             continue
         lines.append(f"{causality}s:")
         for v in group:
+            kind = v.type + (f"[{', '.join(v.dimensions)}]" if v.dimensions else "")
+            if v.dimensions and any(not d.isdigit() for d in v.dimensions):
+                kind += f" shape {v.shape}"
             unit = f" [{v.unit}]" if v.unit else ""
             start = f" start={v.start:g}" if v.start is not None else ""
             if v.initial == "exact" and v.nominal is not None and causality == "output":
                 start += f" nominal={v.nominal:g} (state, initial exact)"
-            lines.append(f"  {v.name:<{width}} {v.type}{unit}{start}  {v.description}".rstrip())
-    if not model.variables:
-        raise FMUError(f"{path}: no variables in the model description")
+            lines.append(f"  {v.name:<{width}} {kind}{unit}{start}  {v.description}".rstrip())
     return "\n".join(lines)

@@ -30,6 +30,7 @@ __all__ = [
     "BaselineConfig",
     "ValidationConfig",
     "SweepConfig",
+    "ExportConfig",
     "Scenario",
     "load_scenario",
     "parse_scenario",
@@ -228,6 +229,14 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class ExportConfig:
+    """The export stage's controller FMU: ``fmi_version`` 2 or 3 (FMI 2.0 or 3.0 Co-Simulation;
+    ``cosim export-fmu --fmi-version`` overrides it)."""
+
+    fmi_version: int = 2
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole scenario. ``path`` is the file it came from, ``hash`` the sha256 of its content."""
 
@@ -241,6 +250,7 @@ class Scenario:
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
     path: str = ""
     hash: str = ""
 
@@ -263,6 +273,7 @@ _CHOICES = {
     "controller.warm_start": ("lqr", "none"),
     "baseline.linear_model": ("linearize", "given"),
     "sweep.initial": ("random", "test_case"),
+    "export.fmi_version": (2, 3),
 }
 _SIGNALS = ("sine", "meander")
 

@@ -150,6 +150,28 @@ def test_fmus_list_and_info(capsys):
     out = capsys.readouterr().out
     for var in ("gamma", "p", "omega", "phi", "gamma_limited", "p_limited", "solver_step"):
         assert var in out
+    assert "Co-Simulation (cs)" in out and "Model Exchange (me)" in out
+
+
+@pytest.mark.parametrize("argv, version", [([], 2), (["--fmi-version", "3"], 3),
+                                           (["--fmi-version", "2"], 2)])
+def test_export_fmu_passes_the_fmi_version_to_the_export_stage(argv, version, monkeypatch):
+    seen = {}
+
+    def fake_run_pipeline(scenario, **kwargs):
+        seen["version"], seen["until"] = scenario.export.fmi_version, kwargs.get("until")
+        raise KeyboardInterrupt  # stop here: the real chain runs in tests/test_pipeline.py
+
+    monkeypatch.setattr("cosim.pipeline.run_pipeline", fake_run_pipeline)
+    path = ROOT / "scenarios" / "saturation_link.toml"
+    assert main(["export-fmu", str(path), *argv]) == 130
+    assert seen == {"version": version, "until": "export"}
+
+
+def test_export_fmu_refuses_other_fmi_versions(capsys):
+    assert main(["export-fmu", str(ROOT / "scenarios" / "saturation_link.toml"),
+                 "--fmi-version", "1"]) == 2
+    assert "--fmi-version: invalid choice: 1" in capsys.readouterr().err
 
 
 def test_report_of_a_run_folder(tmp_path, capsys):

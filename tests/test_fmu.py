@@ -4,12 +4,14 @@ errors naming the FMI function with the FMU's log) and Model Exchange runs."""
 import dataclasses
 import hashlib
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cosim.errors import FMUError, ScenarioError
-from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables, simulate_me
+from cosim.fmu import (CoSimSession, ModelExchangeInstance, plant_parameters, read_model,
+                       require_variables, simulate_me)
 from cosim.plants import build_plant
 from cosim.scenario import PlantConfig
 
@@ -35,6 +37,9 @@ def test_read_model(fmus, version):
     assert p.type == ("Real" if version == 2 else "Float64")
     assert model.variables["p_limited"].type == ("Integer" if version == 2 else "Int32")
     assert model.variables["E"].start == 1.4e9
+    assert model.states == ("gamma", "p", "omega", "phi")
+    assert model.model_identifiers == {"cs": "HydraulicDrive", "me": "HydraulicDrive"}
+    assert p.shape == () and p.dimensions == ()
     assert read_model(path) is model  # cached while the file is unchanged
 
 
@@ -171,3 +176,33 @@ def test_simulate_me_parameters_and_errors(fmus):
     assert "T = -0.1" in info.value.log
     with pytest.raises(ScenarioError):
         simulate_me(path, ["u"], ["y"], np.zeros((10, 1)), TS)
+
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_model_exchange_instance_gives_the_free_right_hand_side(fmus, version):
+    """SaturationLink x' = (k u - x) / T off its bound: k = 2, T = 0.1 (fmus/SaturationLink)."""
+    path = fmus["SaturationLink", version]
+    with ModelExchangeInstance(path, ["u"], parameters={"T": 0.2}, start={"x": 0.25}) as me:
+        assert me.states == ("x",)
+        np.testing.assert_array_equal(me.state_vector(), [0.25])
+        assert me.nominals()[0] > 0
+        # exact in double: (2 * 0.25 - 0.5) / 0.2 and (2 * -1 - 0.1) / 0.2
+        assert me.derivatives(np.array([0.5]), np.array([0.25]))[0] == 0.0
+        assert me.derivatives([0.1], [-1.0])[0] == pytest.approx(-10.5, rel=1e-15)
+    assert me._fmu is None and me._unzipdir is None  # freed and removed
+    with pytest.raises(FMUError, match="closed"):
+        me.derivatives([0.0], [0.0])
+
+
+def test_model_exchange_instance_frees_what_a_failed_open_made(fmus, monkeypatch):
+    import shutil as shutil_module
+
+    removed = []
+    real_rmtree = shutil_module.rmtree
+    monkeypatch.setattr("cosim.fmu.shutil.rmtree",
+                        lambda p, **kw: (removed.append(p), real_rmtree(p, **kw)))
+    with pytest.raises(FMUError) as info:
+        ModelExchangeInstance(fmus["SaturationLink", 2], ["u"], parameters={"T": -0.1})
+    assert info.value.function == "fmi2ExitInitializationMode"
+    assert "T = -0.1" in info.value.log
+    assert len(removed) == 1 and not Path(removed[0]).exists()

@@ -3,7 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from cosim.metrics import band_label, compute_metrics, settling_time
+from cosim.metrics import (LIMITER_BOUND_RTOL, band_label, compute_metrics, limiter_active,
+                           settling_time)
 
 TS = 0.01
 
@@ -82,3 +83,29 @@ def test_shape_errors_name_the_argument():
         compute_metrics(t, np.zeros(5), np.zeros(5), np.zeros((5, 0), bool))
     with pytest.raises(ValueError, match="limiter names"):
         compute_metrics(t, np.zeros(5), np.zeros(4), np.zeros((5, 1), bool), limiter_names=("a", "b"))
+
+
+def test_limiter_activity_rule():
+    # activity outputs: active when non-zero, whatever the bounds
+    np.testing.assert_array_equal(
+        limiter_active(np.array([-1, 0, 1, 0]), -5.0, 5.0, activity_output=True),
+        [True, False, True, False])
+    # a limited variable on [-20, 20] (range 40): active within 40e-6 of a bound, either side
+    tol = LIMITER_BOUND_RTOL * 40.0
+    x = np.array([[20.0, 20.0 - 0.5 * tol, 20.0 - 2 * tol, 0.0],
+                  [-20.0, -20.0 + 0.5 * tol, -20.0 + 2 * tol, 25.0]])
+    np.testing.assert_array_equal(limiter_active(x, -20.0, 20.0, activity_output=False),
+                                  [[True, True, False, False], [True, True, False, True]])
+    # a range below 1 unit keeps a tolerance of LIMITER_BOUND_RTOL units
+    assert limiter_active(np.array([0.1 - 0.5 * LIMITER_BOUND_RTOL]), -0.1, 0.1,
+                          activity_output=False)[0]
+
+
+def test_one_activity_rule_in_the_code():
+    """No module keeps its own bound tolerance: the rule lives in cosim.metrics alone."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for path in [*root.glob("cosim/*.py"), *root.glob("training/*.py")]:
+        text = path.read_text()
+        assert "_BOUND_RTOL" not in text.replace("LIMITER_BOUND_RTOL", ""), path.name

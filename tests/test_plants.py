@@ -415,6 +415,98 @@ def test_resolve_fmu_and_listing(fmus, tmp_path):
     assert "FMI 2" in text and "p" in text and "[MPa]" in text and "solver_step" in text
 
 
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_mode_switch_at_an_event_reports_changed_continuous_states(fmus, version, tmp_path):
+    """Leaving the bound moves no state but changes the right-hand side: the event update must
+    say valuesOfContinuousStatesChanged so that an importer restarts its integrator (fmusim's
+    CVODE otherwise aborts with "Root found at and very near t"); with nothing switching it
+    must not."""
+    import fmpy
+
+    path = fmus["SaturationLink", version]
+    model = read_model(path)
+    vr = {n: model.variables[n].vr for n in ("x", "u", "x_limited")}
+    unzipdir = fmpy.extract(str(path), unzipdir=str(tmp_path / "unzip"))
+    if version == 3:
+        from fmpy.fmi3 import FMU3Model
+
+        fmu = FMU3Model(guid=model.guid, unzipDirectory=unzipdir, modelIdentifier="SaturationLink")
+        fmu.instantiate()
+        set_real, get_integer = fmu.setFloat64, fmu.getInt32
+        update = fmu.updateDiscreteStates
+    else:
+        from fmpy.fmi2 import FMU2Model
+
+        fmu = FMU2Model(guid=model.guid, unzipDirectory=unzipdir, modelIdentifier="SaturationLink")
+        fmu.instantiate()
+        fmu.setupExperiment(startTime=0.0)
+        set_real, get_integer = fmu.setReal, fmu.getInteger
+        update = fmu.newDiscreteStates
+    try:
+        # x on its bound D = 1 with k u = 2 pushing outward: limited from the start
+        set_real([vr["x"], vr["u"]], [1.0, 1.0])
+        fmu.enterInitializationMode(**({"startTime": 0.0} if version == 3 else {}))
+        fmu.exitInitializationMode()
+        update()
+        fmu.enterContinuousTimeMode()
+        assert get_integer([vr["x_limited"]]) == [1]
+        set_real([vr["u"]], [-1.0])  # the push turns inward: the limiter is left
+        fmu.enterEventMode()
+        values_changed = update()[3]
+        assert get_integer([vr["x_limited"]]) == [0]
+        assert values_changed
+        assert not update()[3]  # a second update switches nothing
+        fmu.terminate()
+    finally:
+        fmu.freeInstance()
+
+
+_ARRAYS_FMI3 = """<?xml version="1.0" encoding="UTF-8"?>
+<fmiModelDescription fmiVersion="3.0" modelName="Arrays" instantiationToken="{0}">
+  <ModelExchange modelIdentifier="ArraysME"/>
+  <CoSimulation modelIdentifier="ArraysCS" hasEventMode="true"/>
+  <ScheduledExecution modelIdentifier="ArraysSE"/>
+  <ModelVariables>
+    <Float64 name="time" valueReference="0" causality="independent" variability="continuous"/>
+    <UInt64 name="n" valueReference="1" causality="structuralParameter" variability="fixed"
+            start="2"/>
+    <Float64 name="A" valueReference="2" causality="parameter" variability="fixed"
+             start="1 2 3 4 5 6" unit="m">
+      <Dimension valueReference="1"/>
+      <Dimension start="3"/>
+    </Float64>
+    <Float64 name="y" valueReference="3" causality="output" variability="continuous">
+      <Dimension start="3"/>
+    </Float64>
+  </ModelVariables>
+  <ModelStructure>
+    <Output valueReference="3"/>
+  </ModelStructure>
+</fmiModelDescription>
+"""
+
+
+def test_describe_fmu_shows_every_interface_and_array_dimensions(fmus, tmp_path):
+    fmu = tmp_path / "Arrays.fmu"
+    with zipfile.ZipFile(fmu, "w") as z:  # a model description is all describe_fmu reads
+        z.writestr("modelDescription.xml", _ARRAYS_FMI3)
+    model = read_model(fmu)
+    assert model.interfaces == ("cs", "me", "se")
+    assert model.variables["A"].shape == (2, 3) and model.variables["A"].dimensions == ("n", "3")
+    text = describe_fmu(fmu).splitlines()
+    assert "  Co-Simulation (cs): modelIdentifier ArraysCS; hasEventMode" in text
+    assert "  Model Exchange (me): modelIdentifier ArraysME" in text
+    assert "  Scheduled Execution (se): modelIdentifier ArraysSE" in text
+    assert any(line.split()[:4] == ["A", "Float64[n,", "3]", "shape"] and "(2, 3)" in line
+               and "[m]" in line for line in text), text
+    assert any(line.split()[:2] == ["y", "Float64[3]"] for line in text), text
+    assert "structuralParameters:" in text
+    ours = describe_fmu(fmus["HydraulicDrive", 3])
+    assert "Co-Simulation (cs): modelIdentifier HydraulicDrive" in ours
+    assert "Model Exchange (me): modelIdentifier HydraulicDrive" in ours
+    assert "Scheduled Execution" not in ours
+
+
 # ---- the FMI reference importer (fmusim) ----------------------------------------------------------
 
 def _fmusim_bench():

@@ -189,3 +189,11 @@ def test_an_unknown_plant_name_suggests_ours():
     with pytest.raises(ScenarioError, match="did you mean 'SaturationLink'") as info:
         check_scenario(scenario)
     assert info.value.key == "plant.fmu"
+
+
+def test_export_section_chooses_the_controller_fmu_version():
+    assert parse_scenario(BASE).export.fmi_version == 2
+    assert parse_scenario(with_("export", {"fmi_version": 3})).export.fmi_version == 3
+    assert error_of(with_("export", {"fmi_version": 1})).key == "export.fmi_version"
+    assert error_of(with_("export", {"fmi": 3})).key == "export.fmi"
+    assert load_scenario(ROOT / "scenarios" / "hydraulic_drive.toml").export.fmi_version == 2
