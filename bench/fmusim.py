@@ -220,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         results = run_all(fmusim, work, args.tolerance, tuple(args.input or INPUTS))
     print(f"{version.strip()}; ME tolerance {args.tolerance:g}; limits CS {LIMITS['cs']:g}, "
-          f"ME {LIMITS['me']:g} of the nominal; references fmus/*/reference.csv")
+          f"ME {LIMITS['me']:g} of the nominal (ME on the sampled reference input: no limit); "
+          "references: fmus/*/reference.csv, the meander by fmus/make_references.py")
     print(format_table(results))
     return 0 if all(r["ok"] for r in results.values()) else 1
 
