@@ -81,7 +81,7 @@ def main() -> int:
     from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, make_pairs, record_excitation
     from cosim.scenario import load_scenario
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
     from cosim.training.controller import train_controller
     from cosim.training.imitator import load_imitator, train_imitator
 
@@ -166,9 +166,7 @@ def main() -> int:
 
     t0 = time.perf_counter()
     model = result.model
-    sig = model.onnx_signature()
-    onnx_path = export_onnx(model, out / "controller.onnx", input_names=sig["input_names"],
-                            output_names=sig["output_names"], metadata=model.onnx_metadata())
+    onnx_path = export_controller(model, out / "controller.onnx")
     times["export"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()

@@ -27,7 +27,8 @@ import torch
 
 from cosim.recording import BalanceWarning, make_pairs, record_excitation
 from cosim.scenario import load_scenario
-from cosim.export.network import export_imitator, read_onnx_metadata
+from cosim.contract import read_network_metadata
+from cosim.export.network import export_imitator
 from cosim.training.imitator import evaluate_imitator, plot_fidelity, search_structure, train_imitator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -89,7 +90,7 @@ def bench_scenario(name: str, args) -> None:
         t0 = time.perf_counter()
         onnx_path = export_imitator(res.model, tmp / "stage" / "imitator.onnx")
         t_export = time.perf_counter() - t0
-        check = read_onnx_metadata(onnx_path)["cosim.check"]
+        check = read_network_metadata(onnx_path).check
         m = res.metrics
         print(f"  scenario imitator {m['structure']} ({m['parameters']} parameters, start "
               f"{m['init']}): {m['epochs']} epochs ({m['stop_reason']}, best {m['best_epoch']}), "

@@ -210,13 +210,15 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
 
 
 def _export_inputs(ctx: RunContext) -> dict:
+    from cosim.contract import CONTRACT_VERSION
+
     return {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller")}
+            "controller": ctx.outputs_hash("controller"), "contract": CONTRACT_VERSION}
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
     from cosim.export.controller_fmu import export_controller_fmu
-    from cosim.export.network import export_imitator, export_onnx
+    from cosim.export.network import export_controller, export_imitator
     from cosim.training.controller import initial_ranges, load_controller
     from cosim.training.imitator import load_imitator
 
@@ -226,16 +228,8 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
                     units=units, seed=s.seed)
     controller = load_controller(ctx.artifact("controller", "controller.pt"))
     low, high = initial_ranges(s.plant, s.controller, s.validation)
-    roles = {"state": s.plant.states, "input": s.plant.inputs, "output": s.plant.outputs}
-    variables = {role: [{"name": n, "unit": units.get(n, "")} for n in names]
-                 for role, names in roles.items()}
-    export_onnx(controller, d / "controller.onnx", input_names=("state",), output_names=("u",),
-                input_ranges=[(low, high)], seed=s.seed,
-                metadata={"cosim.kind": "controller", "cosim.variables": variables,
-                          "cosim.ts": s.plant.ts, "cosim.structure": dataclasses.asdict(s.controller),
-                          "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
-                          "cosim.metrics": ctx.manifests["controller"]["summary"].get(
-                              "best_holdout_loss")})
+    export_controller(controller, d / "controller.onnx", units=units, input_ranges=[(low, high)],
+                      seed=s.seed)
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                                 input_ranges=(low, high), seed=s.seed)
     return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",

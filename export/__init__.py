@@ -1,7 +1,8 @@
 """Export stages of cosim: networks to ONNX (``cosim.export.network``) and on to FMUs.
 
-Importing the package is cheap; ``cosim.export.network.read_onnx_metadata`` needs only ``onnx``, so
-validation and reporting can read an exported network without torch.
+Importing the package is cheap. The metadata an exported network carries is read back by
+``cosim.contract.read_network_metadata`` with ``onnx`` alone, so validation and reporting read an
+exported network without torch.
 """
 
 from __future__ import annotations

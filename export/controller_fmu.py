@@ -2,10 +2,11 @@
 
 The controller's ONNX file is the single source of truth: the network (weights, normalization and
 output bound) is translated to C by ``cosim.export.network_c``; the FMU variable names, units and the
-sample time come from its metadata props (``cosim.variables``, ``cosim.ts``, docs/design.md). The C
-model runs on the project's FMU runtime (``fmus/runtime``) with no continuous state: inputs are the
-plant variables the controller reads (``state`` names, then ``<output>_ref`` for each reference in
-tracking mode), outputs the plant inputs it drives (``u``). The outputs depend directly on the
+sample time come from its metadata contract (``cosim.contract``: ``controller_fmu_variables`` is the
+controller FMU contract, docs/design.md). The C model runs on the project's FMU runtime
+(``fmus/runtime``) with no continuous state: inputs are the plant variables the controller reads
+(``state`` names, then ``<output>_ref`` for each reference in tracking mode), outputs the plant
+inputs it drives (``u``). The outputs depend directly on the
 current inputs (declared in the model structure), the sample time is the default step.
 
 The FMU is a source FMU (runtime, model and network C inside) with the binary for this platform,
@@ -32,7 +33,8 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import ExportError, ExportMismatchError
-from cosim.export.network import decode_onnx_metadata
+from cosim.contract import (CONTRACT_VERSION, check_graph, controller_fmu_variables,
+                            decode_network_metadata)
 
 __all__ = [
     "TOLERANCE",
@@ -52,62 +54,38 @@ _RUNTIME_FILES = ("model.h", "instance.c", "solver.c")
 _IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
-def _role_names(variables: dict, role: str) -> list[tuple[str, str]]:
-    """[(name, unit)] of one role of ``cosim.variables`` (entries are dicts or plain names)."""
-    rows = []
-    for entry in variables.get(role, []) or []:
-        if isinstance(entry, dict):
-            rows.append((str(entry.get("name", "")), str(entry.get("unit", "") or "")))
-        else:
-            rows.append((str(entry), ""))
-    return rows
-
-
 def controller_variables(model, network, input_names=None, output_names=None):
     """FMU inputs and outputs [(name, unit)] of a controller graph, in the ``in``/``out`` order of
-    its C function: from ``input_names``/``output_names`` when given, else ``cosim.variables``.
-
-    Two role conventions are read. Plant roles (``state``, ``input``, ``output``: the plant's
-    states, inputs and outputs): the graph input ``state`` takes ``state``, the output ``u`` takes
-    ``input``, ``reference`` takes ``<output>_ref``. Controller roles (no ``input`` role): ``u``
-    takes ``output`` and ``reference`` takes ``<reference>_ref``. A reference input is always
-    ``<name>_ref``, so it never shadows the state of the same name.
+    its C function: the controller FMU contract of its metadata
+    (``cosim.contract.controller_fmu_variables``), names replaced by ``input_names`` /
+    ``output_names`` when given. A graph without cosim metadata needs both.
     """
-    variables = decode_onnx_metadata(model).get("cosim.variables", {}) or {}
-    if not isinstance(variables, dict):
-        variables = {}
-    plant_roles = "input" in variables
-    u_rows = _role_names(variables, "input" if plant_roles else "output")
-    ref_rows = _role_names(variables, "reference") or (
-        _role_names(variables, "output") if plant_roles else [])
-    ins: list[tuple[str, str]] = []
-    for graph_name, size in network.inputs:
-        if graph_name == "reference":
-            rows = [(f"{n}_ref", u) for n, u in ref_rows]
+    props = {e.key: e.value for e in model.metadata_props}
+    ins: list[tuple[str, str]] | None = None
+    outs: list[tuple[str, str]] | None = None
+    if any(k.startswith("cosim.") for k in props):
+        contract = decode_network_metadata(props, "controller graph")
+        check_graph(contract, model, "controller graph")
+        fmu_ins, fmu_outs = controller_fmu_variables(contract)
+        ins = [(r["name"], r["unit"]) for r in fmu_ins]
+        outs = [(r["name"], r["unit"]) for r in fmu_outs]
+    elif input_names is None or output_names is None:
+        raise ExportError("the graph has no cosim metadata (cosim.contract) to name the FMU "
+                          "variables: pass input_names and output_names")
+    for given, what, n in ((input_names, "input_names", network.n_in),
+                           (output_names, "output_names", network.n_out)):
+        if given is None:
+            continue
+        given = [str(g) for g in given]
+        if len(given) != n:
+            raise ExportError(f"{what}: {len(given)} names for {n} values")
+        rows = ins if what == "input_names" else outs
+        units = dict(rows or [])
+        named = [(g, units.get(g, "")) for g in given]
+        if what == "input_names":
+            ins = named
         else:
-            rows = _role_names(variables, graph_name)
-        ins += rows if len(rows) == size else [("", "")] * size
-    outs: list[tuple[str, str]] = []
-    for graph_name, size in network.outputs:
-        rows = u_rows if graph_name == "u" else []
-        outs += rows if len(rows) == size else [("", "")] * size
-    for given, rows, what, n in ((input_names, ins, "input_names", network.n_in),
-                                 (output_names, outs, "output_names", network.n_out)):
-        if given is not None:
-            given = [str(g) for g in given]
-            if len(given) != n:
-                raise ExportError(f"{what}: {len(given)} names for {n} values")
-            units = {name: unit for name, unit in rows}
-            rows[:] = [(g, units.get(g, "")) for g in given]
-    missing, offset = [], 0
-    for graph_name, size in network.inputs:
-        if any(not n for n, _ in ins[offset:offset + size]):
-            missing.append(graph_name)
-        offset += size
-    missing += [g for g, _ in network.outputs if any(not n for n, _ in outs)]
-    if missing:
-        raise ExportError(f"no FMU variable names for the graph tensors {missing}: the ONNX "
-                          "metadata 'cosim.variables' lacks them; pass input_names/output_names")
+            outs = named
     names = [n for n, _ in ins + outs]
     for name in names:
         if not _IDENTIFIER.match(name) or name == "time":
@@ -324,11 +302,13 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         raise ExportError(f"ONNX file not found: {onnx_path}")
     data = onnx_path.read_bytes()
     model = onnx.load_from_string(data)
-    meta = decode_onnx_metadata(model)
+    props = {e.key: e.value for e in model.metadata_props}
+    contract = (decode_network_metadata(props, onnx_path.name)
+                if any(k.startswith("cosim.") for k in props) else None)
     network = generate_network_c(model, prefix=f"{model_identifier}_net")
     ins, outs = controller_variables(model, network, input_names, output_names)
-    if ts is None:
-        ts = meta.get("cosim.ts")
+    if ts is None and contract is not None:
+        ts = contract.ts
     try:
         ts = float(ts)
     except (TypeError, ValueError):
@@ -379,8 +359,10 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
                       "graph_inputs": network.inputs, "graph_outputs": network.outputs,
                       "operators": network.operators, "parity": check,
                       "exported_with": collect_versions(),
-                      **{k[len("cosim."):]: meta[k] for k in ("cosim.scenario_hash",
-                         "cosim.seed", "cosim.versions", "cosim.kind") if k in meta}}
+                      "contract": CONTRACT_VERSION}
+            if contract is not None:
+                record.update(kind=contract.kind, mode=contract.mode, seed=contract.seed,
+                              scenario_hash=contract.scenario_hash, versions=contract.versions)
             with zipfile.ZipFile(staged, "a", zipfile.ZIP_DEFLATED) as zf:
                 zf.writestr("resources/controller.json", json.dumps(record, indent=2, default=str))
             if validate:

@@ -1,17 +1,17 @@
 """ONNX export of a torch network, checked against the network before the file is written.
 
 ``export_onnx`` works for any module of one or more tensor inputs (batch, n_i) and one or more
-outputs (batch, m_j): the imitator (``state``, ``input`` -> ``next_state``) and the controller
-(``state`` -> ``u``). Normalization is part of the module, so it is part of the graph. The batch
-axis is dynamic. Metadata props are JSON strings under the ``cosim.*`` keys of docs/design.md.
+outputs (batch, m_j); ``export_imitator`` and ``export_controller`` export the two networks
+under their metadata contract (``cosim.contract``, docs/design.md: its one writer and reader).
+Normalization is part of the module, so it is part of the graph. The batch axis is dynamic.
 
 The check: ``n_check`` inputs drawn uniformly over the given ranges (for the imitator: its
 training data range) go through onnxruntime and through the source module in its own precision;
 the error of output column j is ``max |onnx - torch| / max |torch|`` over the draws. Above
 ``tolerance`` it is an ``ExportMismatchError`` and nothing is written.
 
-``read_onnx_metadata`` needs only ``onnx``: validation and reports read exported networks without
-torch.
+``cosim.contract.read_network_metadata`` reads the metadata back with ``onnx`` alone: validation
+and reports read exported networks without torch.
 """
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ from cosim.errors import ExportError, ExportMismatchError
 __all__ = [
     "export_onnx",
     "export_imitator",
-    "read_onnx_metadata",
-    "decode_onnx_metadata",
+    "controller_metadata",
+    "export_controller",
     "check_onnx",
 ]
 
@@ -90,7 +90,9 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
     deployment; float64 keeps the source precision). ``tolerance`` (default 1e-5 for float32,
     1e-12 for float64) bounds the relative column error of the check. ``metadata``: values
     stored as JSON strings, key ``cosim.`` prefixed when it is not; ``cosim.versions`` and
-    ``cosim.check`` (n, max error, tolerance, dtype) are added. Returns ``path``.
+    ``cosim.check`` (n, max error, tolerance, dtype) are added. Metadata with ``cosim.contract``
+    is checked against the contract (tensor names and widths) before anything is exported.
+    Returns ``path``.
     """
     import onnx
     import torch
@@ -111,6 +113,9 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
     if input_dims is not None and [np.asarray(lo).size for lo, _ in input_ranges] != list(input_dims):
         raise ExportError(f"input_dims {list(input_dims)} disagree with the input ranges")
 
+    props = {(k if k.startswith("cosim.") else f"cosim.{k}"): v for k, v in (metadata or {}).items()}
+    if "cosim.contract" in props:
+        _check_contract(props, path, input_names, output_names, input_ranges)
     source_dtype = next(iter(model.parameters())).dtype
     samples = _draw(input_ranges, n_check, seed)
     was_training = model.training
@@ -147,7 +152,6 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
             f"onnxruntime and torch disagree on {path.name}: largest relative column error "
             f"{max_error:.3g} over {n_check} draws exceeds the tolerance {tolerance:.3g}",
             max_error=max_error, tolerance=tolerance)
-    props = {(k if k.startswith("cosim.") else f"cosim.{k}"): v for k, v in (metadata or {}).items()}
     props.setdefault("cosim.versions", collect_versions())
     props["cosim.check"] = {"n": int(n_check), "max_error": max_error, "tolerance": tolerance,
                             "dtype": dtype, "seed": int(seed)}
@@ -163,58 +167,86 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
     return write_atomic(path, proto.SerializeToString())
 
 
+def _check_contract(props: dict, path: Path, input_names, output_names, input_ranges) -> None:
+    """A network that claims the cosim contract (``cosim.contract``) must keep it: tensor names in
+    graph order and the width of each input as its columns."""
+    from cosim.contract import decode_network_metadata
+
+    contract = decode_network_metadata(
+        {k: json.dumps(v, default=str) for k, v in props.items()}, path.name)
+    if (tuple(input_names), tuple(output_names)) != (contract.inputs, contract.outputs):
+        raise ExportError(f"{path.name}: tensors {list(input_names)} -> {list(output_names)}, the "
+                          f"{contract.kind} contract ({contract.mode}) has "
+                          f"{list(contract.inputs)} -> {list(contract.outputs)}")
+    widths = [np.asarray(lo).size for lo, _ in input_ranges]
+    if widths != [contract.width(t) for t in contract.inputs]:
+        raise ExportError(f"{path.name}: input widths {widths}, cosim.variables names "
+                          f"{[contract.width(t) for t in contract.inputs]} columns")
+
+
 def export_imitator(model, path: str | Path, *, units: dict[str, str] | None = None,
-                    metadata: dict | None = None, **kwargs) -> Path:
-    """Export a ``cosim.training.imitator.Imitator`` with the design's names and metadata.
+                    **kwargs) -> Path:
+    """Export a ``cosim.training.imitator.Imitator`` under the imitator contract (cosim.contract).
 
     Inputs ``state`` (batch, n_x) and ``input`` (batch, n_u), output ``next_state`` (batch, n_x);
     metadata from ``model.info`` (names, ts, metrics, scenario hash, seed) and the structure.
     ``units`` maps variable names to units (default ``model.info["meta"]["units"]``).
     """
+    from cosim.contract import TENSORS, network_metadata
+
     info = getattr(model, "info", {}) or {}
     meta = info.get("meta", {}) or {}
     names = info.get("names", {})
-    units = dict(meta.get("units", {}) if units is None else units)
-    # docs/design.md: each tensor name -> the variable names (and units) of its columns
-    variables = {tensor: list(names.get(role, [])) for tensor, role in
-                 (("state", "state"), ("input", "input"), ("next_state", "output"))}
-    unit_lists = {tensor: [units.get(n, "") for n in cols] for tensor, cols in variables.items()}
     structure = model.structure.to_dict()
     structure["layers"] = model.structure.describe()
-    props = {"cosim.kind": "imitator", "cosim.variables": variables, "cosim.units": unit_lists,
-             "cosim.ts": meta.get("ts"),
-             "cosim.structure": structure, "cosim.metrics": info.get("metrics", {}),
-             "cosim.scenario_hash": info.get("scenario_hash", meta.get("scenario_hash", "")),
-             "cosim.seed": info.get("seed")}
+    props = network_metadata(
+        "imitator", model.structure.mode,
+        variables={tensor: list(names.get(role, [])) for tensor, role in
+                   (("state", "state"), ("input", "input"), ("next_state", "output"))},
+        units=dict(meta.get("units", {}) if units is None else units), ts=meta.get("ts"),
+        structure=structure, metrics=info.get("metrics", {}),
+        scenario_hash=info.get("scenario_hash", meta.get("scenario_hash", "")),
+        seed=info.get("seed"))
     if "versions" in info:
         props["cosim.versions"] = {**collect_versions(), "training": info["versions"]}
-    props.update(metadata or {})
-    return export_onnx(model, path, input_names=("state", "input"), output_names=("next_state",),
-                       metadata=props, **kwargs)
+    inputs, outputs = TENSORS["imitator"][model.structure.mode]
+    return export_onnx(model, path, input_names=inputs, output_names=outputs, metadata=props,
+                       **kwargs)
 
 
-def read_onnx_metadata(path: str | Path) -> dict:
-    """The metadata props of an ONNX file, JSON values decoded (a value that is not JSON stays a
-    string). Needs only ``onnx``. Raises ``ExportError`` for a missing or unreadable file."""
-    import onnx
+def controller_metadata(model, *, units: dict[str, str] | None = None,
+                        adaptation: dict | None = None) -> dict:
+    """The controller contract's ``cosim.*`` props of a ``cosim.training.controller.Controller``:
+    names, ts, mode, seed and scenario hash from ``model.info`` (as ``train_controller`` leaves
+    it), the structure from ``model.spec()``, the training figures. ``units`` maps variable names
+    to units (default ``model.info["meta"]["units"]``); ``adaptation``: the parameter overrides
+    of an adapted controller."""
+    from cosim.contract import network_metadata
 
-    path = Path(path)
-    if not path.is_file():
-        raise ExportError(f"ONNX file not found: {path}")
-    try:
-        proto = onnx.load(str(path), load_external_data=False)
-    except Exception as err:
-        raise ExportError(f"cannot read ONNX file {path}: {err}") from err
-    return decode_onnx_metadata(proto)
+    info = getattr(model, "info", {}) or {}
+    meta = info.get("meta", {}) or {}
+    variables = {"state": info.get("states", []), "u": info.get("inputs", [])}
+    if model.n_ref:
+        variables["reference"] = info.get("outputs", [])[:model.n_ref]
+    return network_metadata(
+        "controller", "tracking" if model.n_ref else "regulation", variables=variables,
+        units=dict(meta.get("units", {}) if units is None else units), ts=info.get("ts"),
+        structure={**model.spec(), "layers": [model.n_x + model.n_ref, *model.hidden, model.n_u]},
+        metrics={k: info.get(k) for k in ("best_epoch", "best_holdout_loss", "warm_start_error",
+                                          "train_time_s")},
+        scenario_hash=meta.get("scenario_hash", ""), seed=info.get("seed"), adaptation=adaptation)
 
 
-def decode_onnx_metadata(proto) -> dict:
-    """The metadata props of a loaded ``onnx.ModelProto``, JSON values decoded (a value that is
-    not JSON stays a string)."""
-    out = {}
-    for entry in proto.metadata_props:
-        try:
-            out[entry.key] = json.loads(entry.value)
-        except json.JSONDecodeError:
-            out[entry.key] = entry.value
-    return out
+def export_controller(model, path: str | Path, *, units: dict[str, str] | None = None,
+                      adaptation: dict | None = None, **kwargs) -> Path:
+    """Export a ``cosim.training.controller.Controller`` under the controller contract: input
+    ``state`` (batch, n_x) (and ``reference`` (batch, n_y) in tracking mode), output ``u``
+    (batch, n_u); metadata ``controller_metadata(model, units=, adaptation=)``. Other keywords go
+    to ``export_onnx`` (``input_ranges`` default: the controller's own ``input_ranges()``).
+    """
+    from cosim.contract import TENSORS
+
+    props = controller_metadata(model, units=units, adaptation=adaptation)
+    inputs, outputs = TENSORS["controller"][props["cosim.mode"]]
+    return export_onnx(model, path, input_names=inputs, output_names=outputs, metadata=props,
+                       **kwargs)

@@ -62,7 +62,6 @@ def test_tracking_controller_takes_reference():
     assert c(x[:1], torch.zeros(1, 1, dtype=torch.float64)).item() == 0.0
     with pytest.raises(TrainingError, match="reference"):
         c(x)
-    assert c.onnx_signature()["input_names"] == ("state", "reference")
 
 
 def test_warm_start_fits_the_clipped_lqr():
@@ -263,7 +262,7 @@ def test_whole_chain_on_saturation_link_settles(tmp_path):
     from cosim.plants import resolve_fmu
     from cosim.recording import make_pairs, record_excitation
     from cosim.scenario import ExcitationConfig, ImitatorConfig
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
     from cosim.training.imitator import train_imitator
 
     excitation = ExcitationConfig(frequencies=(0.5, 2.0, 5.0), duration=2.0, runs_per_category=3,
@@ -279,9 +278,7 @@ def test_whole_chain_on_saturation_link_settles(tmp_path):
     cfg = _config(epochs=12, horizon=1.0, n_train=64, batch_size=32)
     res = train_controller(imitator, SAT, cfg, ValidationConfig(), lqr_gain=[[2.0]],
                            out_dir=tmp_path / "controller", seed=0, progress=False)
-    sig = res.model.onnx_signature()
-    onnx_path = export_onnx(res.model, tmp_path / "controller.onnx", input_names=sig["input_names"],
-                            output_names=sig["output_names"], metadata=res.model.onnx_metadata())
+    onnx_path = export_controller(res.model, tmp_path / "controller.onnx")
     fmu = resolve_fmu("SaturationLink")
     x0s = [[0.8], [-0.9], [0.3]]
     net = run_closed_loop(fmu, SAT, OnnxController(onnx_path), x0s, 1.0).metrics()

@@ -16,8 +16,10 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 fmpy = pytest.importorskip("fmpy")
 
+from cosim.contract import network_metadata  # noqa: E402
 from cosim.errors import ExportError, ExportMismatchError  # noqa: E402
 from cosim.export import controller_fmu  # noqa: E402
+from cosim.export.network import controller_metadata  # noqa: E402
 from cosim.export.controller_fmu import (  # noqa: E402
     TOLERANCE,
     export_controller_fmu,
@@ -64,12 +66,12 @@ def make_onnx(path, n_ref=0, metadata=True):
                           dynamic_axes={n: {0: "batch"} for n in [*names, "u"]}, dynamo=False)
     model = onnx.load(str(path))
     if metadata:
-        props = {
-            "cosim.kind": "controller",
-            "cosim.variables": {"state": [{"name": n, "unit": u} for n, u in STATES],
-                                "input": [{"name": "u", "unit": "V"}],
-                                "output": [{"name": "phi", "unit": "rad"}]},
-            "cosim.ts": TS, "cosim.scenario_hash": "abc123", "cosim.seed": 7}
+        props = network_metadata(
+            "controller", "tracking" if n_ref else "regulation",
+            variables={"state": [n for n, _ in STATES], "u": ["u"],
+                       **({"reference": ["phi"]} if n_ref else {})},
+            units={**dict(STATES), "u": "V"}, ts=TS, structure={"layers": [4 + n_ref, 24, 8, 1]},
+            scenario_hash="abc123", seed=7)
         for key, value in props.items():
             entry = model.metadata_props.add()
             entry.key, entry.value = key, json.dumps(value)
@@ -250,7 +252,7 @@ def test_project_controller_with_its_own_metadata(dtype, tmp_path):
                           dynamic_axes={n: {0: "b"} for n in ("state", "reference", "u")},
                           dynamo=False)
     model = onnx.load(str(path))
-    for key, value in controller.onnx_metadata().items():
+    for key, value in controller_metadata(controller).items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, json.dumps(value)
     onnx.save(model, str(path))

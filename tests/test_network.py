@@ -18,7 +18,8 @@ import torch
 from torch import nn
 
 from cosim.errors import ExportError, ExportMismatchError
-from cosim.export.network import export_imitator, export_onnx, read_onnx_metadata
+from cosim.contract import read_network_metadata
+from cosim.export.network import export_imitator, export_onnx
 from cosim.training.structure import exact_first_order
 
 A = math.exp(-0.1)
@@ -69,15 +70,15 @@ def test_imitator_export_names_batch_and_parity(tmp_path, dtype, atol):
         assert np.max(np.abs(got - ref)) <= atol
     assert [i.name for i in sess.get_inputs()] == ["state", "input"]
     assert [o.name for o in sess.get_outputs()] == ["next_state"]
-    meta = read_onnx_metadata(path)
-    assert meta["cosim.kind"] == "imitator"
-    assert meta["cosim.variables"] == {"state": ["x"], "input": ["u"], "next_state": ["x"]}
-    assert meta["cosim.units"] == {"state": ["1"], "input": ["V"], "next_state": ["1"]}
-    assert meta["cosim.ts"] == 0.01 and meta["cosim.scenario_hash"] == "abc" and meta["cosim.seed"] == 7
-    assert meta["cosim.structure"]["layers"] == "2-4-1"
-    assert meta["cosim.metrics"] == {"test_loss": 1e-9}
-    assert {"onnx", "onnxruntime", "torch"} <= set(meta["cosim.versions"])
-    check = meta["cosim.check"]
+    meta = read_network_metadata(path, kind="imitator")
+    assert (meta.kind, meta.mode) == ("imitator", "state")
+    assert meta.variables == {"state": ("x",), "input": ("u",), "next_state": ("x",)}
+    assert meta.units == {"state": ("1",), "input": ("V",), "next_state": ("1",)}
+    assert meta.ts == 0.01 and meta.scenario_hash == "abc" and meta.seed == 7
+    assert meta.structure["layers"] == "2-4-1"
+    assert meta.metrics == {"test_loss": 1e-9}
+    assert {"onnx", "onnxruntime", "torch"} <= set(meta.versions)
+    check = meta.check
     assert check["n"] == 10000 and check["max_error"] <= check["tolerance"]
 
 
@@ -102,7 +103,8 @@ def test_generic_module_with_several_inputs_and_outputs(tmp_path):
         rp, rq = model(torch.as_tensor(a, dtype=torch.float64), torch.as_tensor(b, dtype=torch.float64))
     # float32 graph against the float64 module: values of order 1
     assert np.allclose(p, rp.numpy(), atol=1e-6) and np.allclose(q, rq.numpy(), atol=1e-6)
-    assert read_onnx_metadata(path)["cosim.kind"] == "test"
+    props = {e.key: e.value for e in onnx.load(str(path)).metadata_props}
+    assert props["cosim.kind"] == '"test"' and "cosim.check" in props
 
 
 def test_mismatch_is_an_error_and_writes_nothing(tmp_path):
@@ -124,14 +126,14 @@ def test_bad_arguments_are_export_errors(tmp_path):
         export_onnx(TwoInTwoOut(), tmp_path / "x.onnx", input_names=("a", "b"), output_names=("p",),
                     input_dims=(2, 3))
     with pytest.raises(ExportError, match="not found"):
-        read_onnx_metadata(tmp_path / "missing.onnx")
+        read_network_metadata(tmp_path / "missing.onnx")
 
 
 def test_read_metadata_needs_no_torch(tmp_path):
     path = export_imitator(imitator_with_normalization(), tmp_path / "imitator.onnx")
     code = ("import sys; sys.modules['torch'] = None\n"
-            "from cosim.export.network import read_onnx_metadata\n"
-            f"m = read_onnx_metadata({str(path)!r})\n"
-            "assert m['cosim.kind'] == 'imitator', m\n"
+            "from cosim.contract import read_network_metadata\n"
+            f"m = read_network_metadata({str(path)!r})\n"
+            "assert m.kind == 'imitator', m\n"
             "assert 'torch' not in [k for k, v in sys.modules.items() if v is not None]\n")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -194,7 +194,7 @@ def adapt_plant(
     from cosim.fmu import read_model, require_variables
     from cosim.plants import resolve_fmu
     from cosim.recording import make_pairs, record_excitation
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
 
     t_start = time.perf_counter()
     overrides = {str(k): float(v) for k, v in overrides.items()}
@@ -252,12 +252,8 @@ def adapt_plant(
         progress=progress)
     controller_path = out / "controller.pt"
     low, high = initial_ranges(plant, s.controller, s.validation)
-    onnx_path = export_onnx(tuned, out / "controller.onnx", input_names=("state",),
-                            output_names=("u",), input_ranges=[(low, high)], seed=s.seed,
-                            metadata={"cosim.kind": "controller", "cosim.ts": plant.ts,
-                                      "cosim.structure": dataclasses.asdict(s.controller),
-                                      "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
-                                      "cosim.adaptation": overrides})
+    onnx_path = export_controller(tuned, out / "controller.onnx", input_ranges=[(low, high)],
+                                  seed=s.seed, adaptation=overrides)
 
     lqr_file = run_dir / "controller" / "lqr.json"
     gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file.is_file() else \

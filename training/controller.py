@@ -130,32 +130,6 @@ class Controller(nn.Module):
             ranges.append((-self.reference_scale.numpy(), self.reference_scale.numpy()))
         return ranges
 
-    def onnx_metadata(self) -> dict:
-        """The design's ``cosim.*`` metadata props for this controller's ONNX file (from
-        ``info``: names, ts, structure, training figures, scenario hash, seed)."""
-        info = self.info or {}
-        meta = info.get("meta", {}) or {}
-        names = {"state": info.get("states", []), "output": info.get("inputs", [])}
-        if self.n_ref:
-            names["reference"] = info.get("outputs", [])
-        return {
-            "cosim.kind": "controller",
-            "cosim.variables": {role: [{"name": n} for n in v] for role, v in names.items()},
-            "cosim.ts": info.get("ts"),
-            "cosim.structure": {**self.spec(), "layers": [self.n_x + self.n_ref, *self.hidden, self.n_u]},
-            "cosim.metrics": {k: info.get(k) for k in ("best_epoch", "best_holdout_loss",
-                                                       "warm_start_error", "train_time_s")},
-            "cosim.scenario_hash": meta.get("scenario_hash", ""),
-            "cosim.seed": info.get("seed"),
-        }
-
-    def onnx_signature(self) -> dict:
-        """Names and widths of the ONNX inputs and output (docs/design.md)."""
-        if self.n_ref:
-            return {"input_names": ("state", "reference"), "output_names": ("u",),
-                    "input_dims": (self.n_x, self.n_ref)}
-        return {"input_names": ("state",), "output_names": ("u",), "input_dims": (self.n_x,)}
-
 
 @dataclass
 class ControllerResult:
