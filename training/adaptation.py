@@ -30,6 +30,8 @@ from cosim.errors import ScenarioError, TrainingError
 from cosim.metrics import band_label
 from cosim.scenario import ControllerConfig, ImitatorConfig, PlantConfig, Scenario, ValidationConfig
 from cosim.training.controller import Controller, initial_ranges, load_controller, train_controller
+from cosim.training.checkpoint import read_checkpoint
+from cosim.training.imitator import FORMAT as IMITATOR_FORMAT
 from cosim.training.imitator import Imitator, load_imitator, train_imitator
 
 __all__ = [
@@ -234,7 +236,7 @@ def adapt_plant(
     extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
              "source_sha256": hash_file(src_imitator)}
     imitator = load_imitator(src_imitator)
-    source = torch.load(src_imitator, map_location="cpu", weights_only=True)
+    source = read_checkpoint(src_imitator, IMITATOR_FORMAT, "imitator")
     tuned_imitator, imitator_metrics = fine_tune_imitator(
         imitator, pairs, dataclasses.replace(
             s.imitator, epochs=int(imitator_epochs or max(1, s.imitator.epochs // 5)),

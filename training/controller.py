@@ -26,8 +26,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
+from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
+                                       save_checkpoint)
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
                               rollout, rollout_loss)
@@ -218,8 +220,7 @@ def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 150
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    save_checkpoint(obj, path)
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
@@ -240,31 +241,23 @@ def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
 
 
 def _load_checkpoint(path: Path, key: str) -> dict | None:
-    """The training checkpoint at ``path`` if it was written by the same training, else None."""
-    if not path.is_file():
-        return None
-    try:
-        ckpt = torch.load(path, weights_only=False)
-    except Exception:
-        return None
-    return ckpt if isinstance(ckpt, dict) and ckpt.get("key") == key else None
+    """The training state at ``path`` if the same training wrote it, None if there is none or
+    another training wrote it; an unreadable file raises ``TrainingError`` naming it."""
+    return read_training_state(path, key, "controller", key="key")
 
 
 def load_controller(path: str | Path) -> Controller:
-    """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta."""
+    """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta.
+    Raises ``TrainingError`` naming the file when it is missing, unreadable or not a
+    controller's."""
     path = Path(path)
-    if not path.is_file():
-        raise TrainingError(f"controller checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise TrainingError(f"{path}: not a readable checkpoint ({err})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise TrainingError(f"{path}: not a controller checkpoint (expected format {FORMAT!r})")
-    spec = dict(ckpt["spec"])
-    dtype = getattr(torch, spec.pop("dtype"))
-    model = Controller(dtype=dtype, **spec)
-    model.load_state_dict(ckpt["state_dict"])
+    ckpt = read_checkpoint(path, FORMAT, "controller")
+
+    def build() -> Controller:
+        spec = dict(ckpt["spec"])
+        return Controller(dtype=getattr(torch, spec.pop("dtype")), **spec)
+
+    model = restore_network(path, "controller", build, ckpt.get("state_dict", {}))
     model.info = dict(ckpt.get("info", {}))
     return model
 

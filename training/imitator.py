@@ -27,8 +27,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
+from cosim.training.checkpoint import read_checkpoint, restore_network, save_checkpoint
 from cosim.training.initial_weights import (
     build_structured_start,
     draw_default_weights,
@@ -208,23 +209,16 @@ def _hash_state(model: nn.Module) -> str:
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    save_checkpoint(obj, path)
 
 
 def _load(path: Path) -> dict:
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise TrainingError(f"cannot read imitator checkpoint {path}: {err}") from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise TrainingError(f"{path} is not an imitator checkpoint (format {FORMAT!r})")
-    return ckpt
+    return read_checkpoint(path, FORMAT, "imitator")
 
 
-def _build(ckpt: dict, key: str = "model") -> Imitator:
-    model = Imitator(Structure.from_dict(ckpt["structure"]), dtype=ckpt["dtype"])
-    model.load_state_dict(ckpt[key])
+def _build(ckpt: dict, key: str = "model", path: Path | str = "imitator checkpoint") -> Imitator:
+    model = restore_network(path, "imitator", lambda: Imitator(
+        Structure.from_dict(ckpt["structure"]), dtype=ckpt["dtype"]), ckpt.get(key, {}))
     model.info = {k: ckpt[k] for k in ("names", "meta", "metrics", "config", "seed", "scenario_hash",
                                        "versions") if k in ckpt}
     model.info["ts"] = ckpt.get("meta", {}).get("ts")
@@ -233,13 +227,12 @@ def _build(ckpt: dict, key: str = "model") -> Imitator:
 
 def load_imitator(path: str | Path) -> Imitator:
     """Rebuild the imitator a checkpoint describes (structure, normalization, weights); ``info``
-    carries its names, ts, metrics and scenario hash. Raises ``TrainingError`` on a bad file."""
+    carries its names, ts, metrics and scenario hash. A folder means its ``imitator.pt``. Raises
+    ``TrainingError`` naming the file when it is missing, unreadable or not an imitator's."""
     path = Path(path)
     if path.is_dir():
         path = path / FINAL_NAME
-    if not path.is_file():
-        raise TrainingError(f"imitator checkpoint not found: {path}")
-    model = _build(_load(path))
+    model = _build(_load(path), path=path)
     model.eval()
     return model
 
@@ -386,7 +379,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     if resume and final_path.is_file():
         done = _load(final_path)
         if done.get("fingerprint") == fingerprint:
-            model = _build(done)
+            model = _build(done, path=final_path)
             model.eval()
             return ImitatorResult(model, final_path, done["metrics"], done["history"])
 

@@ -1,0 +1,90 @@
+"""Checkpoints of both networks, imitator and controller: one writer, one reader.
+
+A checkpoint is a dict of tensors and plain JSON-like values saved with ``torch.save`` (written
+atomically) and read with ``torch.load(weights_only=True)``, so reading one never runs code. Two
+kinds exist per network: the final network (``format`` names the network kind, e.g.
+``"cosim.imitator/1"``) and the training state written after every epoch, which a training with
+the same inputs resumes (its ``fingerprint`` names those inputs).
+
+Every failure to read names the file: a missing, unreadable (truncated, not a checkpoint) or
+foreign file (another format, weights that do not fit the network described) is a
+``TrainingError``. Only a training state of *another* training (another fingerprint) is passed
+over: that training starts afresh and overwrites it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable, TypeVar
+
+import torch
+
+from cosim.artifacts import atomic_path
+from cosim.errors import TrainingError
+
+__all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore_network"]
+
+T = TypeVar("T")
+
+
+def save_checkpoint(obj: dict, path: str | Path) -> Path:
+    """Write ``obj`` to ``path`` atomically (a reader never sees half a file)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path
+
+
+def _load(path: Path, what: str) -> dict:
+    if not path.is_file():
+        raise TrainingError(f"{what} checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises pickle, zip and runtime errors alike
+        raise TrainingError(f"{path}: not a readable {what} checkpoint ({err}); delete it to "
+                            "start over") from None
+    if not isinstance(ckpt, dict):
+        raise TrainingError(f"{path}: not a {what} checkpoint (holds a {type(ckpt).__name__})")
+    return ckpt
+
+
+def read_checkpoint(path: str | Path, fmt: str, what: str) -> dict:
+    """The checkpoint at ``path`` whose ``format`` is ``fmt``; ``what`` names the network in
+    messages ("imitator", "controller"). Raises ``TrainingError`` naming the file."""
+    path = Path(path)
+    ckpt = _load(path, what)
+    if ckpt.get("format") != fmt:
+        raise TrainingError(f"{path}: not a {what} checkpoint (format {ckpt.get('format')!r}, "
+                            f"expected {fmt!r})")
+    return ckpt
+
+
+def read_training_state(path: str | Path, fingerprint: str, what: str, *,
+                        key: str = "fingerprint", fmt: str | None = None) -> dict | None:
+    """The training state at ``path`` if the training of ``fingerprint`` (stored under ``key``)
+    wrote it; None when there is none or another training wrote it. A file that cannot be read
+    (or, given ``fmt``, is of another format) raises ``TrainingError`` naming it, rather than a
+    silent restart that would hide a corrupt disk or a wrong folder."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    ckpt = _load(path, f"{what} training")
+    if fmt is not None and ckpt.get("format") != fmt:
+        raise TrainingError(f"{path}: not a {what} training checkpoint (format "
+                            f"{ckpt.get('format')!r}, expected {fmt!r})")
+    return ckpt if ckpt.get(key) == fingerprint else None
+
+
+def restore_network(path: str | Path, what: str, build: Callable[[], T],
+                    state_dict: dict) -> T:
+    """``build()`` the network a checkpoint at ``path`` describes and load ``state_dict`` into
+    it; a description or weights that do not fit raise ``TrainingError`` naming the file."""
+    try:
+        model = build()
+        model.load_state_dict(state_dict)
+    except TrainingError as err:
+        raise TrainingError(f"{path}: {err}") from None
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as err:
+        raise TrainingError(f"{path}: the {what} checkpoint does not describe a network it can "
+                            f"rebuild ({type(err).__name__}: {err})") from None
+    return model
