@@ -29,7 +29,8 @@ from cosim.recording import BalanceWarning, make_pairs, record_excitation
 from cosim.scenario import load_scenario
 from cosim.contract import read_network_metadata
 from cosim.export.network import export_imitator
-from cosim.training.imitator import evaluate_imitator, plot_fidelity, search_structure, train_imitator
+from cosim.training.fidelity import evaluate_imitator, plot_fidelity, search_structure
+from cosim.training.imitator import train_imitator
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / ".cache" / "bench-imitator"

@@ -237,20 +237,40 @@ def _configure_sweep(parser) -> None:
                         help="controller ONNX file (default: <run_dir>/export/controller.onnx)")
 
 
+def _read_run(args, until: str, command: str):
+    """The scenario's run read through its stage manifests up to ``until``; a missing or stale
+    stage is one error line naming it and the command that brings it up to date."""
+    from cosim.errors import CosimError
+    from cosim.pipeline import read_run
+
+    scenario = load_scenario_args(args)
+    try:
+        return read_run(scenario, until)
+    except CosimError as err:
+        raise CosimError(f"{err} (`cosim {command} {args.scenario}`)") from None
+
+
 def _cmd_sweep(args) -> int:
     from cosim.cluster import make_executor
-    from cosim.errors import CosimError
+    from cosim.contract import read_network_metadata
+    from cosim.errors import ExportError
     from cosim.plants import resolve_fmu
     from cosim.scenario import check_scenario
     from cosim.sweep import format_sweep, load_lqr_gain, run_sweep
 
     scenario = load_scenario_args(args)
-    check_scenario(scenario)
-    onnx = Path(args.controller) if args.controller else scenario.run_dir / "export" / "controller.onnx"
-    if not onnx.is_file():
-        raise CosimError(f"no controller ONNX at {onnx}: run `cosim export-fmu {args.scenario}` "
-                         "first, or give --controller")
-    gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
+    if args.controller:
+        # a controller from elsewhere: its contract must fit the plant; the LQR is designed now
+        check_scenario(scenario)
+        onnx, run = Path(args.controller), None
+        contract = read_network_metadata(onnx, kind="controller")
+        if contract.variables["state"] != tuple(scenario.plant.states):
+            raise ExportError(f"{onnx} reads the states {list(contract.variables['state'])}, the "
+                              f"scenario's plant has {list(scenario.plant.states)}")
+    else:
+        run = _read_run(args, "export", "export-fmu")
+        onnx = run.artifact("export", "controller.onnx")
+    gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version), run)
     cfg = scenario.sweep
     with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers) as client:
         result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
@@ -297,11 +317,13 @@ def _cmd_adapt(args) -> int:
     import contextlib
 
     from cosim.cluster import make_executor
-    from cosim.scenario import check_scenario
 
     overrides = _parse_overrides(args.overrides)
-    scenario = load_scenario_args(args)
-    check_scenario(scenario)
+    run = _read_run(args, "controller", "train-controller")
+    scenario = run.scenario
+    sources = {"imitator": run.artifact("imitator", "imitator.pt"),
+               "controller": run.artifact("controller", "controller.pt"),
+               "lqr": run.artifact("controller", "lqr.json")}
     from cosim.training.adaptation import adapt_plant, format_adaptation
 
     cfg = scenario.sweep
@@ -312,7 +334,7 @@ def _cmd_adapt(args) -> int:
             client = stack.enter_context(make_executor(scheduler, args.workers or cfg.workers))
         result = adapt_plant(scenario, overrides, imitator_epochs=args.imitator_epochs,
                              controller_epochs=args.controller_epochs, client=client,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, sources=sources)
     print(format_adaptation(result.report))
     print(f"adapted controller: {result.controller_onnx}; report: {result.json_path}")
     return 0

@@ -21,12 +21,13 @@ from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
 from cosim.errors import ScenarioError
 from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
-from cosim.stages import RunContext, RunResult, Stage, StageResult, run_stages
+from cosim.stages import RunContext, RunResult, Stage, StageResult, read_finished, run_stages
 
 __all__ = [
     "STAGE_NAMES",
     "default_stages",
     "run_pipeline",
+    "read_run",
     "run_record",
     "run_imitator",
     "run_controller",
@@ -125,16 +126,16 @@ def _imitator_pairs(ctx: RunContext):
 
 
 def _imitator_run(ctx: RunContext, d: Path) -> dict:
-    from cosim.training.imitator import evaluate_imitator, plot_fidelity, train_imitator
+    from cosim.training.fidelity import evaluate_imitator, fit_imitator, plot_fidelity
 
     s = ctx.scenario
     recording, pairs = _imitator_pairs(ctx)
     # Eq. 7 counts one saturated coordinate per limiter and a linear one for every other state.
     n_sat = len(s.plant.limiters)
     n_lin = max(len(s.plant.states) - n_sat, 0)
-    result = train_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
-                            meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
-                            recording=recording)
+    result = fit_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
+                          meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
+                          recording=recording)
     fidelity = evaluate_imitator(result.model, recording, pairs.test_runs)
     figures = plot_fidelity(result.model, recording, pairs.test_runs, d)
     captions = {"fidelity-linear.png": "Fig. 6: FMU (solid) and imitator free run (dashed) "
@@ -329,6 +330,20 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
     return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+
+
+def read_run(scenario, until: str, *, run_dir=None) -> RunContext:
+    """The finished run of ``scenario`` (a ``Scenario`` or its TOML file) through the stage
+    ``until``, read through the stage manifests: ``ctx.artifact(stage, file)`` gives the files.
+    Nothing runs. Raises ``CosimError`` naming the stage and its folder when a stage up to
+    ``until`` has not finished, is stale (its inputs no longer match the scenario) or its files
+    changed. ``run_dir`` default: ``scenario.run_dir``."""
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    model = check_scenario(scenario)
+    ctx = RunContext(run_dir=Path(run_dir) if run_dir is not None else scenario.run_dir,
+                     scenario=scenario, model=model, progress=False)
+    return read_finished(default_stages(), ctx, until)
 
 
 def _stage_function(name: str) -> Callable[..., StageResult]:

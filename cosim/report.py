@@ -20,14 +20,13 @@ import os
 from datetime import datetime, timezone
 from pathlib import Path
 
-# The run folder's layout is the pipeline's (a light module: it loads the stages' heavy code only
-# when a stage runs).
 from cosim.artifacts import write_atomic
-from cosim.pipeline import STAGE_NAMES
 from cosim.stages import read_manifest
 
 __all__ = ["write_report", "format_comparison", "comparison_rows"]
 
+# The section of each stage of the cosim chain, in chain order (cosim.pipeline.STAGE_NAMES, which
+# runs this module's report as its last stage: the pipeline imports the report, not the reverse).
 _TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
            "controller": "Controller and LQR baseline", "export": "Export",
            "validate": "Closed-loop validation on the FMU", "report": "Report"}
@@ -123,8 +122,8 @@ def _figure(path: Path, caption: str) -> str:
 
 def _read_manifests(run_dir: Path) -> dict[str, dict]:
     """Manifests of the finished stages, in chain order, then any other folder that has one."""
-    names = list(STAGE_NAMES) + sorted(p.name for p in run_dir.iterdir()
-                                       if p.is_dir() and p.name not in STAGE_NAMES)
+    names = list(_TITLES) + sorted(p.name for p in run_dir.iterdir()
+                                   if p.is_dir() and p.name not in _TITLES)
     manifests = {name: read_manifest(run_dir / name) for name in names}
     return {name: m for name, m in manifests.items() if m is not None}
 

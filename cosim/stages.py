@@ -38,6 +38,7 @@ __all__ = [
     "RunContext",
     "RunResult",
     "run_stages",
+    "read_finished",
     "read_manifest",
 ]
 
@@ -199,6 +200,31 @@ def run_stages(
     for i, stage in enumerate(stages[: last + 1]):
         results[stage.name] = _run_stage(stage, ctx, forced=i >= first_forced)
     return RunResult(run_dir=ctx.run_dir, stages=results)
+
+
+def read_finished(stages: tuple[Stage, ...] | list[Stage], ctx: RunContext,
+                  until: str) -> RunContext:
+    """Read a finished run through its manifests, running nothing: each stage up to ``until``
+    must have a manifest whose inputs match its inputs now and whose files are intact; their
+    manifests go into ``ctx.manifests`` (so ``ctx.artifact`` names their files). Raises
+    ``CosimError`` naming the first stage and folder that is missing, stale or changed."""
+    names = [s.name for s in stages]
+    if until not in names:
+        raise CosimError(f"unknown stage '{until}'; stages: {', '.join(names)}")
+    for stage in stages[: names.index(until) + 1]:
+        directory = ctx.stage_dir(stage.name)
+        manifest = read_manifest(directory)
+        if manifest is None:
+            raise CosimError(f"stage '{stage.name}' has not finished in {directory} (no "
+                             f"{MANIFEST}): run the chain up to it first")
+        if manifest.get("inputs_hash") != section_hash(stage.inputs(ctx)):
+            raise CosimError(f"stage '{stage.name}' in {directory} is stale: its inputs no longer "
+                             "match the scenario; run the chain again to bring it up to date")
+        if not _intact(directory, manifest):
+            raise CosimError(f"stage '{stage.name}' in {directory}: its files changed since it "
+                             "finished; run the chain again")
+        ctx.manifests[stage.name] = manifest
+    return ctx
 
 
 def _run_stage(stage: Stage, ctx: RunContext, forced: bool) -> StageResult:

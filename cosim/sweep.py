@@ -411,12 +411,13 @@ def format_sweep(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def load_lqr_gain(scenario: Scenario, fmu_path) -> np.ndarray:
-    """K (n_u, n_x) of the run's LQR (``<run_dir>/controller/lqr.json``), else of one designed
-    now on the FMU at ``fmu_path``."""
-    saved = scenario.run_dir / "controller" / "lqr.json"
-    if saved.is_file():
-        return np.asarray(json.loads(saved.read_text())["K"], dtype=float)
+def load_lqr_gain(scenario: Scenario, fmu_path, run=None) -> np.ndarray:
+    """K (n_u, n_x) of the LQR of ``run`` (a ``RunContext`` of ``cosim.pipeline.read_run`` whose
+    controller stage is up to date: its ``lqr.json``), else of one designed now on the FMU at
+    ``fmu_path``."""
+    if run is not None:
+        return np.asarray(json.loads(run.artifact("controller", "lqr.json").read_text())["K"],
+                          dtype=float)
     from cosim.baseline import design_baseline
 
     return design_baseline(scenario.plant, scenario.baseline, scenario.validation,

@@ -18,17 +18,21 @@ import torch
 from cosim.errors import TrainingError
 from cosim.recording import Recording, Run, make_pairs
 from cosim.scenario import ImitatorConfig
-from cosim.training.imitator import (
-    CHECKPOINT_NAME,
-    Imitator,
+from cosim.training.fidelity import (
     evaluate_imitator,
-    load_imitator,
+    fit_imitator,
     plot_fidelity,
     search_structure,
     simulate_imitator,
+)
+from cosim.training.imitator import (
+    CHECKPOINT_NAME,
+    Imitator,
+    exact_first_order,
+    load_imitator,
     train_imitator,
 )
-from cosim.training.structure import Structure, exact_first_order
+from cosim.training.structure import Structure
 
 K, T, D, TS = 2.0, 0.1, 1.0, 0.01
 A = math.exp(-TS / T)
@@ -234,8 +238,10 @@ def test_search_grows_until_the_target(recording, pairs, tmp_path):
 
 def test_train_with_search_keeps_the_chosen_network(recording, pairs, tmp_path):
     cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False, search=True, search_steps=2)
-    res = train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path, meta=recording.meta,
-                         progress=False, recording=recording)
+    with pytest.raises(TrainingError, match="fit_imitator"):
+        train_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path, progress=False)
+    res = fit_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path, meta=recording.meta,
+                       progress=False, recording=recording)
     assert res.path == tmp_path / "imitator.pt" and res.path.is_file()
     assert res.metrics["search_met"] and [r["structure"] for r in res.metrics["search"]] == ["2-4-1"]
     assert load_imitator(tmp_path).structure.describe() == "2-4-1"

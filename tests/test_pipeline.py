@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 
 import pytest
@@ -13,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, monkeypatch, capsys):
-    import cosim.training.imitator
+    import cosim.training.fidelity
 
     from cosim.cli import main
     from cosim.pipeline import STAGE_NAMES, run_pipeline
@@ -21,7 +22,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
 
     path = ROOT / "scenarios" / "saturation_link.toml"
     scenario = dataclasses.replace(load_scenario(path), output=str(tmp_path))
-    real_train = cosim.training.imitator.train_imitator
+    real_train = cosim.training.fidelity.train_imitator
 
     def interrupted_train(*args, **kwargs):
         def stop_at_epoch_5(epoch, record):
@@ -30,7 +31,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
 
         return real_train(*args, callback=stop_at_epoch_5, **kwargs)
 
-    monkeypatch.setattr(cosim.training.imitator, "train_imitator", interrupted_train)
+    monkeypatch.setattr(cosim.training.fidelity, "train_imitator", interrupted_train)
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(scenario, progress=False)
     run_dir = tmp_path / "saturation_link"
@@ -38,7 +39,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     assert read_manifest(run_dir / "imitator") is None
     assert (run_dir / "imitator" / "imitator-checkpoint.pt").is_file()
 
-    monkeypatch.setattr(cosim.training.imitator, "train_imitator", real_train)
+    monkeypatch.setattr(cosim.training.fidelity, "train_imitator", real_train)
     result = run_pipeline(scenario, progress=False)
     assert [s.status for s in result.stages.values()] == [
         "skipped", "resumed", "ran", "ran", "ran", "ran"]
@@ -79,3 +80,93 @@ def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
         run_pipeline(scenario, progress=False)
     assert info.value.key == "controller.mode"
     assert not (tmp_path / "saturation_link").exists()
+
+
+# sweep and adapt read a run through its stage manifests -------------------------------------------
+
+
+def _write_scenario(path: Path, output: Path, controller_epochs: int = 3) -> Path:
+    text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    text = text.replace('output = "runs"', f'output = "{output}"')
+    text = text.replace("epochs = 150", "epochs = 20")  # the imitator
+    text = text.replace("epochs = 40", f"epochs = {controller_epochs}")  # the controller
+    text += "\n[sweep]\nn_variations = 4\nchunk_size = 4\nspread_percent = { k = 10.0 }\n"
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """A SaturationLink run brought up to the export stage through the command line."""
+    from cosim.cli import main
+
+    root = tmp_path_factory.mktemp("run")
+    scenario = _write_scenario(root / "sat.toml", root / "out")
+    assert main(["export-fmu", str(scenario), "--no-progress"]) == 0
+    return root, scenario
+
+
+def test_read_run_gives_the_files_of_up_to_date_stages(exported):
+    from cosim.pipeline import read_run
+
+    root, scenario = exported
+    run = read_run(scenario, "export")
+    assert run.artifact("export", "controller.onnx") == root / "out" / "saturation_link" / \
+        "export" / "controller.onnx"
+    assert set(run.manifests) == {"record", "imitator", "controller", "export"}
+
+
+def test_sweep_and_adapt_refuse_a_stale_controller(exported, tmp_path, capsys):
+    from cosim.cli import main
+
+    root, _ = exported
+    # the same run folder, another controller section: the controller stage no longer matches
+    stale = _write_scenario(tmp_path / "sat.toml", root / "out", controller_epochs=4)
+    run_dir = root / "out" / "saturation_link"
+    for argv in (["sweep", str(stale), "--no-progress"],
+                 ["adapt", str(stale), "--set", "k=1.5", "--no-progress"]):
+        capsys.readouterr()
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1, err
+        assert f"stage 'controller' in {run_dir / 'controller'} is stale" in err
+
+
+def test_adapt_refuses_a_controller_without_its_manifest(exported, tmp_path, capsys):
+    from cosim.cli import main
+
+    root, _ = exported
+    copy = tmp_path / "out" / "saturation_link"
+    shutil.copytree(root / "out" / "saturation_link", copy)
+    (copy / "controller" / "manifest.json").unlink()
+    scenario = _write_scenario(tmp_path / "sat.toml", tmp_path / "out")
+    assert main(["adapt", str(scenario), "--set", "k=1.5", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"stage 'controller' has not finished in {copy / 'controller'}" in err
+    assert "cosim train-controller" in err
+
+
+def test_sweep_and_adapt_of_an_up_to_date_run(exported, tmp_path, capsys):
+    """Both commands run on the run read through its manifests, and the adapted controller,
+    written by the same contract writer as the pipeline's, exports to an FMU."""
+    import json
+
+    from cosim.cli import main
+    from cosim.contract import read_network_metadata
+    from cosim.export.controller_fmu import export_controller_fmu, read_controller_fmu_info
+
+    root, scenario = exported
+    assert main(["sweep", str(scenario), "--workers", "1", "--no-progress"]) == 0
+    doc = json.loads((root / "out" / "saturation_link" / "sweep" / "sweep.json").read_text())
+    assert doc["network"].endswith("export/controller.onnx") and len(doc["variations"]) == 4
+    assert main(["adapt", str(scenario), "--set", "k=1.6", "--imitator-epochs", "2",
+                 "--controller-epochs", "1", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    onnx = Path(out.split("adapted controller: ")[1].split(";")[0])
+    contract = read_network_metadata(onnx, kind="controller")
+    assert contract.adaptation == {"k": 1.6} and contract.variables["state"] == ("x",)
+    fmu = export_controller_fmu(onnx, tmp_path / "adapted.fmu", n_check=500)
+    info = read_controller_fmu_info(fmu)
+    assert [v["name"] for v in info["inputs"]] == ["x"]
+    assert [v["name"] for v in info["outputs"]] == ["u"]
+    assert info["contract"] == 1 and info["scenario_hash"] == contract.scenario_hash

@@ -97,3 +97,12 @@ def test_report_of_an_empty_folder_is_an_error(tmp_path):
         write_report(tmp_path)
     with pytest.raises(CosimError, match="run folder not found"):
         write_report(tmp_path / "absent")
+
+
+def test_report_sections_follow_the_pipeline_stages():
+    """The report orders the sections by its own titles (it never imports the pipeline, which runs
+    it); they must be the pipeline's stages, in order."""
+    from cosim import report
+    from cosim.pipeline import STAGE_NAMES
+
+    assert tuple(report._TITLES) == STAGE_NAMES

@@ -15,11 +15,9 @@ import torch
 from scipy import signal
 
 from cosim.scenario import ImitatorConfig
+from cosim.training.imitator import exact_first_order, exact_network, exact_second_order
 from cosim.training.structure import (
     Structure,
-    exact_first_order,
-    exact_network,
-    exact_second_order,
     exact_weights,
     grow_structure,
     hidden_size,

@@ -52,6 +52,13 @@ def _onnx_gain(path: Path, gain: float) -> Path:
                               [helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["batch", 1])],
                               initializer=[w])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    from cosim.contract import network_metadata
+
+    props = network_metadata("controller", "regulation", variables={"state": ["x"], "u": ["u"]},
+                             units={}, ts=0.01, structure={"layers": [1, 1]})
+    for key, value in props.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, json.dumps(value)
     onnx.save(model, path)
     return path
 

@@ -175,12 +175,15 @@ def adapt_plant(
     n_random: int | None = None,
     client=None,
     progress: bool = True,
+    sources: Mapping[str, str | os.PathLike] | None = None,
 ) -> AdaptationResult:
     """Adapt the scenario's trained networks to the plant with parameters ``overrides`` (FMU
     parameter name -> value, SI units).
 
-    Reads ``<run_dir>/imitator/imitator.pt``, ``<run_dir>/controller/controller.pt`` and
-    ``lqr.json`` (``run_dir`` default: the scenario's). Records the changed plant with the
+    Reads ``sources`` (``{"imitator": .pt, "controller": .pt, "lqr": lqr.json}``; ``cosim adapt``
+    takes them from the run's up-to-date stages, ``cosim.pipeline.read_run``), by default
+    ``<run_dir>/imitator/imitator.pt``, ``<run_dir>/controller/controller.pt`` and ``lqr.json``
+    (``run_dir`` default: the scenario's). Records the changed plant with the
     scenario's excitation (on ``client``, a ``distributed.Client``, the FMU shipped to its
     workers; else the recorder's process pool), fine-tunes the imitator for ``imitator_epochs``
     (default a fifth of ``imitator.epochs``) and then the controller through it for
@@ -205,8 +208,11 @@ def adapt_plant(
     run_dir = Path(run_dir) if run_dir is not None else scenario.run_dir
     key = _overrides_key(overrides)
     out = Path(out_dir) if out_dir is not None else run_dir / "adapt" / key
-    src_imitator = run_dir / "imitator" / "imitator.pt"
-    src_controller = run_dir / "controller" / "controller.pt"
+    if sources is None:
+        sources = {"imitator": run_dir / "imitator" / "imitator.pt",
+                   "controller": run_dir / "controller" / "controller.pt",
+                   "lqr": run_dir / "controller" / "lqr.json"}
+    src_imitator, src_controller = Path(sources["imitator"]), Path(sources["controller"])
     for p in (src_imitator, src_controller):
         if not p.is_file():
             raise TrainingError(f"checkpoint {p} not found: run `cosim train-controller` on the "
@@ -257,8 +263,8 @@ def adapt_plant(
     onnx_path = export_controller(tuned, out / "controller.onnx", input_ranges=[(low, high)],
                                   seed=s.seed, adaptation=overrides)
 
-    lqr_file = run_dir / "controller" / "lqr.json"
-    gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file.is_file() else \
+    lqr_file = Path(sources["lqr"]) if sources.get("lqr") else None
+    gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file and lqr_file.is_file() else \
         design_baseline(scenario.plant, s.baseline, s.validation, fmu_path=fmu_path).K
     gain_new = design_baseline(plant, s.baseline, s.validation, fmu_path=fmu_path).K
     n_random = s.validation.n_random if n_random is None else int(n_random)

@@ -20,9 +20,13 @@ import torch
 
 from cosim.artifacts import atomic_path
 from cosim.errors import DatasetError, TrainingError
+from cosim.training.checkpoint import read_checkpoint, save_checkpoint
+from cosim.training.imitator import (FINAL_NAME, FORMAT, ImitatorResult, limit_threads,
+                                     load_imitator, split_columns, train_imitator)
 from cosim.training.structure import grow_structure, resolve_structure
 
-__all__ = ["SearchResult", "simulate_imitator", "evaluate_imitator", "search_structure", "plot_fidelity"]
+__all__ = ["SearchResult", "simulate_imitator", "evaluate_imitator", "search_structure",
+           "fit_imitator", "plot_fidelity"]
 
 
 @dataclass
@@ -30,7 +34,7 @@ class SearchResult:
     """Structure search: one row per structure tried, the chosen result, whether it met the target."""
 
     table: list[dict]
-    result: "ImitatorResult"  # noqa: F821 (training.imitator; imported lazily, it imports us)
+    result: ImitatorResult
     met: bool
     criterion: str
 
@@ -95,8 +99,6 @@ def evaluate_imitator(model, recording, runs: Sequence[int] | None = None, *,
     runs = list(range(len(recording.runs)) if runs is None else runs)
     if not runs:
         raise DatasetError("no runs to evaluate the imitator on")
-    from cosim.training.imitator import limit_threads
-
     with limit_threads(1):
         return _evaluate(model, recording, runs, horizon)
 
@@ -169,8 +171,6 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
     """
     out_dir = Path(out_dir)
     steps = config.search_steps if steps is None else steps
-    from cosim.training.imitator import split_columns, train_imitator
-
     n_state, n_input = split_columns(pairs)
     base = resolve_structure(config, n_state=n_state, n_input=n_input,
                              n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin).hidden
@@ -200,6 +200,27 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
         if row["meets"]:
             return SearchResult(table, res, True, criterion)
     return SearchResult(table, best[1], False, criterion)
+
+
+def fit_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, seed: int = 0,
+                 meta: dict | None = None, recording=None, progress: bool = True,
+                 **kwargs) -> ImitatorResult:
+    """The imitator of the scenario's ``config``: ``train_imitator`` (other keywords go there),
+    or with ``config.search`` the structure search (``search_structure``, target
+    ``config.search_target``, judged on the free run of ``recording``'s held-out runs when it is
+    given), the chosen network copied to ``out_dir/imitator.pt`` with the search table in
+    ``metrics["search"]`` (and ``search_met``, ``search_criterion``)."""
+    if not config.search:
+        return train_imitator(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
+                              seed=seed, meta=meta, progress=progress, **kwargs)
+    found = search_structure(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
+                             target=config.search_target, recording=recording, seed=seed,
+                             meta=meta, progress=progress)
+    ckpt = read_checkpoint(found.result.path, FORMAT, "imitator")
+    ckpt["metrics"] = {**ckpt["metrics"], "search": found.table, "search_met": found.met,
+                       "search_criterion": found.criterion}
+    final = save_checkpoint(ckpt, Path(out_dir) / FINAL_NAME)
+    return ImitatorResult(load_imitator(final), final, ckpt["metrics"], found.result.history)
 
 
 def _pick_runs(recording, runs: Sequence[int]) -> list[tuple[str, int]]:

@@ -8,7 +8,9 @@ predicts the normalized increment ``x[k+1] - x[k]``.
 Training is deterministic for a given seed: the initial weights come from a generator seeded by
 ``seed`` and the mini-batch order of epoch e from one seeded by ``(seed, e)``, so a training resumed
 from its checkpoint reproduces the uninterrupted one. Starting weights: training/initial_weights.py;
-fidelity, plots and the structure search: training/fidelity.py (re-exported here).
+fidelity, plots and the structure search: training/fidelity.py (which imports this module, never
+the other way round). The exact networks of paper Fig. 5 (``exact_first_order`` ...) are built
+here from the weights of training/structure.py.
 """
 
 from __future__ import annotations
@@ -36,20 +38,18 @@ from cosim.training.initial_weights import (
     find_limited_states,
     revive_dead_relus,
 )
-from cosim.training.structure import Structure, resolve_structure
+from cosim.training.structure import Structure, exact_weights, resolve_structure
 
 __all__ = [
     "Imitator",
     "ImitatorResult",
-    "SearchResult",
     "train_imitator",
     "load_imitator",
     "split_columns",
     "limit_threads",
-    "search_structure",
-    "simulate_imitator",
-    "evaluate_imitator",
-    "plot_fidelity",
+    "exact_network",
+    "exact_first_order",
+    "exact_second_order",
 ]
 
 FORMAT = "cosim.imitator/1"
@@ -293,7 +293,7 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
                    meta: dict | None = None, progress: bool = True, resume: bool = True,
                    callback: Callable[[int, dict], None] | None = None,
                    residual: bool | None = None, init: str | Imitator = "structured",
-                   threads: int = 1, recording=None) -> ImitatorResult:
+                   threads: int = 1) -> ImitatorResult:
     """Train an imitator on ``pairs`` (cosim.recording.Pairs) with ``config`` (ImitatorConfig).
 
     Mini-batch Adam on the MSE of the normalized targets (the increment with ``config.residual``),
@@ -316,21 +316,13 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     nothing better on the test part hands back the start's weights; ``metrics["initial_test_loss"]``
     is the start's test loss. ``threads``: torch threads while training (restored after).
 
-    With ``config.search`` the structure is searched instead (``search_structure``, target
-    ``config.search_target``, judged on the free run of
-    ``recording``'s held-out runs when it is given); the chosen network is copied to
-    ``out_dir/imitator.pt`` with the search table in ``metrics["search"]``.
+    One structure is trained: ``config.search`` (the structure search of
+    ``cosim.training.fidelity.fit_imitator``, which calls this function per structure) must be off
+    unless ``init`` is an ``Imitator``.
     """
     if config.search and not isinstance(init, Imitator):
-        found = search_structure(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
-                                 target=config.search_target,
-                                 recording=recording, seed=seed, meta=meta, progress=progress)
-        ckpt = _load(found.result.path)
-        ckpt["metrics"] = {**ckpt["metrics"], "search": found.table, "search_met": found.met,
-                           "search_criterion": found.criterion}
-        final = Path(out_dir) / FINAL_NAME
-        _save_atomic(ckpt, final)
-        return ImitatorResult(load_imitator(final), final, ckpt["metrics"], found.result.history)
+        raise TrainingError("imitator.search is set: the structure search is "
+                            "cosim.training.fidelity.fit_imitator (or search_structure)")
     with limit_threads(threads):
         return _train(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir, seed=seed,
                       meta=meta, progress=progress, resume=resume, callback=callback,
@@ -525,12 +517,39 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     return ImitatorResult(model, final_path, metrics, history)
 
 
-# The fidelity functions live in training/fidelity.py; they are re-exported here, the module the
-# pipeline imports them from. Placed last because fidelity imports this module lazily.
-from cosim.training.fidelity import (  # noqa: E402
-    SearchResult,
-    evaluate_imitator,
-    plot_fidelity,
-    search_structure,
-    simulate_imitator,
-)
+# Exact networks (paper Fig. 5): the weights of training/structure.py in an Imitator
+
+
+def exact_network(a, b, lower, upper, *, dtype: str = "float64"):
+    """An ``Imitator`` (identity normalization, no increment) that computes the limited difference
+    equation of ``exact_weights`` in physical units: (batch, n_x), (batch, n_u) -> (batch, n_x)."""
+    w = exact_weights(a, b, lower, upper)
+    n_x, n_in = w.w2.shape[0], w.w1.shape[1]
+    structure = Structure(mode="state", n_state=n_x, n_input=n_in - n_x, n_output=n_x,
+                          hidden=(w.w1.shape[0],), linear=0, residual=False)
+    model = Imitator(structure, dtype=dtype)
+    layers = model.layers()
+    with torch.no_grad():
+        for layer, weight, bias in zip(layers, (w.w1, w.w2), (w.b1, w.b2)):
+            layer.weight.copy_(torch.as_tensor(weight))
+            layer.bias.copy_(torch.as_tensor(bias))
+    return model
+
+
+def exact_first_order(a1: float, b1: float, lower: float, upper: float, *, dtype: str = "float64"):
+    """Exact imitator of ``y[k+1] = clip(-a1 y[k] + b1 u[k], lower, upper)``: 2 inputs, 4 ReLU, 1
+    output. For the SaturationLink at sample period ts: ``a1 = -exp(-ts/T)``,
+    ``b1 = k (1 - exp(-ts/T))`` (the limited ZOH solution is exactly this clip)."""
+    return exact_network([[-a1]], [[b1]], [lower], [upper], dtype=dtype)
+
+
+def exact_second_order(a1: float, a2: float, b1: float, b2: float, lower: float, upper: float, *,
+                       dtype: str = "float64"):
+    """Exact imitator of ``y[k+1] = clip(-a1 y[k] - a2 y[k-1] + b1 u[k] + b2 u[k-1], lower, upper)``
+    (paper Fig. 5): 3 inputs, 6 ReLU, 2 outputs.
+
+    State in observer canonical form: ``s1[k] = y[k]``, ``s2[k] = -a2 y[k-1] + b2 u[k-1]``; the
+    network maps ``([s1, s2], u)`` to ``[s1, s2]`` at k+1, so ``s1`` carries the limited output.
+    """
+    return exact_network([[-a1, 1.0], [-a2, 0.0]], [[b1], [b2]], [lower, -math.inf],
+                         [upper, math.inf], dtype=dtype)
