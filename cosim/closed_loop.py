@@ -22,6 +22,7 @@ import numpy as np
 from cosim.artifacts import atomic_path, jsonable, write_json
 from cosim.errors import ExportError, ScenarioError
 from cosim.metrics import band_label, compute_metrics
+from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
 __all__ = [
@@ -173,13 +174,12 @@ def run_closed_loop(
     u_all = np.empty((batch, steps, n_u))
     n_sessions = max(1, min(max_sessions, batch))
     sessions = []
-    from tqdm import tqdm
-
     try:
         for j in range(n_sessions):
             sessions.append(CoSimSession(fmu_path, plant.inputs, read, plant.ts, parameters=params,
                                          instance_name=f"closed_loop_{j}"))
-        bar = tqdm(total=batch, desc="closed loop", unit="run", disable=not progress, leave=False)
+        bar = progress_bar(total=batch, desc="closed loop", unit="run", progress=progress,
+                           leave=False)
         for start in range(0, batch, n_sessions):
             chunk = range(start, min(batch, start + n_sessions))
             active_sessions = sessions[:len(chunk)]

@@ -24,6 +24,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 from cosim.artifacts import write_atomic
 from cosim.errors import CosimError, ScenarioError
+from cosim.progress import progress_bar
 
 __all__ = [
     "ShippedFile",
@@ -141,12 +142,10 @@ def run_tasks(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=No
     such task: ``task`` index, ``attempts``, ``error`` message). ``weights`` (per task) advance
     the progress bar.
     """
-    from tqdm.auto import tqdm
-
     weights = list(weights) if weights is not None else [1] * len(tasks)
     results: list = [None] * len(tasks)
     failures: list[dict] = []
-    bar = tqdm(total=sum(weights), desc=desc, unit=unit, disable=not progress, leave=False)
+    bar = progress_bar(total=sum(weights), desc=desc, unit=unit, progress=progress, leave=False)
 
     def failed(i: int, attempts: int, err: BaseException) -> None:
         failures.append({"task": i, "attempts": attempts, "error": _describe(err)})

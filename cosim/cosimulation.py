@@ -28,6 +28,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path
 from cosim.errors import FMUError, ScenarioError
+from cosim.progress import progress_bar
 
 __all__ = ["CosimulationResult", "default_connections", "cosimulate", "write_container_fmu"]
 
@@ -94,8 +95,6 @@ def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
     every plant output). Raises ``ScenarioError`` for an unknown or unfed variable, ``FMUError``
     when an FMU call fails.
     """
-    from tqdm import tqdm
-
     from cosim.fmu import CoSimSession, read_model, require_variables
 
     plant, ctl = read_model(plant_fmu), read_model(controller_fmu)
@@ -155,8 +154,8 @@ def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
                          instance_name="controller") as controller:
         controller.reset({n: c_in[i] for i, n in enumerate(ctl_inputs)})
         y[0] = session.reset(start)
-        for k in tqdm(range(steps), desc="co-simulation", unit="step", disable=not progress,
-                      leave=False):
+        for k in progress_bar(range(steps), desc="co-simulation", unit="step", progress=progress,
+                              leave=False):
             c_in[feed_dst] = y[k, feed_cols]
             c[k] = controller.exchange(c_in)
             y[k + 1] = session.step(c[k, drive_cols])

@@ -32,6 +32,7 @@ from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, ca
                               find_thresholds, format_balance, name_category, plan_amplitudes,
                               plot_coverage)
 from cosim.errors import DatasetError, FMUError, ScenarioError
+from cosim.progress import progress_bar
 from cosim.scenario import ExcitationConfig, PlantConfig
 from cosim.signals import SignalSpec, count_samples, make_ladder
 
@@ -338,8 +339,6 @@ def record_excitation(
     ``FMUError`` (run index, signal, FMU log) when a run fails; the runs done by then are written
     to ``<name>.partial.npz`` next to ``out_path``.
     """
-    from tqdm.auto import tqdm
-
     from cosim.fmu import plant_parameters, read_model
     from cosim.plants import resolve_fmu
 
@@ -391,7 +390,8 @@ def record_excitation(
             planned = [None] * len(specs)
         else:
             bases = _group_bases(plant, excitation)
-            with tqdm(total=len(bases), desc="choosing amplitudes", unit="group", disable=not progress) as bar:
+            with progress_bar(total=len(bases), desc="choosing amplitudes", unit="group",
+                              progress=progress) as bar:
                 results, failure = _gather(executor, _probe_group,
                                            [(job, b.to_dict(), a, THRESHOLD_RTOL) for b, a in bases],
                                            [1] * len(bases), bar)
@@ -407,7 +407,7 @@ def record_excitation(
             raise ScenarioError("no runs to record: give signals and frequencies", "excitation")
         n_chunks = min(len(specs), _CHUNKS_PER_WORKER * excitation.workers)
         chunks = [[(i, specs[i].to_dict()) for i in range(c, len(specs), n_chunks)] for c in range(n_chunks)]
-        with tqdm(total=len(specs), desc="recording", unit="run", disable=not progress) as bar:
+        with progress_bar(total=len(specs), desc="recording", unit="run", progress=progress) as bar:
             results, failure = _gather(executor, _record_chunk, [(job, ch) for ch in chunks],
                                        [len(ch) for ch in chunks], bar)
     finally:

@@ -28,6 +28,7 @@ from torch import nn
 
 from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
+from cosim.progress import progress_bar
 from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
                                        save_checkpoint)
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
@@ -419,10 +420,8 @@ def train_controller(
         best_epoch = -1
         history = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
                     "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
-    from tqdm import tqdm
-
-    bar = tqdm(range(start_epoch, config.epochs), desc="controller", disable=not progress,
-               leave=False, initial=start_epoch, total=config.epochs)
+    bar = progress_bar(range(start_epoch, config.epochs), desc="controller", progress=progress,
+                       leave=False, initial=start_epoch, total=config.epochs)
     for epoch in bar:
         perm = torch.randperm(config.n_train, generator=g_train)
         running = 0.0

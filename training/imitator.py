@@ -31,6 +31,7 @@ from torch import nn
 
 from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
+from cosim.progress import progress_bar
 from cosim.training.checkpoint import read_checkpoint, restore_network, save_checkpoint
 from cosim.training.initial_weights import (
     build_structured_start,
@@ -434,9 +435,8 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     n, batch = len(s), max(1, min(config.batch_size, len(s)))
     bar = None
     if progress and phase == "adam":
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=config.epochs, initial=start_epoch, desc="imitator", unit="epoch", leave=False)
+        bar = progress_bar(total=config.epochs, initial=start_epoch, desc="imitator", unit="epoch",
+                           leave=False, progress=True)
     t0 = time.perf_counter()
     epoch = start_epoch
     while phase == "adam" and epoch < config.epochs:
