@@ -2,9 +2,10 @@
 
 Each stage is a ``cosim.stages.Stage``: its inputs name the scenario sections it uses (the plant's
 FMU by content), the seed and the outputs of the stages upstream, so that ``run_pipeline`` skips
-what is up to date, reruns what changed and resumes an interrupted stage (the imitator's trainer
-continues from its checkpoint; the controller's starts over). Manifests, markers and the rules of
-skipping live in ``cosim/stages.py``.
+what is up to date, reruns what changed and resumes an interrupted stage (both trainers, the
+imitator's and the controller's, continue from the checkpoint of their last finished epoch).
+Manifests, markers and the rules of skipping live in ``cosim/stages.py``; ``read_run`` reads a
+finished run back through them (``cosim sweep``, ``cosim adapt``).
 
 The stages import ``training`` and ``export`` only inside their run functions, so importing this
 module stays light (no torch, fmpy or onnxruntime).
