@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
+from cosim.contract import decode_network_metadata
 from cosim.errors import ExportError, ScenarioError
 from cosim.metrics import band_label, compute_metrics
 from cosim.progress import progress_bar
@@ -60,7 +61,8 @@ class LinearController:
 class OnnxController:
     """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) (and ``reference``
     (batch, n_y) for a tracking controller), output ``u`` (batch, n_u); float64 in and out whatever
-    the graph's precision. ``metadata`` holds the graph's metadata props."""
+    the graph's precision. ``contract``: its ``cosim.contract.NetworkContract`` (None for a graph
+    without cosim metadata); a graph whose metadata breaks the contract is an ``ExportError``."""
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 1):
         import onnxruntime as ort
@@ -84,7 +86,11 @@ class OnnxController:
             raise ExportError(f"{self.path}: no output named 'u' (has {', '.join(outputs)})")
         self.tracking = "reference" in inputs
         self._dtype = np.float32 if inputs["state"].type == "tensor(float)" else np.float64
-        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        props = self.session.get_modelmeta().custom_metadata_map
+        self.contract = (decode_network_metadata(props, str(self.path))
+                         if any(k.startswith("cosim.") for k in props) else None)
+        if self.contract is not None and self.contract.kind != "controller":
+            raise ExportError(f"{self.path}: a {self.contract.kind} network, not a controller")
 
     def __call__(self, x: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
         feed = {"state": np.ascontiguousarray(np.atleast_2d(x), dtype=self._dtype)}
@@ -324,6 +330,10 @@ def validate_closed_loop(
     out_dir = Path(out_dir)
     if not callable(network):
         network = OnnxController(network)
+    contract = getattr(network, "contract", None)
+    if contract is not None and contract.variables["state"] != tuple(plant.states):
+        raise ExportError(f"{network.path} reads the states {list(contract.variables['state'])}, "
+                          f"the plant has {list(plant.states)}")
     bands = tuple(validation.bands)
     if not validation.initial_state:
         raise ScenarioError("the test case is missing", "validation.initial_state")

@@ -163,3 +163,30 @@ def test_draw_initial_states_is_seeded_and_inside_the_box():
     np.testing.assert_array_equal(a, draw_initial_states([0, -1], [1, 1], 100, seed=4))
     assert np.all(a >= [0, -1]) and np.all(a <= [1, 1])
     assert not np.array_equal(a, draw_initial_states([0, -1], [1, 1], 100, seed=5))
+
+
+def test_validation_reads_the_controller_contract_and_refuses_other_states(tmp_path, sat_fmu):
+    """A controller ONNX under the cosim contract whose state columns are not the plant's
+    states (another plant, another order) is refused before any run."""
+    import onnx
+
+    from cosim.contract import network_metadata
+    from cosim.errors import ExportError
+
+    path = _linear_onnx(tmp_path / "net.onnx", [[2.0]], -1.0, 1.0)
+    model = onnx.load(str(path))
+    for names, target in ((["x"], "ok.onnx"), (["phi"], "other.onnx")):
+        del model.metadata_props[:]
+        props = network_metadata("controller", "regulation", variables={"state": names, "u": ["u"]},
+                                 units={}, ts=0.01, structure={"layers": [1, 1]})
+        for key, value in props.items():
+            entry = model.metadata_props.add()
+            entry.key, entry.value = key, json.dumps(value)
+        onnx.save(model, str(tmp_path / target))
+    assert OnnxController(tmp_path / "ok.onnx").contract.variables["state"] == ("x",)
+    assert OnnxController(path).contract is None  # no cosim metadata: a plain graph
+    val = ValidationConfig(initial_state=(0.8,), duration=0.2, n_random=0)
+    lqr = LinearController([[0.3]], [-1.0], [1.0])
+    with pytest.raises(ExportError, match=r"reads the states \['phi'\], the plant has \['x'\]"):
+        validate_closed_loop(sat_fmu, SAT, val, tmp_path / "other.onnx", lqr, tmp_path / "v")
+    assert not (tmp_path / "v").exists()
