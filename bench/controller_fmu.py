@@ -55,8 +55,11 @@ def make_controller(path: Path) -> Path:
                           output_names=["u"], dynamic_axes={"state": {0: "b"}, "u": {0: "b"}},
                           dynamo=False)
     model = onnx.load(str(path))
-    for key, value in {"cosim.variables": {"state": [{"name": n} for n in STATES],
-                                           "input": [{"name": "u"}]}, "cosim.ts": 0.01}.items():
+    from cosim.contract import network_metadata
+
+    props = network_metadata("controller", "regulation", variables={"state": STATES, "u": ["u"]},
+                             units={}, ts=0.01, structure={"layers": [4, 24, 8, 1]})
+    for key, value in props.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, json.dumps(value)
     onnx.save(model, str(path))

@@ -13,6 +13,7 @@ torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
+from cosim.contract import network_metadata  # noqa: E402
 from cosim.cosimulation import cosimulate, default_connections, write_container_fmu  # noqa: E402
 from cosim.errors import FMUError  # noqa: E402
 from cosim.errors import ScenarioError  # noqa: E402
@@ -66,10 +67,11 @@ def make_onnx(path, n_ref=0):
                           output_names=["u"], dynamic_axes={n: {0: "b"} for n in [*names, "u"]},
                           dynamo=False)
     model = onnx.load(str(path))
-    props = {"cosim.variables": {"state": [{"name": n} for n in STATES],
-                                 "input": [{"name": "u", "unit": "V"}],
-                                 "output": [{"name": "phi", "unit": "rad"}]},
-             "cosim.ts": TS}
+    props = network_metadata("controller", "tracking" if n_ref else "regulation",
+                             variables={"state": STATES, "u": ["u"],
+                                        **({"reference": ["phi"]} if n_ref else {})},
+                             units={"u": "V", "phi": "rad"}, ts=TS,
+                             structure={"layers": [4 + n_ref, 1]})
     for key, value in props.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, json.dumps(value)
