@@ -115,3 +115,18 @@ def test_controller_checkpoint_round_trip(tmp_path):
     assert isinstance(again, Controller)
     for (k, a), b in zip(result.model.state_dict().items(), again.state_dict().values()):
         assert torch.equal(a, b), k
+
+
+def test_a_corrupt_imitator_training_state_raises_like_the_controller_s(tmp_path):
+    from cosim.recording import make_pairs
+    from cosim.scenario import ImitatorConfig
+    from cosim.training.imitator import CHECKPOINT_NAME as IMITATOR_CHECKPOINT
+    from cosim.training.imitator import train_imitator
+    from tests.test_imitator import saturation_recording
+
+    pairs = make_pairs(saturation_recording(0.5), test_fraction=0.25, seed=0)
+    (tmp_path / IMITATOR_CHECKPOINT).write_bytes(b"truncated")
+    with pytest.raises(TrainingError, match="not a readable imitator training checkpoint") as err:
+        train_imitator(pairs, ImitatorConfig(epochs=2), n_sat=1, n_lin=0, out_dir=tmp_path,
+                       progress=False)
+    assert str(tmp_path / IMITATOR_CHECKPOINT) in str(err.value)

@@ -29,9 +29,9 @@ from torch import nn
 from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.progress import progress_bar
+from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
                                        save_checkpoint)
-from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
                               rollout, rollout_loss)
 

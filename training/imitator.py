@@ -32,7 +32,8 @@ from torch import nn
 from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
 from cosim.progress import progress_bar
-from cosim.training.checkpoint import read_checkpoint, restore_network, save_checkpoint
+from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
+                                       save_checkpoint)
 from cosim.training.initial_weights import (
     build_structured_start,
     draw_default_weights,
@@ -410,16 +411,15 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     phase, stop_reason, train_time = "adam", "epochs", 0.0
     resumed_from = None
-    if resume and ckpt_path.is_file():
-        ckpt = _load(ckpt_path)
-        if ckpt.get("fingerprint") == fingerprint:
-            model.load_state_dict(ckpt["model"])
-            opt.load_state_dict(ckpt["optimizer"])
-            best_state = ckpt["best_model"]
-            start_epoch, history = ckpt["epoch"], list(ckpt["history"])
-            best_loss, best_epoch, since_best = ckpt["best_test_loss"], ckpt["best_epoch"], ckpt["since_best"]
-            phase, stop_reason, train_time = ckpt["phase"], ckpt["stop_reason"], ckpt["train_time_s"]
-            resumed_from = start_epoch
+    ckpt = read_training_state(ckpt_path, fingerprint, "imitator", fmt=FORMAT) if resume else None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        best_state = ckpt["best_model"]
+        start_epoch, history = ckpt["epoch"], list(ckpt["history"])
+        best_loss, best_epoch, since_best = ckpt["best_test_loss"], ckpt["best_epoch"], ckpt["since_best"]
+        phase, stop_reason, train_time = ckpt["phase"], ckpt["stop_reason"], ckpt["train_time_s"]
+        resumed_from = start_epoch
 
     def record(extra: dict) -> dict:
         return {"format": FORMAT, "fingerprint": fingerprint, "structure": structure.to_dict(),
