@@ -114,6 +114,17 @@ def test_read_run_gives_the_files_of_up_to_date_stages(exported):
     assert run.artifact("export", "controller.onnx") == root / "out" / "saturation_link" / \
         "export" / "controller.onnx"
     assert set(run.manifests) == {"record", "imitator", "controller", "export"}
+    # the pipeline's artifacts under their contracts (tests/test_contract.py: the spec itself)
+    from cosim.contract import read_network_metadata
+    from cosim.export.controller_fmu import read_controller_fmu_info
+
+    controller = read_network_metadata(run.artifact("export", "controller.onnx"), kind="controller")
+    imitator = read_network_metadata(run.artifact("export", "imitator.onnx"), kind="imitator")
+    assert controller.variables == {"state": ("x",), "u": ("u",)} and controller.ts == 0.01
+    assert imitator.variables == {"state": ("x",), "input": ("u",), "next_state": ("x",)}
+    assert controller.scenario_hash == imitator.scenario_hash == run.scenario.hash
+    fmu = read_controller_fmu_info(run.stage_dir("export") / "NeuralController.fmu")
+    assert [v["name"] for v in fmu["inputs"]] == ["x"] and fmu["mode"] == "regulation"
 
 
 def test_sweep_and_adapt_refuse_a_stale_controller(exported, tmp_path, capsys):
