@@ -2,9 +2,10 @@
 
 Each stage is a ``cosim.stages.Stage``: its inputs name the scenario sections it uses (the plant's
 FMU by content), the seed and the outputs of the stages upstream, so that ``run_pipeline`` skips
-what is up to date, reruns what changed and resumes an interrupted stage (the imitator's trainer
-continues from its checkpoint; the controller's starts over). Manifests, markers and the rules of
-skipping live in ``cosim/stages.py``.
+what is up to date, reruns what changed and resumes an interrupted stage (both trainers, the
+imitator's and the controller's, continue from the checkpoint of their last finished epoch).
+Manifests, markers and the rules of skipping live in ``cosim/stages.py``; ``read_run`` reads a
+finished run back through them (``cosim sweep``, ``cosim adapt``).
 
 The stages import ``training`` and ``export`` only inside their run functions, so importing this
 module stays light (no torch, fmpy or onnxruntime).
@@ -21,12 +22,13 @@ from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
 from cosim.errors import ScenarioError
 from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
-from cosim.stages import RunContext, RunResult, Stage, StageResult, run_stages
+from cosim.stages import RunContext, RunResult, Stage, StageResult, read_finished, run_stages
 
 __all__ = [
     "STAGE_NAMES",
     "default_stages",
     "run_pipeline",
+    "read_run",
     "run_record",
     "run_imitator",
     "run_controller",
@@ -125,16 +127,16 @@ def _imitator_pairs(ctx: RunContext):
 
 
 def _imitator_run(ctx: RunContext, d: Path) -> dict:
-    from cosim.training.imitator import evaluate_imitator, plot_fidelity, train_imitator
+    from cosim.training.fidelity import evaluate_imitator, fit_imitator, plot_fidelity
 
     s = ctx.scenario
     recording, pairs = _imitator_pairs(ctx)
     # Eq. 7 counts one saturated coordinate per limiter and a linear one for every other state.
     n_sat = len(s.plant.limiters)
     n_lin = max(len(s.plant.states) - n_sat, 0)
-    result = train_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
-                            meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
-                            recording=recording)
+    result = fit_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
+                          meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
+                          recording=recording)
     fidelity = evaluate_imitator(result.model, recording, pairs.test_runs)
     figures = plot_fidelity(result.model, recording, pairs.test_runs, d)
     captions = {"fidelity-linear.png": "Fig. 6: FMU (solid) and imitator free run (dashed) "
@@ -210,13 +212,16 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
 
 
 def _export_inputs(ctx: RunContext) -> dict:
+    from cosim.contract import CONTRACT_VERSION
+
     return {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export")}
+            "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export"),
+            "contract": CONTRACT_VERSION}
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
     from cosim.export.controller_fmu import export_controller_fmu
-    from cosim.export.network import export_imitator, export_onnx
+    from cosim.export.network import export_controller, export_imitator
     from cosim.training.controller import initial_ranges, load_controller
     from cosim.training.imitator import load_imitator
 
@@ -226,16 +231,8 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
                     units=units, seed=s.seed)
     controller = load_controller(ctx.artifact("controller", "controller.pt"))
     low, high = initial_ranges(s.plant, s.controller, s.validation)
-    roles = {"state": s.plant.states, "input": s.plant.inputs, "output": s.plant.outputs}
-    variables = {role: [{"name": n, "unit": units.get(n, "")} for n in names]
-                 for role, names in roles.items()}
-    export_onnx(controller, d / "controller.onnx", input_names=("state",), output_names=("u",),
-                input_ranges=[(low, high)], seed=s.seed,
-                metadata={"cosim.kind": "controller", "cosim.variables": variables,
-                          "cosim.ts": s.plant.ts, "cosim.structure": dataclasses.asdict(s.controller),
-                          "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
-                          "cosim.metrics": ctx.manifests["controller"]["summary"].get(
-                              "best_holdout_loss")})
+    export_controller(controller, d / "controller.onnx", units=units, input_ranges=[(low, high)],
+                      seed=s.seed)
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                                 fmi_version=s.export.fmi_version, input_ranges=(low, high),
                                 seed=s.seed)
@@ -336,6 +333,20 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
     return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+
+
+def read_run(scenario, until: str, *, run_dir=None) -> RunContext:
+    """The finished run of ``scenario`` (a ``Scenario`` or its TOML file) through the stage
+    ``until``, read through the stage manifests: ``ctx.artifact(stage, file)`` gives the files.
+    Nothing runs. Raises ``CosimError`` naming the stage and its folder when a stage up to
+    ``until`` has not finished, is stale (its inputs no longer match the scenario) or its files
+    changed. ``run_dir`` default: ``scenario.run_dir``."""
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    model = check_scenario(scenario)
+    ctx = RunContext(run_dir=Path(run_dir) if run_dir is not None else scenario.run_dir,
+                     scenario=scenario, model=model, progress=False)
+    return read_finished(default_stages(), ctx, until)
 
 
 def _stage_function(name: str) -> Callable[..., StageResult]:

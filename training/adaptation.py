@@ -30,6 +30,8 @@ from cosim.errors import ScenarioError, TrainingError
 from cosim.metrics import band_label
 from cosim.scenario import ControllerConfig, ImitatorConfig, PlantConfig, Scenario, ValidationConfig
 from cosim.training.controller import Controller, initial_ranges, load_controller, train_controller
+from cosim.training.checkpoint import read_checkpoint
+from cosim.training.imitator import FORMAT as IMITATOR_FORMAT
 from cosim.training.imitator import Imitator, load_imitator, train_imitator
 
 __all__ = [
@@ -173,12 +175,15 @@ def adapt_plant(
     n_random: int | None = None,
     client=None,
     progress: bool = True,
+    sources: Mapping[str, str | os.PathLike] | None = None,
 ) -> AdaptationResult:
     """Adapt the scenario's trained networks to the plant with parameters ``overrides`` (FMU
     parameter name -> value, SI units).
 
-    Reads ``<run_dir>/imitator/imitator.pt``, ``<run_dir>/controller/controller.pt`` and
-    ``lqr.json`` (``run_dir`` default: the scenario's). Records the changed plant with the
+    Reads ``sources`` (``{"imitator": .pt, "controller": .pt, "lqr": lqr.json}``; ``cosim adapt``
+    takes them from the run's up-to-date stages, ``cosim.pipeline.read_run``), by default
+    ``<run_dir>/imitator/imitator.pt``, ``<run_dir>/controller/controller.pt`` and ``lqr.json``
+    (``run_dir`` default: the scenario's). Records the changed plant with the
     scenario's excitation (on ``client``, a ``distributed.Client``, the FMU shipped to its
     workers; else the recorder's process pool), fine-tunes the imitator for ``imitator_epochs``
     (default a fifth of ``imitator.epochs``) and then the controller through it for
@@ -194,7 +199,7 @@ def adapt_plant(
     from cosim.fmu import read_model, require_variables
     from cosim.plants import resolve_fmu
     from cosim.recording import make_pairs, record_excitation
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
 
     t_start = time.perf_counter()
     overrides = {str(k): float(v) for k, v in overrides.items()}
@@ -203,8 +208,11 @@ def adapt_plant(
     run_dir = Path(run_dir) if run_dir is not None else scenario.run_dir
     key = _overrides_key(overrides)
     out = Path(out_dir) if out_dir is not None else run_dir / "adapt" / key
-    src_imitator = run_dir / "imitator" / "imitator.pt"
-    src_controller = run_dir / "controller" / "controller.pt"
+    if sources is None:
+        sources = {"imitator": run_dir / "imitator" / "imitator.pt",
+                   "controller": run_dir / "controller" / "controller.pt",
+                   "lqr": run_dir / "controller" / "lqr.json"}
+    src_imitator, src_controller = Path(sources["imitator"]), Path(sources["controller"])
     for p in (src_imitator, src_controller):
         if not p.is_file():
             raise TrainingError(f"checkpoint {p} not found: run `cosim train-controller` on the "
@@ -234,7 +242,7 @@ def adapt_plant(
     extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
              "source_sha256": hash_file(src_imitator)}
     imitator = load_imitator(src_imitator)
-    source = torch.load(src_imitator, map_location="cpu", weights_only=True)
+    source = read_checkpoint(src_imitator, IMITATOR_FORMAT, "imitator")
     tuned_imitator, imitator_metrics = fine_tune_imitator(
         imitator, pairs, dataclasses.replace(
             s.imitator, epochs=int(imitator_epochs or max(1, s.imitator.epochs // 5)),
@@ -252,15 +260,11 @@ def adapt_plant(
         progress=progress)
     controller_path = out / "controller.pt"
     low, high = initial_ranges(plant, s.controller, s.validation)
-    onnx_path = export_onnx(tuned, out / "controller.onnx", input_names=("state",),
-                            output_names=("u",), input_ranges=[(low, high)], seed=s.seed,
-                            metadata={"cosim.kind": "controller", "cosim.ts": plant.ts,
-                                      "cosim.structure": dataclasses.asdict(s.controller),
-                                      "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
-                                      "cosim.adaptation": overrides})
+    onnx_path = export_controller(tuned, out / "controller.onnx", input_ranges=[(low, high)],
+                                  seed=s.seed, adaptation=overrides)
 
-    lqr_file = run_dir / "controller" / "lqr.json"
-    gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file.is_file() else \
+    lqr_file = Path(sources["lqr"]) if sources.get("lqr") else None
+    gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file and lqr_file.is_file() else \
         design_baseline(scenario.plant, s.baseline, s.validation, fmu_path=fmu_path).K
     gain_new = design_baseline(plant, s.baseline, s.validation, fmu_path=fmu_path).K
     n_random = s.validation.n_random if n_random is None else int(n_random)

@@ -26,9 +26,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
+from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
+from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
+                                       save_checkpoint)
 from cosim.training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
                               rollout, rollout_loss)
 
@@ -130,32 +133,6 @@ class Controller(nn.Module):
             ranges.append((-self.reference_scale.numpy(), self.reference_scale.numpy()))
         return ranges
 
-    def onnx_metadata(self) -> dict:
-        """The design's ``cosim.*`` metadata props for this controller's ONNX file (from
-        ``info``: names, ts, structure, training figures, scenario hash, seed)."""
-        info = self.info or {}
-        meta = info.get("meta", {}) or {}
-        names = {"state": info.get("states", []), "output": info.get("inputs", [])}
-        if self.n_ref:
-            names["reference"] = info.get("outputs", [])
-        return {
-            "cosim.kind": "controller",
-            "cosim.variables": {role: [{"name": n} for n in v] for role, v in names.items()},
-            "cosim.ts": info.get("ts"),
-            "cosim.structure": {**self.spec(), "layers": [self.n_x + self.n_ref, *self.hidden, self.n_u]},
-            "cosim.metrics": {k: info.get(k) for k in ("best_epoch", "best_holdout_loss",
-                                                       "warm_start_error", "train_time_s")},
-            "cosim.scenario_hash": meta.get("scenario_hash", ""),
-            "cosim.seed": info.get("seed"),
-        }
-
-    def onnx_signature(self) -> dict:
-        """Names and widths of the ONNX inputs and output (docs/design.md)."""
-        if self.n_ref:
-            return {"input_names": ("state", "reference"), "output_names": ("u",),
-                    "input_dims": (self.n_x, self.n_ref)}
-        return {"input_names": ("state",), "output_names": ("u",), "input_dims": (self.n_x,)}
-
 
 @dataclass
 class ControllerResult:
@@ -244,8 +221,7 @@ def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 150
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    save_checkpoint(obj, path)
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
@@ -266,31 +242,23 @@ def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
 
 
 def _load_checkpoint(path: Path, key: str) -> dict | None:
-    """The training checkpoint at ``path`` if it was written by the same training, else None."""
-    if not path.is_file():
-        return None
-    try:
-        ckpt = torch.load(path, weights_only=False)
-    except Exception:
-        return None
-    return ckpt if isinstance(ckpt, dict) and ckpt.get("key") == key else None
+    """The training state at ``path`` if the same training wrote it, None if there is none or
+    another training wrote it; an unreadable file raises ``TrainingError`` naming it."""
+    return read_training_state(path, key, "controller", key="key")
 
 
 def load_controller(path: str | Path) -> Controller:
-    """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta."""
+    """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta.
+    Raises ``TrainingError`` naming the file when it is missing, unreadable or not a
+    controller's."""
     path = Path(path)
-    if not path.is_file():
-        raise TrainingError(f"controller checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise TrainingError(f"{path}: not a readable checkpoint ({err})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise TrainingError(f"{path}: not a controller checkpoint (expected format {FORMAT!r})")
-    spec = dict(ckpt["spec"])
-    dtype = getattr(torch, spec.pop("dtype"))
-    model = Controller(dtype=dtype, **spec)
-    model.load_state_dict(ckpt["state_dict"])
+    ckpt = read_checkpoint(path, FORMAT, "controller")
+
+    def build() -> Controller:
+        spec = dict(ckpt["spec"])
+        return Controller(dtype=getattr(torch, spec.pop("dtype")), **spec)
+
+    model = restore_network(path, "controller", build, ckpt.get("state_dict", {}))
     model.info = dict(ckpt.get("info", {}))
     return model
 
@@ -452,10 +420,8 @@ def train_controller(
         best_epoch = -1
         history = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
                     "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
-    from tqdm import tqdm
-
-    bar = tqdm(range(start_epoch, config.epochs), desc="controller", disable=not progress,
-               leave=False, initial=start_epoch, total=config.epochs)
+    bar = progress_bar(range(start_epoch, config.epochs), desc="controller", progress=progress,
+                       leave=False, initial=start_epoch, total=config.epochs)
     for epoch in bar:
         perm = torch.randperm(config.n_train, generator=g_train)
         running = 0.0

@@ -8,7 +8,9 @@ predicts the normalized increment ``x[k+1] - x[k]``.
 Training is deterministic for a given seed: the initial weights come from a generator seeded by
 ``seed`` and the mini-batch order of epoch e from one seeded by ``(seed, e)``, so a training resumed
 from its checkpoint reproduces the uninterrupted one. Starting weights: training/initial_weights.py;
-fidelity, plots and the structure search: training/fidelity.py (re-exported here).
+fidelity, plots and the structure search: training/fidelity.py (which imports this module, never
+the other way round). The exact networks of paper Fig. 5 (``exact_first_order`` ...) are built
+here from the weights of training/structure.py.
 """
 
 from __future__ import annotations
@@ -27,28 +29,29 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
+from cosim.progress import progress_bar
+from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
+                                       save_checkpoint)
 from cosim.training.initial_weights import (
     build_structured_start,
     draw_default_weights,
     find_limited_states,
     revive_dead_relus,
 )
-from cosim.training.structure import Structure, resolve_structure
+from cosim.training.structure import Structure, exact_weights, resolve_structure
 
 __all__ = [
     "Imitator",
     "ImitatorResult",
-    "SearchResult",
     "train_imitator",
     "load_imitator",
     "split_columns",
     "limit_threads",
-    "search_structure",
-    "simulate_imitator",
-    "evaluate_imitator",
-    "plot_fidelity",
+    "exact_network",
+    "exact_first_order",
+    "exact_second_order",
 ]
 
 FORMAT = "cosim.imitator/1"
@@ -208,23 +211,16 @@ def _hash_state(model: nn.Module) -> str:
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    save_checkpoint(obj, path)
 
 
 def _load(path: Path) -> dict:
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise TrainingError(f"cannot read imitator checkpoint {path}: {err}") from err
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise TrainingError(f"{path} is not an imitator checkpoint (format {FORMAT!r})")
-    return ckpt
+    return read_checkpoint(path, FORMAT, "imitator")
 
 
-def _build(ckpt: dict, key: str = "model") -> Imitator:
-    model = Imitator(Structure.from_dict(ckpt["structure"]), dtype=ckpt["dtype"])
-    model.load_state_dict(ckpt[key])
+def _build(ckpt: dict, key: str = "model", path: Path | str = "imitator checkpoint") -> Imitator:
+    model = restore_network(path, "imitator", lambda: Imitator(
+        Structure.from_dict(ckpt["structure"]), dtype=ckpt["dtype"]), ckpt.get(key, {}))
     model.info = {k: ckpt[k] for k in ("names", "meta", "metrics", "config", "seed", "scenario_hash",
                                        "versions") if k in ckpt}
     model.info["ts"] = ckpt.get("meta", {}).get("ts")
@@ -233,13 +229,12 @@ def _build(ckpt: dict, key: str = "model") -> Imitator:
 
 def load_imitator(path: str | Path) -> Imitator:
     """Rebuild the imitator a checkpoint describes (structure, normalization, weights); ``info``
-    carries its names, ts, metrics and scenario hash. Raises ``TrainingError`` on a bad file."""
+    carries its names, ts, metrics and scenario hash. A folder means its ``imitator.pt``. Raises
+    ``TrainingError`` naming the file when it is missing, unreadable or not an imitator's."""
     path = Path(path)
     if path.is_dir():
         path = path / FINAL_NAME
-    if not path.is_file():
-        raise TrainingError(f"imitator checkpoint not found: {path}")
-    model = _build(_load(path))
+    model = _build(_load(path), path=path)
     model.eval()
     return model
 
@@ -300,7 +295,7 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
                    meta: dict | None = None, progress: bool = True, resume: bool = True,
                    callback: Callable[[int, dict], None] | None = None,
                    residual: bool | None = None, init: str | Imitator = "structured",
-                   threads: int = 1, recording=None) -> ImitatorResult:
+                   threads: int = 1) -> ImitatorResult:
     """Train an imitator on ``pairs`` (cosim.recording.Pairs) with ``config`` (ImitatorConfig).
 
     Mini-batch Adam on the MSE of the normalized targets (the increment with ``config.residual``),
@@ -323,21 +318,13 @@ def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path
     nothing better on the test part hands back the start's weights; ``metrics["initial_test_loss"]``
     is the start's test loss. ``threads``: torch threads while training (restored after).
 
-    With ``config.search`` the structure is searched instead (``search_structure``, target
-    ``config.search_target``, judged on the free run of
-    ``recording``'s held-out runs when it is given); the chosen network is copied to
-    ``out_dir/imitator.pt`` with the search table in ``metrics["search"]``.
+    One structure is trained: ``config.search`` (the structure search of
+    ``cosim.training.fidelity.fit_imitator``, which calls this function per structure) must be off
+    unless ``init`` is an ``Imitator``.
     """
     if config.search and not isinstance(init, Imitator):
-        found = search_structure(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir,
-                                 target=config.search_target,
-                                 recording=recording, seed=seed, meta=meta, progress=progress)
-        ckpt = _load(found.result.path)
-        ckpt["metrics"] = {**ckpt["metrics"], "search": found.table, "search_met": found.met,
-                           "search_criterion": found.criterion}
-        final = Path(out_dir) / FINAL_NAME
-        _save_atomic(ckpt, final)
-        return ImitatorResult(load_imitator(final), final, ckpt["metrics"], found.result.history)
+        raise TrainingError("imitator.search is set: the structure search is "
+                            "cosim.training.fidelity.fit_imitator (or search_structure)")
     with limit_threads(threads):
         return _train(pairs, config, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir, seed=seed,
                       meta=meta, progress=progress, resume=resume, callback=callback,
@@ -386,7 +373,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     if resume and final_path.is_file():
         done = _load(final_path)
         if done.get("fingerprint") == fingerprint:
-            model = _build(done)
+            model = _build(done, path=final_path)
             model.eval()
             return ImitatorResult(model, final_path, done["metrics"], done["history"])
 
@@ -424,16 +411,15 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     phase, stop_reason, train_time = "adam", "epochs", 0.0
     resumed_from = None
-    if resume and ckpt_path.is_file():
-        ckpt = _load(ckpt_path)
-        if ckpt.get("fingerprint") == fingerprint:
-            model.load_state_dict(ckpt["model"])
-            opt.load_state_dict(ckpt["optimizer"])
-            best_state = ckpt["best_model"]
-            start_epoch, history = ckpt["epoch"], list(ckpt["history"])
-            best_loss, best_epoch, since_best = ckpt["best_test_loss"], ckpt["best_epoch"], ckpt["since_best"]
-            phase, stop_reason, train_time = ckpt["phase"], ckpt["stop_reason"], ckpt["train_time_s"]
-            resumed_from = start_epoch
+    ckpt = read_training_state(ckpt_path, fingerprint, "imitator", fmt=FORMAT) if resume else None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        best_state = ckpt["best_model"]
+        start_epoch, history = ckpt["epoch"], list(ckpt["history"])
+        best_loss, best_epoch, since_best = ckpt["best_test_loss"], ckpt["best_epoch"], ckpt["since_best"]
+        phase, stop_reason, train_time = ckpt["phase"], ckpt["stop_reason"], ckpt["train_time_s"]
+        resumed_from = start_epoch
 
     def record(extra: dict) -> dict:
         return {"format": FORMAT, "fingerprint": fingerprint, "structure": structure.to_dict(),
@@ -449,9 +435,8 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     n, batch = len(s), max(1, min(config.batch_size, len(s)))
     bar = None
     if progress and phase == "adam":
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=config.epochs, initial=start_epoch, desc="imitator", unit="epoch", leave=False)
+        bar = progress_bar(total=config.epochs, initial=start_epoch, desc="imitator", unit="epoch",
+                           leave=False, progress=True)
     t0 = time.perf_counter()
     epoch = start_epoch
     while phase == "adam" and epoch < config.epochs:
@@ -532,12 +517,39 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     return ImitatorResult(model, final_path, metrics, history)
 
 
-# The fidelity functions live in training/fidelity.py; they are re-exported here, the module the
-# pipeline imports them from. Placed last because fidelity imports this module lazily.
-from cosim.training.fidelity import (  # noqa: E402
-    SearchResult,
-    evaluate_imitator,
-    plot_fidelity,
-    search_structure,
-    simulate_imitator,
-)
+# Exact networks (paper Fig. 5): the weights of training/structure.py in an Imitator
+
+
+def exact_network(a, b, lower, upper, *, dtype: str = "float64"):
+    """An ``Imitator`` (identity normalization, no increment) that computes the limited difference
+    equation of ``exact_weights`` in physical units: (batch, n_x), (batch, n_u) -> (batch, n_x)."""
+    w = exact_weights(a, b, lower, upper)
+    n_x, n_in = w.w2.shape[0], w.w1.shape[1]
+    structure = Structure(mode="state", n_state=n_x, n_input=n_in - n_x, n_output=n_x,
+                          hidden=(w.w1.shape[0],), linear=0, residual=False)
+    model = Imitator(structure, dtype=dtype)
+    layers = model.layers()
+    with torch.no_grad():
+        for layer, weight, bias in zip(layers, (w.w1, w.w2), (w.b1, w.b2)):
+            layer.weight.copy_(torch.as_tensor(weight))
+            layer.bias.copy_(torch.as_tensor(bias))
+    return model
+
+
+def exact_first_order(a1: float, b1: float, lower: float, upper: float, *, dtype: str = "float64"):
+    """Exact imitator of ``y[k+1] = clip(-a1 y[k] + b1 u[k], lower, upper)``: 2 inputs, 4 ReLU, 1
+    output. For the SaturationLink at sample period ts: ``a1 = -exp(-ts/T)``,
+    ``b1 = k (1 - exp(-ts/T))`` (the limited ZOH solution is exactly this clip)."""
+    return exact_network([[-a1]], [[b1]], [lower], [upper], dtype=dtype)
+
+
+def exact_second_order(a1: float, a2: float, b1: float, b2: float, lower: float, upper: float, *,
+                       dtype: str = "float64"):
+    """Exact imitator of ``y[k+1] = clip(-a1 y[k] - a2 y[k-1] + b1 u[k] + b2 u[k-1], lower, upper)``
+    (paper Fig. 5): 3 inputs, 6 ReLU, 2 outputs.
+
+    State in observer canonical form: ``s1[k] = y[k]``, ``s2[k] = -a2 y[k-1] + b2 u[k-1]``; the
+    network maps ``([s1, s2], u)`` to ``[s1, s2]`` at k+1, so ``s1`` carries the limited output.
+    """
+    return exact_network([[-a1, 1.0], [-a2, 0.0]], [[b1], [b2]], [lower, -math.inf],
+                         [upper, math.inf], dtype=dtype)
