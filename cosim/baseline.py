@@ -8,6 +8,7 @@ actuator limits. No torch here.
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,7 @@ __all__ = [
     "linearize_fmu",
     "bryson_weights",
     "design_lqr",
+    "design_dlqr",
     "default_state_max",
     "design_baseline",
 ]
@@ -41,15 +43,23 @@ class LQRDesign:
     r: np.ndarray
     ts: float
     poles: np.ndarray
+    linear_model: str = ""
+    identification: dict | None = None
 
     def to_dict(self) -> dict:
-        """JSON-ready form (poles as [real, imag] pairs)."""
-        return {
+        """JSON-ready form (poles as [real, imag] pairs; ``identification`` for an identified
+        model: its residual and eigenvalues, see ``cosim.identification.IdentifiedModel``)."""
+        out = {
             "K": self.K.tolist(), "a": self.a.tolist(), "b": self.b.tolist(),
             "ad": self.ad.tolist(), "bd": self.bd.tolist(), "q": self.q.tolist(),
             "r": self.r.tolist(), "ts": self.ts,
             "poles": [[float(p.real), float(p.imag)] for p in self.poles],
         }
+        if self.linear_model:
+            out["linear_model"] = self.linear_model
+        if self.identification is not None:
+            out["identification"] = self.identification
+        return out
 
 
 def _open_model_exchange(fmu_path: str, md, unzipdir: str, fmi_version: int):
@@ -206,6 +216,23 @@ def design_lqr(a, b, ts: float, q, r) -> LQRDesign:
                      poles=np.asarray(poles))
 
 
+def design_dlqr(ad, bd, ts: float, q, r, **fields) -> LQRDesign:
+    """Discrete LQR on a discrete-time model (ad, bd) at ``ts`` (control.dlqr); ``a``/``b`` of the
+    design are its continuous equivalent where one exists, else empty (n_x, 0) arrays."""
+    import control
+
+    from cosim.identification import continuous_equivalent
+
+    ad, bd = np.atleast_2d(np.asarray(ad, dtype=float)), np.asarray(bd, dtype=float)
+    bd = bd.reshape(ad.shape[0], -1)
+    q, r = np.atleast_2d(np.asarray(q, dtype=float)), np.atleast_2d(np.asarray(r, dtype=float))
+    K, _, poles = control.dlqr(ad, bd, q, r)
+    cont = continuous_equivalent(ad, bd, ts)
+    a, b = cont if cont is not None else (np.zeros((ad.shape[0], 0)), np.zeros((ad.shape[0], 0)))
+    return LQRDesign(K=np.asarray(K), a=a, b=b, ad=ad, bd=bd, q=q, r=r, ts=float(ts),
+                     poles=np.asarray(poles), **fields)
+
+
 def default_state_max(plant: PlantConfig, validation: ValidationConfig) -> np.ndarray:
     """Bryson maxima per state (n_x): the larger of the limiter's bound on that state and the test
     case's initial deviation (plants.md: 0.3 rad, 20 MPa, 50 rad/s, 1 rad)."""
@@ -230,16 +257,39 @@ def design_baseline(
     baseline: BaselineConfig,
     validation: ValidationConfig,
     fmu_path: str | Path | None = None,
+    recording=None,
 ) -> LQRDesign:
-    """The scenario's LQR: the linear model given or linearized from ``fmu_path`` at the origin;
-    Q, R from ``baseline.q``/``r`` or Bryson's rule (``state_max``/``input_max``, defaulting to
-    the limiter bounds, the test case's deviations and the actuator limits)."""
-    if baseline.linear_model == "given":
-        a, b = np.array(baseline.a, dtype=float), np.array(baseline.b, dtype=float)
-    else:
+    """The scenario's LQR: the linear model given, linearized from ``fmu_path`` at the origin or
+    identified from ``recording`` (a ``Recording`` or its path; ``"auto"`` picks linearize when
+    the FMU has Model Exchange, identify otherwise); Q, R from ``baseline.q``/``r`` or Bryson's
+    rule (``state_max``/``input_max``, defaulting to the limiter bounds, the test case's
+    deviations and the actuator limits)."""
+    mode = baseline.linear_model
+    if mode in ("auto", "linearize"):
         if fmu_path is None:
             raise ScenarioError("linearizing needs the FMU file", "baseline.linear_model")
+        from cosim.fmu import read_model
+        from cosim.identification import resolve_linear_model
+
+        mode = resolve_linear_model(mode, read_model(fmu_path).interfaces)
+    q, r = _baseline_weights(plant, baseline, validation)
+    if mode == "identify":
+        from cosim.identification import identify_linear_model
+
+        if recording is None:
+            raise ScenarioError("identifying the linear model needs the excitation recording",
+                                "baseline.linear_model")
+        model = identify_linear_model(recording)
+        return design_dlqr(model.ad, model.bd, plant.ts, q, r, linear_model="identify",
+                           identification=model.to_dict())
+    if mode == "given":
+        a, b = np.array(baseline.a, dtype=float), np.array(baseline.b, dtype=float)
+    else:
         a, b = linearize_fmu(fmu_path, plant.states, plant.inputs, dict(plant.parameters))
+    return dataclasses.replace(design_lqr(a, b, plant.ts, q, r), linear_model=mode)
+
+
+def _baseline_weights(plant: PlantConfig, baseline: BaselineConfig, validation: ValidationConfig):
     state_max = np.array(baseline.state_max, dtype=float) if baseline.state_max \
         else default_state_max(plant, validation)
     input_max = np.array(baseline.input_max, dtype=float) if baseline.input_max else np.maximum(
@@ -247,4 +297,4 @@ def design_baseline(
     q_b, r_b = bryson_weights(state_max, input_max)
     q = np.diag(np.array(baseline.q, dtype=float)) if baseline.q else q_b
     r = np.diag(np.array(baseline.r, dtype=float)) if baseline.r else r_b
-    return design_lqr(a, b, plant.ts, q, r)
+    return q, r

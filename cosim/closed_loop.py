@@ -141,7 +141,8 @@ def run_closed_loop(
     start values; ``duration`` s; ``parameters`` override ``plant.parameters``. The control is
     clipped to the actuator limits before it reaches the FMU.
     """
-    from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables
+    from cosim.fmu import (CoSimSession, check_start, plant_parameters, read_model,
+                           require_variables, start_values)
 
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
     batch, n_x = x0s.shape
@@ -184,7 +185,8 @@ def run_closed_loop(
             chunk = range(start, min(batch, start + n_sessions))
             active_sessions = sessions[:len(chunk)]
             for s, i in zip(active_sessions, chunk):
-                raw[i, 0] = s.reset({name: float(v) for name, v in zip(plant.states, x0s[i])})
+                raw[i, 0] = s.reset(start_values(plant, x0s[i]))
+                check_start(plant, x0s[i], raw[i, 0, cols_x], fmu=model.path.name)
             r_chunk = None if ref is None else ref[chunk.start:chunk.stop]
             for k in range(steps):
                 x_k = raw[chunk.start:chunk.stop, k][:, cols_x]

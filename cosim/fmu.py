@@ -33,6 +33,12 @@ __all__ = [
     "read_model",
     "require_variables",
     "plant_parameters",
+    "nearest_names",
+    "default_initial",
+    "settable_before_init",
+    "require_settable_states",
+    "start_values",
+    "check_start",
     "CoSimSession",
     "simulate_me",
 ]
@@ -172,13 +178,112 @@ def require_variables(model: ModelInfo, names: Sequence[str], key: str) -> list[
     for i, name in enumerate(names):
         var = model.variables.get(name)
         if var is None:
-            near = difflib.get_close_matches(name, list(model.variables), n=3)
+            near = nearest_names(name, model.variables)
             hint = f"; nearest: {', '.join(near)}" if near else ""
             raise ScenarioError(
                 f"{model.path.name} has no variable {name!r}{hint}", key=f"{key}[{i}]"
             )
         found.append(var)
     return found
+
+
+def nearest_names(name: str, names) -> list[str]:
+    """Up to 3 of ``names`` closest to ``name`` ignoring case (a case-only difference first)."""
+    lower: dict[str, str] = {}
+    for n in names:
+        lower.setdefault(n.lower(), n)
+    return [lower[n] for n in difflib.get_close_matches(name.lower(), list(lower), n=3)]
+
+
+# FMI 2.0 section 2.2.7 and FMI 3.0 section 2.4.7.4: the default of ``initial`` by causality and
+# variability, where the model description leaves it out ('' = no initial: inputs, independent).
+_DEFAULT_INITIAL = {
+    "parameter": "exact", "structuralParameter": "exact", "calculatedParameter": "calculated",
+    "input": "", "independent": "",
+}
+
+
+def default_initial(var: FMUVariable) -> str:
+    """``var.initial`` or, absent, the FMI default for its causality and variability."""
+    if var.initial:
+        return var.initial
+    if var.causality in _DEFAULT_INITIAL:
+        return _DEFAULT_INITIAL[var.causality]
+    return "exact" if var.variability == "constant" else "calculated"
+
+
+def settable_before_init(var: FMUVariable) -> bool:
+    """Whether fmi2Set*/fmi3Set* may set ``var`` before initialization (the Instantiated state of
+    FMI 2.0 and 3.0): a non-constant variable with initial = exact or approx, or an input."""
+    if var.variability == "constant":
+        return False
+    return var.causality == "input" or default_initial(var) in ("exact", "approx")
+
+
+def _describe_variable(var: FMUVariable) -> str:
+    return (f"causality {var.causality!r}, variability {var.variability or 'continuous'!r}, "
+            f"initial {default_initial(var) or 'none'!r}")
+
+
+def require_settable_states(model: ModelInfo, states: Sequence[str],
+                            initial_parameters: Mapping[str, str]) -> None:
+    """Check that every state can be given an initial value: its variable is settable before
+    initialization, or ``initial_parameters[state]`` names a parameter that is. ScenarioError at
+    ``plant.states[i]`` (with the candidate parameters) or ``plant.initial_parameters.<state>``."""
+    for i, name in enumerate(states):
+        var = model.variables[name]
+        if name in initial_parameters:
+            key = f"plant.initial_parameters.{name}"
+            try:
+                (param,) = require_variables(model, [initial_parameters[name]], key)
+            except ScenarioError as err:
+                raise ScenarioError(err.reason, key=key) from None
+            if param.causality not in ("parameter", "structuralParameter") or \
+                    not settable_before_init(param):
+                raise ScenarioError(
+                    f"{param.name!r} ({_describe_variable(param)}) cannot set the initial value "
+                    f"of {name!r}: it must be a parameter settable before initialization "
+                    f"(initial = exact or approx){_settable_hint(model, var)}", key)
+            continue
+        if settable_before_init(var):
+            continue
+        raise ScenarioError(
+            f"{name!r} ({_describe_variable(var)}) cannot be set before initialization (FMI "
+            f"{model.fmi_version}.0 allows that only for initial = exact or approx, or inputs), so "
+            f"cosim cannot start runs from a chosen state; name the parameter that sets it in "
+            f"[plant.initial_parameters], as {name} = \"<parameter>\"{_settable_hint(model, var)}",
+            f"plant.states[{i}]")
+
+
+def _settable_hint(model: ModelInfo, state: FMUVariable) -> str:
+    stem = state.name.lower()
+    candidates = [v.name for v in model.variables.values()
+                  if v.causality == "parameter" and settable_before_init(v)
+                  and v.name.lower() != stem and v.name.lower().startswith(stem)]
+    return f" (candidates: {', '.join(candidates)})" if candidates else " (the FMU has no parameter " \
+        f"named after it: check its documentation)"
+
+
+def start_values(plant: PlantConfig, x0: Sequence[float]) -> dict[str, float]:
+    """name -> value that starts ``plant`` from the state ``x0`` (n_x, order of ``plant.states``):
+    each state's own variable, or the parameter ``plant.initial_parameters`` names for it."""
+    names = [plant.initial_parameters.get(n, n) for n in plant.states]
+    return {name: float(v) for name, v in zip(names, x0)}
+
+
+def check_start(plant: PlantConfig, x0: Sequence[float], x_read: Sequence[float],
+                fmu: str = "") -> None:
+    """FMUError naming the first state the FMU did not take: ``x_read`` (n_x), read back after
+    initialization, must equal the ``x0`` asked for within 1e-6 relative (1e-6 absolute below 1),
+    which leaves room for float32 variables only."""
+    for name, want, got in zip(plant.states, x0, x_read):
+        if not abs(float(got) - float(want)) <= 1e-6 * max(1.0, abs(float(want))):
+            via = plant.initial_parameters.get(name)
+            how = f"through parameter {via!r}" if via else "as its start value"
+            raise FMUError(f"the initial value {float(want):g} of state {name!r}, set {how}, was "
+                           f"not taken: after initialization it reads {float(got):g}; if the FMU "
+                           f"computes {name!r} from a parameter, name it in "
+                           f"[plant.initial_parameters]", fmu=fmu)
 
 
 def plant_parameters(plant: PlantConfig, model: ModelInfo) -> dict[str, float]:

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from typing import Callable
 
 from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
-from cosim.errors import ScenarioError
+from cosim.errors import ScenarioError, TrainingError
 from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
 from cosim.stages import RunContext, RunResult, Stage, StageResult, run_stages
 
@@ -150,6 +151,16 @@ def _imitator_run(ctx: RunContext, d: Path) -> dict:
                + [f"free run {n}" for n in names])
     tables = [{"title": "Imitator error on held-out runs (NRMSE: RMS error / range)",
                "columns": columns, "rows": rows}]
+    warns = []
+    if result.metrics.get("search") and not result.metrics.get("search_met", True):
+        best = min(r["error"] for r in result.metrics["search"])
+        text = (f"the imitator's structure search missed its target: the best worst free-run NRMSE "
+                f"is {best:.4g} > imitator.search_target {s.imitator.search_target:g} after "
+                f"{len(result.metrics['search'])} structures")
+        if s.imitator.require_target:
+            raise TrainingError(text + " (imitator.require_target = true)")
+        warnings.warn(text, UserWarning, stacklevel=2)
+        warns.append(text)
     if result.metrics.get("search"):
         tables.append({
             "title": "Structure search: grown from the eq. 7 minimum until the worst free-run "
@@ -160,6 +171,7 @@ def _imitator_run(ctx: RunContext, d: Path) -> dict:
                       "yes" if r["meets"] else "no"] for r in result.metrics["search"]]})
     return {
         "metrics": result.metrics,
+        "warnings": warns,
         "fidelity": fidelity,
         "tables": tables,
         "figures": [{"file": Path(f).name, "caption": captions.get(Path(f).name, Path(f).name)}
@@ -184,7 +196,8 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
     from cosim.training.imitator import limit_threads, load_imitator
 
     s = ctx.scenario
-    lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path)
+    lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path,
+                          recording=ctx.artifact("record", "recording.npz"))
     write_json(d / "lqr.json", lqr.to_dict())
     imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
     # One torch thread, as the imitator trains: with tiny networks a second thread that waits for
@@ -199,11 +212,28 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
         "best_holdout_loss": result.best_holdout_loss,
         "warm_start_error": result.warm_start_error,
         "train_time_s": result.train_time_s,
-        "tables": [{"title": "LQR baseline (designed on the linear model, limiters ignored)",
+        "linear_model": lqr.linear_model,
+        "tables": [{"title": f"LQR baseline (designed on the {lqr.linear_model} linear model, "
+                             "limiters ignored)",
                     "columns": ["", *s.plant.states],
-                    "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}],
+                    "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}]
+        + _identification_tables(lqr, s.plant),
         "artifacts": {"controller checkpoint": Path(result.path).name, "LQR design": "lqr.json"},
     }
+
+
+def _identification_tables(lqr, plant) -> list[dict]:
+    ident = lqr.identification
+    if ident is None:
+        return []
+    rows = [[f"Ad[{i}]", *row] for i, row in enumerate(lqr.ad.tolist())]
+    rows += [[f"Bd[:, {j}] ({name})", *lqr.bd[:, j].tolist()] for j, name in enumerate(plant.inputs)]
+    rows.append(["one-step NRMSE", *[ident["residual_nrmse"][n] for n in plant.states]])
+    eig = ", ".join(f"{re:.6g}{im:+.3g}j" if im else f"{re:.6g}" for re, im in ident["eigenvalues"])
+    return [{"title": f"Identified linear model x[k+1] = Ad x[k] + Bd u[k] at ts = {lqr.ts:g} s "
+                      f"({ident['n_pairs']} limiter-free steps of {ident['n_runs']} runs; "
+                      f"eigenvalues of Ad: {eig})",
+             "columns": ["", *plant.states], "rows": rows}]
 
 
 # export ------------------------------------------------------------------------------------------

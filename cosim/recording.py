@@ -33,7 +33,7 @@ from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, ca
                               plot_coverage)
 from cosim.errors import DatasetError, FMUError, ScenarioError
 from cosim.scenario import ExcitationConfig, PlantConfig
-from cosim.signals import SignalSpec, count_samples, make_ladder
+from cosim.signals import ZERO_MEAN_KINDS, SignalSpec, count_samples, make_ladder
 
 __all__ = [
     "Run",
@@ -132,6 +132,8 @@ class _Job:
     rest: tuple[float, ...]
     # (column of the variable in ``read``, lower, upper, column of the activity output or -1)
     limiters: tuple[tuple[int, float, float, int], ...]
+    # states and initial_parameters: how a run's start state is set and read back
+    plant: PlantConfig | None = None
 
 
 def _input_matrix(job: _Job, spec: SignalSpec) -> np.ndarray:
@@ -174,16 +176,23 @@ class _Simulator:
             self.session.__exit__(*exc)
 
     def run(self, spec: SignalSpec) -> tuple[np.ndarray, np.ndarray]:
-        """(U (N, n_u), Y (N+1, n_read)) of one run from the FMU's start values."""
-        u = _input_matrix(self.job, spec)
-        if self.session is not None:
-            y = self.session.simulate(u)
-        else:
-            from cosim.fmu import simulate_me
+        """(U (N, n_u), Y (N+1, n_read)) of one run from ``spec.start`` (else the FMU's start
+        values); FMUError when the FMU did not take the start state."""
+        from cosim.fmu import check_start, simulate_me, start_values
 
+        u = _input_matrix(self.job, spec)
+        plant = self.job.plant
+        start = start_values(plant, spec.start) if spec.start else None
+        if self.session is not None:
+            y = self.session.simulate(u, start=start)
+        else:
             y = simulate_me(self.job.path, list(self.job.inputs), list(self.job.read), u, self.job.ts,
-                            parameters=dict(self.job.parameters) or None)
-        return u, np.asarray(y, dtype=float)
+                            start=start, parameters=dict(self.job.parameters) or None)
+        y = np.asarray(y, dtype=float)
+        if spec.start:
+            check_start(plant, spec.start, y[0, [self.job.read.index(n) for n in plant.states]],
+                        fmu=Path(self.job.path).name)
+        return u, y
 
 
 def _error_info(err: FMUError, index: int | None, spec: SignalSpec) -> dict:
@@ -281,23 +290,30 @@ def _reuse_key(fmu_sha256: str, plant: PlantConfig, excitation: ExcitationConfig
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _group_bases(plant: PlantConfig, excitation: ExcitationConfig) -> list[tuple[SignalSpec, float]]:
-    """(spec with amplitude 0, largest admissible amplitude) per kind x frequency x offset x input."""
+def _group_bases(plant: PlantConfig, excitation: ExcitationConfig,
+                 kinds: Sequence[str]) -> list[tuple[SignalSpec, float]]:
+    """(spec with amplitude 0, largest admissible amplitude) per kind x frequency x offset x input
+    x start state."""
     out = []
-    for kind, f, (io, offset), j in itertools.product(excitation.signals, excitation.frequencies,
-                                                      enumerate(excitation.offsets), range(len(plant.inputs))):
+    starts = [tuple(st) for st in excitation.start_states] or [()]
+    for kind, f, (io, offset), j, st in itertools.product(kinds, excitation.frequencies,
+                                                          enumerate(excitation.offsets),
+                                                          range(len(plant.inputs)), starts):
         a_max = min(plant.input_max[j] - offset, offset - plant.input_min[j])
         if a_max <= 0:
             raise ScenarioError(f"offset {offset} leaves no room inside the actuator limits "
                                 f"[{plant.input_min[j]}, {plant.input_max[j]}] of {plant.inputs[j]}",
                                 f"excitation.offsets[{io}]")
-        out.append((SignalSpec(kind, 0.0, float(f), float(offset), j), float(a_max)))
+        out.append((SignalSpec(kind, 0.0, float(f), float(offset), j, st), float(a_max)))
     return out
 
 
 def _fixed_specs(plant: PlantConfig, excitation: ExcitationConfig, seed: int) -> list[SignalSpec]:
-    specs = make_ladder(excitation.signals, excitation.amplitudes, excitation.frequencies,
-                        excitation.offsets, inputs=range(len(plant.inputs)), seed=seed)
+    specs = make_ladder(_kinds(excitation, always=True), excitation.amplitudes,
+                        excitation.frequencies, excitation.offsets, inputs=range(len(plant.inputs)),
+                        seed=seed)
+    specs = [dataclasses.replace(spec, start=tuple(st)) for spec in specs
+             for st in (excitation.start_states or [()])]
     for spec in specs:
         lo, hi = plant.input_min[spec.input], plant.input_max[spec.input]
         if spec.offset - spec.amplitude < lo - 1e-12 or spec.offset + spec.amplitude > hi + 1e-12:
@@ -306,6 +322,29 @@ def _fixed_specs(plant: PlantConfig, excitation: ExcitationConfig, seed: int) ->
                 f"amplitude {spec.amplitude} about offset {spec.offset} leaves the actuator limits "
                 f"[{lo}, {hi}] of {plant.inputs[spec.input]}", f"excitation.amplitudes[{i}]")
     return specs
+
+
+def _kinds(excitation: ExcitationConfig, always: bool) -> list[str]:
+    """The signal kinds of the ladder; with ``always`` the zero-mean designs only where
+    ``excitation.zero_mean`` is ``"always"``, else (the top-up of ``"auto"``) those not listed."""
+    extra = [k for k in ZERO_MEAN_KINDS if k not in excitation.signals]
+    if always:
+        return list(excitation.signals) + (extra if excitation.zero_mean == "always" else [])
+    return extra if excitation.zero_mean == "auto" else []
+
+
+def _probe(executor, job: _Job, bases: list, progress: bool, what: str) -> list[dict]:
+    """Groups (spec, a_max, thresholds) of ``bases`` and the probe runs they took."""
+    from tqdm.auto import tqdm
+
+    with tqdm(total=len(bases), desc=what, unit="group", disable=not progress) as bar:
+        results, failure = _gather(executor, _probe_group,
+                                   [(job, b.to_dict(), a, THRESHOLD_RTOL) for b, a in bases],
+                                   [1] * len(bases), bar)
+    if failure is not None:
+        _raise_failure(failure, f"probing {_describe(failure['signal'])}")
+    return [{"spec": b, "a_max": a, "thresholds": r[0], "probes": r[1]}
+            for (b, a), r in zip(bases, results)]
 
 
 def _describe(spec: dict) -> str:
@@ -326,8 +365,10 @@ def record_excitation(
 ) -> Recording:
     """Record the plant's response to the excitation ladder into ``out_path`` (.npz) and return it.
 
-    Every run starts from the FMU's start values (zero state) and lasts ``excitation.duration`` s
-    at ``plant.ts``. Amplitudes are ``excitation.amplitudes`` or, when empty, chosen per category
+    Every run starts from the FMU's start values (zero state), or from each of
+    ``excitation.start_states`` (set through ``plant.initial_parameters`` where named, read back
+    and checked), and lasts ``excitation.duration`` s at ``plant.ts``. When a category stays empty
+    and ``excitation.zero_mean`` is ``"auto"``, the zero-mean designs are probed too. Amplitudes are ``excitation.amplitudes`` or, when empty, chosen per category
     (see the module docstring); they never take the input beyond ``plant.input_min/input_max``.
     Runs go to ``executor`` (default: a process pool of ``excitation.workers``) in chunks, each
     chunk on one FMU instance. With ``reuse``, an existing file recorded from the same FMU content,
@@ -376,7 +417,8 @@ def record_excitation(
                duration=excitation.duration, parameters=tuple(sorted(parameters.items())),
                rest=tuple(float(np.clip(0.0, lo, hi)) for lo, hi in zip(plant.input_min, plant.input_max)),
                limiters=tuple((read.index(lim.variable) if not lim.activity else -1, lim.lower, lim.upper,
-                               read.index(lim.activity) if lim.activity else -1) for lim in plant.limiters))
+                               read.index(lim.activity) if lim.activity else -1) for lim in plant.limiters),
+               plant=plant)
     names = tuple(lim.name for lim in plant.limiters)
 
     own_executor = executor is None
@@ -390,16 +432,22 @@ def record_excitation(
             specs = _fixed_specs(plant, excitation, seed)
             planned = [None] * len(specs)
         else:
-            bases = _group_bases(plant, excitation)
-            with tqdm(total=len(bases), desc="choosing amplitudes", unit="group", disable=not progress) as bar:
-                results, failure = _gather(executor, _probe_group,
-                                           [(job, b.to_dict(), a, THRESHOLD_RTOL) for b, a in bases],
-                                           [1] * len(bases), bar)
-            if failure is not None:
-                _raise_failure(failure, f"probing {_describe(failure['signal'])}")
-            groups = [{"spec": b, "a_max": a, "thresholds": r[0]} for (b, a), r in zip(bases, results)]
+            groups = _probe(executor, job, _group_bases(plant, excitation, _kinds(excitation, True)),
+                            progress, "choosing amplitudes")
             specs, planned, selection = plan_amplitudes(groups, names, excitation.runs_per_category, seed)
-            selection["probe_runs"] = int(sum(r[1] for r in results))
+            extra = _kinds(excitation, always=False)
+            if selection["unreachable"] and extra:
+                # A category the ladder leaves empty may still be reachable by a design that keeps
+                # an integrating plant about its start: probe those too and plan over all groups.
+                empty = sorted(selection["unreachable"])
+                groups += _probe(executor, job, _group_bases(plant, excitation, extra), progress,
+                                 "zero-mean designs")
+                specs, planned, selection = plan_amplitudes(groups, names,
+                                                            excitation.runs_per_category, seed)
+                selection["zero_mean_added"] = {
+                    "kinds": extra, "for": empty,
+                    "filled": [c for c in empty if c not in selection["unreachable"]]}
+            selection["probe_runs"] = int(sum(g["probes"] for g in groups))
             order = np.random.default_rng(seed).permutation(len(specs))
             specs, planned = [specs[i] for i in order], [planned[i] for i in order]
 

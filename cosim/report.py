@@ -7,6 +7,8 @@ nothing but the folder. A manifest's ``summary`` may hold, by convention:
   embedded as base64 so that the page reads offline;
 - ``tables``: ``[{"title": "...", "columns": [...], "rows": [[...], ...]}]``;
 - ``artifacts``: ``{"controller ONNX": "controller.onnx"}``, the files a user looks for;
+- ``warnings``: ``["..."]``, what the user must not miss (a structure search that missed its
+  target): a banner at the top of the page;
 - ``comparison``: ``{"network": metrics, "LQR": metrics}`` with metrics as
   ``cosim.metrics.compute_metrics`` returns them (the validate stage): the headline table.
 """
@@ -44,6 +46,7 @@ figure { margin: 1rem 0; } figure img { max-width: 100%; border: 1px solid #ddd;
 figcaption { font-size: 0.9rem; color: #555; }
 code { font-size: 0.85rem; word-break: break-all; }
 .muted { color: #777; font-size: 0.9rem; }
+.banner { background: #fff3cd; border: 1px solid #e0b000; padding: 0.5rem 0.8rem; margin: 0.5rem 0; }
 """
 
 
@@ -152,6 +155,10 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
              f'<p class="muted">scenario hash <code>{html.escape(str(first.get("scenario_hash", "")))}'
              f"</code>, seed {html.escape(str(first.get('seed')))}, written "
              f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}</p>"]
+    for stage, manifest in manifests.items():
+        for text in manifest.get("summary", {}).get("warnings", []):
+            parts.append(f'<div class="banner"><b>warning ({html.escape(stage)}):</b> '
+                         f"{html.escape(str(text))}</div>")
 
     validate = manifests.get("validate", {}).get("summary", {})
     columns, rows = comparison_rows(validate.get("comparison", {}))

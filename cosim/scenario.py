@@ -61,6 +61,8 @@ class PlantConfig:
     scenario file; after loading, a path is absolute. ``states`` are read back as the full state
     vector (n_x), ``inputs`` are set (n_u), ``outputs`` are the controlled outputs (n_y; the first
     is the one the metrics speak of). ``input_min``/``input_max`` are the actuator limits (n_u).
+    ``initial_parameters`` maps a state to the parameter that sets its initial value, for an FMU
+    whose state variable cannot be set before initialization (``initial="calculated"``).
     """
 
     fmu: str
@@ -75,6 +77,7 @@ class PlantConfig:
     step_size: float = 0.0
     limiters: tuple[Limiter, ...] = ()
     parameters: dict[str, float] = field(default_factory=dict)
+    initial_parameters: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,11 @@ class ExcitationConfig:
     """Excitation runs (paper section 4): sines and meanders over amplitude x frequency ladders.
 
     ``amplitudes`` empty lets the recorder choose them per category; ``frequencies`` in Hz,
-    ``duration`` in s per run; ``interface`` empty takes the plant's.
+    ``duration`` in s per run; ``interface`` empty takes the plant's. ``start_states`` (n_x each)
+    start every signal group from each of these states (empty: the FMU's start values, rest).
+    ``zero_mean`` adds the zero-mean designs (``centered_meander``: a meander about the run's
+    start, ``doublets``: short +-pulses) to the signals ``"always"``, ``"never"``, or (``"auto"``)
+    only when a category stays empty without them (an integrating plant drifting into a stop).
     """
 
     signals: tuple[str, ...] = ("sine", "meander")
@@ -94,6 +101,8 @@ class ExcitationConfig:
     interface: str = ""
     workers: int = 2
     test_fraction: float = 0.1
+    start_states: tuple[tuple[float, ...], ...] = ()
+    zero_mean: str = "auto"
 
 
 @dataclass(frozen=True)
@@ -105,6 +114,8 @@ class ImitatorConfig:
     HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``. With ``search`` the structure
     grows from eq. 7 for up to ``search_steps`` steps until the worst free-run NRMSE on held-out
     runs is at most ``search_target``. ``residual`` predicts the increment x[k+1] - x[k].
+    A search that misses its target is a warning (console and report), an error with
+    ``require_target``.
     """
 
     mode: str = "state"
@@ -121,6 +132,7 @@ class ImitatorConfig:
     search_steps: int = 4
     search_target: float = 0.01
     residual: bool = True
+    require_target: bool = False
 
 
 @dataclass(frozen=True)
@@ -171,12 +183,15 @@ class BaselineConfig:
     """LQR baseline on the linear model without limiters.
 
     ``linear_model``: ``"linearize"`` (Model Exchange derivatives of the FMU at the origin, limiters
-    inactive) or ``"given"`` (continuous-time ``a`` (n_x x n_x) and ``b`` (n_x x n_u) below).
+    inactive), ``"identify"`` (discrete-time Ad, Bd at ts by least squares on the recorded steps
+    where no limiter is active), ``"given"`` (continuous-time ``a`` (n_x x n_x) and ``b``
+    (n_x x n_u) below, ZOH-discretized) or ``"auto"``: linearize when the FMU has Model Exchange,
+    identify otherwise.
     ``q``/``r`` are diagonals; empty takes Bryson's rule from ``state_max``/``input_max`` (empty:
     the limiter bounds, the validation initial deviations and the actuator limits).
     """
 
-    linear_model: str = "linearize"
+    linear_model: str = "auto"
     a: tuple[tuple[float, ...], ...] = ()
     b: tuple[tuple[float, ...], ...] = ()
     q: tuple[float, ...] = ()
@@ -261,10 +276,11 @@ _CHOICES = {
     "controller.activation": ("leaky_relu", "relu", "tanh"),
     "controller.loss": ("itae", "iae", "mse"),
     "controller.warm_start": ("lqr", "none"),
-    "baseline.linear_model": ("linearize", "given"),
+    "baseline.linear_model": ("auto", "linearize", "identify", "given"),
+    "excitation.zero_mean": ("auto", "always", "never"),
     "sweep.initial": ("random", "test_case"),
 }
-_SIGNALS = ("sine", "meander")
+_SIGNALS = ("sine", "meander", "centered_meander", "doublets")
 
 
 def _type_name(tp: Any) -> str:
@@ -273,7 +289,7 @@ def _type_name(tp: Any) -> str:
         args = typing.get_args(tp)
         return f"list of {_type_name(args[0])}"
     if origin is dict:
-        return "table of numbers"
+        return f"table of {_type_name(typing.get_args(tp)[1])}s"
     if dataclasses.is_dataclass(tp):
         return "table"
     return {float: "number", int: "integer", str: "string", bool: "boolean"}.get(tp, str(tp))
@@ -296,7 +312,7 @@ def _convert(value: Any, tp: Any, key: str) -> Any:
     if origin is dict:
         if not isinstance(value, dict):
             raise ScenarioError(f"expected a table, got {type(value).__name__}", key)
-        return {str(k): _convert(v, float, f"{key}.{k}") for k, v in value.items()}
+        return {str(k): _convert(v, typing.get_args(tp)[1], f"{key}.{k}") for k, v in value.items()}
     if tp is bool:
         if not isinstance(value, bool):
             raise ScenarioError(f"expected true or false, got {value!r}", key)
@@ -367,13 +383,23 @@ def _check(s: Scenario) -> None:
         if not lim.lower < lim.upper:
             raise ScenarioError(f"lower {lim.lower} is not below upper {lim.upper}",
                                 f"plant.limiters[{i}].upper")
-        if lim.variable not in p.states:
+        # A near miss may be a misspelt state, not a wrong limiter: check_scenario, which knows the
+        # FMU's names, says which one (plant.states are checked before the limiters).
+        if lim.variable not in p.states and not _near(lim.variable, p.states):
             raise ScenarioError(f"limited variable '{lim.variable}' is not among plant.states "
                                 f"({', '.join(p.states)})", f"plant.limiters[{i}].variable")
     names = [lim.name for lim in p.limiters]
     if len(set(names)) != len(names):
         raise ScenarioError("limiter names must be unique", "plant.limiters")
+    for name in p.initial_parameters:
+        if name not in p.states and not _near(name, p.states):
+            raise ScenarioError(f"{name!r} is not among plant.states ({', '.join(p.states)})",
+                                f"plant.initial_parameters.{name}")
     e = s.excitation
+    for i, vec in enumerate(e.start_states):
+        if len(vec) != n_x:
+            raise ScenarioError(f"expected {n_x} values (one per state), got {len(vec)}",
+                                f"excitation.start_states[{i}]")
     for i, sig in enumerate(e.signals):
         if sig not in _SIGNALS:
             raise ScenarioError(f"unknown signal {sig!r}; one of {', '.join(_SIGNALS)}",
@@ -408,6 +434,12 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("must be positive", "validation.duration")
     if s.controller.horizon <= 0:
         raise ScenarioError("must be positive", "controller.horizon")
+
+
+def _near(name: str, names) -> list[str]:
+    """The names close to ``name``, ignoring case (nearest first)."""
+    lower = {n.lower(): n for n in names}
+    return [lower[n] for n in difflib.get_close_matches(name.lower(), list(lower), n=3)]
 
 
 def section_hash(obj: Any) -> str:
@@ -465,10 +497,13 @@ def check_scenario(scenario: Scenario) -> Any:
     model description. Raises ``ScenarioError`` naming the key path (and the nearest valid name)
     for a plant that does not exist, an interface or FMI version the FMU does not have, a variable
     that is not in the FMU, or one of the wrong causality (inputs must be inputs, parameter
-    overrides parameters).
+    overrides parameters), a state that can be set neither before initialization nor through
+    ``plant.initial_parameters``, and ``baseline.linear_model = "linearize"`` without Model
+    Exchange.
     """
     # Imported here: parsing a scenario needs no FMU; only this check reads the model description.
-    from cosim.fmu import read_model, require_variables
+    from cosim.fmu import read_model, require_settable_states, require_variables
+    from cosim.identification import resolve_linear_model
     from cosim.plants import resolve_fmu
 
     p = scenario.plant
@@ -487,6 +522,14 @@ def check_scenario(scenario: Scenario) -> Any:
         for key, names, causality in groups:
             variables = require_variables(model, names, key)
             _check_causality(variables, causality, [f"{key}[{i}]" for i in range(len(names))])
+        refs = [(f"plant.limiters[{i}].variable", lim.variable) for i, lim in enumerate(p.limiters)]
+        refs += [(f"plant.initial_parameters.{n}", n) for n in p.initial_parameters]
+        for key, name in refs:
+            if name not in p.states:
+                raise ScenarioError(f"'{name}' is not among plant.states ({', '.join(p.states)}); "
+                                    f"nearest: {', '.join(_near(name, p.states))}", key)
+        require_settable_states(model, p.states, p.initial_parameters)
+        resolve_linear_model(scenario.baseline.linear_model, model.interfaces)
         singles = [(f"plant.limiters[{i}].activity", lim.activity, "")
                    for i, lim in enumerate(p.limiters) if lim.activity]
         singles += [(f"plant.parameters.{k}", k, "parameter") for k in p.parameters]

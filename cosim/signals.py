@@ -13,9 +13,13 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["SIGNAL_KINDS", "SignalSpec", "sine", "meander", "count_samples", "make_ladder"]
+__all__ = ["SIGNAL_KINDS", "ZERO_MEAN_KINDS", "SignalSpec", "sine", "meander", "centered_meander",
+           "doublets", "count_samples", "make_ladder"]
 
-SIGNAL_KINDS = ("sine", "meander")
+SIGNAL_KINDS = ("sine", "meander", "centered_meander", "doublets")
+# Designs whose integral returns to zero within each period: an integrating plant (a position
+# behind a stop) stays about its start instead of drifting into the stop.
+ZERO_MEAN_KINDS = ("centered_meander", "doublets")
 
 # Slack when locating a sample on the meander's half-period grid: k * ts * f is computed in
 # floating point, and a sample that falls exactly on a switching instant must take the new level
@@ -57,19 +61,42 @@ def meander(amplitude: float, frequency: float, offset: float, duration: float, 
     return offset + amplitude * sign
 
 
-_SAMPLERS = {"sine": sine, "meander": meander}
+def centered_meander(amplitude: float, frequency: float, offset: float, duration: float,
+                     ts: float) -> np.ndarray:
+    """The meander shifted by a quarter period: ``offset + amplitude`` over the first quarter
+    period, then switching every half period, so that its integral swings symmetrically about
+    its start value (+-amplitude / (4 frequency)) instead of about amplitude / (4 frequency)."""
+    t = _sample_times(duration, ts)
+    index = np.floor(2.0 * frequency * t + 0.5 + _EDGE_SLACK)
+    return offset + amplitude * np.where(index % 2 == 0, 1.0, -1.0)
+
+
+def doublets(amplitude: float, frequency: float, offset: float, duration: float,
+             ts: float) -> np.ndarray:
+    """Short pulse pairs once per period: ``offset + amplitude`` over the first eighth of each
+    period, ``offset - amplitude`` over the second, ``offset`` for the rest; the integral of each
+    pair is zero, so the plant comes back about where it was."""
+    t = _sample_times(duration, ts)
+    phase = np.floor(8.0 * frequency * t + _EDGE_SLACK) % 8
+    return offset + amplitude * np.select([phase == 0, phase == 1], [1.0, -1.0], 0.0)
+
+
+_SAMPLERS = {"sine": sine, "meander": meander, "centered_meander": centered_meander,
+             "doublets": doublets}
 
 
 @dataclass(frozen=True)
 class SignalSpec:
     """One excitation signal: ``kind`` (``"sine"`` or ``"meander"``), amplitude and offset in the
-    input's unit, frequency in Hz; ``input`` is the index of the plant input it drives."""
+    input's unit, frequency in Hz; ``input`` is the index of the plant input it drives; ``start``
+    the plant state (n_x) the run starts from, empty for the FMU's start values."""
 
     kind: str
     amplitude: float
     frequency: float
     offset: float = 0.0
     input: int = 0
+    start: tuple[float, ...] = ()
 
     def __post_init__(self):
         if self.kind not in _SAMPLERS:
@@ -84,15 +111,22 @@ class SignalSpec:
         return _SAMPLERS[self.kind](self.amplitude, self.frequency, self.offset, duration, ts)
 
     def to_dict(self) -> dict:
-        """Plain JSON-able parameters (kind, amplitude, frequency, offset, input)."""
-        return asdict(self)
+        """Plain JSON-able parameters (kind, amplitude, frequency, offset, input, and start when
+        there is one)."""
+        out = asdict(self)
+        if self.start:
+            out["start"] = list(self.start)
+        else:
+            del out["start"]
+        return out
 
     @classmethod
     def from_dict(cls, table: dict) -> SignalSpec:
         """Inverse of ``to_dict``."""
         return cls(kind=str(table["kind"]), amplitude=float(table["amplitude"]),
                    frequency=float(table["frequency"]), offset=float(table.get("offset", 0.0)),
-                   input=int(table.get("input", 0)))
+                   input=int(table.get("input", 0)),
+                   start=tuple(float(v) for v in table.get("start", ())))
 
 
 def make_ladder(

@@ -420,4 +420,5 @@ def load_lqr_gain(scenario: Scenario, fmu_path) -> np.ndarray:
     from cosim.baseline import design_baseline
 
     return design_baseline(scenario.plant, scenario.baseline, scenario.validation,
-                           fmu_path=fmu_path).K
+                           fmu_path=fmu_path,
+                           recording=scenario.run_dir / "record" / "recording.npz").K

@@ -135,6 +135,8 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
     Returns (metrics per variation: ``compute_metrics`` of the first output with ``bands``, plus
     ``final_state`` (n_x,); None where the FMU failed) and the failures (j -> message).
     """
+    from cosim.fmu import check_start, start_values
+
     x0 = np.atleast_2d(np.asarray(x0, dtype=float))
     parameters = np.asarray(parameters, dtype=float).reshape(len(x0), len(parameter_names))
     read = list(dict.fromkeys([*plant.states, *plant.outputs,
@@ -154,9 +156,10 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
     alive = []
     for j, s in enumerate(sessions):
         start = dict(zip(parameter_names, map(float, parameters[j])))
-        start.update(zip(plant.states, map(float, x0[j])))
+        start.update(start_values(plant, x0[j]))
         try:
             raw[j, 0] = s.reset(start)
+            check_start(plant, x0[j], raw[j, 0, cols_x], fmu=str(path))
             alive.append(j)
         except FMUError as err:
             errors[j] = f"reset: {err}"

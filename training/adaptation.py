@@ -261,8 +261,10 @@ def adapt_plant(
 
     lqr_file = run_dir / "controller" / "lqr.json"
     gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file.is_file() else \
-        design_baseline(scenario.plant, s.baseline, s.validation, fmu_path=fmu_path).K
-    gain_new = design_baseline(plant, s.baseline, s.validation, fmu_path=fmu_path).K
+        design_baseline(scenario.plant, s.baseline, s.validation, fmu_path=fmu_path,
+                        recording=run_dir / "record" / "recording.npz").K
+    gain_new = design_baseline(plant, s.baseline, s.validation, fmu_path=fmu_path,
+                               recording=recording).K
     n_random = s.validation.n_random if n_random is None else int(n_random)
     lo, hi = s.validation.random_min or low.tolist(), s.validation.random_max or high.tolist()
     x0s = np.vstack([np.asarray(s.validation.initial_state, dtype=float)[None, :],
