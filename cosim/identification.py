@@ -32,7 +32,7 @@ class IdentifiedModel:
 
     ``residual`` (n_x,) is the RMS one-step residual of each state over the pairs used divided by
     that state's range over them (NRMSE); ``eigenvalues`` (n_x,) those of ``ad``; ``n_pairs``
-    pairs from ``n_runs`` runs were used.
+    pairs from ``n_runs`` runs were used, ``n_outliers`` limiter-free pairs left out as outliers.
     """
 
     ad: np.ndarray
@@ -41,6 +41,7 @@ class IdentifiedModel:
     residual: np.ndarray
     eigenvalues: np.ndarray
     n_pairs: int
+    n_outliers: int
     n_runs: int
     state_names: tuple[str, ...]
     input_names: tuple[str, ...]
@@ -51,7 +52,7 @@ class IdentifiedModel:
             "ad": self.ad.tolist(), "bd": self.bd.tolist(), "ts": self.ts,
             "residual_nrmse": dict(zip(self.state_names, map(float, self.residual))),
             "eigenvalues": [[float(e.real), float(e.imag)] for e in self.eigenvalues],
-            "n_pairs": self.n_pairs, "n_runs": self.n_runs,
+            "n_pairs": self.n_pairs, "n_outliers": self.n_outliers, "n_runs": self.n_runs,
         }
 
 
@@ -77,12 +78,16 @@ def linear_pairs(recording) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     return np.vstack(xs), np.vstack(us), np.vstack(xn), n_runs
 
 
-def identify_linear_model(recording, *, min_pairs_per_unknown: int = 5) -> IdentifiedModel:
+def identify_linear_model(recording, *, min_pairs_per_unknown: int = 5,
+                          outlier_factor: float = 10.0) -> IdentifiedModel:
     """Least-squares Ad, Bd from the limiter-free pairs of ``recording`` (a ``Recording`` or the
     path of one).
 
     The regressors are scaled to unit RMS before the solve, so states of very different units
-    (rad against MPa) weigh alike in its conditioning. Raises ``DatasetError`` when the pairs are
+    (rad against MPa) weigh alike in its conditioning. A limiter can engage and release within
+    one step, unseen at the samples: such steps are outliers of the fit, so pairs whose residual
+    exceeds ``outlier_factor`` times the 90th percentile are dropped and the fit repeated (twice
+    at most; ``n_outliers`` says how many). Raises ``DatasetError`` when the pairs are
     too few (under ``min_pairs_per_unknown`` per unknown of a row) or do not excite every state and
     input (rank deficient): the excitation then needs runs that stay off the limiters.
     """
@@ -101,7 +106,20 @@ def identify_linear_model(recording, *, min_pairs_per_unknown: int = 5) -> Ident
     phi = np.hstack([x, u])
     scale = np.sqrt(np.mean(phi**2, axis=0))
     scale[scale == 0] = 1.0
-    theta, _, rank, sv = np.linalg.lstsq(phi / scale, x_next, rcond=None)
+    span = np.ptp(x_next, axis=0)
+    span[span == 0] = 1.0
+    keep = np.ones(len(phi), dtype=bool)
+    for trim in range(3):
+        theta, _, rank, sv = np.linalg.lstsq(phi[keep] / scale, x_next[keep], rcond=None)
+        if trim == 2:
+            break
+        error = np.max(np.abs(x_next - (phi / scale) @ theta) / span, axis=1)
+        # The floor keeps rounding noise of an exact fit from being taken for outliers.
+        limit = max(outlier_factor * np.percentile(error[keep], 90), 1e-12)
+        worse = keep & (error > limit)
+        if not worse.any() or keep.sum() - worse.sum() < min_pairs_per_unknown * n_theta:
+            break
+        keep &= ~worse
     if rank < n_theta or sv[-1] < 1e-9 * sv[0]:
         names = (*recording.state_names, *recording.input_names)
         # The right singular vector of the smallest singular value: the combination least excited.
@@ -111,12 +129,11 @@ def identify_linear_model(recording, *, min_pairs_per_unknown: int = 5) -> Ident
             f"{n_theta}; least varied: {weakest}): a linear model cannot be identified from them")
     theta = theta / scale[:, None]
     ad, bd = theta[:n_x].T, theta[n_x:].T
-    resid = x_next - phi @ theta
-    span = np.ptp(x_next, axis=0)
-    span[span == 0] = 1.0
+    resid = (x_next - phi @ theta)[keep]
     nrmse = np.sqrt(np.mean(resid**2, axis=0)) / span
     return IdentifiedModel(ad=ad, bd=bd, ts=float(recording.ts), residual=nrmse,
-                           eigenvalues=np.linalg.eigvals(ad), n_pairs=int(len(x)), n_runs=n_runs,
+                           eigenvalues=np.linalg.eigvals(ad), n_pairs=int(keep.sum()),
+                           n_outliers=int((~keep).sum()), n_runs=n_runs,
                            state_names=tuple(recording.state_names),
                            input_names=tuple(recording.input_names))
 

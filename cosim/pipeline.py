@@ -231,7 +231,8 @@ def _identification_tables(lqr, plant) -> list[dict]:
     rows.append(["one-step NRMSE", *[ident["residual_nrmse"][n] for n in plant.states]])
     eig = ", ".join(f"{re:.6g}{im:+.3g}j" if im else f"{re:.6g}" for re, im in ident["eigenvalues"])
     return [{"title": f"Identified linear model x[k+1] = Ad x[k] + Bd u[k] at ts = {lqr.ts:g} s "
-                      f"({ident['n_pairs']} limiter-free steps of {ident['n_runs']} runs; "
+                      f"({ident['n_pairs']} limiter-free steps of {ident['n_runs']} runs, "
+                      f"{ident['n_outliers']} outliers left out; "
                       f"eigenvalues of Ad: {eig})",
              "columns": ["", *plant.states], "rows": rows}]
 

@@ -171,3 +171,26 @@ def test_simulate_me_parameters_and_errors(fmus):
     assert "T = -0.1" in info.value.log
     with pytest.raises(ScenarioError):
         simulate_me(path, ["u"], ["y"], np.zeros((10, 1)), TS)
+
+
+def test_settable_before_initialization_follows_the_fmi_tables():
+    from cosim.fmu import FMUVariable, default_initial, nearest_names, settable_before_init
+
+    def var(causality, variability="continuous", initial=""):
+        return FMUVariable(name="v", vr=0, causality=causality, type="Real",
+                           variability=variability, initial=initial)
+
+    # FMI 2.0 2.2.7 / FMI 3.0 2.4.7.4: defaults of initial by causality and variability.
+    assert default_initial(var("parameter", "fixed")) == "exact"
+    assert default_initial(var("calculatedParameter", "fixed")) == "calculated"
+    assert default_initial(var("output")) == "calculated"
+    assert default_initial(var("local", "constant")) == "exact"
+    assert settable_before_init(var("output", initial="exact"))
+    assert settable_before_init(var("local", initial="approx"))
+    assert settable_before_init(var("input"))
+    assert settable_before_init(var("parameter", "tunable"))
+    assert not settable_before_init(var("output", initial="calculated"))
+    assert not settable_before_init(var("output"))
+    assert not settable_before_init(var("local", "constant"))
+    assert not settable_before_init(var("calculatedParameter", "fixed"))
+    assert nearest_names("PHI", ["phi", "p", "omega"])[0] == "phi"

@@ -12,7 +12,9 @@ from cosim.errors import ScenarioError
 from cosim.scenario import check_scenario, load_scenario, parse_scenario, section_hash
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = sorted((ROOT / "scenarios").glob("*.toml"))
+# third_party.toml names an FMU built by PythonFMU, not kept in the repository:
+# tests/test_third_party.py builds it and checks that scenario.
+SCENARIOS = sorted(p for p in (ROOT / "scenarios").glob("*.toml") if p.stem != "third_party")
 
 BASE = {
     "name": "t",
@@ -189,3 +191,27 @@ def test_an_unknown_plant_name_suggests_ours():
     with pytest.raises(ScenarioError, match="did you mean 'SaturationLink'") as info:
         check_scenario(scenario)
     assert info.value.key == "plant.fmu"
+
+
+def test_new_keys_of_a_bring_your_own_fmu_scenario():
+    s = parse_scenario(with_("plant.initial_parameters", {"x": "x0"}))
+    assert s.plant.initial_parameters == {"x": "x0"} and s.baseline.linear_model == "auto"
+    assert error_of(with_("plant.initial_parameters", {"x": 1.0})).key == "plant.initial_parameters.x"
+    assert error_of(with_("plant.initial_parameters", {"y": "y0"})).key == "plant.initial_parameters.y"
+    assert error_of(with_("baseline.linear_model", "identified")).key == "baseline.linear_model"
+    assert parse_scenario(with_("baseline.linear_model", "identify")).baseline.linear_model == "identify"
+    assert error_of(with_("excitation.start_states", [[0.1, 0.0]])).key == "excitation.start_states[0]"
+    assert parse_scenario(with_("excitation.start_states", [[0.1]])).excitation.start_states == ((0.1,),)
+    assert error_of(with_("excitation.zero_mean", "sometimes")).key == "excitation.zero_mean"
+    assert parse_scenario(with_("excitation.signals", ["doublets"])).excitation.signals == ("doublets",)
+    assert parse_scenario(with_("imitator.require_target", True)).imitator.require_target
+
+
+def test_a_misspelt_state_is_reported_at_plant_states_not_at_the_limiter():
+    # Parsing cannot tell which of the two is wrong; the check against the FMU can.
+    scenario = parse_scenario(with_("plant.states", ["X"]))
+    with pytest.raises(ScenarioError) as info:
+        check_scenario(scenario)
+    assert info.value.key == "plant.states[0]" and "nearest: x" in str(info.value)
+    # A limiter naming no state at all is still an error at load time.
+    assert error_of(with_("plant.limiters.0.variable", "speed")).key == "plant.limiters[0].variable"

@@ -82,3 +82,22 @@ def test_ladder_is_the_full_product_and_its_order_is_seeded():
     c = make_ladder(("sine", "meander"), (1.0, 2.0), (0.5, 1.0, 2.0), seed=4)
     assert a == b and set(a) == set(plain)
     assert a != plain and a != c
+
+
+def test_zero_mean_designs_come_back_about_their_start():
+    from cosim.signals import centered_meander, doublets
+
+    ts, f = 0.01, 1.0
+    cm = centered_meander(2.0, f, 0.5, 2.0, ts)
+    # A quarter period at the high level, then half periods: levels offset +- amplitude.
+    assert cm[:25].tolist() == [2.5] * 25 and cm[25:75].tolist() == [-1.5] * 50
+    # Its integral (an integrating plant's position) swings symmetrically about the start.
+    pos = np.concatenate([[0.0], np.cumsum(cm - 0.5) * ts])
+    assert pos.max() == pytest.approx(0.5, abs=1e-9) and pos.min() == pytest.approx(-0.5, abs=1e-9)
+    d = doublets(1.0, f, 0.0, 2.0, ts)
+    # Per period 1/f = 100 samples: +1 over the first eighth (12.5 -> 13 samples), -1 over the next.
+    assert d[0] == 1.0 and d[13] == -1.0 and np.all(d[26:100] == 0.0)
+    assert abs(d[:100].sum()) <= 1.0  # zero mean but for the half sample of an eighth on the grid
+    spec = SignalSpec("doublets", 1.0, 1.0, start=(0.1, 0.0))
+    assert SignalSpec.from_dict(spec.to_dict()) == spec
+    assert "start" not in SignalSpec("sine", 1.0, 1.0).to_dict()
