@@ -447,6 +447,8 @@ def record_excitation(
                 selection["zero_mean_added"] = {
                     "kinds": extra, "for": empty,
                     "filled": [c for c in empty if c not in selection["unreachable"]]}
+                for c in selection["unreachable"]:
+                    selection["unreachable"][c] += f" (the zero-mean designs {', '.join(extra)} too)"
             selection["probe_runs"] = int(sum(g["probes"] for g in groups))
             order = np.random.default_rng(seed).permutation(len(specs))
             specs, planned = [specs[i] for i in order], [planned[i] for i in order]

@@ -230,6 +230,10 @@ def test_hydraulic_drive_reaches_each_limiter_and_reports(tmp_path):
     report = rec.meta["balance"]
     assert {c: v["runs"] for c, v in report["counts"].items()} == {"none": 2, "cradle": 0, "relief": 2, "all": 2}
     assert "relief always reached first" in report["unreachable"]["cradle"]
+    # zero_mean = "auto" tried the zero-mean designs for the empty category, in vain here.
+    assert rec.meta["selection"]["zero_mean_added"] == {
+        "kinds": ["centered_meander", "doublets"], "for": ["cradle"], "filled": []}
+    assert "zero-mean designs" in report["unreachable"]["cradle"]
     text = format_balance(report)
     assert "none" in text and "relief" in text and "not reachable: cradle" in text
     for run in rec.runs:  # every chosen amplitude is listed in the report

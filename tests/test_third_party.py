@@ -97,24 +97,23 @@ def test_a_start_state_the_fmu_does_not_take_is_an_error_naming_it(carriage, tmp
 
 def _fast(table):
     """The template cut down to test size: fewer groups, runs and epochs."""
-    table["excitation"].update(frequencies=[0.2, 1.0], runs_per_category=4)
-    table["imitator"].update(epochs=150, search=True, search_steps=0, search_target=1e-6)
-    table["controller"].update(epochs=40, n_train=64, n_holdout=16)
-    table["validation"].update(n_random=8)
+    table["excitation"].update(frequencies=[0.2, 1.0], runs_per_category=4, duration=1.5)
+    table["imitator"].update(epochs=80, search=True, search_steps=0, search_target=1e-6)
+    table["controller"].update(epochs=25, n_train=48, n_holdout=16, horizon=0.7)
+    table["validation"].update(n_random=8, duration=1.2)
 
 
-def test_whole_chain_on_the_third_party_fmu_without_a_linear_model(carriage, tmp_path):
-    from cosim.errors import TrainingError
+def _run_and_check_chain(scenario, search_missed: bool):
+    """Run the chain on ``scenario``; check what the issue asks of it. Returns the result."""
     from cosim.export.controller_fmu import read_controller_fmu_info
     from cosim.pipeline import run_pipeline
     from cosim.recording import load_recording
     import onnx
 
-    s = _scenario(carriage, tmp_path, _fast)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        result = run_pipeline(s, progress=False)
-    run = s.run_dir
+        result = run_pipeline(scenario, progress=False)
+    run = scenario.run_dir
     # Excitation: sines and meanders from rest drive the position into a stop before the speed
     # saturates; the zero-mean designs fill "speed" alone.
     rec = load_recording(run / "record" / "recording.npz")
@@ -131,10 +130,11 @@ def test_whole_chain_on_the_third_party_fmu_without_a_linear_model(carriage, tmp
     np.testing.assert_allclose(lqr["ad"], ad, atol=1e-10)
     np.testing.assert_allclose(lqr["bd"], bd, atol=1e-10)
     assert max(lqr["identification"]["residual_nrmse"].values()) < 1e-9
-    # The structure search cannot meet a target of 1e-6: a warning and a report banner.
-    assert any("missed its target" in str(w.message) for w in caught)
-    assert result.summary("imitator")["warnings"]
-    assert 'class="banner"' in (run / "report" / "report.html").read_text()
+    # A structure search that misses its target: a warning and a report banner.
+    missed = any("missed its target" in str(w.message) for w in caught)
+    assert missed == search_missed
+    assert bool(result.summary("imitator")["warnings"]) == search_missed
+    assert ('class="banner"' in (run / "report" / "report.html").read_text()) == search_missed
     # The identified LQR settles; the network beats it on the test case.
     comparison = result.summary("validate")["comparison"]
     lqr_settling = comparison["LQR"]["settling_time"]["2%"]
@@ -146,9 +146,22 @@ def test_whole_chain_on_the_third_party_fmu_without_a_linear_model(carriage, tmp
     assert check["max_error"] <= check["tolerance"]
     parity = read_controller_fmu_info(run / "export" / "NeuralController.fmu")["parity"]
     assert parity["max_error"] <= parity["tolerance"]
+    return result
 
-    # require_target turns the missed search into an error (the recording is reused).
+
+def test_whole_chain_on_the_third_party_fmu_without_a_linear_model(carriage, tmp_path):
+    from cosim.errors import TrainingError
+    from cosim.pipeline import run_pipeline
+
+    # The search target 1e-6 cannot be met: the missed search shows as a warning and a banner.
+    _run_and_check_chain(_scenario(carriage, tmp_path, _fast), search_missed=True)
+    # require_target turns it into an error (the recording is reused).
     strict = _scenario(carriage, tmp_path, lambda t: (_fast(t), t["imitator"].update(
         require_target=True, epochs=5, lbfgs=False)))
     with pytest.raises(TrainingError, match="require_target"):
         run_pipeline(strict, until="imitator", progress=False)
+
+
+@pytest.mark.slow
+def test_whole_chain_of_the_third_party_template_as_shipped(carriage, tmp_path):
+    _run_and_check_chain(_scenario(carriage, tmp_path), search_missed=False)
