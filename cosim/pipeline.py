@@ -213,13 +213,17 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
         "warm_start_error": result.warm_start_error,
         "train_time_s": result.train_time_s,
         "linear_model": lqr.linear_model,
-        "tables": [{"title": f"LQR baseline (designed on the {lqr.linear_model} linear model, "
-                             "limiters ignored)",
+        "tables": [{"title": "LQR baseline (designed on the "
+                             f"{_MODEL_WORDS.get(lqr.linear_model, lqr.linear_model)} linear "
+                             "model, limiters ignored)",
                     "columns": ["", *s.plant.states],
                     "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}]
         + _identification_tables(lqr, s.plant),
         "artifacts": {"controller checkpoint": Path(result.path).name, "LQR design": "lqr.json"},
     }
+
+
+_MODEL_WORDS = {"identify": "identified", "linearize": "linearized", "given": "given"}
 
 
 def _identification_tables(lqr, plant) -> list[dict]:

@@ -83,6 +83,20 @@ def test_check_accepts_the_template_and_refuses_what_cannot_work(carriage, tmp_p
     assert err.key == "plant.limiters[1].variable" and "nearest: pos" in err.reason
 
 
+def test_cosim_check_refuses_linearize_without_model_exchange(carriage, tmp_path, capsys):
+    from cosim.cli import main
+
+    text = TOML.read_text().replace('"third_party/Carriage.fmu"', json.dumps(str(carriage)))
+    (tmp_path / "ok.toml").write_text(text)
+    assert main(["check", str(tmp_path / "ok.toml")]) == 0
+    bad = text.replace('# linear_model = "given"', 'linear_model = "linearize"')
+    (tmp_path / "bad.toml").write_text(bad)
+    capsys.readouterr()
+    assert main(["check", str(tmp_path / "bad.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "[baseline.linear_model]" in err and "Model Exchange" in err and "identify" in err
+
+
 def test_a_start_state_the_fmu_does_not_take_is_an_error_naming_it(carriage, tmp_path):
     from cosim.closed_loop import LinearController, run_closed_loop
 
