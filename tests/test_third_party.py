@@ -109,6 +109,26 @@ def test_a_start_state_the_fmu_does_not_take_is_an_error_naming_it(carriage, tmp
     np.testing.assert_array_equal(good.x[0, 0], [0.05, 0.2])
 
 
+def test_excitation_runs_start_from_the_states_asked_for(carriage, tmp_path):
+    import concurrent.futures as cf
+
+    from cosim.recording import record_excitation
+
+    s = _scenario(carriage, tmp_path)
+    starts = ((0.05, 0.0), (-0.05, 0.2))
+    excitation = dataclasses.replace(s.excitation, signals=("sine",), frequencies=(1.0,),
+                                     amplitudes=(1.0,), duration=0.2, start_states=starts)
+    with cf.ThreadPoolExecutor(1) as pool, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # two runs cannot balance the categories
+        rec = record_excitation(s.plant, excitation, tmp_path / "rec.npz", executor=pool,
+                                progress=False)
+    assert sorted(tuple(r.x[0]) for r in rec.runs) == sorted(starts)
+    assert sorted(tuple(r.signal["start"]) for r in rec.runs) == sorted(starts)
+    wrong = dataclasses.replace(s.plant, initial_parameters={"pos": "k", "vel": "vel0"})
+    with cf.ThreadPoolExecutor(1) as pool, pytest.raises(FMUError, match="state 'pos'"):
+        record_excitation(wrong, excitation, tmp_path / "bad.npz", executor=pool, progress=False)
+
+
 def _fast(table):
     """The template cut down to test size: fewer groups, runs and epochs."""
     table["excitation"].update(frequencies=[0.2, 1.0], runs_per_category=4, duration=1.5)
