@@ -364,7 +364,8 @@ def validate_closed_loop(
         "meta": dict(meta or {}),
     }
     if isinstance(network, OnnxController):
-        result["network_onnx"] = str(network.path)
+        # relative: an artifact names no absolute path (the same run elsewhere gives the same bytes)
+        result["network_onnx"] = os.path.relpath(network.path, out_dir)
     write_json(out_dir / "validation.json", jsonable(result), indent=1, sort_keys=True)
     arrays = {"t": runs["network"].t, "x0": x0s}
     for label, r in runs.items():

@@ -17,7 +17,6 @@ import base64
 import html
 import math
 import os
-from datetime import datetime, timezone
 from pathlib import Path
 
 # The run folder's layout is the pipeline's (a light module: it loads the stages' heavy code only
@@ -150,8 +149,7 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
     name = first.get("scenario") or run_dir.name
     parts = [f"<h1>{html.escape(title or f'cosim run: {name}')}</h1>",
              f'<p class="muted">scenario hash <code>{html.escape(str(first.get("scenario_hash", "")))}'
-             f"</code>, seed {html.escape(str(first.get('seed')))}, written "
-             f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}</p>"]
+             f"</code>, seed {html.escape(str(first.get('seed')))}</p>"]
 
     validate = manifests.get("validate", {}).get("summary", {})
     columns, rows = comparison_rows(validate.get("comparison", {}))
@@ -183,15 +181,15 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
             rel = os.path.relpath(path, out_path.parent)
             parts.append(f"<tr><td>{html.escape(stage)}</td><td>{html.escape(label)}</td>"
                          f'<td style="text-align:left"><a href="{html.escape(rel)}"><code>'
-                         f"{html.escape(str(path))}</code></a></td></tr>")
+                         f"{html.escape(path.relative_to(run_dir).as_posix())}</code></a></td></tr>")
         parts.append("</tbody></table>")
 
     parts.append("<h2>Stages</h2>")
-    stage_rows = [[stage, m.get("wall_s", math.nan), m.get("finished", ""),
-                   "yes" if m.get("resumed") else "no", len(m.get("artifacts", {})),
-                   str(m.get("inputs_hash", ""))[:12]] for stage, m in manifests.items()]
-    parts.append(_table(["stage", "wall time (s)", "finished", "resumed", "files", "inputs hash"],
-                        stage_rows))
+    # No wall times or dates here (the manifests keep them): the same run gives the same page.
+    stage_rows = [[stage, "yes" if m.get("resumed") else "no", len(m.get("artifacts", {})),
+                   str(m.get("inputs_hash", ""))[:12], str(m.get("outputs_hash", ""))[:12]]
+                  for stage, m in manifests.items()]
+    parts.append(_table(["stage", "resumed", "files", "inputs hash", "outputs hash"], stage_rows))
     versions = first.get("versions", {})
     if versions:
         parts.append('<p class="muted">versions: ' + html.escape(

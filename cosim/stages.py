@@ -216,7 +216,9 @@ def _run_stage(stage: Stage, ctx: RunContext, forced: bool) -> StageResult:
     resuming = not forced and marker is not None and marker.get("inputs_hash") == inputs_hash
     if resuming:
         (directory / MANIFEST).unlink(missing_ok=True)
-        ctx.say(f"{stage.name}: resuming an interrupted run")
+        removed = _remove_temporaries(directory)
+        ctx.say(f"{stage.name}: resuming an interrupted run"
+                + (f" ({removed} stale temporary files removed)" if removed else ""))
     else:
         if directory.exists():
             shutil.rmtree(directory)
@@ -260,6 +262,17 @@ def _run_stage(stage: Stage, ctx: RunContext, forced: bool) -> StageResult:
     ctx.manifests[stage.name] = manifest
     ctx.say(f"{stage.name}: done in {wall:.1f} s")
     return StageResult(stage.name, "resumed" if resuming else "ran", directory, wall, manifest)
+
+
+def _remove_temporaries(directory: Path) -> int:
+    """Remove what a killed writer of this stage left (``atomic_path`` temporaries, ``*.tmp``);
+    the resumed run writes its own. Returns how many files went."""
+    removed = 0
+    for p in sorted(directory.rglob("*")):
+        if p.is_file() and (is_temporary(p) or p.name.endswith(".tmp")):
+            p.unlink(missing_ok=True)
+            removed += 1
+    return removed
 
 
 def _read_marker(directory: Path) -> dict | None:

@@ -68,10 +68,12 @@ def test_report_is_self_contained_and_names_every_artifact(run_dir):
     assert not re.search(r'(src|href)="(https?:)?//', page)
     for caption in ("Fig. 6", "Fig. 7", "Fig. 11", "coverage of the state space"):
         assert caption in page
-    # The artifacts table links each file relative to the page and shows where it is.
+    # The artifacts table links each file relative to the page and names it within the run
+    # folder; no absolute path, so that the same run elsewhere gives the same page.
     for rel in ("record/recording.npz", "imitator/imitator.onnx"):
         assert f'href="../{rel}"' in page
-        assert str(run_dir.resolve() / rel) in page
+        assert f"<code>{rel}</code>" in page
+    assert str(run_dir.resolve()) not in page
     assert "<td>relief</td><td>9</td>" in page
 
 

@@ -207,3 +207,46 @@ def test_a_killed_run_keeps_what_was_complete_and_resumes(tmp_path):
                          Stage("b", lambda ctx: {}, run_b)], RunContext(run_dir=run_dir))
     assert [s.status for s in result.stages.values()] == ["skipped", "resumed"]
     assert seen == {"checkpoint": "1", "resuming": True}
+
+
+KILLED_WRITER = """
+import os, signal, sys
+from pathlib import Path
+from cosim.artifacts import atomic_path, write_atomic
+from cosim.stages import RunContext, Stage, run_stages
+
+def run_b(ctx, d):
+    write_atomic(d / "checkpoint.txt", "1")
+    (d / "scratch.tmp").write_text("partial")
+    with atomic_path(d / "sub" / "weights.npz") as tmp:
+        tmp.write_bytes(b"half a file")
+        os.kill(os.getpid(), signal.SIGKILL)  # killed while writing: the temporary stays
+    return {}
+
+run_stages([Stage("b", lambda ctx: {}, run_b)], RunContext(run_dir=Path(sys.argv[1])))
+"""
+
+
+def test_a_resumed_stage_removes_the_temporaries_of_its_killed_run(tmp_path):
+    run_dir = tmp_path / "run"
+    child = subprocess.run([sys.executable, "-c", KILLED_WRITER, str(run_dir)], timeout=60)
+    assert child.returncode == -signal.SIGKILL
+    left = sorted(p.name for p in (run_dir / "b").rglob("*") if p.is_file())
+    assert "scratch.tmp" in left and any(n.startswith(".weights.npz.tmp-") for n in left)
+
+    said = []
+    seen = {}
+
+    def run_b(ctx, d):
+        seen["files"] = sorted(p.relative_to(d).as_posix() for p in d.rglob("*") if p.is_file())
+        write_atomic(d / "b.txt", "b")
+        return {}
+
+    result = run_stages([Stage("b", lambda ctx: {}, run_b, ("b.txt",))],
+                        RunContext(run_dir=run_dir, notify=said.append))
+    assert result.stages["b"].status == "resumed"
+    # The checkpoint (complete, written atomically) is kept for the resumed run; the temporaries
+    # are gone before it starts, and the manifest lists neither.
+    assert seen["files"] == [MARKER, "checkpoint.txt"]
+    assert "2 stale temporary files removed" in " ".join(said)
+    assert set(read_manifest(run_dir / "b")["artifacts"]) == {"b.txt", "checkpoint.txt"}

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import io
 import json
 import math
 import time
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions, write_atomic
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
@@ -144,7 +145,7 @@ class Controller(nn.Module):
             "cosim.ts": info.get("ts"),
             "cosim.structure": {**self.spec(), "layers": [self.n_x + self.n_ref, *self.hidden, self.n_u]},
             "cosim.metrics": {k: info.get(k) for k in ("best_epoch", "best_holdout_loss",
-                                                       "warm_start_error", "train_time_s")},
+                                                       "warm_start_error")},
             "cosim.scenario_hash": meta.get("scenario_hash", ""),
             "cosim.seed": info.get("seed"),
         }
@@ -244,8 +245,11 @@ def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 150
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    # Through a buffer: torch.save to a file names the archive's root folder after the file, and
+    # the temporary's random name would make the same tensors give other bytes.
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(path, buffer.getvalue())
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
@@ -504,13 +508,15 @@ def train_controller(
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
-        "train_time_s": train_time, "n_imitators": len(members), "local_radius": radii,
+        "n_imitators": len(members), "local_radius": radii,
         "versions": collect_versions(),
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
-                  "info": controller.info, "history": history}, path)
+                  "info": controller.info,
+                  "history": [{k: v for k, v in h.items() if k != "time_s"} for h in history]},
+                 path)
     ckpt_path.unlink(missing_ok=True)
     return ControllerResult(model=controller, path=path, history=history, best_epoch=best_epoch,
                             best_holdout_loss=best_loss, warm_start_error=warm_err,

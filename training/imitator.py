@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import io
 import json
 import math
 import time
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions, write_atomic
 from cosim.errors import DatasetError, TrainingError
 from cosim.training.initial_weights import (
     build_structured_start,
@@ -207,9 +208,17 @@ def _hash_state(model: nn.Module) -> str:
     return h.hexdigest()
 
 
+def _untimed(history: list[dict]) -> list[dict]:
+    """``history`` without its wall times, as checkpoints keep it (same seed, same bytes)."""
+    return [{k: v for k, v in rec.items() if k != "time_s"} for rec in history]
+
+
 def _save_atomic(obj: dict, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    # Through a buffer: torch.save to a file names the archive's root folder after the file, and
+    # the temporary's random name would make the same tensors give other bytes.
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(path, buffer.getvalue())
 
 
 def _load(path: Path) -> dict:
@@ -444,7 +453,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                           "input": list(pairs.input_names[n_state:]) if pairs.mode == "state"
                           else list(pairs.input_names[:n_input]),
                           "output": list(pairs.output_names)},
-                "meta": meta, "versions": collect_versions(), "history": history, **extra}
+                "meta": meta, "versions": collect_versions(), "history": _untimed(history), **extra}
 
     n, batch = len(s), max(1, min(config.batch_size, len(s)))
     bar = None
@@ -525,8 +534,11 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                "init": "given" if given is not None else "structured" if structured else "random",
                "initial_test_loss": initial_loss,
                "n_train": int(len(s)), "n_test": int(len(s_te))}
+    # The run time goes to the caller (and the stage manifest), not into the checkpoint: the same
+    # data and seed must give the same bytes.
+    saved = {k: v for k, v in metrics.items() if k != "train_time_s"}
     _save_atomic(record({"phase": "done", "stop_reason": stop_reason, "model": model.state_dict(),
-                         "epoch": len(history), "metrics": metrics}), final_path)
+                         "epoch": len(history), "metrics": saved}), final_path)
     ckpt_path.unlink(missing_ok=True)
     model = load_imitator(final_path)
     return ImitatorResult(model, final_path, metrics, history)
