@@ -26,6 +26,7 @@ __all__ = [
     "atomic_path",
     "write_atomic",
     "write_json",
+    "write_npz",
     "jsonable",
     "hash_file",
     "is_temporary",
@@ -95,6 +96,31 @@ def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2,
     """
     text = json.dumps(obj, indent=indent, sort_keys=sort_keys, default=str)
     return write_atomic(path, text + "\n")
+
+
+# Zip entries carry this date, not the time of writing: the same arrays give the same bytes.
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+def write_npz(path: str | os.PathLike, arrays: dict, *, compress: bool = False) -> Path:
+    """Write ``arrays`` (name -> array) as an ``.npz`` that ``np.load`` reads, atomically, with
+    fixed zip timestamps and entries in the given order, so that equal arrays give equal bytes
+    whatever numpy's own ``savez`` does with dates. Returns ``path``."""
+    import zipfile
+
+    import numpy as np  # lazy: the rest of this module is stdlib only
+
+    path = Path(path)
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with atomic_path(path) as tmp:
+        with zipfile.ZipFile(tmp, "w", compression=method, allowZip64=True) as zf:
+            for name, value in arrays.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+                info.compress_type = method
+                info.external_attr = 0o644 << 16
+                with zf.open(info, "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
+    return path
 
 
 def jsonable(obj: Any) -> Any:

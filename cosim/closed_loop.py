@@ -19,7 +19,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cosim.artifacts import atomic_path, jsonable, write_json
+from cosim.artifacts import atomic_path, jsonable, write_json, write_npz
 from cosim.errors import ExportError, ScenarioError
 from cosim.metrics import band_label, compute_metrics
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
@@ -371,8 +371,7 @@ def validate_closed_loop(
     for label, r in runs.items():
         arrays.update({f"{label}_x": r.x, f"{label}_y": r.y, f"{label}_u": r.u,
                        f"{label}_active": r.active})
-    with atomic_path(out_dir / "validation.npz") as tmp:
-        np.savez_compressed(tmp, **arrays)
+    write_npz(out_dir / "validation.npz", arrays, compress=True)
     if plot:
         plot_closed_loop(runs, out_dir / "closed_loop.png", index=0,
                          title=f"from {x_test[0].tolist()}: network vs LQR")

@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cosim.artifacts import atomic_path, collect_versions
+from cosim.artifacts import collect_versions, write_npz
 from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, category_counts,
                               find_thresholds, format_balance, name_category, plan_amplitudes,
                               plot_coverage)
@@ -417,10 +417,11 @@ def record_excitation(
     done = {index: (u, y) for res in results if res is not None for index, u, y in res[0]}
     kept = sorted(done)
     meta = {
-        "format": FORMAT, "reuse_key": key, "fmu": path, "fmu_sha256": model.sha256,
+        # the FMU by name and content only: no absolute path goes into the dataset
+        "format": FORMAT, "reuse_key": key, "fmu": Path(path).name, "fmu_sha256": model.sha256,
         "fmi_version": model.fmi_version, "interface": interface, "ts": plant.ts,
         "duration": excitation.duration, "seed": seed, "scenario_hash": scenario_hash,
-        "versions": collect_versions(), "plant": dataclasses.asdict(plant), "excitation": dataclasses.asdict(excitation),
+        "versions": collect_versions(), "plant": {**dataclasses.asdict(plant), "fmu": Path(plant.fmu).name}, "excitation": dataclasses.asdict(excitation),
         "limiters": [dataclasses.asdict(lim) for lim in plant.limiters], "selection": selection,
         "target_runs_per_category": None if excitation.amplitudes else excitation.runs_per_category,
         "planned_categories": [planned[i] for i in kept],
@@ -466,8 +467,7 @@ def save_recording(recording: Recording, path: str | Path) -> Path:
     for i, run in enumerate(recording.runs):
         for name in ("t", "u", "x", "y", "active"):
             arrays[f"run{i:05d}_{name}"] = np.asarray(getattr(run, name))
-    with atomic_path(path) as tmp:
-        np.savez(tmp, **arrays)
+    write_npz(path, arrays)
     return path
 
 

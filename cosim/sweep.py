@@ -28,7 +28,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from cosim.artifacts import atomic_path, collect_versions, jsonable, write_json
+from cosim.artifacts import atomic_path, collect_versions, jsonable, write_json, write_npz
 from cosim.cluster import ShippedFile, run_tasks
 from cosim.errors import ScenarioError
 from cosim.metrics import band_label
@@ -380,8 +380,7 @@ def run_sweep(
         for b in setup.bands:
             arrays[f"{label}_settling_{band_label(b).rstrip('%')}"] = result.settling(label, b)
         arrays[f"{label}_overshoot"] = result.values(label, "overshoot")
-    with atomic_path(out / "sweep.npz") as tmp:
-        np.savez_compressed(tmp, **arrays)
+    write_npz(out / "sweep.npz", arrays, compress=True)
     if plot:
         result.plot_path = plot_sweep(result, out / "sweep.png")
     return result

@@ -128,3 +128,26 @@ def test_write_atomic_replaces_whole_files_and_leaves_no_temporaries(tmp_path):
     write_atomic(target, b"{}")
     assert target.read_bytes() == b"{}"
     assert [p.name for p in target.parent.iterdir()] == ["f.json"]
+
+
+def test_write_npz_gives_the_same_bytes_for_the_same_arrays_at_any_time(tmp_path, monkeypatch):
+    import time
+    import zipfile
+
+    import numpy as np
+
+    from cosim.artifacts import write_npz
+
+    arrays = {"x": np.arange(6.0).reshape(2, 3), "meta": np.array('{"a": 1}')}
+    a = write_npz(tmp_path / "a.npz", arrays, compress=True)
+    # a later clock must not change the bytes: zip entries carry a fixed date
+    later = time.time() + 86400 * 400
+    monkeypatch.setattr(time, "time", lambda: later)
+    monkeypatch.setattr(time, "localtime", lambda *a: time.gmtime(later))
+    b = write_npz(tmp_path / "b.npz", arrays, compress=True)
+    assert a.read_bytes() == b.read_bytes()
+    assert {i.date_time for i in zipfile.ZipFile(a).infolist()} == {(1980, 1, 1, 0, 0, 0)}
+    with np.load(a) as z:
+        assert list(z.files) == ["x", "meta"]
+        np.testing.assert_array_equal(z["x"], arrays["x"])
+        assert str(z["meta"]) == '{"a": 1}'
