@@ -199,9 +199,16 @@ def design_lqr(a, b, ts: float, q, r) -> LQRDesign:
     q = np.atleast_2d(np.asarray(q, dtype=float))
     r = np.atleast_2d(np.asarray(r, dtype=float))
     n_x, n_u = b.shape
-    sysd = control.c2d(control.ss(a, b, np.eye(n_x), np.zeros((n_x, n_u))), ts, method="zoh")
-    ad, bd = np.asarray(sysd.A), np.asarray(sysd.B)
-    K, _, poles = control.dlqr(ad, bd, q, r)
+    try:
+        sysd = control.c2d(control.ss(a, b, np.eye(n_x), np.zeros((n_x, n_u))), ts, method="zoh")
+        ad, bd = np.asarray(sysd.A), np.asarray(sysd.B)
+        K, _, poles = control.dlqr(ad, bd, q, r)
+    except ValueError as err:  # numpy's LinAlgError included: no stabilizing solution
+        unstable = [complex(x) for x in np.linalg.eigvals(a) if x.real >= 0]
+        raise ScenarioError(f"no LQR for this linear model ({err}); its modes with Re >= 0: "
+                            f"{', '.join(f'{x.real:g}{x.imag:+g}j' for x in unstable) or 'none'} "
+                            "must be reachable from the inputs (stabilizable)",
+                            "baseline.linear_model") from None
     return LQRDesign(K=np.asarray(K), a=a, b=b, ad=ad, bd=bd, q=q, r=r, ts=float(ts),
                      poles=np.asarray(poles))
 

@@ -252,7 +252,8 @@ def _cmd_sweep(args) -> int:
                          "first, or give --controller")
     gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version))
     cfg = scenario.sweep
-    with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers) as client:
+    with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers,
+                       key="--scheduler" if args.scheduler else "sweep.scheduler") as client:
         result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
                            progress=not args.no_progress)
     print(format_sweep(result.summary))
@@ -309,7 +310,9 @@ def _cmd_adapt(args) -> int:
     with contextlib.ExitStack() as stack:
         client = None
         if scheduler or args.workers:
-            client = stack.enter_context(make_executor(scheduler, args.workers or cfg.workers))
+            client = stack.enter_context(make_executor(
+                scheduler, args.workers or cfg.workers,
+                key="--scheduler" if args.scheduler else "sweep.scheduler"))
         result = adapt_plant(scenario, overrides, imitator_epochs=args.imitator_epochs,
                              controller_epochs=args.controller_epochs, client=client,
                              progress=not args.no_progress)
@@ -371,7 +374,16 @@ def main(argv: list[str] | None = None) -> int:
             warnings.showwarning = _show_warning
             return int(args.handler(args))
     except CosimError as err:
-        print(f"cosim: error: {err}", file=sys.stderr)
+        print(f"cosim: error: {_one_line(_with_file(err, args))}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        # A file or folder the user named (or the run folder) that cannot be read or written.
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"cosim: error: {where}{err.strerror or err}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("cosim: error: out of memory; make the run smaller (cosim check estimates it)",
+              file=sys.stderr)
         return 2
     except BrokenPipeError:
         # The reader went away (`cosim fmus info X | head`): stop quietly, as other tools do.
@@ -381,6 +393,33 @@ def main(argv: list[str] | None = None) -> int:
         print("cosim: interrupted. Nothing complete is lost: run the same command again to resume "
               "where it stopped.", file=sys.stderr)
         return 130
+    except Exception as err:  # noqa: BLE001 - the last line of defence: one line, not a traceback
+        if os.environ.get("COSIM_DEBUG"):
+            raise
+        print(f"cosim: internal error: {_one_line(f'{type(err).__name__}: {err}')} (a bug in "
+              "cosim: please report it; COSIM_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 3
+
+
+def _with_file(err, args: argparse.Namespace):
+    """A ``ScenarioError`` raised without its file (deep in a stage, or in a worker) gets the
+    scenario file of the command; a key of the command line (``--scheduler``) is not the file's."""
+    from cosim.errors import ScenarioError
+
+    scenario = getattr(args, "scenario", None)
+    if (isinstance(err, ScenarioError) and err.path is None and scenario
+            and not (err.key or "").startswith("--")):
+        return ScenarioError(err.reason, key=err.key, path=scenario)
+    return err
+
+
+def _one_line(err) -> str:
+    """The message of ``err`` on one line: an FMU's log (several lines) shortened to its last
+    messages after the error itself."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if len(lines) > 1 and lines[1] == "FMU log:":
+        return f"{lines[0]}; FMU log: {' / '.join(lines[2:][-3:])}"
+    return " ".join(lines)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from cosim.errors import CosimError, ScenarioError
 
 __all__ = [
     "ShippedFile",
+    "parse_scheduler_address",
     "make_executor",
     "worker_cache_dir",
     "ship_fmu",
@@ -34,16 +35,48 @@ __all__ = [
 ]
 
 
+_PROTOCOLS = ("tcp", "tls", "ucx", "ws", "wss", "inproc")
+
+
+def parse_scheduler_address(address: str, key: str = "sweep.scheduler") -> str:
+    """``address`` as Dask takes it (``tcp://host:port``; a bare ``host:port`` gets ``tcp://``);
+    ``ScenarioError`` naming ``key`` when it is not one (no port, a port out of range, spaces,
+    an unknown protocol). Only the form is checked here: reaching it is ``make_executor``'s."""
+    text = address.strip()
+    protocol, sep, rest = text.partition("://")
+    if not sep:
+        protocol, rest = "tcp", text
+    if protocol not in _PROTOCOLS:
+        raise ScenarioError(f"{address!r} is not a Dask scheduler address: unknown protocol "
+                            f"{protocol!r} (one of {', '.join(_PROTOCOLS)}); e.g. tcp://host:8786", key)
+    if protocol == "inproc":
+        return text
+    host, colon, port = rest.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    bad = (not colon or not host or not port.isdigit() or not 0 < int(port) < 65536
+           or any(ch.isspace() or ch in "/?#@" for ch in host))
+    if bad:
+        raise ScenarioError(f"{address!r} is not a Dask scheduler address: expected "
+                            "tcp://HOST:PORT with a port in 1-65535, e.g. tcp://127.0.0.1:8786", key)
+    return f"{protocol}://{rest}"
+
+
 @contextlib.contextmanager
-def make_executor(scheduler: str = "", workers: int = 2, *, timeout: float = 30.0) -> Iterator[Any]:
+def make_executor(scheduler: str = "", workers: int = 2, *, timeout: float = 5.0,
+                  key: str = "sweep.scheduler") -> Iterator[Any]:
     """A ``distributed.Client``: connected to ``scheduler`` (``"tcp://host:port"``) or, when empty,
     to a ``LocalCluster`` of ``workers`` processes with one thread each, closed on exit.
 
     ``client.get_executor(retries=..., pure=False)`` is a ``concurrent.futures.Executor`` that
     ``record_excitation(executor=...)`` accepts (ship the FMU first with :func:`ship_fmu` when the
     workers do not share this disk). The workers must have cosim installed. Raises
-    ``CosimError`` when the scheduler cannot be reached.
+    ``ScenarioError`` naming ``key`` for a malformed address, ``CosimError`` when the scheduler
+    cannot be reached within ``timeout`` s (a refused connection fails then, not after Dask's
+    default 30 s).
     """
+    if scheduler:
+        scheduler = parse_scheduler_address(scheduler, key)
     from distributed import Client, LocalCluster
 
     cluster = None

@@ -38,6 +38,10 @@ class ScenarioError(CosimError):
             where += f"[{key}] "
         super().__init__(where + message)
 
+    def __reduce__(self):
+        # Raised in a worker process, it must arrive with its key and file, not as bare text.
+        return (type(self), (self.reason, self.key, self.path))
+
 
 class FMUError(CosimError):
     """An FMU call failed.
@@ -63,9 +67,13 @@ class FMUError(CosimError):
             text = f"{function} returned {status or 'an error'}: {message}"
         if fmu:
             text = f"{fmu}: {text}"
+        self.message = message
         if log:
             text += "\nFMU log:\n" + log.rstrip()
         super().__init__(text)
+
+    def __reduce__(self):
+        return (type(self), (self.message, self.function, self.status, self.log, self.fmu))
 
 
 class BuildError(CosimError):

@@ -76,6 +76,8 @@ class FMUVariable:
     start: float | None = None
     nominal: float | None = None
     description: str = ""
+    min: float | None = None
+    max: float | None = None
 
 
 @dataclass(frozen=True)
@@ -134,6 +136,8 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
             start=_float_or_none(v.start),
             nominal=_float_or_none(v.nominal),
             description=v.description or "",
+            min=_float_or_none(v.min if v.min is not None else getattr(v.declaredType, "min", None)),
+            max=_float_or_none(v.max if v.max is not None else getattr(v.declaredType, "max", None)),
         )
     interfaces = tuple(
         name for name, element in (("cs", md.coSimulation), ("me", md.modelExchange)) if element

@@ -334,7 +334,13 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
                             "controller.mode", scenario.path or None)
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
-    return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+    try:
+        return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+    except ScenarioError as err:
+        # raised deep in a stage (or in a worker): the file it is about is this scenario's
+        if err.path is None and scenario.path:
+            raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None
+        raise
 
 
 def _stage_function(name: str) -> Callable[..., StageResult]:

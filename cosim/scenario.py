@@ -34,7 +34,10 @@ __all__ = [
     "load_scenario",
     "parse_scenario",
     "check_scenario",
+    "estimate_plan",
     "section_hash",
+    "RANGES",
+    "MEMORY_BOUND",
 ]
 
 
@@ -266,6 +269,92 @@ _CHOICES = {
 }
 _SIGNALS = ("sine", "meander")
 
+# The physical range of every numeric key: (low, high, low included, high included), None for no
+# bound; a list key ("x[]") bounds each item, a table key ("x.*") each value. Units as the schema
+# docstrings give them. Cross-field bounds (step_size <= ts, frequencies below the Nyquist limit
+# 1 / (2 ts), min below max, offsets inside the actuator limits) are in _check.
+RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
+    "seed": (0, 2**32 - 1, True, True),
+    "plant.ts": (0.0, 3600.0, False, True),
+    "plant.step_size": (0.0, None, True, False),
+    "excitation.frequencies[]": (0.0, None, False, False),
+    "excitation.amplitudes[]": (0.0, None, False, False),
+    "excitation.duration": (0.0, 1e6, False, True),
+    "excitation.runs_per_category": (1, 100_000, True, True),
+    "excitation.workers": (1, 1024, True, True),
+    "excitation.test_fraction": (0.0, 1.0, False, False),
+    "imitator.hidden[]": (1, 100_000, True, True),
+    "imitator.linear": (0, 100_000, True, True),
+    "imitator.epochs": (1, 10_000_000, True, True),
+    "imitator.batch_size": (1, None, True, False),
+    "imitator.learning_rate": (0.0, 10.0, False, True),
+    "imitator.target_loss": (0.0, None, True, False),
+    "imitator.patience": (1, None, True, False),
+    "imitator.search_steps": (0, 100, True, True),
+    "imitator.search_target": (0.0, 1.0, False, True),
+    "controller.hidden[]": (1, 100_000, True, True),
+    "controller.effort_weight": (0.0, None, True, False),
+    "controller.horizon": (0.0, 1e6, False, True),
+    "controller.n_train": (1, 10_000_000, True, True),
+    "controller.n_holdout": (1, 10_000_000, True, True),
+    "controller.epochs": (1, 10_000_000, True, True),
+    "controller.batch_size": (1, None, True, False),
+    "controller.learning_rate": (0.0, 10.0, False, True),
+    "controller.terminal_weight": (0.0, None, True, False),
+    "controller.grad_clip": (0.0, None, True, False),
+    "controller.model_spread": (0.0, 1.0, True, False),
+    "controller.soft_band": (0.0, None, True, False),
+    "controller.local_radius": (0.0, 1.0, True, False),
+    "baseline.q[]": (0.0, None, True, False),
+    "baseline.r[]": (0.0, None, False, False),
+    "baseline.state_max[]": (0.0, None, False, False),
+    "baseline.input_max[]": (0.0, None, False, False),
+    "validation.duration": (0.0, 1e6, False, True),
+    "validation.bands[]": (0.0, 1.0, False, False),
+    "validation.n_random": (0, 10_000_000, True, True),
+    "sweep.n_variations": (1, 100_000_000, True, True),
+    "sweep.spread_percent.*": (0.0, 100.0, True, False),
+    "sweep.duration": (0.0, 1e6, True, True),
+    "sweep.workers": (1, 1024, True, True),
+    "sweep.chunk_size": (1, 1_000_000, True, True),
+    "sweep.retries": (0, 100, True, True),
+}
+# What one scenario may ask of memory (bytes): the largest array set of any stage, estimated
+# by ``estimate_plan``; beyond it check refuses rather than let a stage exhaust the machine.
+MEMORY_BOUND = 4 * 2**30
+
+
+def _range_text(bounds: tuple) -> str:
+    low, high, low_in, high_in = bounds
+    left = ("[" if low_in else "(") + ("-inf" if low is None else f"{low:g}")
+    right = ("inf" if high is None else f"{high:g}") + ("]" if high_in else ")")
+    return f"{left}, {right}"
+
+
+def _in_range(value: float, bounds: tuple) -> bool:
+    low, high, low_in, high_in = bounds
+    if low is not None and (value < low or (value == low and not low_in)):
+        return False
+    return not (high is not None and (value > high or (value == high and not high_in)))
+
+
+def _check_range(path: str, value: Any) -> None:
+    """Raise ``ScenarioError`` when ``value`` at ``path`` (or an item of it) leaves RANGES."""
+    if isinstance(value, tuple):
+        bounds = RANGES.get(f"{path}[]")
+        items = [(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    elif isinstance(value, dict):
+        bounds = RANGES.get(f"{path}.*")
+        items = [(f"{path}.{k}", v) for k, v in value.items()]
+    else:
+        bounds = RANGES.get(path)
+        items = [(path, value)]
+    if bounds is None:
+        return
+    for key, v in items:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and not _in_range(v, bounds):
+            raise ScenarioError(f"{v!r} is outside its range {_range_text(bounds)}", key)
+
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
@@ -332,6 +421,7 @@ def _build(cls: type, table: dict, prefix: str) -> Any:
         path = f"{prefix}.{name}" if prefix else name
         if name in table:
             kwargs[name] = _convert(table[name], hints[name], path)
+            _check_range(path, kwargs[name])
             choices = _CHOICES.get(path)
             if choices is not None and kwargs[name] not in choices:
                 raise ScenarioError(
@@ -344,6 +434,9 @@ def _build(cls: type, table: dict, prefix: str) -> Any:
 
 def _check(s: Scenario) -> None:
     """Cross-field checks that the types alone do not catch."""
+    if not s.name.strip() or s.name in (".", "..") or "/" in s.name or "\\" in s.name:
+        raise ScenarioError(f"{s.name!r} is not a folder name (the run folder is output/name)",
+                            "name")
     p = s.plant
     n_x, n_u = len(p.states), len(p.inputs)
     if n_x == 0:
@@ -408,6 +501,105 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("must be positive", "validation.duration")
     if s.controller.horizon <= 0:
         raise ScenarioError("must be positive", "controller.horizon")
+    _check_meaning(s)
+
+
+def _check_meaning(s: Scenario) -> None:
+    """What the values mean together: excitation the sample time can represent and the actuator
+    can deliver, durations of at least one sample, boxes with min below max, initial states inside
+    the limiters, complete sweep ranges."""
+    p, e, c, v, w = s.plant, s.excitation, s.controller, s.validation, s.sweep
+    nyquist = 0.5 / p.ts
+    if not e.signals:
+        raise ScenarioError("no signals: give 'sine' and/or 'meander'", "excitation.signals")
+    if not e.frequencies:
+        raise ScenarioError("no frequencies to excite", "excitation.frequencies")
+    for i, f in enumerate(e.frequencies):
+        if f >= nyquist:
+            raise ScenarioError(f"{f:g} Hz is not below the Nyquist limit 1/(2 ts) = {nyquist:g} Hz "
+                                f"of ts = {p.ts:g} s: the samples cannot represent it",
+                                f"excitation.frequencies[{i}]")
+    for key, value in (("excitation.duration", e.duration), ("validation.duration", v.duration),
+                       ("controller.horizon", c.horizon)):
+        if value < 2 * p.ts:
+            raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s", key)
+    if 0 < w.duration < 2 * p.ts:
+        raise ScenarioError(f"{w.duration:g} s is shorter than two samples of ts = {p.ts:g} s "
+                            "(0 takes validation.duration)", "sweep.duration")
+    if not e.offsets:
+        raise ScenarioError("at least one offset is needed (0 for none)", "excitation.offsets")
+    for j, name in enumerate(p.inputs):
+        lo, hi = p.input_min[j], p.input_max[j]
+        for i, off in enumerate(e.offsets):
+            if not lo < off < hi:
+                raise ScenarioError(f"offset {off:g} leaves no room inside the actuator limits "
+                                    f"[{lo:g}, {hi:g}] of {name}", f"excitation.offsets[{i}]")
+            for k, a in enumerate(e.amplitudes):
+                if off - a < lo - 1e-12 or off + a > hi + 1e-12:
+                    raise ScenarioError(f"amplitude {a:g} about offset {off:g} leaves the actuator "
+                                        f"limits [{lo:g}, {hi:g}] of {name}",
+                                        f"excitation.amplitudes[{k}]")
+    for low_key, high_key, low, high in (
+            ("controller.initial_min", "controller.initial_max", c.initial_min, c.initial_max),
+            ("validation.random_min", "validation.random_max", v.random_min, v.random_max)):
+        if bool(low) != bool(high):
+            raise ScenarioError(f"give both {low_key} and {high_key}, or neither",
+                                high_key if low else low_key)
+        for i, (lo, hi) in enumerate(zip(low, high)):
+            if lo > hi:
+                raise ScenarioError(f"{hi:g} is below {low_key}[{i}] = {lo:g}", f"{high_key}[{i}]")
+    if c.reference_min > c.reference_max:
+        raise ScenarioError(f"reference_min {c.reference_min:g} is above reference_max "
+                            f"{c.reference_max:g}", "controller.reference_max")
+    boxes = [("validation.initial_state", v.initial_state), ("controller.initial_min", c.initial_min),
+             ("controller.initial_max", c.initial_max), ("validation.random_min", v.random_min),
+             ("validation.random_max", v.random_max)]
+    for lim in p.limiters:
+        i = p.states.index(lim.variable)
+        for key, vec in boxes:
+            if vec and not lim.lower <= vec[i] <= lim.upper:
+                raise ScenarioError(f"{vec[i]:g} is outside the limiter '{lim.name}' "
+                                    f"[{lim.lower:g}, {lim.upper:g}] of {lim.variable}: the plant "
+                                    "cannot be in that state", f"{key}[{i}]")
+    for name in sorted(set(w.range_min) | set(w.range_max)):
+        if name not in w.range_min or name not in w.range_max:
+            missing = "range_min" if name not in w.range_min else "range_max"
+            raise ScenarioError(f"{name!r} needs both range_min and range_max",
+                                f"sweep.{missing}.{name}")
+        if not w.range_min[name] < w.range_max[name]:
+            raise ScenarioError(f"range_min {w.range_min[name]:g} is not below range_max "
+                                f"{w.range_max[name]:g}", f"sweep.range_max.{name}")
+    if w.scheduler:
+        from cosim.cluster import parse_scheduler_address  # stdlib only
+
+        parse_scheduler_address(w.scheduler, "sweep.scheduler")
+
+
+def estimate_plan(s: Scenario) -> dict[str, tuple[int, str]]:
+    """Bytes each part of the run plan holds in memory at its peak, with the key that sizes it
+    most: ``{"record": (bytes, key), "controller": ..., "validate": ..., "sweep": ...}``.
+
+    Rough upper estimates (float64 everywhere, the copies the stages make counted): the dataset
+    and its training pairs, the controller's BPTT graph of one batch (every layer's activations
+    at every step of the horizon), the closed-loop trajectories of validation, the per-variation
+    results of a sweep."""
+    p, e, c, v, w = s.plant, s.excitation, s.controller, s.validation, s.sweep
+    n_x, n_u, n_y, n_lim = len(p.states), len(p.inputs), len(p.outputs), len(p.limiters)
+    categories = n_lim + 2 if n_lim > 1 else n_lim + 1
+    per_group = len(e.signals) * len(e.frequencies) * len(e.offsets) * n_u
+    runs = per_group * len(e.amplitudes) if e.amplitudes else e.runs_per_category * max(categories, 1)
+    samples = int(e.duration / p.ts) + 1
+    # run arrays (t, u, x, y, activity) plus the pairs (inputs, targets) and their tensors
+    record = runs * samples * (1 + n_u + n_x + n_y + n_lim + 3 * (2 * n_x + n_u)) * 8
+    steps = int(c.horizon / p.ts) + 1
+    width = n_x + n_u + sum(c.hidden) + 4 * (n_x + n_u) + sum(s.imitator.hidden) + s.imitator.linear
+    controller = (c.batch_size + c.n_holdout) * steps * width * 8 * 3
+    validate = (1 + v.n_random) * 2 * (int(v.duration / p.ts) + 1) * (1 + n_x + n_u + n_y) * 8
+    duration = w.duration or v.duration
+    sweep = w.n_variations * 4096 + w.chunk_size * 2 * (int(duration / p.ts) + 1) * (n_x + n_u) * 8
+    key_record = "excitation.amplitudes" if e.amplitudes else "excitation.runs_per_category"
+    return {"record": (record, key_record), "controller": (controller, "controller.batch_size"),
+            "validate": (validate, "validation.n_random"), "sweep": (sweep, "sweep.n_variations")}
 
 
 def section_hash(obj: Any) -> str:
@@ -448,10 +640,23 @@ def parse_scenario(table: dict, path: str | Path = "", base_dir: str | Path | No
 def load_scenario(path: str | Path) -> Scenario:
     """Read and check a scenario TOML file."""
     path = Path(path)
+    if path.is_dir():
+        raise ScenarioError("is a folder, not a scenario file", path=str(path))
     if not path.is_file():
         raise ScenarioError(f"scenario file not found: {path}")
     try:
-        table = tomllib.loads(path.read_text())
+        data = path.read_bytes()
+    except OSError as err:
+        raise ScenarioError(f"cannot read the scenario file: {err.strerror or err}",
+                            path=str(path)) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise ScenarioError(f"not UTF-8 text (byte 0x{data[err.start]:02x} on line {line}); TOML "
+                            "files are UTF-8", path=str(path)) from None
+    try:
+        table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"not valid TOML: {err}", path=str(path)) from None
     return parse_scenario(table, path=str(path))
@@ -497,6 +702,11 @@ def check_scenario(scenario: Scenario) -> Any:
             except ScenarioError as err:
                 raise ScenarioError(err.reason, key=key) from None
             _check_causality(variables, causality, [key])
+        _check_declared_ranges(scenario, model)
+        _check_binary(scenario, model)
+        _check_output(scenario)
+        _check_memory(scenario)
+        _check_linear_model(scenario, model)
     except ScenarioError as err:
         if scenario.path and err.path is None:
             raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None
@@ -511,3 +721,109 @@ def _check_causality(variables: list, causality: str, keys: list[str]) -> None:
         if var.causality != causality:
             raise ScenarioError(f"variable {var.name!r} has causality {var.causality!r}, "
                                 f"expected {causality!r}", key)
+
+
+def _check_declared_ranges(scenario: Scenario, model: Any) -> None:
+    """Actuator limits and parameter overrides inside the FMU's declared min/max: the plant FMUs
+    refuse an input beyond them, so a run would fail at its first step."""
+    p = scenario.plant
+    for j, name in enumerate(p.inputs):
+        var = model.variables[name]
+        if var.min is not None and p.input_min[j] < var.min:
+            raise ScenarioError(f"{p.input_min[j]:g} is below the declared min {var.min:g} of the "
+                                f"FMU input {name!r}", f"plant.input_min[{j}]")
+        if var.max is not None and p.input_max[j] > var.max:
+            raise ScenarioError(f"{p.input_max[j]:g} is above the declared max {var.max:g} of the "
+                                f"FMU input {name!r}", f"plant.input_max[{j}]")
+    overrides = {f"plant.parameters.{k}": (k, x) for k, x in p.parameters.items()}
+    overrides.update({f"sweep.range_min.{k}": (k, x) for k, x in scenario.sweep.range_min.items()})
+    overrides.update({f"sweep.range_max.{k}": (k, x) for k, x in scenario.sweep.range_max.items()})
+    for key, (name, value) in overrides.items():
+        var = model.variables.get(name)
+        if var is None:
+            continue
+        if (var.min is not None and value < var.min) or (var.max is not None and value > var.max):
+            raise ScenarioError(f"{value:g} is outside the declared range [{var.min}, {var.max}] "
+                                f"of the FMU parameter {name!r}", key)
+
+
+def _platform_folder(fmi_version: int) -> tuple[str, str]:
+    import sys
+
+    from fmpy import platform, platform_tuple
+
+    ext = ".dll" if sys.platform == "win32" else ".dylib" if sys.platform == "darwin" else ".so"
+    return (platform_tuple if fmi_version == 3 else platform), ext
+
+
+def _check_binary(scenario: Scenario, model: Any) -> None:
+    """The FMU has a binary for this platform for every interface the scenario uses (a vendor FMU
+    often ships Windows binaries only); otherwise one line here, not a worker's traceback."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(model.path) as zf:
+            names = set(zf.namelist())
+    except (OSError, zipfile.BadZipFile) as err:
+        raise ScenarioError(f"{model.path.name} is not a readable FMU (zip): {err}", "plant.fmu") from None
+    used = {scenario.plant.interface, scenario.excitation.interface or scenario.plant.interface}
+    if scenario.baseline.linear_model == "linearize":
+        used.add("me")
+    folder, ext = _platform_folder(model.fmi_version)
+    for interface in sorted(used):
+        if interface not in model.interfaces:
+            key = "baseline.linear_model" if interface == "me" and interface not in (
+                scenario.plant.interface, scenario.excitation.interface) else "plant.interface"
+            raise ScenarioError(f"the FMU has no {interface!r} interface (it has "
+                                f"{', '.join(model.interfaces)})"
+                                + ("; linearizing needs Model Exchange: give linear_model = "
+                                   "'given' with a and b" if key.startswith("baseline") else ""), key)
+        identifier = model.model_identifier_cs if interface == "cs" else model.model_identifier_me
+        binary = f"binaries/{folder}/{identifier}{ext}"
+        if binary not in names:
+            present = sorted({n.split("/")[1] for n in names
+                              if n.startswith("binaries/") and n.count("/") >= 2 and n.split("/")[1]})
+            sources = any(n.startswith("sources/") and n.endswith(".c") for n in names)
+            raise ScenarioError(
+                f"{model.path.name} has no binary for this platform ({binary}); it has "
+                + (f"binaries for {', '.join(present)}" if present else "no binaries")
+                + ("; it ships C sources: compile them into the FMU for this platform (e.g. with "
+                   "FMPy's build_platform_binary) and point plant.fmu at it" if sources else ""),
+                "plant.fmu")
+
+
+def _check_output(scenario: Scenario) -> None:
+    """The run folder can be made and written: not under a file, not on a read-only place."""
+    import tempfile
+
+    run_dir = scenario.run_dir
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ScenarioError(f"the run folder {run_dir} is a file, not a folder", "output")
+    existing = run_dir
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ScenarioError(f"cannot make the run folder {run_dir}: {existing} is a file",
+                            "output")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as err:
+        raise ScenarioError(f"cannot write into {existing} (for the run folder {run_dir}): "
+                            f"{err.strerror or err}", "output") from None
+
+
+def _check_memory(scenario: Scenario) -> None:
+    for part, (size, key) in estimate_plan(scenario).items():
+        if size > MEMORY_BOUND:
+            raise ScenarioError(f"the {part} stage would hold about {size / 2**30:.1f} GiB in "
+                                f"memory, above the bound of {MEMORY_BOUND / 2**30:.0f} GiB "
+                                "(cosim.scenario.MEMORY_BOUND): make the run smaller", key)
+
+
+def _check_linear_model(scenario: Scenario, model: Any) -> None:
+    """Design the LQR baseline now (it takes milliseconds): a linear model that cannot be
+    stabilized, or Bryson weights without maxima, fail here and not after training."""
+    from cosim.baseline import design_baseline
+
+    design_baseline(scenario.plant, scenario.baseline, scenario.validation, fmu_path=model.path)
