@@ -255,9 +255,14 @@ def _cmd_sweep(args) -> int:
     with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers,
                        key="--scheduler" if args.scheduler else "sweep.scheduler") as client:
         result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
-                           progress=not args.no_progress)
+                           progress=not args.no_progress, notify=_say)
     print(format_sweep(result.summary))
     print(f"{result.runs_per_s:.1f} closed-loop runs/s; sweep: {result.json_path}")
+    if result.lost_workers:
+        kept = "all results kept" if not result.failures else "see the failed tasks below"
+        print(f"cosim: {len(result.lost_workers)} Dask worker(s) lost during the sweep; chunks "
+              f"{', '.join(map(str, result.retried_chunks)) or 'none'} ran again elsewhere, {kept}",
+              file=sys.stderr)
     for f in result.failures:
         print(f"cosim: task {f['chunk']} (variations {f['rows'][0]}-{f['rows'][-1]}) failed after "
               f"{f['attempts']} attempts: {f['error']}", file=sys.stderr)

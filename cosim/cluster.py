@@ -164,11 +164,20 @@ def _describe(err: BaseException) -> str:
 
 def run_tasks(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=None, executor=None,
               retries: int = 0, weights: Sequence[int] | None = None, progress: bool = False,
-              desc: str = "tasks", unit: str = "task") -> tuple[list, list[dict]]:
-    """``fn(*shared, task)`` for every task, on ``client`` (a ``distributed.Client``: ``shared``
-    scattered once to every worker, each task retried ``retries`` times by Dask), on
-    ``executor`` (any ``concurrent.futures.Executor``; a failed task is resubmitted) or, with
-    neither, here in order.
+              desc: str = "tasks", unit: str = "task", report: dict | None = None,
+              notify: Callable[[str], None] | None = None,
+              lost_after: float = 20.0) -> tuple[list, list[dict]]:
+    """``fn(*shared, task)`` for every task, on ``client`` (a ``distributed.Client``; each task
+    retried ``retries`` times by Dask), on ``executor`` (any ``concurrent.futures.Executor``; a
+    failed task is resubmitted) or, with neither, here in order.
+
+    On a client, ``shared`` travels inside every task rather than scattered once: scattered data
+    lives on the workers that hold it and dies with them, and losing the only holder used to
+    abort the whole run. A worker that is lost is reported through ``notify`` (one line each,
+    with the tasks it was running, which Dask runs again elsewhere) and in ``report``
+    (``lost_workers``: address and tasks; ``retried``: task indices). When the cluster has had
+    no worker for ``lost_after`` s, or the scheduler is gone, the tasks not finished are given up
+    as failures and ``report["cluster_lost"]`` says why; the finished results are returned.
 
     Returns (results in task order, None for a task that failed for good; failures, one dict per
     such task: ``task`` index, ``attempts``, ``error`` message). ``weights`` (per task) advance
@@ -179,28 +188,18 @@ def run_tasks(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=No
     weights = list(weights) if weights is not None else [1] * len(tasks)
     results: list = [None] * len(tasks)
     failures: list[dict] = []
+    report = report if report is not None else {}
+    report.update(lost_workers=[], retried=[], cluster_lost=None)
     bar = tqdm(total=sum(weights), desc=desc, unit=unit, disable=not progress, leave=False)
 
-    def failed(i: int, attempts: int, err: BaseException) -> None:
-        failures.append({"task": i, "attempts": attempts, "error": _describe(err)})
+    def failed(i: int, attempts: int, err: BaseException | str) -> None:
+        failures.append({"task": i, "attempts": attempts,
+                         "error": err if isinstance(err, str) else _describe(err)})
 
     try:
         if client is not None:
-            from distributed import as_completed
-
-            scattered = client.scatter(list(shared), broadcast=True, hash=False) if shared else []
-            tag = os.urandom(4).hex()
-            futures = {client.submit(fn, *scattered, task, retries=retries, pure=False,
-                                     key=f"cosim-{fn.__name__}-{tag}-{i}"): i
-                       for i, task in enumerate(tasks)}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                if fut.status == "error":
-                    failed(i, retries + 1, fut.exception())
-                else:
-                    results[i] = fut.result()
-                bar.update(weights[i])
-                fut.release()
+            _run_on_client(client, fn, tasks, shared, retries, results, failed, report,
+                           notify, lost_after, lambda i: bar.update(weights[i]))
         elif executor is not None:
             import concurrent.futures as cf
 
@@ -233,3 +232,85 @@ def run_tasks(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=No
     finally:
         bar.close()
     return results, sorted(failures, key=lambda f: f["task"])
+
+
+def _say(notify, message: str) -> None:
+    if notify is not None:
+        notify(message)
+
+
+def _run_on_client(client, fn, tasks, shared, retries, results, failed, report, notify,
+                   lost_after, advance) -> None:
+    """The client branch of ``run_tasks``: submit, collect as they finish, watch the workers."""
+    import time
+
+    from distributed import wait
+
+    tag = os.urandom(4).hex()
+    prefix = f"cosim-{fn.__name__}-{tag}-"
+    futures = {client.submit(fn, *shared, task, retries=retries, pure=False,
+                             key=f"{prefix}{i}"): i for i, task in enumerate(tasks)}
+    pending = set(futures)
+    seen_events: set = set()
+    started = time.time()
+    empty_since = None
+    try:
+        while pending:
+            try:
+                done, _ = wait(list(pending), timeout=0.5, return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                done = set()
+            for fut in done:
+                i = futures[fut]
+                pending.discard(fut)
+                if fut.status == "error":
+                    failed(i, retries + 1, fut.exception())
+                elif fut.status == "cancelled":
+                    failed(i, 1, "cancelled (its worker or the scheduler was lost)")
+                else:
+                    results[i] = fut.result()
+                advance(i)
+                fut.release()
+            if not pending:
+                break
+            _note_lost_workers(client, prefix, started, seen_events, report, notify)
+            workers = client.scheduler_info(n_workers=-1).get("workers", {})
+            if workers:
+                empty_since = None
+            elif empty_since is None:
+                empty_since = time.monotonic()
+            elif time.monotonic() - empty_since > lost_after:
+                report["cluster_lost"] = f"no Dask worker left for {lost_after:g} s"
+                break
+        # a worker lost just before the last task finished is still reported
+        _note_lost_workers(client, prefix, started, seen_events, report, notify)
+    except (OSError, TimeoutError) as err:  # the scheduler itself is gone (CommClosedError is an OSError)
+        report["cluster_lost"] = f"the Dask scheduler was lost ({_describe(err)})"
+    if pending:
+        for fut in pending:
+            failed(futures[fut], 1, f"not finished: {report['cluster_lost']}")
+        try:
+            client.cancel(list(pending))
+        except Exception:  # noqa: BLE001 - the cluster is gone; nothing to cancel there
+            pass
+        _say(notify, f"{report['cluster_lost']}: {len(pending)} of {len(futures)} tasks not "
+                     "finished; the finished ones are kept")
+
+
+def _note_lost_workers(client, prefix, started, seen, report, notify) -> None:
+    """Report each worker the scheduler removed since ``started``, with our tasks it was running."""
+    events = client.get_events("all")
+    for stamp, msg in events:
+        if not isinstance(msg, dict) or msg.get("action") != "remove-worker" or stamp < started:
+            continue
+        ident = (stamp, msg.get("worker"))
+        if ident in seen:
+            continue
+        seen.add(ident)
+        keys = [str(k) for k in msg.get("processing-tasks", ())]
+        mine = sorted(int(k[len(prefix):]) for k in keys if k.startswith(prefix))
+        report["lost_workers"].append({"worker": msg.get("worker"), "tasks": mine})
+        report["retried"] = sorted(set(report["retried"]) | set(mine))
+        _say(notify, f"lost Dask worker {msg.get('worker')}"
+                     + (f"; its tasks {', '.join(map(str, mine))} run again on the others"
+                        if mine else " (it was running none of our tasks)"))

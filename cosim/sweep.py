@@ -6,10 +6,13 @@ run in chunks, one Dask task per chunk (``cosim.cluster.run_tasks``); a task run
 then the LQR on its variations in lockstep on FMU instances of its worker.
 
 Workers need not share a disk with the client: the FMU and the controller's ONNX file travel as
-bytes, scattered once to every worker, and each worker writes them once into its own cache,
-content-addressed by sha256. A task that fails is retried (Dask ``retries``); one that still
-fails is reported in the result and its variations are missing, while every other result is
-kept. An FMU that fails in one variation fails only that run.
+bytes inside every task (so that they survive the loss of any worker), and each worker writes
+them once into its own cache, content-addressed by sha256. A task that fails is retried (Dask
+``retries``); one that still fails is reported in the result and its variations are missing,
+while every other result is kept. A lost worker is reported (console and ``sweep.json``) and its
+tasks run again elsewhere; when the whole cluster is lost, the finished chunks are written and
+``run_sweep`` then raises a one-line ``CosimError``. An FMU that fails in one variation fails
+only that run.
 
 The same tasks run serially in this process when no client or executor is given: that is the
 reference the distributed runs are checked against.
@@ -30,7 +33,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, collect_versions, jsonable, write_json, write_npz
 from cosim.cluster import ShippedFile, run_tasks
-from cosim.errors import ScenarioError
+from cosim.errors import CosimError, ScenarioError
 from cosim.metrics import band_label
 from cosim.scenario import PlantConfig, Scenario
 from cosim.variations import nominal_parameters, run_variations, sample_variations
@@ -126,6 +129,8 @@ class SweepResult:
     runs_per_s: float
     json_path: Path | None = None
     plot_path: Path | None = None
+    lost_workers: list[dict] = dataclasses.field(default_factory=list)
+    retried_chunks: list[int] = dataclasses.field(default_factory=list)
 
     def settling(self, label: str, band: float) -> np.ndarray:
         """(n,) settling times (s) of ``label`` in ``band``: inf unsettled, nan where it did not run."""
@@ -278,6 +283,8 @@ def run_sweep(
     out_dir: str | os.PathLike | None = None,
     plot: bool = True,
     progress: bool = False,
+    notify: Callable[[str], None] | None = None,
+    lost_after: float = 20.0,
 ) -> SweepResult:
     """Run the network and the LQR on ``n_variations`` variations of the scenario's plant.
 
@@ -291,6 +298,9 @@ def run_sweep(
     Writes ``sweep.json`` (summary, failures, per-variation inputs and metrics, infinities as
     null, scenario hash, versions and seed), ``sweep.npz`` (x0, parameters, settling times) and,
     with ``plot``, ``sweep.png`` into ``out_dir`` (default ``<run_dir>/sweep``). Only regulation.
+    Lost workers and the chunks run again go to ``notify`` (one line each) and into
+    ``sweep.json``; with no worker left for ``lost_after`` s the finished chunks are written and
+    ``CosimError`` (one line) is raised.
     """
     from cosim.fmu import read_model
     from cosim.plants import resolve_fmu
@@ -336,11 +346,13 @@ def run_sweep(
               for i, a in enumerate(range(0, n, chunk_size))]
 
     t0 = time.perf_counter()
+    report: dict = {}
     results, failed = run_tasks(_run_chunk, chunks,
                                 shared=(setup, ShippedFile.read(fmu_path), network),
                                 client=client, executor=executor, retries=retries,
                                 weights=[len(c.rows) for c in chunks], progress=progress,
-                                desc="sweep", unit="variation")
+                                desc="sweep", unit="variation", report=report, notify=notify,
+                                lost_after=lost_after)
     wall = time.perf_counter() - t0
     failures = [{"chunk": f["task"], "rows": list(chunks[f["task"]].rows),
                  "attempts": f["attempts"], "error": f["error"]} for f in failed]
@@ -355,13 +367,17 @@ def run_sweep(
     result = SweepResult(x0=x0, parameters=params, parameter_names=names,
                          state_names=tuple(plant.states), bands=setup.bands, metrics=metrics,
                          failures=failures, errors=errors,
-                         summary={}, wall_s=wall, runs_per_s=n_runs / wall if wall > 0 else math.nan)
+                         summary={}, wall_s=wall, runs_per_s=n_runs / wall if wall > 0 else math.nan,
+                         lost_workers=report.get("lost_workers", []),
+                         retried_chunks=report.get("retried", []))
     result.summary = summarize_sweep(result)
 
     out = Path(out_dir) if out_dir is not None else scenario.run_dir / "sweep"
     doc = {"format": FORMAT, "scenario": scenario.name, "scenario_hash": scenario.hash,
            "seed": seed, "versions": collect_versions("dask", "distributed"), "fmu_sha256": model.sha256,
-           "network": str(controller_onnx) if not callable(controller_onnx) else repr(controller_onnx),
+           "network": (Path(controller_onnx).name if not callable(controller_onnx)
+                       else type(controller_onnx).__name__),
+           "network_sha256": network.sha256 if isinstance(network, ShippedFile) else None,
            "lqr_gain": gain.tolist(), "duration": duration, "ts": plant.ts,
            "bands": list(setup.bands), "initial": initial or cfg.initial,
            "initial_low": x_low.tolist(), "initial_high": x_high.tolist(),
@@ -369,6 +385,8 @@ def run_sweep(
            "nominal": nominal, "chunk_size": chunk_size, "retries": retries,
            "wall_s": wall, "runs_per_s": result.runs_per_s, "summary": result.summary,
            "failures": result.failures, "errors": errors,
+           "lost_workers": result.lost_workers, "retried_chunks": result.retried_chunks,
+           "cluster_lost": report.get("cluster_lost"),
            "state_names": list(plant.states), "parameter_names": list(names),
            "variations": [{"x0": x0[i].tolist(), "parameters": params[i].tolist(),
                            "network": metrics["network"][i], "lqr": metrics["lqr"][i]}
@@ -383,6 +401,10 @@ def run_sweep(
     write_npz(out / "sweep.npz", arrays, compress=True)
     if plot:
         result.plot_path = plot_sweep(result, out / "sweep.png")
+    if report.get("cluster_lost"):
+        done = sum(r is not None for r in results)
+        raise CosimError(f"sweep stopped, {report['cluster_lost']}: the {done} of {len(chunks)} "
+                         f"chunks that finished are written to {result.json_path}")
     return result
 
 
