@@ -234,6 +234,22 @@ def run_tasks(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=No
     return results, sorted(failures, key=lambda f: f["task"])
 
 
+_UNPACKED: dict = {}
+
+
+def _run_packed(payload: bytes, task: bytes):
+    """A task of ``_run_on_client``: ``fn(*shared, task)`` from their pickles (the function and
+    shared inputs unpickled once per process and payload)."""
+    import cloudpickle
+
+    key = hashlib.sha256(payload).hexdigest()
+    if key not in _UNPACKED:
+        _UNPACKED.clear()  # one sweep at a time per worker: keep memory flat
+        _UNPACKED[key] = cloudpickle.loads(payload)
+    fn, shared = _UNPACKED[key]
+    return fn(*shared, cloudpickle.loads(task))
+
+
 def _say(notify, message: str) -> None:
     if notify is not None:
         notify(message)
@@ -246,10 +262,15 @@ def _run_on_client(client, fn, tasks, shared, retries, results, failed, report, 
 
     from distributed import wait
 
+    import cloudpickle
+
     tag = os.urandom(4).hex()
     prefix = f"cosim-{fn.__name__}-{tag}-"
-    futures = {client.submit(fn, *shared, task, retries=retries, pure=False,
-                             key=f"{prefix}{i}"): i for i, task in enumerate(tasks)}
+    # Packed into bytes here: the scheduler deserializes task graphs and need not import what
+    # the tasks carry (a user's controller class); the same bytes go with every task.
+    payload = cloudpickle.dumps((fn, tuple(shared)))
+    futures = {client.submit(_run_packed, payload, cloudpickle.dumps(task), retries=retries,
+                             pure=False, key=f"{prefix}{i}"): i for i, task in enumerate(tasks)}
     pending = set(futures)
     seen_events: set = set()
     started = time.time()

@@ -182,3 +182,156 @@ def test_cosim_sweep_command(tmp_path, capsys):
     assert "cosim export-fmu" in capsys.readouterr().err
     assert main(["adapt", str(tmp_path / "sat.toml"), "--set", "k"]) == 2
     assert "NAME=NUMBER" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# A real cluster: `dask scheduler` and `dask worker` processes on 127.0.0.1, workers killed
+
+
+class SlowController:
+    """The network gain, a little slow (so that a sweep lasts seconds), leaving a marker file
+    ``<pid>-<n>`` in ``marks`` at its first call and every ``every`` calls after in each
+    process: the test sees how far each worker is (a chunk of 0.6 s at ts = 0.01 s is 60 calls)
+    and kills it mid-task."""
+
+    def __init__(self, marks: Path, delay: float = 0.003, every: int = 30):
+        self.inner = LinearController(K_NET, [-1.0], [1.0])
+        self.marks, self.delay, self.every, self.calls = Path(marks), delay, every, 0
+
+    def __call__(self, x):
+        import os
+        import time
+
+        if self.calls % self.every == 0:
+            (self.marks / f"{os.getpid()}-{self.calls}").touch()
+        self.calls += 1
+        time.sleep(self.delay)
+        return self.inner(x)
+
+
+class DaskCluster:
+    """`dask scheduler` plus ``n`` `dask worker --no-nanny` processes (a killed worker stays
+    dead), all on 127.0.0.1, stopped and reaped on exit."""
+
+    def __init__(self, tmp_path: Path, n: int):
+        import shutil
+        import subprocess
+
+        dask = shutil.which("dask", path=str(Path(sys.executable).parent))
+        assert dask, "the dask command comes with distributed"
+        self.file = tmp_path / "scheduler.json"
+        log = (tmp_path / "dask.log").open("w")
+        self.procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
+                                        "--no-dashboard", "--scheduler-file", str(self.file)],
+                                       stdout=log, stderr=log)]
+        self._wait(self._address, "the scheduler")
+        self.address = self._address()
+        self.workers = [subprocess.Popen([dask, "worker", self.address, "--nthreads", "1",
+                                          "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"],
+                                         stdout=log, stderr=log) for _ in range(n)]
+        self.procs += self.workers
+
+    def _address(self) -> str | None:
+        try:  # the scheduler may be writing the file right now
+            return json.loads(self.file.read_text())["address"]
+        except (OSError, ValueError, KeyError):
+            return None
+
+    def _wait(self, ready, what: str, limit: float = 60.0) -> None:
+        import time
+
+        deadline = time.monotonic() + limit
+        while not ready():
+            assert time.monotonic() < deadline, f"{what} did not start within {limit} s"
+            assert all(p.poll() is None for p in self.procs), f"{what} exited"
+            time.sleep(0.1)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.kill()
+            p.wait(timeout=30)
+
+
+def _kill_when(cluster, worker, marks: Path, started: int):
+    """A thread that SIGKILLs ``worker`` once it has left ``started`` markers."""
+    import signal
+    import threading
+    import time
+
+    def watch():
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if len(list(marks.glob(f"{worker.pid}-*"))) >= started:
+                worker.send_signal(signal.SIGKILL)
+                return
+            time.sleep(0.02)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.slow
+def test_a_killed_worker_of_two_loses_nothing_and_is_reported(tmp_path):
+    from distributed import Client
+
+    sc = _scenario(tmp_path, n_variations=40, chunk_size=2, retries=0)
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    serial = run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "serial", plot=False)
+    said = []
+    with DaskCluster(tmp_path, 2) as cluster, Client(cluster.address, timeout=30) as client:
+        client.wait_for_workers(2, timeout=60)
+        victim = cluster.workers[0]
+        killer = _kill_when(cluster, victim, marks, started=3)
+        res = run_sweep(sc, SlowController(marks), K_LQR, client=client, plot=False,
+                        out_dir=tmp_path / "dask", notify=said.append)
+        killer.join(timeout=5)
+        assert victim.poll() is not None, "the worker was not killed during the sweep"
+    assert not res.failures and not res.errors
+    _assert_same_metrics(serial, res)
+    # said so: on the console (notify) and in sweep.json, with the chunk that ran again
+    assert len(res.lost_workers) == 1 and res.retried_chunks
+    assert any("lost Dask worker" in line and "run again" in line for line in said), said
+    doc = json.loads(res.json_path.read_text())
+    assert doc["lost_workers"] == res.lost_workers and doc["retried_chunks"] == res.retried_chunks
+    assert doc["cluster_lost"] is None
+
+
+@pytest.mark.slow
+def test_losing_the_only_worker_writes_the_finished_chunks_and_fails_in_one_line(tmp_path):
+    import time
+
+    from distributed import Client
+
+    from cosim.errors import CosimError
+
+    sc = _scenario(tmp_path, n_variations=40, chunk_size=2, retries=0)
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    serial = run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "serial", plot=False)
+    said = []
+    with DaskCluster(tmp_path, 1) as cluster, Client(cluster.address, timeout=30) as client:
+        client.wait_for_workers(1, timeout=60)
+        killer = _kill_when(cluster, cluster.workers[0], marks, started=6)
+        t0 = time.monotonic()
+        with pytest.raises(CosimError) as info:
+            run_sweep(sc, SlowController(marks), K_LQR, client=client, plot=False,
+                      out_dir=tmp_path / "dask", notify=said.append, lost_after=3.0)
+        assert time.monotonic() - t0 < 60
+        killer.join(timeout=5)
+    message = str(info.value)
+    assert "\n" not in message and "no Dask worker left" in message and "sweep.json" in message
+    doc = json.loads((tmp_path / "dask" / "sweep.json").read_text())
+    assert doc["cluster_lost"] and len(doc["lost_workers"]) == 1
+    finished = [i for i, v in enumerate(doc["variations"]) if v["network"] is not None]
+    assert len(finished) >= 2 and len(finished) < 40
+    # what finished is the serial run's, to the last bit
+    for i in finished:
+        assert doc["variations"][i]["network"]["iae"] == serial.metrics["network"][i]["iae"]
+    failed_rows = {r for f in doc["failures"] for r in f["rows"]}
+    assert failed_rows == set(range(40)) - set(finished)
