@@ -14,6 +14,7 @@ __all__ = [
     "TrainingError",
     "ExportError",
     "ExportMismatchError",
+    "FMUWarning",
 ]
 
 
@@ -99,3 +100,7 @@ class ExportMismatchError(ExportError):
         self.max_error = max_error
         self.tolerance = tolerance
         super().__init__(message)
+
+
+class FMUWarning(UserWarning):
+    """An FMU call returned Warning (our plants: the solver lost accuracy); the run goes on."""

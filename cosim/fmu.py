@@ -250,6 +250,7 @@ class CoSimSession:
         self._initialized = False
         self._instantiated = False
         self._needs_reset = False
+        self._warned = False
         self._k = 0
         self._open(debug_logging, instance_name)
 
@@ -455,6 +456,7 @@ class CoSimSession:
             self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
             self._call("fmi2ExitInitializationMode", fmu.exitInitializationMode)
         self._initialized = True
+        self._warned = False
         self._k = 0
         return self._read_outputs(0.0)
 
@@ -505,7 +507,20 @@ class CoSimSession:
         status = self._do_step(self._component, t, self.ts, True, *self._flag_refs)
         if status > 1:
             self._fail(f"{self._prefix}DoStep", status, t)
+        if status == 1 and not self._warned:
+            self._warn(f"{self._prefix}DoStep", t)
         self._k += 1
+
+    def _warn(self, function: str, time: float) -> None:
+        """Once per run: the FMU said its result is not quite right (loss of accuracy)."""
+        import warnings
+
+        from cosim.errors import FMUWarning
+
+        self._warned = True
+        last = self._logger.messages[-1] if self._logger.messages else "no message logged"
+        warnings.warn(f"{self.model.path.name}: {function} returned Warning at t = {time:.6g} s: "
+                      f"{last}", FMUWarning, stacklevel=3)
 
     def simulate(self, U: np.ndarray, start: Mapping[str, float] | None = None) -> np.ndarray:
         """Run from reset(start) with inputs ``U`` (N, n_in); returns outputs (N+1, n_out)."""

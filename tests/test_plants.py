@@ -255,7 +255,8 @@ def test_hydraulic_drive_cs_and_me_agree_through_both_limiters(fmus):
     path = fmus["HydraulicDrive", 2]
     outs = OUTPUTS["HydraulicDrive"]
     t = np.arange(400) * TS
-    U = (10.0 * np.sign(np.sin(2 * np.pi * t / 1.3)) + 3.0 * np.sin(2 * np.pi * 2.1 * t))[:, None]
+    # within the declared actuator range +-10 V (the FMU refuses more)
+    U = (7.0 * np.sign(np.sin(2 * np.pi * t / 1.3)) + 3.0 * np.sin(2 * np.pi * 2.1 * t))[:, None]
     cs = _simulate_cs(path, outs, U[:, 0])
     me = simulate_me(path, ["u"], outs, U, TS, relative_tolerance=1e-12)
     assert set(np.unique(cs[:, 4])) == {-1, 0, 1} and set(np.unique(cs[:, 5])) == {-1, 0, 1}
@@ -413,3 +414,48 @@ def test_resolve_fmu_and_listing(fmus, tmp_path):
     assert names == list(PLANT_NAMES)
     text = describe_fmu(fmus["HydraulicDrive", 2])
     assert "FMI 2" in text and "p" in text and "[MPa]" in text and "solver_step" in text
+
+
+# ---- declared input ranges and loss of accuracy --------------------------------------------------
+
+DECLARED_U = {"SaturationLink": 100.0, "HardStopLink": 100.0, "HydraulicDrive": 10.0}
+
+
+@pytest.mark.parametrize("name", PLANT_NAMES)
+@pytest.mark.parametrize("version", [2, 3])
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_an_input_beyond_its_declared_range_is_an_fmi_error_with_a_message(fmus, name, version,
+                                                                           side):
+    path = fmus[name, version]
+    bound = DECLARED_U[name]
+    u = read_model(path).variables["u"]
+    assert (u.min, u.max) == (-bound, bound), "the model description declares the range"
+    outs = OUTPUTS[name]
+    # on the bound is fine; twice beyond it is refused at the first step, with the reason logged
+    _simulate_cs(path, outs, [side * bound] * 3)
+    with pytest.raises(FMUError) as info:
+        _simulate_cs(path, outs, [0.0, side * 2 * bound])
+    err = info.value
+    assert err.function == f"fmi{version}SetFloat64" if version == 3 else "fmi2SetReal"
+    assert err.status == "Error" and "outside its declared range" in err.log
+
+
+def test_a_solver_step_too_large_for_the_dynamics_reports_loss_of_accuracy(fmus):
+    import warnings
+
+    from cosim.errors import FMUWarning
+
+    path = fmus["SaturationLink", 2]
+    outs = OUTPUTS["SaturationLink"]
+    # T = 2 ms against an RK4 step of 10 ms: lambda h = -5, beyond RK4's stability limit -2.79
+    fast = {"T": 0.002, "solver_step": 0.01}
+    with pytest.warns(FMUWarning, match="loss of accuracy"):
+        y = _simulate_cs(path, outs, [0.2] * 5, parameters=fast)
+    # independent check that the states are wrong: the exact response of T x' = k u - x
+    exact = 0.4 * (1 - np.exp(-np.arange(6) * TS / 0.002))
+    assert np.abs(y[:, 0] - exact).max() > 0.1
+    # the default step (1 ms) on the same plant is accurate, and says nothing
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", FMUWarning)
+        y = _simulate_cs(path, outs, [0.2] * 5, parameters={"T": 0.002})
+    np.testing.assert_allclose(y[:, 0], exact, atol=1e-3)  # RK4 at lambda h = -0.5

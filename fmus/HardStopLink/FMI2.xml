@@ -28,7 +28,7 @@
     </ScalarVariable>
     <!-- index 2, value reference 1 -->
     <ScalarVariable name="u" valueReference="1" causality="input" variability="continuous" description="Input">
-      <Real unit="1" start="0"/>
+      <Real unit="1" start="0" min="-100" max="100"/>
     </ScalarVariable>
     <!-- index 3, value reference 2 -->
     <ScalarVariable name="x1" valueReference="2" causality="output" variability="continuous" initial="exact" description="Position (output), |x1| &lt;= D">

@@ -22,7 +22,7 @@
 
   <ModelVariables>
     <Float64 name="time" valueReference="0" causality="independent" variability="continuous" unit="s" description="Simulation time"/>
-    <Float64 name="u" valueReference="1" causality="input" unit="1" start="0" description="Input"/>
+    <Float64 name="u" valueReference="1" causality="input" unit="1" start="0" min="-100" max="100" description="Input"/>
     <Float64 name="x1" valueReference="2" causality="output" initial="exact" unit="1" nominal="0.5" start="0" description="Position (output), |x1| &lt;= D"/>
     <Float64 name="x2" valueReference="3" causality="output" initial="exact" unit="1/s" nominal="10" start="0" description="Velocity, reset to 0 at impact"/>
     <Float64 name="der(x1)" valueReference="4" causality="local" unit="1/s" derivative="2"/>

@@ -27,6 +27,7 @@ enum {
 #define N_EVENT_INDICATORS 1
 #define N_MODES 1
 #define VR_TIME VR_TIME_
+#define INPUT_RANGES {{VR_U, -100.0, 100.0}}
 #define VR_SOLVER_STEP VR_SOLVER_STEP_
 
 #endif

@@ -39,7 +39,7 @@
     </ScalarVariable>
     <!-- index 2, value reference 1 -->
     <ScalarVariable name="u" valueReference="1" causality="input" variability="continuous" description="Pump control voltage (actuator range +-10 V)">
-      <Real unit="V" start="0"/>
+      <Real unit="V" start="0" min="-10" max="10"/>
     </ScalarVariable>
     <!-- index 3, value reference 2 -->
     <ScalarVariable name="gamma" valueReference="2" causality="output" variability="continuous" initial="exact" description="Pump cradle angle, |gamma| &lt;= D1">

@@ -33,7 +33,7 @@
 
   <ModelVariables>
     <Float64 name="time" valueReference="0" causality="independent" variability="continuous" unit="s" description="Simulation time"/>
-    <Float64 name="u" valueReference="1" causality="input" unit="V" start="0" description="Pump control voltage (actuator range +-10 V)"/>
+    <Float64 name="u" valueReference="1" causality="input" unit="V" start="0" min="-10" max="10" description="Pump control voltage (actuator range +-10 V)"/>
     <Float64 name="gamma" valueReference="2" causality="output" initial="exact" unit="rad" nominal="0.3" start="0" description="Pump cradle angle, |gamma| &lt;= D1"/>
     <Float64 name="p" valueReference="3" causality="output" initial="exact" unit="MPa" nominal="20" start="0" description="Pressure drop across the motor, |p| &lt;= D2"/>
     <Float64 name="omega" valueReference="4" causality="output" initial="exact" unit="rad/s" nominal="100" start="0" description="Shaft speed"/>

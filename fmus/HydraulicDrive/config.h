@@ -40,6 +40,7 @@ enum {
 #define N_EVENT_INDICATORS 2
 #define N_MODES 2
 #define VR_TIME VR_TIME_
+#define INPUT_RANGES {{VR_U, -10.0, 10.0}}
 #define VR_SOLVER_STEP VR_SOLVER_STEP_
 
 #endif

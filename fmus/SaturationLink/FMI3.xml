@@ -21,7 +21,7 @@
 
   <ModelVariables>
     <Float64 name="time" valueReference="0" causality="independent" variability="continuous" unit="s" description="Simulation time"/>
-    <Float64 name="u" valueReference="1" causality="input" unit="1" start="0" description="Input"/>
+    <Float64 name="u" valueReference="1" causality="input" unit="1" start="0" min="-100" max="100" description="Input"/>
     <Float64 name="x" valueReference="2" causality="output" initial="exact" unit="1" nominal="1" start="0" description="Output, |x| &lt;= D"/>
     <Float64 name="der(x)" valueReference="3" causality="local" unit="1/s" derivative="2"/>
     <Int32 name="x_limited" valueReference="4" causality="output" variability="discrete" description="Saturation: +1 on +D, -1 on -D, 0 free"/>

@@ -22,8 +22,8 @@ void log_message(ModelInstance *m, Status status, const char *category, const ch
     if (m == NULL || m->log == NULL) {
         return;
     }
-    /* Errors are always reported; other messages only with debug logging on. */
-    if (status < STATUS_ERROR && !m->logging_on) {
+    /* Warnings and errors are always reported; other messages only with debug logging on. */
+    if (status < STATUS_WARNING && !m->logging_on) {
         return;
     }
     va_start(args, format);
@@ -204,6 +204,34 @@ Status instance_get_integer(ModelInstance *m, const char *function, const unsign
     return STATUS_OK;
 }
 
+#ifdef INPUT_RANGES
+/* The declared min/max of the inputs (config.h: INPUT_RANGES {{vr, min, max}, ...}, as in the
+   model descriptions): a value beyond them is refused, not integrated into impossible states. */
+typedef struct { unsigned vr; double min, max; } InputRange;
+static const InputRange input_ranges[] = INPUT_RANGES;
+#endif
+
+static bool input_in_range(ModelInstance *m, const char *function, unsigned vr, double value)
+{
+#ifdef INPUT_RANGES
+    size_t i;
+    for (i = 0; i < sizeof(input_ranges) / sizeof(input_ranges[0]); i++) {
+        const InputRange *r = &input_ranges[i];
+        /* a rounding margin: an importer interpolating inputs lands a few ulps beyond a bound */
+        double lo = r->min - 1e-9 * (1.0 + fabs(r->min)), hi = r->max + 1e-9 * (1.0 + fabs(r->max));
+        if (r->vr == vr && !(value >= lo && value <= hi)) {
+            log_error(m, "%s: value %.17g for input %s is outside its declared range [%g, %g]; "
+                         "the value is not changed.", function, value, model_variables[vr].name,
+                      r->min, r->max);
+            return false;
+        }
+    }
+#else
+    (void)m; (void)function; (void)vr; (void)value;
+#endif
+    return true;
+}
+
 static Status set_value(ModelInstance *m, const char *function, unsigned vr, double value)
 {
     const VariableInfo *info = &model_variables[vr];
@@ -230,6 +258,9 @@ static Status set_value(ModelInstance *m, const char *function, unsigned vr, dou
     if (!isfinite(value)) {
         log_error(m, "%s: value %g for %s is not a finite number; the value is not changed.",
                   function, value, info->name);
+        return STATUS_ERROR;
+    }
+    if (info->kind == KIND_INPUT && !input_in_range(m, function, vr, value)) {
         return STATUS_ERROR;
     }
     m->v[vr] = value;

@@ -22,7 +22,9 @@
      VR_TIME               value reference of the independent variable "time" (required by FMI 3.0)
      VR_SOLVER_STEP        value reference of the Co-Simulation internal step parameter (s); without
                            it one doStep is one solver step
-     CS_ONLY               Co-Simulation only: the Model Exchange functions return fmiError */
+     CS_ONLY               Co-Simulation only: the Model Exchange functions return fmiError
+     INPUT_RANGES          {{vr, min, max}, ...}: the declared min/max of inputs (as in the model
+                           descriptions); fmiSet* refuses a value beyond them with fmiError */
 
 #if N_STATES > 0
 #define N_STATES_ALLOC N_STATES

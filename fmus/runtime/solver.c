@@ -12,11 +12,18 @@
 #define EVENT_TIME_TOLERANCE 1e-13   /* s: bracket width of a located event */
 #define MAX_BISECTIONS 80
 #define MAX_EVENTS_PER_SUBSTEP 100   /* more means chattering: a modelling error, reported */
+#define ACCURACY_LIMIT 1.0           /* rk4's accuracy ratio beyond which accuracy is lost */
 
-static void rk4(ModelInstance *m, const double x0[], double h, double x1[])
+/* RK4 over h from x0 into x1 (and m->v). Returns the accuracy ratio of the step: the largest
+   |h (k4 - k1)| over max(|x0|, |x1|, nominal), per state. For x' = lambda x it is about
+   |lambda h|^2 at |lambda h| < 1, so above ACCURACY_LIMIT the step is far beyond RK4's accurate
+   range (local error of percents, or instability): the solver step is too large for the
+   dynamics. */
+static double rk4(ModelInstance *m, const double x0[], double h, double x1[])
 {
 #if N_STATES > 0
     double k1[N_STATES], k2[N_STATES], k3[N_STATES], k4[N_STATES];
+    double worst = 0.0;
     int i;
     const unsigned *s = model_state_vr;
 
@@ -29,11 +36,17 @@ static void rk4(ModelInstance *m, const double x0[], double h, double x1[])
     for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + h * k3[i];
     model_derivatives(m, k4);
     for (i = 0; i < N_STATES; i++) {
+        double scale, ratio;
         x1[i] = x0[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         m->v[s[i]] = x1[i];
+        scale = fmax(fmax(fabs(x0[i]), fabs(x1[i])), model_variables[s[i]].nominal);
+        ratio = fabs(h * (k4[i] - k1[i])) / scale;
+        if (ratio > worst || ratio != ratio) worst = ratio;
     }
+    return worst;
 #else
     (void)m; (void)x0; (void)h; (void)x1;
+    return 0.0;
 #endif
 }
 
@@ -66,18 +79,20 @@ static Status check_finite(ModelInstance *m)
     return STATUS_OK;
 }
 
-/* Integrate over h from m->time, handling every event inside. */
-static Status advance(ModelInstance *m, double h)
+/* Integrate over h from m->time, handling every event inside; *accuracy takes the worst
+   accuracy ratio of the sub-steps. */
+static Status advance(ModelInstance *m, double h, double *accuracy)
 {
     double x0[N_STATES_ALLOC], x1[N_STATES_ALLOC];
-    double remaining = h;
+    double remaining = h, ratio;
     int events = 0, i, iter;
 
     while (remaining > 0) {
         for (i = 0; i < N_STATES; i++) x0[i] = m->v[model_state_vr[i]];
-        rk4(m, x0, remaining, x1);
+        ratio = rk4(m, x0, remaining, x1);
         if (!event_pending(m)) {
             m->time += remaining;
+            *accuracy = fmax(*accuracy, ratio);
             return check_finite(m);
         }
         {
@@ -91,7 +106,7 @@ static Status advance(ModelInstance *m, double h)
                     lo = mid;
                 }
             }
-            rk4(m, x0, hi, x1);
+            *accuracy = fmax(*accuracy, rk4(m, x0, hi, x1));
             m->time += hi;
             remaining -= hi;
         }
@@ -109,7 +124,7 @@ static Status advance(ModelInstance *m, double h)
 
 Status solver_do_step(ModelInstance *m, double current_time, double step_size)
 {
-    double h, end = current_time + step_size;
+    double h, end = current_time + step_size, step_accuracy = 0.0;
     long n, k;
 
     if (!(step_size > 0) || !isfinite(step_size)) {
@@ -136,12 +151,20 @@ Status solver_do_step(ModelInstance *m, double current_time, double step_size)
     h = step_size / (double)n;
     for (k = 0; k < n; k++) {
         double target = (k == n - 1) ? end : current_time + (double)(k + 1) * h;
-        Status status = advance(m, target - m->time);
+        Status status = advance(m, target - m->time, &step_accuracy);
         if (status != STATUS_OK) {
             return status;
         }
     }
     m->time = end;
     model_calculate(m);
+    if (!(step_accuracy <= ACCURACY_LIMIT)) {
+        /* The states are those of RK4, but not accurate ones: say so instead of returning OK. */
+        log_message(m, STATUS_WARNING, "logStatusWarning",
+                    "fmiDoStep: loss of accuracy at t = %.17g: the solver step %g s is too large "
+                    "for the dynamics (accuracy ratio %.3g > %g); set a smaller solver_step.",
+                    m->time, h, step_accuracy, ACCURACY_LIMIT);
+        return STATUS_WARNING;
+    }
     return STATUS_OK;
 }
