@@ -676,9 +676,14 @@ def check_scenario(scenario: Scenario) -> Any:
     from cosim.fmu import read_model, require_variables
     from cosim.plants import resolve_fmu
 
+    from cosim.errors import FMUError
+
     p = scenario.plant
     try:
-        model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
+        try:
+            model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
+        except FMUError as err:
+            raise ScenarioError(str(err).splitlines()[0], "plant.fmu") from None
         if model.fmi_version != p.fmi_version:
             raise ScenarioError(f"the FMU is FMI {model.fmi_version}.0; set fmi_version = "
                                 f"{model.fmi_version}", "plant.fmi_version")
@@ -706,6 +711,7 @@ def check_scenario(scenario: Scenario) -> Any:
         _check_binary(scenario, model)
         _check_output(scenario)
         _check_memory(scenario)
+        _check_initialization(scenario, model)
         _check_linear_model(scenario, model)
     except ScenarioError as err:
         if scenario.path and err.path is None:
@@ -827,3 +833,25 @@ def _check_linear_model(scenario: Scenario, model: Any) -> None:
     from cosim.baseline import design_baseline
 
     design_baseline(scenario.plant, scenario.baseline, scenario.validation, fmu_path=model.path)
+
+
+def _check_initialization(scenario: Scenario, model: Any) -> None:
+    """Initialize the FMU once with the scenario's parameters and test case (milliseconds): a
+    parameter or initial state the model itself refuses fails here, with the FMU's message."""
+    from cosim.errors import FMUError
+    from cosim.fmu import CoSimSession, plant_parameters
+
+    p = scenario.plant
+    if "cs" not in model.interfaces:
+        return
+    start = dict(zip(p.states, scenario.validation.initial_state))
+    try:
+        with CoSimSession(model.path, p.inputs, p.outputs, p.ts,
+                          parameters=plant_parameters(p, model)) as session:
+            session.reset(start=start)
+    except FMUError as err:
+        log = [line for line in err.log.splitlines() if line.strip()]
+        reason = log[-1] if log else str(err).splitlines()[0]
+        key = "plant.parameters" if p.parameters or p.step_size else "validation.initial_state"
+        raise ScenarioError(f"the FMU refuses to initialize with these values: {reason}",
+                            key) from None
