@@ -79,3 +79,47 @@ def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
         run_pipeline(scenario, progress=False)
     assert info.value.key == "controller.mode"
     assert not (tmp_path / "saturation_link").exists()
+
+
+def _artifact_digests(run_dir: Path) -> dict[str, str]:
+    """sha256 of every file the stages wrote, manifests (timings) excepted; an FMU by the sha256
+    of each member (name and bytes), its zip container being cosim/packaging.py's affair."""
+    import hashlib
+    import zipfile
+
+    out = {}
+    for p in sorted(run_dir.rglob("*")):
+        if not p.is_file() or p.name == "manifest.json":
+            continue
+        rel = p.relative_to(run_dir).as_posix()
+        if p.suffix == ".fmu":
+            with zipfile.ZipFile(p) as z:
+                for info in sorted(z.infolist(), key=lambda i: i.filename):
+                    out[f"{rel}!{info.filename}"] = hashlib.sha256(z.read(info)).hexdigest()
+        else:
+            out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.mark.slow
+def test_two_runs_from_scratch_in_different_folders_give_identical_artifacts(tmp_path, capsys):
+    from cosim.cli import main
+
+    scenario = Path(__file__).resolve().parents[1] / "scenarios" / "saturation_link.toml"
+    digests = []
+    for where in ("first", "second/deeper"):
+        assert main(["run", str(scenario), "--output", str(tmp_path / where), "--no-progress"]) == 0
+        digests.append(_artifact_digests(tmp_path / where / "saturation_link"))
+    capsys.readouterr()
+    first, second = digests
+    assert set(first) == set(second)
+    # every artifact: dataset, checkpoints, ONNX, plots, validation, report, FMU contents
+    for suffix in (".npz", ".pt", ".onnx", ".png", ".json", ".html"):
+        assert any(k.endswith(suffix) for k in first), suffix
+    assert any(".fmu!" in k for k in first)
+    assert {k for k in first if first[k] != second[k]} == set()
+    # and none names the folder it was written in
+    for name in first:
+        path = tmp_path / "second/deeper" / "saturation_link" / name.split("!")[0]
+        if path.suffix in (".json", ".html"):
+            assert str(tmp_path) not in path.read_text(), name

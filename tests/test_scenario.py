@@ -189,3 +189,94 @@ def test_an_unknown_plant_name_suggests_ours():
     with pytest.raises(ScenarioError, match="did you mean 'SaturationLink'") as info:
         check_scenario(scenario)
     assert info.value.key == "plant.fmu"
+
+
+# ---- physical ranges (cosim.scenario.RANGES) ---------------------------------------------------
+
+def _numeric_keys() -> list[str]:
+    """Every numeric key of the schema, lists as ``key[]`` and tables of numbers as ``key.*``."""
+    import typing
+
+    from cosim.scenario import Scenario
+
+    out = []
+
+    def walk(cls, prefix):
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            if f.name in ("path", "hash"):
+                continue
+            tp, key = hints[f.name], f"{prefix}{f.name}"
+            origin, args = typing.get_origin(tp), typing.get_args(tp)
+            if dataclasses.is_dataclass(tp):
+                walk(tp, key + ".")
+            elif tp in (int, float):
+                out.append(key)
+            elif origin is tuple and args[0] in (int, float):
+                out.append(key + "[]")
+            elif origin is dict:
+                out.append(key + ".*")
+    walk(Scenario, "")
+    return out
+
+
+# Numeric keys whose meaning is cross-field (checked in _check against other keys), or free
+# (a plant's own units): they have no fixed range of their own.
+_CROSS_FIELD = {
+    "plant.input_min[]", "plant.input_max[]", "plant.parameters.*", "plant.fmi_version",
+    "excitation.offsets[]", "controller.initial_min[]", "controller.initial_max[]",
+    "controller.reference_min", "controller.reference_max", "validation.initial_state[]",
+    "validation.random_min[]", "validation.random_max[]", "sweep.range_min.*", "sweep.range_max.*",
+}
+
+
+def test_every_numeric_key_has_a_range_or_a_cross_field_check():
+    from cosim.scenario import RANGES
+
+    keys = set(_numeric_keys())
+    assert keys - set(RANGES) - _CROSS_FIELD == set()
+    assert set(RANGES) - keys == set(), "a range for a key the schema does not have"
+
+
+def _outside_and_inside(bounds, integer: bool):
+    """A value just outside each finite bound and one just inside, for a range tuple."""
+    low, high, low_in, high_in = bounds
+    step = 1 if integer else 1e-9 * max(1.0, abs(low or 0), abs(high or 0))
+    outside, inside = [], []
+    if low is not None:
+        outside.append(low if not low_in else low - step)
+        inside.append(low if low_in else low + step)
+    if high is not None:
+        outside.append(high if not high_in else high + step)
+        inside.append(high if high_in else high - step)
+    return outside, inside
+
+
+def _table_for(key: str, value):
+    """BASE with ``key`` (``x[]`` a one-item list, ``x.*`` a one-entry table) set to ``value``."""
+    if key.endswith("[]"):
+        path, value = key[:-2], [value]
+    elif key.endswith(".*"):
+        path, value = key[:-2], {"k": value}
+    else:
+        path = key
+    return with_(path, value)
+
+
+@pytest.mark.parametrize("key", sorted(__import__("cosim.scenario", fromlist=["RANGES"]).RANGES))
+def test_each_range_refuses_just_outside_and_accepts_just_inside(key):
+    from cosim.scenario import RANGES
+
+    bounds = RANGES[key]
+    integer = all(isinstance(b, int) for b in bounds[:2] if b is not None)
+    outside, inside = _outside_and_inside(bounds, integer)
+    for value in outside:
+        err = error_of(_table_for(key, value))
+        assert "outside its range" in err.reason, (key, value, err)
+        assert err.key.startswith(key.rstrip("[]*").rstrip(".")), (key, err.key)
+    for value in inside:
+        try:
+            parse_scenario(_table_for(key, value))
+        except ScenarioError as err:  # only another rule (a cross-field one) may refuse it
+            assert "outside its range" not in err.reason, (key, value, err)
+
