@@ -302,7 +302,7 @@ MEANING = [
     ({"sweep.scheduler": "localhost"}, "sweep.scheduler"),
     ({"sweep.scheduler": "tcp://host:port"}, "sweep.scheduler"),
     ({"sweep.scheduler": "http://host:8786"}, "sweep.scheduler"),
-    # memory: each of these plans would hold tens of GiB (cosim.scenario.MEMORY_BOUND is 4 GiB)
+    # memory: each of these plans would hold tens of GiB (cosim.feasibility.MEMORY_BOUND is 4 GiB)
     ({"validation.n_random": 10_000_000, "validation.duration": 10.0}, "validation.n_random"),
     ({"excitation.runs_per_category": 100_000, "excitation.duration": 1000.0},
      "excitation.runs_per_category"),
