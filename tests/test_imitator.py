@@ -189,7 +189,8 @@ def test_checkpoint_describes_itself_and_is_reused(recording, pairs, tmp_path):
 
     again = train_imitator(pairs, SHORT, n_sat=1, n_lin=0, out_dir=tmp_path, seed=0,
                            meta=recording.meta, progress=False, callback=must_not_train)
-    assert again.metrics == res.metrics
+    # the same metrics, but no training time: wall times are not kept in checkpoints
+    assert again.metrics == {**res.metrics, "train_time_s": 0.0}
     calls = []
     train_imitator(pairs, dataclasses.replace(SHORT, learning_rate=1e-3), n_sat=1, n_lin=0,
                    out_dir=tmp_path, seed=0, meta=recording.meta, progress=False,

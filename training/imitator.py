@@ -397,7 +397,9 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
         if done.get("fingerprint") == fingerprint:
             model = _build(done)
             model.eval()
-            return ImitatorResult(model, final_path, done["metrics"], done["history"])
+            # reused, not trained: this call took no training time (the checkpoint keeps none)
+            return ImitatorResult(model, final_path, {**done["metrics"], "train_time_s": 0.0},
+                                  done["history"])
 
     s_np, u_np = _columns(pairs, pairs.x_train, n_state)
     s_te_np, u_te_np = _columns(pairs, pairs.x_test, n_state)
