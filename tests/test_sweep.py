@@ -224,12 +224,17 @@ class DaskCluster:
         self.procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", "0",
                                         "--no-dashboard", "--scheduler-file", str(self.file)],
                                        stdout=log, stderr=log)]
-        self._wait(self._address, "the scheduler")
-        self.address = self._address()
-        self.workers = [subprocess.Popen([dask, "worker", self.address, "--nthreads", "1",
-                                          "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"],
-                                         stdout=log, stderr=log) for _ in range(n)]
-        self.procs += self.workers
+        try:
+            self._wait(self._address, "the scheduler")
+            self.address = self._address()
+            self.workers = [subprocess.Popen([dask, "worker", self.address, "--nthreads", "1",
+                                              "--no-nanny", "--no-dashboard", "--host",
+                                              "127.0.0.1"], stdout=log, stderr=log)
+                            for _ in range(n)]
+            self.procs += self.workers
+        except BaseException:
+            self.__exit__()  # nothing started is left running
+            raise
 
     def _address(self) -> str | None:
         try:  # the scheduler may be writing the file right now
