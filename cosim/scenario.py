@@ -36,6 +36,7 @@ __all__ = [
     "parse_scenario",
     "check_scenario",
     "section_hash",
+    "RANGES",
 ]
 
 
@@ -293,6 +294,87 @@ _CHOICES = {
 }
 _SIGNALS = ("sine", "meander", "centered_meander", "doublets")
 
+# The physical range of every numeric key: (low, high, low included, high included), None for no
+# bound; a list key ("x[]") bounds each item, a table key ("x.*") each value. Units as the schema
+# docstrings give them. Cross-field bounds (step_size <= ts, frequencies below the Nyquist limit
+# 1 / (2 ts), min below max, offsets inside the actuator limits) are in _check.
+RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
+    "seed": (0, 2**32 - 1, True, True),
+    "plant.ts": (0.0, 3600.0, False, True),
+    "plant.step_size": (0.0, None, True, False),
+    "excitation.frequencies[]": (0.0, None, False, False),
+    "excitation.amplitudes[]": (0.0, None, False, False),
+    "excitation.duration": (0.0, 1e6, False, True),
+    "excitation.runs_per_category": (1, 100_000, True, True),
+    "excitation.workers": (1, 1024, True, True),
+    "excitation.test_fraction": (0.0, 1.0, False, False),
+    "imitator.hidden[]": (1, 100_000, True, True),
+    "imitator.linear": (0, 100_000, True, True),
+    "imitator.epochs": (1, 10_000_000, True, True),
+    "imitator.batch_size": (1, None, True, False),
+    "imitator.learning_rate": (0.0, 10.0, False, True),
+    "imitator.target_loss": (0.0, None, True, False),
+    "imitator.patience": (1, None, True, False),
+    "imitator.search_steps": (0, 100, True, True),
+    "imitator.search_target": (0.0, 1.0, False, True),
+    "controller.hidden[]": (1, 100_000, True, True),
+    "controller.effort_weight": (0.0, None, True, False),
+    "controller.horizon": (0.0, 1e6, False, True),
+    "controller.n_train": (1, 10_000_000, True, True),
+    "controller.n_holdout": (1, 10_000_000, True, True),
+    "controller.epochs": (1, 10_000_000, True, True),
+    "controller.batch_size": (1, None, True, False),
+    "controller.learning_rate": (0.0, 10.0, False, True),
+    "controller.terminal_weight": (0.0, None, True, False),
+    "controller.grad_clip": (0.0, None, True, False),
+    "controller.model_spread": (0.0, 1.0, True, False),
+    "controller.soft_band": (0.0, None, True, False),
+    "controller.local_radius": (0.0, 1.0, True, False),
+    "baseline.q[]": (0.0, None, True, False),
+    "baseline.r[]": (0.0, None, False, False),
+    "baseline.state_max[]": (0.0, None, False, False),
+    "baseline.input_max[]": (0.0, None, False, False),
+    "validation.duration": (0.0, 1e6, False, True),
+    "validation.bands[]": (0.0, 1.0, False, False),
+    "validation.n_random": (0, 10_000_000, True, True),
+    "sweep.n_variations": (1, 100_000_000, True, True),
+    "sweep.spread_percent.*": (0.0, 100.0, True, False),
+    "sweep.duration": (0.0, 1e6, True, True),
+    "sweep.workers": (1, 1024, True, True),
+    "sweep.chunk_size": (1, 1_000_000, True, True),
+    "sweep.retries": (0, 100, True, True),
+}
+def _range_text(bounds: tuple) -> str:
+    low, high, low_in, high_in = bounds
+    left = ("[" if low_in else "(") + ("-inf" if low is None else f"{low:g}")
+    right = ("inf" if high is None else f"{high:g}") + ("]" if high_in else ")")
+    return f"{left}, {right}"
+
+
+def _in_range(value: float, bounds: tuple) -> bool:
+    low, high, low_in, high_in = bounds
+    if low is not None and (value < low or (value == low and not low_in)):
+        return False
+    return not (high is not None and (value > high or (value == high and not high_in)))
+
+
+def _check_range(path: str, value: Any) -> None:
+    """Raise ``ScenarioError`` when ``value`` at ``path`` (or an item of it) leaves RANGES."""
+    if isinstance(value, tuple):
+        bounds = RANGES.get(f"{path}[]")
+        items = [(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    elif isinstance(value, dict):
+        bounds = RANGES.get(f"{path}.*")
+        items = [(f"{path}.{k}", v) for k, v in value.items()]
+    else:
+        bounds = RANGES.get(path)
+        items = [(path, value)]
+    if bounds is None:
+        return
+    for key, v in items:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and not _in_range(v, bounds):
+            raise ScenarioError(f"{v!r} is outside its range {_range_text(bounds)}", key)
+
 
 def _type_name(tp: Any) -> str:
     origin = typing.get_origin(tp)
@@ -359,6 +441,7 @@ def _build(cls: type, table: dict, prefix: str) -> Any:
         path = f"{prefix}.{name}" if prefix else name
         if name in table:
             kwargs[name] = _convert(table[name], hints[name], path)
+            _check_range(path, kwargs[name])
             choices = _CHOICES.get(path)
             if choices is not None and kwargs[name] not in choices:
                 raise ScenarioError(
@@ -371,6 +454,9 @@ def _build(cls: type, table: dict, prefix: str) -> Any:
 
 def _check(s: Scenario) -> None:
     """Cross-field checks that the types alone do not catch."""
+    if not s.name.strip() or s.name in (".", "..") or "/" in s.name or "\\" in s.name:
+        raise ScenarioError(f"{s.name!r} is not a folder name (the run folder is output/name)",
+                            "name")
     p = s.plant
     n_x, n_u = len(p.states), len(p.inputs)
     if n_x == 0:
@@ -445,6 +531,78 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("must be positive", "validation.duration")
     if s.controller.horizon <= 0:
         raise ScenarioError("must be positive", "controller.horizon")
+    _check_meaning(s)
+
+
+def _check_meaning(s: Scenario) -> None:
+    """What the values mean together: excitation the sample time can represent and the actuator
+    can deliver, durations of at least one sample, boxes with min below max, initial states inside
+    the limiters, complete sweep ranges."""
+    p, e, c, v, w = s.plant, s.excitation, s.controller, s.validation, s.sweep
+    nyquist = 0.5 / p.ts
+    if not e.signals:
+        raise ScenarioError("no signals: give 'sine' and/or 'meander'", "excitation.signals")
+    if not e.frequencies:
+        raise ScenarioError("no frequencies to excite", "excitation.frequencies")
+    for i, f in enumerate(e.frequencies):
+        if f >= nyquist:
+            raise ScenarioError(f"{f:g} Hz is not below the Nyquist limit 1/(2 ts) = {nyquist:g} Hz "
+                                f"of ts = {p.ts:g} s: the samples cannot represent it",
+                                f"excitation.frequencies[{i}]")
+    for key, value in (("excitation.duration", e.duration), ("validation.duration", v.duration),
+                       ("controller.horizon", c.horizon)):
+        if value < 2 * p.ts:
+            raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s", key)
+    if 0 < w.duration < 2 * p.ts:
+        raise ScenarioError(f"{w.duration:g} s is shorter than two samples of ts = {p.ts:g} s "
+                            "(0 takes validation.duration)", "sweep.duration")
+    if not e.offsets:
+        raise ScenarioError("at least one offset is needed (0 for none)", "excitation.offsets")
+    for j, name in enumerate(p.inputs):
+        lo, hi = p.input_min[j], p.input_max[j]
+        for i, off in enumerate(e.offsets):
+            if not lo < off < hi:
+                raise ScenarioError(f"offset {off:g} leaves no room inside the actuator limits "
+                                    f"[{lo:g}, {hi:g}] of {name}", f"excitation.offsets[{i}]")
+            for k, a in enumerate(e.amplitudes):
+                if off - a < lo - 1e-12 or off + a > hi + 1e-12:
+                    raise ScenarioError(f"amplitude {a:g} about offset {off:g} leaves the actuator "
+                                        f"limits [{lo:g}, {hi:g}] of {name}",
+                                        f"excitation.amplitudes[{k}]")
+    for low_key, high_key, low, high in (
+            ("controller.initial_min", "controller.initial_max", c.initial_min, c.initial_max),
+            ("validation.random_min", "validation.random_max", v.random_min, v.random_max)):
+        if bool(low) != bool(high):
+            raise ScenarioError(f"give both {low_key} and {high_key}, or neither",
+                                high_key if low else low_key)
+        for i, (lo, hi) in enumerate(zip(low, high)):
+            if lo > hi:
+                raise ScenarioError(f"{hi:g} is below {low_key}[{i}] = {lo:g}", f"{high_key}[{i}]")
+    if c.reference_min > c.reference_max:
+        raise ScenarioError(f"reference_min {c.reference_min:g} is above reference_max "
+                            f"{c.reference_max:g}", "controller.reference_max")
+    boxes = [("validation.initial_state", v.initial_state), ("controller.initial_min", c.initial_min),
+             ("controller.initial_max", c.initial_max), ("validation.random_min", v.random_min),
+             ("validation.random_max", v.random_max)]
+    for lim in p.limiters:
+        i = p.states.index(lim.variable)
+        for key, vec in boxes:
+            if vec and not lim.lower <= vec[i] <= lim.upper:
+                raise ScenarioError(f"{vec[i]:g} is outside the limiter '{lim.name}' "
+                                    f"[{lim.lower:g}, {lim.upper:g}] of {lim.variable}: the plant "
+                                    "cannot be in that state", f"{key}[{i}]")
+    for name in sorted(set(w.range_min) | set(w.range_max)):
+        if name not in w.range_min or name not in w.range_max:
+            missing = "range_min" if name not in w.range_min else "range_max"
+            raise ScenarioError(f"{name!r} needs both range_min and range_max",
+                                f"sweep.{missing}.{name}")
+        if not w.range_min[name] < w.range_max[name]:
+            raise ScenarioError(f"range_min {w.range_min[name]:g} is not below range_max "
+                                f"{w.range_max[name]:g}", f"sweep.range_max.{name}")
+    if w.scheduler:
+        from cosim.cluster import parse_scheduler_address  # stdlib only
+
+        parse_scheduler_address(w.scheduler, "sweep.scheduler")
 
 
 def _near(name: str, names) -> list[str]:
@@ -491,10 +649,23 @@ def parse_scenario(table: dict, path: str | Path = "", base_dir: str | Path | No
 def load_scenario(path: str | Path) -> Scenario:
     """Read and check a scenario TOML file."""
     path = Path(path)
+    if path.is_dir():
+        raise ScenarioError("is a folder, not a scenario file", path=str(path))
     if not path.is_file():
         raise ScenarioError(f"scenario file not found: {path}")
     try:
-        table = tomllib.loads(path.read_text())
+        data = path.read_bytes()
+    except OSError as err:
+        raise ScenarioError(f"cannot read the scenario file: {err.strerror or err}",
+                            path=str(path)) from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise ScenarioError(f"not UTF-8 text (byte 0x{data[err.start]:02x} on line {line}); TOML "
+                            "files are UTF-8", path=str(path)) from None
+    try:
+        table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"not valid TOML: {err}", path=str(path)) from None
     return parse_scenario(table, path=str(path))
@@ -510,16 +681,24 @@ def check_scenario(scenario: Scenario) -> Any:
     that is not in the FMU, or one of the wrong causality (inputs must be inputs, parameter
     overrides parameters), a state that can be set neither before initialization nor through
     ``plant.initial_parameters``, and ``baseline.linear_model = "linearize"`` without Model
-    Exchange.
+    Exchange; then whether the scenario can run here at all
+    (``cosim.feasibility.check_feasibility``: declared limits, platform binary, run folder,
+    memory, initialization, LQR).
     """
     # Imported here: parsing a scenario needs no FMU; only this check reads the model description.
+    from cosim.feasibility import check_feasibility
     from cosim.fmu import read_model, require_settable_states, require_variables
     from cosim.identification import resolve_linear_model
     from cosim.plants import resolve_fmu
 
+    from cosim.errors import FMUError
+
     p = scenario.plant
     try:
-        model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
+        try:
+            model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
+        except FMUError as err:
+            raise ScenarioError(str(err).splitlines()[0], "plant.fmu") from None
         if model.fmi_version != p.fmi_version:
             raise ScenarioError(f"the FMU is FMI {model.fmi_version}.0; set fmi_version = "
                                 f"{model.fmi_version}", "plant.fmi_version")
@@ -551,6 +730,7 @@ def check_scenario(scenario: Scenario) -> Any:
             except ScenarioError as err:
                 raise ScenarioError(err.reason, key=key) from None
             _check_causality(variables, causality, [key])
+        check_feasibility(scenario, model)
     except ScenarioError as err:
         if scenario.path and err.path is None:
             raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None

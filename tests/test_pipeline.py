@@ -213,3 +213,59 @@ def test_sweep_and_adapt_of_an_up_to_date_run(exported, tmp_path, capsys):
     assert [v["name"] for v in info["inputs"]] == ["x"]
     assert [v["name"] for v in info["outputs"]] == ["u"]
     assert info["contract"] == 1 and info["scenario_hash"] == contract.scenario_hash
+
+
+def _artifact_digests(run_dir: Path) -> dict[str, str]:
+    """sha256 of every file the stages wrote, manifests (timings) excepted; an FMU by the sha256
+    of each member (name and bytes), its zip container being cosim/packaging.py's affair."""
+    import hashlib
+    import zipfile
+
+    out = {}
+    for p in sorted(run_dir.rglob("*")):
+        if not p.is_file() or p.name == "manifest.json":
+            continue
+        rel = p.relative_to(run_dir).as_posix()
+        if p.suffix == ".fmu":
+            with zipfile.ZipFile(p) as z:
+                for info in sorted(z.infolist(), key=lambda i: i.filename):
+                    out[f"{rel}!{info.filename}"] = hashlib.sha256(z.read(info)).hexdigest()
+        else:
+            out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.mark.slow
+def test_two_runs_from_scratch_in_different_folders_give_identical_artifacts(tmp_path, capsys):
+    from cosim.cli import main
+
+    scenario = Path(__file__).resolve().parents[1] / "scenarios" / "saturation_link.toml"
+    digests = []
+    for where in ("first", "second/deeper"):
+        assert main(["run", str(scenario), "--output", str(tmp_path / where), "--no-progress"]) == 0
+        digests.append(_artifact_digests(tmp_path / where / "saturation_link"))
+    capsys.readouterr()
+    first, second = digests
+    assert set(first) == set(second)
+    # every artifact: dataset, checkpoints, ONNX, plots, validation, report, FMU contents
+    for suffix in (".npz", ".pt", ".onnx", ".png", ".json", ".html"):
+        assert any(k.endswith(suffix) for k in first), suffix
+    assert any(".fmu!" in k for k in first)
+    differ = {k for k in first if first[k] != second[k]}
+    # The controller FMU's zip container (dates: cosim/packaging.py, made reproducible on its own
+    # branch) enters the export stage's outputs hash, which the report's stage table shows for
+    # export and validate. Until that lands, the report is compared without those hash cells.
+    if "report/report.html" in differ:
+        import re
+
+        cells = [re.sub(r"<td>[0-9a-f]{12}</td>", "<td>HASH</td>",
+                        (tmp_path / where / "saturation_link/report/report.html").read_text())
+                 for where in ("first", "second/deeper")]
+        assert cells[0] == cells[1]
+        differ.discard("report/report.html")
+    assert differ == set()
+    # and none names the folder it was written in
+    for name in first:
+        path = tmp_path / "second/deeper" / "saturation_link" / name.split("!")[0]
+        if path.suffix in (".json", ".html"):
+            assert str(tmp_path) not in path.read_text(), name

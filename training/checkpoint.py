@@ -14,12 +14,13 @@ over: that training starts afresh and overwrites it.
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Callable, TypeVar
 
 import torch
 
-from cosim.artifacts import atomic_path
+from cosim.artifacts import write_atomic
 from cosim.errors import TrainingError
 
 __all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore_network"]
@@ -30,8 +31,11 @@ T = TypeVar("T")
 def save_checkpoint(obj: dict, path: str | Path) -> Path:
     """Write ``obj`` to ``path`` atomically (a reader never sees half a file)."""
     path = Path(path)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+    # Through a buffer: torch.save to a file names the archive's root folder after the file, and
+    # the temporary's random name would make the same tensors give other bytes.
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(path, buffer.getvalue())
     return path
 
 

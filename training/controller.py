@@ -470,13 +470,15 @@ def train_controller(
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
-        "train_time_s": train_time, "n_imitators": len(members), "local_radius": radii,
+        "n_imitators": len(members), "local_radius": radii,
         "versions": collect_versions(),
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
-                  "info": controller.info, "history": history}, path)
+                  "info": controller.info,
+                  "history": [{k: v for k, v in h.items() if k != "time_s"} for h in history]},
+                 path)
     ckpt_path.unlink(missing_ok=True)
     return ControllerResult(model=controller, path=path, history=history, best_epoch=best_epoch,
                             best_holdout_loss=best_loss, warm_start_error=warm_err,

@@ -210,6 +210,11 @@ def _hash_state(model: nn.Module) -> str:
     return h.hexdigest()
 
 
+def _untimed(history: list[dict]) -> list[dict]:
+    """``history`` without its wall times, as checkpoints keep it (same seed, same bytes)."""
+    return [{k: v for k, v in rec.items() if k != "time_s"} for rec in history]
+
+
 def _save_atomic(obj: dict, path: Path) -> None:
     save_checkpoint(obj, path)
 
@@ -375,7 +380,9 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
         if done.get("fingerprint") == fingerprint:
             model = _build(done, path=final_path)
             model.eval()
-            return ImitatorResult(model, final_path, done["metrics"], done["history"])
+            # reused, not trained: this call took no training time (the checkpoint keeps none)
+            return ImitatorResult(model, final_path, {**done["metrics"], "train_time_s": 0.0},
+                                  done["history"])
 
     s_np, u_np = _columns(pairs, pairs.x_train, n_state)
     s_te_np, u_te_np = _columns(pairs, pairs.x_test, n_state)
@@ -430,7 +437,7 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                           "input": list(pairs.input_names[n_state:]) if pairs.mode == "state"
                           else list(pairs.input_names[:n_input]),
                           "output": list(pairs.output_names)},
-                "meta": meta, "versions": collect_versions(), "history": history, **extra}
+                "meta": meta, "versions": collect_versions(), "history": _untimed(history), **extra}
 
     n, batch = len(s), max(1, min(config.batch_size, len(s)))
     bar = None
@@ -510,8 +517,11 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                "init": "given" if given is not None else "structured" if structured else "random",
                "initial_test_loss": initial_loss,
                "n_train": int(len(s)), "n_test": int(len(s_te))}
+    # The run time goes to the caller (and the stage manifest), not into the checkpoint: the same
+    # data and seed must give the same bytes.
+    saved = {k: v for k, v in metrics.items() if k != "train_time_s"}
     _save_atomic(record({"phase": "done", "stop_reason": stop_reason, "model": model.state_dict(),
-                         "epoch": len(history), "metrics": metrics}), final_path)
+                         "epoch": len(history), "metrics": saved}), final_path)
     ckpt_path.unlink(missing_ok=True)
     model = load_imitator(final_path)
     return ImitatorResult(model, final_path, metrics, history)
