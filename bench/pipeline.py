@@ -31,7 +31,8 @@ def main() -> int:
     t_start = time.perf_counter()
     from cosim.pipeline import run_pipeline
     from cosim.report import format_comparison
-    from cosim.scenario import check_scenario, load_scenario
+    from cosim.feasibility import check_scenario
+    from cosim.scenario import load_scenario
 
     if args.threads:
         import torch

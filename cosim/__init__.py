@@ -32,8 +32,8 @@ __version__ = "0.1.0"
 
 # public name -> the module that defines it
 _LAZY = {
-    **dict.fromkeys(("Scenario", "load_scenario", "parse_scenario", "check_scenario"),
-                    "cosim.scenario"),
+    **dict.fromkeys(("Scenario", "load_scenario", "parse_scenario"), "cosim.scenario"),
+    "check_scenario": "cosim.feasibility",
     **dict.fromkeys(("STAGE_NAMES", "run_pipeline", "read_run"), "cosim.pipeline"),
     **dict.fromkeys(("run_stages", "read_manifest"), "cosim.stages"),
     **dict.fromkeys(("ModelInfo", "read_model", "plant_parameters", "CoSimSession", "simulate_me"),

@@ -126,7 +126,7 @@ def _stage_handler(stage: str) -> Callable[[argparse.Namespace], int]:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from cosim.scenario import check_scenario
+    from cosim.feasibility import check_scenario
 
     scenario = load_scenario_args(args)
     check_scenario(scenario)
@@ -266,7 +266,7 @@ def _cmd_sweep(args) -> int:
     from cosim.contract import read_network_metadata
     from cosim.errors import ExportError
     from cosim.plants import resolve_fmu
-    from cosim.scenario import check_scenario
+    from cosim.feasibility import check_scenario
     from cosim.sweep import format_sweep, load_lqr_gain, run_sweep
 
     scenario = load_scenario_args(args)

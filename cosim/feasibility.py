@@ -10,9 +10,9 @@ from __future__ import annotations
 from typing import Any
 
 from cosim.errors import ScenarioError
-from cosim.scenario import Scenario
+from cosim.scenario import Scenario, nearest_state
 
-__all__ = ["MEMORY_BOUND", "estimate_plan", "check_feasibility"]
+__all__ = ["MEMORY_BOUND", "estimate_plan", "check_feasibility", "check_scenario"]
 
 # What one scenario may ask of memory (bytes): the largest array set of any stage, estimated
 # by ``estimate_plan``; beyond it check refuses rather than let a stage exhaust the machine.
@@ -101,7 +101,9 @@ def _check_binary(scenario: Scenario, model: Any) -> None:
     except (OSError, zipfile.BadZipFile) as err:
         raise ScenarioError(f"{model.path.name} is not a readable FMU (zip): {err}", "plant.fmu") from None
     used = {scenario.plant.interface, scenario.excitation.interface or scenario.plant.interface}
-    if scenario.baseline.linear_model == "linearize":
+    from cosim.identification import resolve_linear_model
+
+    if resolve_linear_model(scenario.baseline.linear_model, model.interfaces) == "linearize":
         used.add("me")
     folder, ext = _platform_folder(model.fmi_version)
     for interface in sorted(used):
@@ -157,9 +159,13 @@ def _check_memory(scenario: Scenario) -> None:
 
 def _check_linear_model(scenario: Scenario, model: Any) -> None:
     """Design the LQR baseline now (it takes milliseconds): a linear model that cannot be
-    stabilized, or Bryson weights without maxima, fail here and not after training."""
+    stabilized, or Bryson weights without maxima, fail here and not after training. An identified
+    model needs the recording, which does not exist yet: its fit is checked when it is made."""
     from cosim.baseline import design_baseline
+    from cosim.identification import resolve_linear_model
 
+    if resolve_linear_model(scenario.baseline.linear_model, model.interfaces) == "identify":
+        return
     design_baseline(scenario.plant, scenario.baseline, scenario.validation, fmu_path=model.path)
 
 
@@ -183,3 +189,76 @@ def _check_initialization(scenario: Scenario, model: Any) -> None:
         key = "plant.parameters" if p.parameters or p.step_size else "validation.initial_state"
         raise ScenarioError(f"the FMU refuses to initialize with these values: {reason}",
                             key) from None
+
+
+def check_scenario(scenario: Scenario) -> Any:
+    """Check every variable name of ``scenario`` against its plant FMU; return the ``ModelInfo``.
+
+    Resolves ``plant.fmu`` (one of our plants by name, built on first use, or a file) and reads its
+    model description. Raises ``ScenarioError`` naming the key path (and the nearest valid name)
+    for a plant that does not exist, an interface or FMI version the FMU does not have, a variable
+    that is not in the FMU, or one of the wrong causality (inputs must be inputs, parameter
+    overrides parameters), a state that can be set neither before initialization nor through
+    ``plant.initial_parameters``, and ``baseline.linear_model = "linearize"`` without Model
+    Exchange; then whether the scenario can run here at all
+    (``cosim.feasibility.check_feasibility``: declared limits, platform binary, run folder,
+    memory, initialization, LQR).
+    """
+    # Imported here: parsing a scenario needs no FMU; only this check reads the model description.
+    from cosim.errors import FMUError
+    from cosim.fmu import read_model, require_settable_states, require_variables
+    from cosim.identification import resolve_linear_model
+    from cosim.plants import resolve_fmu
+
+    p = scenario.plant
+    try:
+        try:
+            model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
+        except FMUError as err:
+            raise ScenarioError(str(err).splitlines()[0], "plant.fmu") from None
+        if model.fmi_version != p.fmi_version:
+            raise ScenarioError(f"the FMU is FMI {model.fmi_version}.0; set fmi_version = "
+                                f"{model.fmi_version}", "plant.fmi_version")
+        for key, interface in (("plant.interface", p.interface),
+                               ("excitation.interface", scenario.excitation.interface)):
+            if interface and interface not in model.interfaces:
+                raise ScenarioError(f"the FMU has no {interface!r} interface (it has "
+                                    f"{', '.join(model.interfaces)})", key)
+        groups = [("plant.inputs", p.inputs, "input"), ("plant.states", p.states, ""),
+                  ("plant.outputs", p.outputs, "")]
+        for key, names, causality in groups:
+            variables = require_variables(model, names, key)
+            _check_causality(variables, causality, [f"{key}[{i}]" for i in range(len(names))])
+        refs = [(f"plant.limiters[{i}].variable", lim.variable) for i, lim in enumerate(p.limiters)]
+        refs += [(f"plant.initial_parameters.{n}", n) for n in p.initial_parameters]
+        for key, name in refs:
+            if name not in p.states:
+                raise ScenarioError(f"'{name}' is not among plant.states ({', '.join(p.states)}); "
+                                    f"nearest: {', '.join(nearest_state(name, p.states))}", key)
+        require_settable_states(model, p.states, p.initial_parameters)
+        resolve_linear_model(scenario.baseline.linear_model, model.interfaces)
+        singles = [(f"plant.limiters[{i}].activity", lim.activity, "")
+                   for i, lim in enumerate(p.limiters) if lim.activity]
+        singles += [(f"plant.parameters.{k}", k, "parameter") for k in p.parameters]
+        singles += [(f"sweep.spread_percent.{k}", k, "parameter") for k in scenario.sweep.spread_percent]
+        for key, name, causality in singles:
+            try:
+                variables = require_variables(model, [name], key)
+            except ScenarioError as err:
+                raise ScenarioError(err.reason, key=key) from None
+            _check_causality(variables, causality, [key])
+        check_feasibility(scenario, model)
+    except ScenarioError as err:
+        if scenario.path and err.path is None:
+            raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None
+        raise
+    return model
+
+
+def _check_causality(variables: list, causality: str, keys: list[str]) -> None:
+    if not causality:
+        return
+    for var, key in zip(variables, keys):
+        if var.causality != causality:
+            raise ScenarioError(f"variable {var.name!r} has causality {var.causality!r}, "
+                                f"expected {causality!r}", key)

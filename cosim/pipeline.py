@@ -22,7 +22,8 @@ from typing import Callable
 from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
 from cosim.errors import ScenarioError, TrainingError
-from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
+from cosim.feasibility import check_scenario
+from cosim.scenario import Scenario, load_scenario, section_hash
 from cosim.stages import RunContext, RunResult, Stage, StageResult, read_finished, run_stages
 
 __all__ = [

@@ -34,7 +34,7 @@ __all__ = [
     "Scenario",
     "load_scenario",
     "parse_scenario",
-    "check_scenario",
+    "nearest_state",
     "section_hash",
     "RANGES",
 ]
@@ -482,14 +482,14 @@ def _check(s: Scenario) -> None:
                                 f"plant.limiters[{i}].upper")
         # A near miss may be a misspelt state, not a wrong limiter: check_scenario, which knows the
         # FMU's names, says which one (plant.states are checked before the limiters).
-        if lim.variable not in p.states and not _near(lim.variable, p.states):
+        if lim.variable not in p.states and not nearest_state(lim.variable, p.states):
             raise ScenarioError(f"limited variable '{lim.variable}' is not among plant.states "
                                 f"({', '.join(p.states)})", f"plant.limiters[{i}].variable")
     names = [lim.name for lim in p.limiters]
     if len(set(names)) != len(names):
         raise ScenarioError("limiter names must be unique", "plant.limiters")
     for name in p.initial_parameters:
-        if name not in p.states and not _near(name, p.states):
+        if name not in p.states and not nearest_state(name, p.states):
             raise ScenarioError(f"{name!r} is not among plant.states ({', '.join(p.states)})",
                                 f"plant.initial_parameters.{name}")
     e = s.excitation
@@ -585,6 +585,8 @@ def _check_meaning(s: Scenario) -> None:
              ("controller.initial_max", c.initial_max), ("validation.random_min", v.random_min),
              ("validation.random_max", v.random_max)]
     for lim in p.limiters:
+        if lim.variable not in p.states:
+            continue  # a near-miss name: check_scenario reports it at plant.states or the limiter
         i = p.states.index(lim.variable)
         for key, vec in boxes:
             if vec and not lim.lower <= vec[i] <= lim.upper:
@@ -605,7 +607,7 @@ def _check_meaning(s: Scenario) -> None:
         parse_scheduler_address(w.scheduler, "sweep.scheduler")
 
 
-def _near(name: str, names) -> list[str]:
+def nearest_state(name: str, names) -> list[str]:
     """The names close to ``name``, ignoring case (nearest first)."""
     lower = {n.lower(): n for n in names}
     return [lower[n] for n in difflib.get_close_matches(name.lower(), list(lower), n=3)]
@@ -669,79 +671,3 @@ def load_scenario(path: str | Path) -> Scenario:
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"not valid TOML: {err}", path=str(path)) from None
     return parse_scenario(table, path=str(path))
-
-
-
-def check_scenario(scenario: Scenario) -> Any:
-    """Check every variable name of ``scenario`` against its plant FMU; return the ``ModelInfo``.
-
-    Resolves ``plant.fmu`` (one of our plants by name, built on first use, or a file) and reads its
-    model description. Raises ``ScenarioError`` naming the key path (and the nearest valid name)
-    for a plant that does not exist, an interface or FMI version the FMU does not have, a variable
-    that is not in the FMU, or one of the wrong causality (inputs must be inputs, parameter
-    overrides parameters), a state that can be set neither before initialization nor through
-    ``plant.initial_parameters``, and ``baseline.linear_model = "linearize"`` without Model
-    Exchange; then whether the scenario can run here at all
-    (``cosim.feasibility.check_feasibility``: declared limits, platform binary, run folder,
-    memory, initialization, LQR).
-    """
-    # Imported here: parsing a scenario needs no FMU; only this check reads the model description.
-    from cosim.feasibility import check_feasibility
-    from cosim.fmu import read_model, require_settable_states, require_variables
-    from cosim.identification import resolve_linear_model
-    from cosim.plants import resolve_fmu
-
-    from cosim.errors import FMUError
-
-    p = scenario.plant
-    try:
-        try:
-            model = read_model(resolve_fmu(p.fmu, fmi_version=p.fmi_version))
-        except FMUError as err:
-            raise ScenarioError(str(err).splitlines()[0], "plant.fmu") from None
-        if model.fmi_version != p.fmi_version:
-            raise ScenarioError(f"the FMU is FMI {model.fmi_version}.0; set fmi_version = "
-                                f"{model.fmi_version}", "plant.fmi_version")
-        for key, interface in (("plant.interface", p.interface),
-                               ("excitation.interface", scenario.excitation.interface)):
-            if interface and interface not in model.interfaces:
-                raise ScenarioError(f"the FMU has no {interface!r} interface (it has "
-                                    f"{', '.join(model.interfaces)})", key)
-        groups = [("plant.inputs", p.inputs, "input"), ("plant.states", p.states, ""),
-                  ("plant.outputs", p.outputs, "")]
-        for key, names, causality in groups:
-            variables = require_variables(model, names, key)
-            _check_causality(variables, causality, [f"{key}[{i}]" for i in range(len(names))])
-        refs = [(f"plant.limiters[{i}].variable", lim.variable) for i, lim in enumerate(p.limiters)]
-        refs += [(f"plant.initial_parameters.{n}", n) for n in p.initial_parameters]
-        for key, name in refs:
-            if name not in p.states:
-                raise ScenarioError(f"'{name}' is not among plant.states ({', '.join(p.states)}); "
-                                    f"nearest: {', '.join(_near(name, p.states))}", key)
-        require_settable_states(model, p.states, p.initial_parameters)
-        resolve_linear_model(scenario.baseline.linear_model, model.interfaces)
-        singles = [(f"plant.limiters[{i}].activity", lim.activity, "")
-                   for i, lim in enumerate(p.limiters) if lim.activity]
-        singles += [(f"plant.parameters.{k}", k, "parameter") for k in p.parameters]
-        singles += [(f"sweep.spread_percent.{k}", k, "parameter") for k in scenario.sweep.spread_percent]
-        for key, name, causality in singles:
-            try:
-                variables = require_variables(model, [name], key)
-            except ScenarioError as err:
-                raise ScenarioError(err.reason, key=key) from None
-            _check_causality(variables, causality, [key])
-        check_feasibility(scenario, model)
-    except ScenarioError as err:
-        if scenario.path and err.path is None:
-            raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None
-        raise
-    return model
-
-
-def _check_causality(variables: list, causality: str, keys: list[str]) -> None:
-    if not causality:
-        return
-    for var, key in zip(variables, keys):
-        if var.causality != causality:
-            raise ScenarioError(f"variable {var.name!r} has causality {var.causality!r}, "
-                                f"expected {causality!r}", key)

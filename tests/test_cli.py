@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -513,8 +514,15 @@ def _sweep_ready(tmp_path) -> tuple[Path, Path]:
                               [helper.make_tensor_value_info("state", TensorProto.DOUBLE, ["b", 1])],
                               [helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["b", 1])],
                               initializer=[w])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    # a controller under the contract (cosim sweep --controller refuses any other)
+    from cosim.contract import network_metadata
+
+    props = network_metadata("controller", "regulation", variables={"state": ["x"], "u": ["u"]},
+                             units={}, ts=0.01, structure={"layers": [1, 1]})
+    helper.set_model_props(model, {k: json.dumps(v) for k, v in props.items()})
     onnx_path = tmp_path / "controller.onnx"
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), onnx_path)
+    onnx.save(model, onnx_path)
     return good, onnx_path
 
 

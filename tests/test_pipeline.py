@@ -201,7 +201,7 @@ def test_sweep_and_adapt_of_an_up_to_date_run(exported, tmp_path, capsys):
     root, scenario = exported
     assert main(["sweep", str(scenario), "--workers", "1", "--no-progress"]) == 0
     doc = json.loads((root / "out" / "saturation_link" / "sweep" / "sweep.json").read_text())
-    assert doc["network"].endswith("export/controller.onnx") and len(doc["variations"]) == 4
+    assert doc["network"] == "controller.onnx" and len(doc["variations"]) == 4  # no absolute paths
     assert main(["adapt", str(scenario), "--set", "k=1.6", "--imitator-epochs", "2",
                  "--controller-epochs", "1", "--no-progress"]) == 0
     out = capsys.readouterr().out

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from cosim.errors import ScenarioError
-from cosim.scenario import check_scenario, load_scenario, parse_scenario, section_hash
+from cosim.feasibility import check_scenario
+from cosim.scenario import load_scenario, parse_scenario, section_hash
 
 ROOT = Path(__file__).resolve().parents[1]
 # third_party.toml names an FMU built by PythonFMU, not kept in the repository:
@@ -248,16 +249,17 @@ def _numeric_keys() -> list[str]:
                 out.append(key)
             elif origin is tuple and args[0] in (int, float):
                 out.append(key + "[]")
-            elif origin is dict:
+            elif origin is dict and args[1] in (int, float):
                 out.append(key + ".*")
     walk(Scenario, "")
     return out
 
 
-# Numeric keys whose meaning is cross-field (checked in _check against other keys), or free
-# (a plant's own units): they have no fixed range of their own.
+# Numeric keys whose meaning is cross-field (checked in _check against other keys), free (a
+# plant's own units), or a choice (the FMI versions): they have no fixed range of their own.
 _CROSS_FIELD = {
     "plant.input_min[]", "plant.input_max[]", "plant.parameters.*", "plant.fmi_version",
+    "export.fmi_version",
     "excitation.offsets[]", "controller.initial_min[]", "controller.initial_max[]",
     "controller.reference_min", "controller.reference_max", "validation.initial_state[]",
     "validation.random_min[]", "validation.random_max[]", "sweep.range_min.*", "sweep.range_max.*",

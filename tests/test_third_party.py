@@ -56,7 +56,7 @@ def _zoh():
 
 
 def test_check_accepts_the_template_and_refuses_what_cannot_work(carriage, tmp_path):
-    from cosim.scenario import check_scenario
+    from cosim.feasibility import check_scenario
 
     check_scenario(_scenario(carriage, tmp_path))
 
