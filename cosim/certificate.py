@@ -611,22 +611,34 @@ def _encode_clip(m: _Milp, s: int, s_lo: float, s_hi: float, lo: float, hi: floa
     return y, y_lo, y_hi
 
 
-def _sos2(m: _Milp, x: int, grid: np.ndarray, values: np.ndarray) -> int:
-    """A variable equal to the chord interpolant of ``values`` at ``x`` on ``grid``."""
+def _sos2(m: _Milp, x: int, grid: np.ndarray, f) -> int:
+    """A variable equal to the chord interpolant of ``f`` on ``grid`` at ``x``: the logarithmic
+    SOS2 formulation (Vielma and Nemhauser 2011), log2(segments) binaries through a reflected
+    Gray code, the grid padded beyond its top to a power of two segments."""
+    grid = np.asarray(grid, dtype=float)
+    n_seg = len(grid) - 1
+    bits = max(1, math.ceil(math.log2(n_seg)))
+    step = grid[-1] - grid[-2]
+    grid = np.concatenate([grid, grid[-1] + step * np.arange(1, 2**bits - n_seg + 1)])
+    values = np.array([f(g) for g in grid])
+    n_seg = 2**bits
     lam = m.vars(np.zeros(len(grid)), np.ones(len(grid)))
-    seg = m.vars(np.zeros(len(grid) - 1), np.ones(len(grid) - 1), integer=True)
     y = m.var(values.min(), values.max())
     m.eq({k: 1.0 for k in lam}, 1.0)
-    m.eq({k: 1.0 for k in seg}, 1.0)
     m.eq({x: -1.0, **{lam[k]: float(g) for k, g in enumerate(grid)}}, 0.0)
     m.eq({y: -1.0, **{lam[k]: float(v) for k, v in enumerate(values)}}, 0.0)
-    for k in range(len(grid)):
-        coeffs = {lam[k]: 1.0}
-        if k > 0:
-            coeffs[seg[k - 1]] = -1.0
-        if k < len(grid) - 1:
-            coeffs[seg[k]] = coeffs.get(seg[k], 0.0) - 1.0
-        m.row(coeffs, hi=0.0)
+    codes = [i ^ (i >> 1) for i in range(n_seg)]
+    for j in range(bits):
+        b = m.var(0, 1, integer=True)
+        left, right = {}, {}
+        for k in range(len(grid)):
+            adjacent = [codes[i] >> j & 1 for i in (k - 1, k) if 0 <= i < n_seg]
+            if all(adjacent):
+                left[lam[k]] = 1.0
+            elif not any(adjacent):
+                right[lam[k]] = 1.0
+        m.row({**left, b: -1.0}, hi=0.0)       # points of segments with bit j set need b = 1
+        m.row({**right, b: 1.0}, hi=1.0)       # those of segments with bit j clear need b = 0
     return y
 
 
@@ -645,11 +657,27 @@ def _tanh_chord_error(a: float, b: float) -> float:
     return err
 
 
-def _grid(lo: float, hi: float, n: int, include_zero: bool = True) -> np.ndarray:
+def _grid(lo: float, hi: float, n: int) -> np.ndarray:
     g = np.linspace(lo, hi, n + 1)
-    if include_zero and lo < 0 < hi:
+    if lo < 0 < hi:
         g = np.unique(np.concatenate([g, [0.0]]))
     return g
+
+
+def _geometric_grid(lo: float, hi: float, p_min: float, ratio: float) -> np.ndarray:
+    """0, +-p_min ratio^k inside [lo, hi], and lo, hi: a chord or tangent on [p, ratio p] is off
+    by at most ((ratio - 1) p / 2)^2, the same fraction of p^2 at every scale."""
+    pts = {float(lo), float(hi)}
+    if lo < 0 < hi:
+        pts.add(0.0)
+    p = p_min
+    while p < max(hi, -lo):
+        if lo < p < hi:
+            pts.add(p)
+        if lo < -p < hi:
+            pts.add(-p)
+        p *= ratio
+    return np.array(sorted(pts))
 
 
 @dataclass
@@ -674,8 +702,9 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
                 exclude: tuple[np.ndarray, np.ndarray] | None = None, grid: int = 24,
                 time_limit: float = 60.0) -> LevelCheck:
     """Is V(F(x)) <= lam2 V(x) on {x' P x <= c}, outside the polytope ``exclude`` = (a, b)
-    (R0, certified in closed form)? One MILP (module docstring); ``grid`` segments per chord
-    interpolant."""
+    (R0, certified in closed form)? One MILP (module docstring); ``grid`` sets the chord and
+    tangent grids: geometric with ratio 1 + 2/grid for the squares, 8 grid uniform segments for
+    tanh."""
     t0 = time.perf_counter()
     n_x, n_u = loop.n_x, loop.n_u
     L = np.linalg.cholesky(P)          # P = L L', V = |L' x|^2
@@ -690,13 +719,13 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
         if loop.output == "clip":
             y, a, b = _encode_clip(m, s[j], s_lo[j], s_hi[j], loop.u_min[j], loop.u_max[j])
         else:
-            g = _grid(s_lo[j], s_hi[j], 4 * grid)
-            sides = np.where(g >= 0, loop.u_max[j], -loop.u_min[j])
-            vals = sides * np.tanh(g)
-            err = max(_tanh_chord_error(g[i], g[i + 1]) * (loop.u_max[j] if g[i] >= 0 else -loop.u_min[j])
+            g = _grid(s_lo[j], s_hi[j], 8 * grid)
+            hi_j, lo_j = float(loop.u_max[j]), float(-loop.u_min[j])
+            phi = lambda v, hi_j=hi_j, lo_j=lo_j: (hi_j if v >= 0 else lo_j) * math.tanh(v)  # noqa: E731
+            err = max(_tanh_chord_error(g[i], g[i + 1]) * (hi_j if g[i] >= 0 else lo_j)
                       for i in range(len(g) - 1))
-            interp = _sos2(m, s[j], g, vals)
-            a, b = vals.min() - err, vals.max() + err
+            interp = _sos2(m, s[j], g, phi)
+            a, b = phi(s_lo[j]) - err, phi(s_hi[j]) + err
             y = m.var(a, b)
             m.row({y: 1.0, interp: -1.0}, -err, err)
         u.append(y)
@@ -716,6 +745,13 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
         xp_lo.append(a)
         xp_hi.append(b)
     xp_lo, xp_hi = np.array(xp_lo), np.array(xp_hi)
+    # the grids: spacing ratio 1 + 2 / grid (each square off by at most 1/grid^2 of its value)
+    # down to p_min, where the absolute error is negligible next to the smallest level examined
+    ratio = 1.0 + 2.0 / grid
+    c_in = c
+    if exclude is not None and len(exclude[1]):
+        c_in = min(c, closed_form_level(exclude[0], exclude[1], P)[0])
+    p_min = math.sqrt(max(c_in, 1e-300)) / grid
     # V(x) >= sum_i t_i, t_i >= tangents of z_i^2; sum t_i <= c contains the ellipsoid
     rc = math.sqrt(c)
     z = m.vars(-rc * np.ones(n_x), rc * np.ones(n_x))
@@ -723,7 +759,7 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
     Lt = L.T
     for i in range(n_x):
         m.eq({z[i]: -1.0, **_lin(Lt[i], x)}, 0.0)
-        for p in np.linspace(-rc, rc, 2 * grid + 1):
+        for p in _geometric_grid(-rc, rc, p_min, ratio):
             m.row({t[i]: 1.0, z[i]: -2.0 * p}, lo=-p * p)
     m.row({k: 1.0 for k in t}, hi=c)
     # V(x+) <= sum_i chord interpolant of w_i^2
@@ -732,8 +768,8 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
     for i in range(n_x):
         w = m.var(w_lo[i], w_hi[i])
         m.eq({w: -1.0, **_lin(Lt[i], xp)}, 0.0)
-        g = _grid(w_lo[i], w_hi[i], grid)
-        what.append(_sos2(m, w, g, g**2))
+        g = _geometric_grid(w_lo[i], w_hi[i], p_min, ratio)
+        what.append(_sos2(m, w, g, lambda v: v * v))
     # outside R0: at least one of its facets crossed (only those that reach into the ellipsoid)
     if exclude is not None:
         a, b = exclude

@@ -32,6 +32,8 @@ _STAGE_COMMANDS = {
     "record": ("record", "record the excitation runs of the plant FMU (the dataset)"),
     "train-imitator": ("imitator", "train the neural imitator of the plant"),
     "train-controller": ("controller", "design the LQR baseline and train the neural controller"),
+    "certify": ("certify", "certify the closed loop: a Lyapunov function, its certified set, FMU "
+                           "checks from its boundary"),
     "export-fmu": ("export", "export the networks to ONNX and the controller to an FMU"),
     "validate": ("validate", "run the controller and the LQR in closed loop with the FMU"),
 }
@@ -189,8 +191,8 @@ def _configure_fmus(parser: argparse.ArgumentParser) -> None:
 
 def _builtin_commands() -> list[Command]:
     def configure_run(p: argparse.ArgumentParser) -> None:
-        from_help = "redo this stage and all later ones (record, imitator, controller, export, " \
-                    "validate, report)"
+        from_help = "redo this stage and all later ones (record, imitator, controller, " \
+                    "certify, export, validate, report)"
         add_scenario_arguments(p)
         p.add_argument("--from", dest="from_stage", metavar="STAGE", help=from_help)
 

@@ -1,4 +1,4 @@
-"""The cosim chain record -> imitator -> controller -> export -> validate -> report.
+"""The cosim chain record -> imitator -> controller -> certify -> export -> validate -> report.
 
 Each stage is a ``cosim.stages.Stage``: its inputs name the scenario sections it uses (the plant's
 FMU by content), the seed and the outputs of the stages upstream, so that ``run_pipeline`` skips
@@ -30,13 +30,14 @@ __all__ = [
     "run_record",
     "run_imitator",
     "run_controller",
+    "run_certify",
     "run_export",
     "run_validate",
     "run_report",
 ]
 
 
-STAGE_NAMES = ("record", "imitator", "controller", "export", "validate", "report")
+STAGE_NAMES = ("record", "imitator", "controller", "certify", "export", "validate", "report")
 
 
 def _plant_inputs(ctx: RunContext) -> dict:
@@ -206,12 +207,62 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
     }
 
 
+# certify -----------------------------------------------------------------------------------------
+
+
+def _certify_inputs(ctx: RunContext) -> dict:
+    s = ctx.scenario
+    return {**_plant_inputs(ctx), "certificate": _section(ctx, "certificate"),
+            "validation_duration": s.validation.duration, "seed": s.seed,
+            "record": ctx.outputs_hash("record"), "imitator": ctx.outputs_hash("imitator"),
+            "controller": ctx.outputs_hash("controller")}
+
+
+def _certify_run(ctx: RunContext, d: Path) -> dict:
+    from cosim.certificate import loop_from_models
+    from cosim.certification import certify_and_check
+    from cosim.training.controller import load_controller
+    from cosim.training.imitator import load_imitator
+    from cosim.training.rollout import limiter_bounds
+
+    s = ctx.scenario
+    controller = load_controller(ctx.artifact("controller", "controller.pt"))
+    imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
+    # the loop the controller was trained in: the predicted states clamped as in its rollouts
+    lower = upper = None
+    if s.controller.clamp_limiters:
+        lower, upper = (b.numpy() for b in limiter_bounds(s.plant))
+    loop = loop_from_models(controller, imitator, lower=lower, upper=upper,
+                            state_names=s.plant.states)
+    _, pairs = _imitator_pairs(ctx)
+    return certify_and_check(loop, _resolved_plant(ctx), s.certificate, ctx.model.path, d,
+                             seed=s.seed, duration=s.certificate.duration or s.validation.duration,
+                             scale=controller.state_scale.numpy(),
+                             held_out=(pairs.x_test, pairs.y_test), meta=_meta(ctx),
+                             units=_units(ctx))
+
+
 # export ------------------------------------------------------------------------------------------
 
 
 def _export_inputs(ctx: RunContext) -> dict:
-    return {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller")}
+    inputs = {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
+              "controller": ctx.outputs_hash("controller")}
+    if "certify" in ctx.manifests:
+        inputs["certify"] = ctx.outputs_hash("certify")
+    return inputs
+
+
+def _certificate_metadata(ctx: RunContext) -> dict:
+    """``cosim.certificate``: the plant's certified set {x' P x <= c} (docs/design.md), when the
+    certify stage ran and certified the loop."""
+    if "certify" not in ctx.manifests:
+        return {}
+    doc = json.loads(ctx.artifact("certify", "certificate.json").read_text())
+    if "P" not in doc:
+        return {}
+    return {"cosim.certificate": {"P": doc["P"], "c": doc["c"], "states": doc["state_names"],
+                                  "spectral_radius": doc["imitator_loop"]["spectral_radius"]}}
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
@@ -235,7 +286,7 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
                           "cosim.ts": s.plant.ts, "cosim.structure": dataclasses.asdict(s.controller),
                           "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
                           "cosim.metrics": ctx.manifests["controller"]["summary"].get(
-                              "best_holdout_loss")})
+                              "best_holdout_loss"), **_certificate_metadata(ctx)})
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                                 input_ranges=(low, high), seed=s.seed)
     return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",
@@ -308,6 +359,7 @@ def default_stages() -> tuple[Stage, ...]:
         Stage("record", _record_inputs, _record_run, ("recording.npz", "coverage.png")),
         Stage("imitator", _imitator_inputs, _imitator_run, ("imitator.pt",)),
         Stage("controller", _controller_inputs, _controller_run, ("controller.pt", "lqr.json")),
+        Stage("certify", _certify_inputs, _certify_run, ("certificate.json",)),
         Stage("export", _export_inputs, _export_run, ("imitator.onnx", "controller.onnx")),
         Stage("validate", _validate_inputs, _validate_run, ("validation.json", "closed_loop.png")),
         Stage("report", _report_inputs, _report_run, ("report.html",)),
@@ -353,6 +405,7 @@ def _stage_function(name: str) -> Callable[..., StageResult]:
 run_record = _stage_function("record")
 run_imitator = _stage_function("imitator")
 run_controller = _stage_function("controller")
+run_certify = _stage_function("certify")
 run_export = _stage_function("export")
 run_validate = _stage_function("validate")
 run_report = _stage_function("report")

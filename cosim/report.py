@@ -29,7 +29,8 @@ from cosim.stages import read_manifest
 __all__ = ["write_report", "format_comparison", "comparison_rows"]
 
 _TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
-           "controller": "Controller and LQR baseline", "export": "Export",
+           "controller": "Controller and LQR baseline",
+           "certify": "Stability certificate (Lyapunov function V = x' P x)", "export": "Export",
            "validate": "Closed-loop validation on the FMU", "report": "Report"}
 
 _CSS = """

@@ -29,6 +29,7 @@ __all__ = [
     "ControllerConfig",
     "BaselineConfig",
     "ValidationConfig",
+    "CertificateConfig",
     "SweepConfig",
     "Scenario",
     "load_scenario",
@@ -203,6 +204,32 @@ class ValidationConfig:
 
 
 @dataclass(frozen=True)
+class CertificateConfig:
+    """The stability certificate of the controller-imitator loop (the certify stage,
+    cosim/certificate.py) and its check on the FMU (cosim/certification.py).
+
+    ``margin`` in (0, 1]: the fraction of the linear loop's decrease of V required everywhere on the
+    certified set. ``grid``: chord segments of the MILP's bounds of the squares (tanh gets 4 x);
+    ``bisections`` on log c after growing by factors of 4 up to ``c_max_factor`` times the closed
+    form; ``time_limit`` s per MILP. ``n_error`` FMU one-step samples bound the plant's error, with
+    the sampled maximum multiplied by ``safety``; ``n_boundary`` FMU closed-loop runs of
+    ``duration`` s (0: the validation's) from the boundary of the plant's certified set, converged
+    when |x|_P has shrunk by the factor ``tolerance``.
+    """
+
+    margin: float = 0.5
+    grid: int = 24
+    bisections: int = 6
+    time_limit: float = 60.0
+    c_max_factor: float = 1e4
+    n_error: int = 2000
+    safety: float = 2.0
+    n_boundary: int = 1000
+    duration: float = 0.0
+    tolerance: float = 1e-3
+
+
+@dataclass(frozen=True)
 class SweepConfig:
     """Monte-Carlo robustness sweep: parameter spreads in percent, by FMU parameter name.
 
@@ -240,6 +267,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    certificate: CertificateConfig = field(default_factory=CertificateConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
     path: str = ""
     hash: str = ""
@@ -408,6 +436,19 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("must be positive", "validation.duration")
     if s.controller.horizon <= 0:
         raise ScenarioError("must be positive", "controller.horizon")
+    c = s.certificate
+    for key, ok in (("certificate.margin", 0 < c.margin <= 1), ("certificate.grid", c.grid >= 2),
+                    ("certificate.bisections", c.bisections >= 0),
+                    ("certificate.time_limit", c.time_limit > 0),
+                    ("certificate.c_max_factor", c.c_max_factor >= 1),
+                    ("certificate.n_error", c.n_error >= 2), ("certificate.safety", c.safety >= 1),
+                    ("certificate.n_boundary", c.n_boundary >= 1),
+                    ("certificate.duration", c.duration >= 0),
+                    ("certificate.tolerance", 0 < c.tolerance < 1)):
+        if not ok:
+            raise ScenarioError("out of range (margin in (0, 1], grid >= 2, bisections >= 0, "
+                                "time_limit > 0, c_max_factor >= 1, n_error >= 2, safety >= 1, "
+                                "n_boundary >= 1, duration >= 0, tolerance in (0, 1))", key)
 
 
 def section_hash(obj: Any) -> str:

@@ -41,7 +41,7 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     monkeypatch.setattr(cosim.training.imitator, "train_imitator", real_train)
     result = run_pipeline(scenario, progress=False)
     assert [s.status for s in result.stages.values()] == [
-        "skipped", "resumed", "ran", "ran", "ran", "ran"]
+        "skipped", "resumed", "ran", "ran", "ran", "ran", "ran"]
     # Training went on from the checkpoint of epoch 5 instead of starting over.
     assert result.summary("imitator")["metrics"]["resumed_from"] == 5
     comparison = result.summary("validate")["comparison"]
@@ -49,6 +49,13 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     for name in STAGE_NAMES:
         manifest = read_manifest(run_dir / name)
         assert manifest["scenario_hash"] == scenario.hash and manifest["seed"] == scenario.seed
+    certificate = result.summary("certify")
+    assert certificate["certified"] and certificate["c_plant"] > 0
+    assert certificate["boundary_runs"]["non_converging"] == 0
+    from cosim.export.network import read_onnx_metadata
+
+    meta = read_onnx_metadata(run_dir / "export" / "controller.onnx")["cosim.certificate"]
+    assert meta["c"] == certificate["c_plant"] and len(meta["P"]) == len(scenario.plant.states)
     for rel in ("export/imitator.onnx", "export/controller.onnx", "export/NeuralController.fmu",
                 "record/recording.npz", "report/report.html"):
         assert (run_dir / rel).is_file(), rel
