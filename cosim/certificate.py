@@ -54,6 +54,7 @@ import numpy as np
 from cosim.errors import CosimError
 
 __all__ = [
+    "CertificateError",
     "PwaNetwork",
     "ClosedLoop",
     "Certificate",
@@ -858,13 +859,14 @@ class Certificate:
 
 
 def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
-                 extend: bool = True, c_max: float | None = None, grid: int = 24,
+                 extend: bool = True, c_max: float | None = None, c_max_factor: float = 1e4,
+                 grid: int = 24,
                  bisections: int = 8, time_limit: float = 60.0, optimize_iterations: int = 300
                  ) -> Certificate:
     """Certify ``loop`` (module docstring). ``q``: the diagonal of Q (n_x,) to use as given (no
     optimization of P); ``scale`` (n_x,): the state scales of Q's parametrization (default 1).
     ``margin`` in (0, 1]: the fraction of the linear loop's decrease required. ``extend``: run the
-    MILP extension beyond c0, up to ``c_max`` (default 1e4 c0), with ``bisections`` steps on
+    MILP extension beyond c0, up to ``c_max`` (default ``c_max_factor`` c0), with ``bisections`` steps on
     log c after growing by factors of 4, each MILP within ``time_limit`` s and ``grid`` chord
     segments."""
     t0 = time.perf_counter()
@@ -897,7 +899,7 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
         cert.wall_s = time.perf_counter() - t0
         return cert
     exclude = (cf["a"], cf["b"])
-    c_top = c_max if c_max is not None else 1e4 * cf["c0"]
+    c_top = c_max if c_max is not None else c_max_factor * cf["c0"]
 
     def check(level):
         ch = check_level(loop, P, level, cf["lam2"], exclude=exclude, grid=grid,

@@ -33,6 +33,7 @@ from cosim.scenario import PlantConfig
 
 __all__ = [
     "certify_and_check",
+    "uncertified",
     "sample_ellipsoid",
     "measure_plant_error",
     "plant_level",
@@ -168,6 +169,20 @@ def plot_slice(P: np.ndarray, c: float, names, pair: tuple[str, str], path: str 
     return path
 
 
+def uncertified(out_dir, reason: str, doc: dict | None = None, summary: dict | None = None,
+                rows: list | None = None) -> dict:
+    """Write ``certificate.json`` for a loop that is not certified (``reason``) and return the
+    stage summary saying so: the chain goes on, the report shows why."""
+    from cosim.artifacts import jsonable, write_json
+
+    doc = {"imitator_loop": {"certified": False, "reason": reason}, **(doc or {})}
+    write_json(Path(out_dir) / "certificate.json", jsonable(doc), indent=1, sort_keys=True)
+    rows = list(rows or []) + [["certified", False], ["reason", reason]]
+    return {**(summary or {}), "certified": False, "reason": reason,
+            "tables": [{"title": "Stability certificate", "columns": ["", "value"], "rows": rows}],
+            "artifacts": {"certificate": "certificate.json"}}
+
+
 def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, out_dir, *,
                       seed: int, duration: float, scale=None, held_out=None,
                       meta: dict | None = None, units: dict | None = None) -> dict:
@@ -184,23 +199,19 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     t0 = time.perf_counter()
     cert = certify_loop(loop, scale=scale, margin=config.margin, grid=config.grid,
                         bisections=config.bisections, time_limit=config.time_limit,
-                        c_max=None)
+                        c_max_factor=config.c_max_factor)
     t_cert = time.perf_counter() - t0
     names = list(plant.states)
     doc = {"imitator_loop": cert.to_dict(), "certify_wall_s": t_cert, "meta": dict(meta or {}),
            "imitator_offset": None if loop.offset is None else loop.offset.tolist(),
            "state_names": names}
     summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
-                     "c_closed_form": cert.c0, "certify_wall_s": t_cert}
-    rows = [["spectral radius at the origin", cert.rho],
-            ["certified (imitator loop)", cert.certified]]
+                     "c_closed_form": cert.c0, "certify_wall_s": t_cert,
+                     "reached_c_max": bool(cert.certified and cert.c >= config.c_max_factor
+                                           * cert.c0 * (1 - 1e-12))}
+    rows = [["spectral radius at the origin", cert.rho]]
     if not cert.certified:
-        rows.append(["reason", cert.reason])
-        write_json(out_dir / "certificate.json", jsonable(doc), indent=1, sort_keys=True)
-        summary.update(tables=[{"title": "Stability certificate", "columns": ["", "value"],
-                                "rows": rows}],
-                       artifacts={"certificate": "certificate.json"})
-        return summary
+        return uncertified(out_dir, cert.reason, doc, summary, rows)
     lam = math.sqrt(cert.lam2)
     held = None if held_out is None else (held_out[0], held_out[1])
     error = measure_plant_error(fmu_path, plant, loop, cert.P, cert.c, n=config.n_error,
@@ -248,7 +259,9 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
                                    "plane, the closed-form level inside it, and FMU closed-loop "
                                    "trajectories from the slice's boundary"})
     units = dict(units or {})
-    rows += [["imitator loop: level c (MILP-verified)", cert.c],
+    rows += [["certified (imitator loop)", True],
+             ["imitator loop: level c (MILP-verified)", cert.c],
+             ["largest level tried reached (c_max_factor x c0)", summary["reached_c_max"]],
              ["imitator loop: closed-form level c0 (origin's region)", cert.c0],
              ["closed form bound by", cert.binding],
              ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],

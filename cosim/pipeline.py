@@ -219,8 +219,8 @@ def _certify_inputs(ctx: RunContext) -> dict:
 
 
 def _certify_run(ctx: RunContext, d: Path) -> dict:
-    from cosim.certificate import loop_from_models
-    from cosim.certification import certify_and_check
+    from cosim.certificate import CertificateError, loop_from_models
+    from cosim.certification import certify_and_check, uncertified
     from cosim.training.controller import load_controller
     from cosim.training.imitator import load_imitator
     from cosim.training.rollout import limiter_bounds
@@ -232,8 +232,12 @@ def _certify_run(ctx: RunContext, d: Path) -> dict:
     lower = upper = None
     if s.controller.clamp_limiters:
         lower, upper = (b.numpy() for b in limiter_bounds(s.plant))
-    loop = loop_from_models(controller, imitator, lower=lower, upper=upper,
-                            state_names=s.plant.states)
+    try:
+        loop = loop_from_models(controller, imitator, lower=lower, upper=upper,
+                                state_names=s.plant.states)
+    except CertificateError as err:
+        # a loop the method does not cover (a tanh controller, say) is reported, not fatal
+        return uncertified(d, str(err), {"meta": _meta(ctx)})
     _, pairs = _imitator_pairs(ctx)
     return certify_and_check(loop, _resolved_plant(ctx), s.certificate, ctx.model.path, d,
                              seed=s.seed, duration=s.certificate.duration or s.validation.duration,

@@ -139,7 +139,9 @@ class ControllerConfig:
     ``soft_band`` (units of the output) > 0 makes the error term b log(1 + |e| / b): linear in the
     band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
     ``local_radius`` in (0, 1) adds a hinge on the spectral radius of the imitator loop linearized
-    at the origin above that value (regulation only; 0: off).
+    at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
+    that weight times a surrogate of how far the closed-form certified set falls short of the
+    state scales (training/certified_region.py; regulation only; 0: off), to enlarge the certificate.
     """
 
     mode: str = "regulation"
@@ -165,6 +167,7 @@ class ControllerConfig:
     model_spread: float = 0.0
     soft_band: float = 0.0
     local_radius: float = 0.0
+    certificate_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -436,6 +439,8 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("must be positive", "validation.duration")
     if s.controller.horizon <= 0:
         raise ScenarioError("must be positive", "controller.horizon")
+    if s.controller.certificate_weight < 0:
+        raise ScenarioError("must be >= 0 (0: off)", "controller.certificate_weight")
     c = s.certificate
     for key, ok in (("certificate.margin", 0 < c.margin <= 1), ("certificate.grid", c.grid >= 2),
                     ("certificate.bisections", c.bisections >= 0),

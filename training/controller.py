@@ -428,6 +428,17 @@ def train_controller(
         rho = torch.stack([local_spectral_radius(controller, a, b) for a, b in local]).max()
         return torch.relu(rho - config.local_radius)
 
+    region = []
+    if config.certificate_weight > 0 and not tracking:
+        from cosim.training.certified_region import certified_radius_penalty
+
+        region = [(m, *linearize_imitator(m, controller.n_x, controller.n_u, dtype)) for m in members]
+
+    def region_penalty() -> torch.Tensor:
+        """The optional term that enlarges the certified set (worst member)."""
+        return config.certificate_weight * torch.stack(
+            [certified_radius_penalty(controller, m, a, b) for m, a, b in region]).max()
+
     def holdout_loss() -> float:
         with torch.no_grad():
             losses = []
@@ -435,6 +446,7 @@ def train_controller(
                 xs, us = rollout(controller, m, x_hold, steps, r_hold, **clamp)
                 losses.append(float(rollout_loss(xs, us, reference=r_hold, **loss_kw)))
         penalty = stability_penalty().detach().item() if local else 0.0
+        penalty += region_penalty().detach().item() if region else 0.0
         return sum(losses) / len(losses) + penalty
 
     start_epoch = 0
@@ -468,6 +480,8 @@ def train_controller(
             loss = rollout_loss(xs, us, reference=r, **loss_kw)
             if local:
                 loss = loss + stability_penalty()
+            if region:
+                loss = loss + region_penalty()
             if not torch.isfinite(loss):
                 raise TrainingError(f"controller loss diverged at epoch {epoch} ({loss.item()}); "
                                     "lower controller.learning_rate or shorten the horizon")
