@@ -12,13 +12,13 @@ What is computed (``certify_loop``):
 
 1. The activation patterns of both networks at the origin and the linearization there,
    ``A0 = A + B diag(phi'(0)) k``, and its spectral radius. ``rho >= 1``: not certifiable.
-2. ``P`` from the discrete Lyapunov equation ``A0' P A0 - P = -Q`` with ``Q = diag(exp(theta)) /
-   scale^2``; ``theta`` (n_x numbers) is chosen by Nelder-Mead to maximize the volume of the
-   closed-form certified ellipsoid (``log det(c0 P^-1)``), unless ``q`` is given.
-3. The required decrease: ``V(F(x)) <= lam^2 V(x)`` with ``lam^2 = 1 - margin * q_min``, ``q_min``
-   the smallest eigenvalue of ``P^-1/2 Q P^-1/2`` (what the linear loop achieves: ``V(A0 x) <=
-   (1 - q_min) V(x)``); ``margin`` in (0, 1], default 0.5. ``lam < 1`` is what the plant's error
-   bound is measured against.
+2. The required decrease: ``V(F(x)) <= lam^2 V(x)`` with ``lam^2 = 1 - margin (1 - rho^2)``
+   (``rho^2`` is the best rate any quadratic V can approach for the linear loop); ``margin`` in
+   (0, 1), default 0.5. ``lam < 1`` is what the plant's error bound is measured against.
+3. ``P`` from the discrete Lyapunov equation of the loop scaled by 1/lam, ``(A0/lam)' P (A0/lam) -
+   P = -Q``, so that ``A0' P A0 - lam^2 P = -lam^2 Q < 0`` for every ``Q > 0``; ``Q =
+   diag(exp(theta)) / scale^2`` with ``theta`` (n_x numbers) chosen by Nelder-Mead to maximize the
+   volume of the closed-form certified ellipsoid (``log det(c0 P^-1)``), unless ``q`` is given.
 4. The closed form ``c0``: the largest ellipsoid ``{x' P x <= c0}`` inside the region ``R0`` where
    both networks keep the origin's pattern, the state clamp is inactive and (clip) the output is
    unsaturated or (tanh) ``|s| <= s_bar``. In ``R0`` the loop is ``x+ = (A + B diag(g) k) x`` with
@@ -324,7 +324,10 @@ def _decreases(lin: Linearization, P: np.ndarray, lam2: float, gains) -> bool:
 
 def _sector_slope(loop: ClosedLoop, lin: Linearization, P: np.ndarray, lam2: float) -> float:
     """The smallest theta in [0, 1] such that the decrease holds for every gain in the box:
-    the feasible theta form an interval ending at 1 (the condition is convex in the gain)."""
+    the feasible theta form an interval ending at 1 (the condition is convex in the gain). NaN
+    when it fails at the linearization's own gain (theta = 1)."""
+    if not _decreases(lin, P, lam2, _gain_vertices(loop, 1.0)):
+        return math.nan
     if loop.output == "clip":
         return 1.0
     if _decreases(lin, P, lam2, _gain_vertices(loop, 0.0)):
@@ -436,10 +439,19 @@ def _q_min(P: np.ndarray, Q: np.ndarray) -> float:
     return float(eigh(Q, P, eigvals_only=True).min())
 
 
+def _rate(lin: Linearization, margin: float) -> float:
+    return 1.0 - margin * (1.0 - lin.rho**2)
+
+
 def _closed_form(loop, lin, P, Q, margin):
     q_min = _q_min(P, Q)
-    lam2 = 1.0 - margin * min(q_min, 1.0)
+    lam2 = _rate(lin, margin)
     theta = _sector_slope(loop, lin, P, lam2)
+    empty = {"lam2": lam2, "q_min": q_min, "theta": theta, "s_bar": math.nan,
+             "a": np.zeros((0, loop.n_x)), "b": np.zeros(0), "names": [], "c0": 0.0,
+             "binding": "the linear loop misses the required decrease in this P"}
+    if math.isnan(theta):
+        return empty
     s_bar = _tanh_sector_inverse(theta) if loop.output == "tanh" else math.inf
     a, b, names = region_facets(loop, lin, s_bar)
     c0, j = closed_form_level(a, b, P)
@@ -453,10 +465,12 @@ def _optimize_q(loop, lin, scale, margin, iterations):
 
     n = loop.n_x
 
+    lam = math.sqrt(_rate(lin, margin))
+
     def objective(t):
         Q = np.diag(np.exp(t) / scale**2)
         try:
-            P = _lyapunov(lin.A0, Q)
+            P = _lyapunov(lin.A0 / lam, Q)
             cf = _closed_form(loop, lin, P, Q, margin)
         except (np.linalg.LinAlgError, CertificateError):
             return 1e6
@@ -524,13 +538,17 @@ def _interval_affine(W, b, lo, hi):
     return Wp @ lo + Wn @ hi + b, Wp @ hi + Wn @ lo + b
 
 
-def _encode_network(m: _Milp, net: PwaNetwork, v: list[int], lo, hi):
+def _encode_network(m: _Milp, net: PwaNetwork, v: list[int], lo, hi, first=None):
     """Exact big-M encoding of ``net`` on inputs ``v`` with bounds [lo, hi]; returns the output
-    variables, their bounds and the binaries of each hidden layer (None where the sign is fixed)."""
+    variables, their bounds and the binaries of each hidden layer (None where the sign is fixed).
+    ``first``: (lo, hi) of the first layer's pre-activations when tighter ones are known; also
+    returned: the bounds of the last hidden layer's outputs (``hidden``)."""
     a_vars, a_lo, a_hi = v, np.asarray(lo), np.asarray(hi)
     binaries = []
-    for W, b in zip(net.weights[:-1], net.biases[:-1]):
+    for li, (W, b) in enumerate(zip(net.weights[:-1], net.biases[:-1])):
         h_lo, h_hi = _interval_affine(W, b, a_lo, a_hi)
+        if li == 0 and first is not None:
+            h_lo, h_hi = np.maximum(h_lo, first[0]), np.minimum(h_hi, first[1])
         h = m.vars(h_lo, h_hi)
         for j in range(len(b)):
             m.eq({h[j]: -1.0, **_lin(W[j], a_vars)}, -b[j])
@@ -572,7 +590,7 @@ def _encode_network(m: _Milp, net: PwaNetwork, v: list[int], lo, hi):
             for k, c in _lin(net.skip[j], v).items():
                 coeffs[k] = coeffs.get(k, 0.0) + c
         m.eq(coeffs, -b[j])
-    return y, y_lo, y_hi, binaries
+    return y, y_lo, y_hi, (binaries, a_lo, a_hi)
 
 
 def _lin(w, variables) -> dict:
@@ -714,7 +732,21 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
     m = _Milp()
     x = m.vars(-half, half)
     # controller
-    s, s_lo, s_hi, _ = _encode_network(m, loop.controller, x, -half, half)
+    # an affine function a' x + b ranges over exactly b +- sqrt(c a' P^-1 a) on the ellipsoid:
+    # much tighter than over its bounding box when P is far from diagonal
+    def reach(W):
+        return np.sqrt(c * np.einsum("ij,jk,ik->i", W, Pinv, W))
+
+    first = None
+    if len(loop.controller.weights) > 1:
+        W1, b1 = loop.controller.weights[0], loop.controller.biases[0]
+        first = (b1 - reach(W1), b1 + reach(W1))
+    s, s_lo, s_hi, _ = _encode_network(m, loop.controller, x, -half, half, first)
+    if len(loop.controller.weights) == 1:
+        W1, b1 = loop.controller.weights[0], loop.controller.biases[0]
+        s_lo, s_hi = np.maximum(s_lo, b1 - reach(W1)), np.minimum(s_hi, b1 + reach(W1))
+        for j in range(n_u):
+            m.lb[s[j]], m.ub[s[j]] = float(s_lo[j]), float(s_hi[j])
     u, u_lo, u_hi = [], [], []
     for j in range(n_u):
         if loop.output == "clip":
@@ -734,7 +766,13 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
         u_hi.append(b)
     v_lo = np.concatenate([-half, u_lo])
     v_hi = np.concatenate([half, u_hi])
-    o, o_lo, o_hi, _ = _encode_network(m, loop.imitator, x + u, v_lo, v_hi)
+    first = None
+    if len(loop.imitator.weights) > 1:
+        W1, b1 = loop.imitator.weights[0], loop.imitator.biases[0]
+        u_part = _interval_affine(W1[:, n_x:], np.zeros(len(b1)), np.array(u_lo), np.array(u_hi))
+        r1 = reach(W1[:, :n_x])
+        first = (b1 - r1 + u_part[0], b1 + r1 + u_part[1])
+    o, o_lo, o_hi, (_, a_lo, a_hi) = _encode_network(m, loop.imitator, x + u, v_lo, v_hi, first)
     lo, hi = loop.bounds()
     xp, xp_lo, xp_hi = [], [], []
     for i in range(n_x):
@@ -765,6 +803,17 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
     m.row({k: 1.0 for k in t}, hi=c)
     # V(x+) <= sum_i chord interpolant of w_i^2
     w_lo, w_hi = _interval_affine(Lt, np.zeros(n_x), xp_lo, xp_hi)
+    clamp_idle = all(lo[i] <= o_lo[i] and o_hi[i] <= hi[i] for i in range(n_x))
+    im = loop.imitator
+    if clamp_idle and im.skip is not None and len(im.weights) > 1:
+        # x+ = S [x; u] + W a + b: the L' S x part is bounded on the ellipsoid exactly
+        S = im.skip
+        Wl, bl = Lt @ im.weights[-1], Lt @ im.biases[-1]
+        n_lo, n_hi = _interval_affine(Wl, bl, a_lo, a_hi)
+        su_lo, su_hi = _interval_affine(Lt @ S[:, n_x:], np.zeros(n_x), np.array(u_lo),
+                                        np.array(u_hi))
+        r = reach(Lt @ S[:, :n_x])
+        w_lo, w_hi = np.maximum(w_lo, n_lo + su_lo - r), np.minimum(w_hi, n_hi + su_hi + r)
     what = []
     for i in range(n_x):
         w = m.var(w_lo[i], w_hi[i])
@@ -865,18 +914,19 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
                  ) -> Certificate:
     """Certify ``loop`` (module docstring). ``q``: the diagonal of Q (n_x,) to use as given (no
     optimization of P); ``scale`` (n_x,): the state scales of Q's parametrization (default 1).
-    ``margin`` in (0, 1]: the fraction of the linear loop's decrease required. ``extend``: run the
+    ``margin`` in (0, 1): lam^2 = 1 - margin (1 - rho^2) is the decrease required. ``extend``: run the
     MILP extension beyond c0, up to ``c_max`` (default ``c_max_factor`` c0), with ``bisections`` steps on
     log c after growing by factors of 4, each MILP within ``time_limit`` s and ``grid`` chord
     segments."""
     t0 = time.perf_counter()
-    if not 0 < margin <= 1:
-        raise CertificateError(f"margin must be in (0, 1], got {margin}")
+    if not 0 < margin < 1:
+        raise CertificateError(f"margin must be in (0, 1), got {margin}")
     lin = linearize_loop(loop)
     settings = {"margin": margin, "grid": grid, "bisections": bisections,
                 "time_limit_s": time_limit, "bound_tol_relative": _BOUND_TOL,
                 "sector_bisection_tol": 1e-12, "milp": "scipy milp (HiGHS), mip_rel_gap 1e-6; "
                 "HiGHS primal feasibility 1e-7, integrality 1e-6",
+                "lyapunov": "(A0/lam)' P (A0/lam) - P = -Q",
                 "optimized": "log det(c0 P^-1) over Q = diag(exp(theta))/scale^2, Nelder-Mead"
                 if q is None else "Q given"}
     if not lin.rho < 1:
@@ -889,9 +939,10 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
         Q = np.diag(np.exp(theta) / scale**2)
     else:
         Q = np.diag(np.asarray(q, dtype=float))
-    P = _lyapunov(lin.A0, Q)
+    P = _lyapunov(lin.A0 / math.sqrt(_rate(lin, margin)), Q)
     cf = _closed_form(loop, lin, P, Q, margin)
     cert = Certificate(cf["c0"] > 0, "" if cf["c0"] > 0 else
+                       cf["binding"] if math.isnan(cf["theta"]) else
                        "the origin lies on an activation boundary (R0 is empty around it)",
                        lin.rho, lin.A0, P, Q, cf["c0"], cf["c0"], cf["lam2"], margin, cf["s_bar"],
                        cf["theta"], cf["binding"], settings=settings, state_names=loop.state_names)

@@ -211,8 +211,8 @@ class CertificateConfig:
     """The stability certificate of the controller-imitator loop (the certify stage,
     cosim/certificate.py) and its check on the FMU (cosim/certification.py).
 
-    ``margin`` in (0, 1]: the fraction of the linear loop's decrease of V required everywhere on the
-    certified set. ``grid``: chord segments of the MILP's bounds of the squares (tanh gets 4 x);
+    ``margin`` in (0, 1): the required decrease V(x+) <= (1 - margin (1 - rho^2)) V(x) everywhere on
+    the certified set, rho the spectral radius of the loop linearized at the origin. ``grid``: chord segments of the MILP's bounds of the squares (tanh gets 4 x);
     ``bisections`` on log c after growing by factors of 4 up to ``c_max_factor`` times the closed
     form; ``time_limit`` s per MILP. ``n_error`` FMU one-step samples bound the plant's error, with
     the sampled maximum multiplied by ``safety``; ``n_boundary`` FMU closed-loop runs of
@@ -222,8 +222,8 @@ class CertificateConfig:
 
     margin: float = 0.5
     grid: int = 24
-    bisections: int = 6
-    time_limit: float = 60.0
+    bisections: int = 3
+    time_limit: float = 30.0
     c_max_factor: float = 1e4
     n_error: int = 2000
     safety: float = 2.0
@@ -442,7 +442,7 @@ def _check(s: Scenario) -> None:
     if s.controller.certificate_weight < 0:
         raise ScenarioError("must be >= 0 (0: off)", "controller.certificate_weight")
     c = s.certificate
-    for key, ok in (("certificate.margin", 0 < c.margin <= 1), ("certificate.grid", c.grid >= 2),
+    for key, ok in (("certificate.margin", 0 < c.margin < 1), ("certificate.grid", c.grid >= 2),
                     ("certificate.bisections", c.bisections >= 0),
                     ("certificate.time_limit", c.time_limit > 0),
                     ("certificate.c_max_factor", c.c_max_factor >= 1),
@@ -451,7 +451,7 @@ def _check(s: Scenario) -> None:
                     ("certificate.duration", c.duration >= 0),
                     ("certificate.tolerance", 0 < c.tolerance < 1)):
         if not ok:
-            raise ScenarioError("out of range (margin in (0, 1], grid >= 2, bisections >= 0, "
+            raise ScenarioError("out of range (margin in (0, 1), grid >= 2, bisections >= 0, "
                                 "time_limit > 0, c_max_factor >= 1, n_error >= 2, safety >= 1, "
                                 "n_boundary >= 1, duration >= 0, tolerance in (0, 1))", key)
 

@@ -34,7 +34,10 @@ def test_closed_form_matches_the_largest_ellipsoid_in_the_unsaturated_region():
     loop = _linear_loop(A, B, K, u_max=2.0)
     q = np.array([1.0, 0.3])
     cert = certify_loop(loop, q=q, extend=False)
-    P_ref = _lyapunov_kron(A - B @ K, np.diag(q))
+    # P solves the Lyapunov equation of the loop scaled by 1/lam, lam^2 = 1 - margin (1 - rho^2)
+    rho = np.abs(np.linalg.eigvals(A - B @ K)).max()
+    lam = math.sqrt(1 - 0.5 * (1 - rho**2))
+    P_ref = _lyapunov_kron((A - B @ K) / lam, np.diag(q))
     # the ellipsoid touches the hyperplane K x = u_max first: minimize V on that line
     k = K[0]
     x_p = 2.0 * k / (k @ k)
