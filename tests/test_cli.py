@@ -69,7 +69,7 @@ def test_usage_errors_exit_with_2(capsys):
 def test_run_help_names_the_stages(capsys):
     main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
-    assert "record, imitator, controller, export, validate, report" in out
+    assert "record, imitator, controller, certify, export, validate, report" in out
 
 
 def test_a_missing_scenario_file_is_one_line_and_exit_2(tmp_path, capsys):
@@ -162,3 +162,9 @@ def test_report_of_a_run_folder(tmp_path, capsys):
     page = tmp_path / "run" / "report" / "report.html"
     assert capsys.readouterr().out.strip() == f"report: {page.resolve()}"
     assert "<td>none</td><td>3</td>" in page.read_text()
+
+
+def test_certify_is_a_stage_command(capsys):
+    assert main(["certify", "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "Lyapunov function" in out and "--force" in out
