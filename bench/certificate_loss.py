@@ -104,8 +104,8 @@ def main() -> int:
               flush=True)
     base, term = results["baseline"], results["certificate term"]
     print("\nratios certificate term / baseline:")
-    for key, text in (("c0", "closed-form level c0"), ("c", "certified level c"),
-                      ("radius", "geometric-mean half-width"), ("test_2", "test-case 2 % settling"),
+    # c itself depends on the scale of each run's own P: the half-width is what compares
+    for key, text in (("radius", "geometric-mean half-width of the certified set"), ("test_2", "test-case 2 % settling"),
                       ("median_2", "median random 2 % settling"), ("test_5", "test-case 5 % settling"),
                       ("median_5", "median random 5 % settling")):
         ratio = term[key] / base[key] if base[key] else math.nan
