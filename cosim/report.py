@@ -29,7 +29,8 @@ __all__ = ["write_report", "format_comparison", "comparison_rows"]
 # The section of each stage of the cosim chain, in chain order (cosim.pipeline.STAGE_NAMES, which
 # runs this module's report as its last stage: the pipeline imports the report, not the reverse).
 _TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
-           "controller": "Controller and LQR baseline", "export": "Export",
+           "controller": "Controller and LQR baseline",
+           "certify": "Stability certificate (Lyapunov function V = x' P x)", "export": "Export",
            "validate": "Closed-loop validation on the FMU", "report": "Report"}
 
 _CSS = """

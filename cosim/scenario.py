@@ -29,6 +29,7 @@ __all__ = [
     "ControllerConfig",
     "BaselineConfig",
     "ValidationConfig",
+    "CertificateConfig",
     "SweepConfig",
     "ExportConfig",
     "Scenario",
@@ -152,7 +153,9 @@ class ControllerConfig:
     ``soft_band`` (units of the output) > 0 makes the error term b log(1 + |e| / b): linear in the
     band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
     ``local_radius`` in (0, 1) adds a hinge on the spectral radius of the imitator loop linearized
-    at the origin above that value (regulation only; 0: off).
+    at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
+    that weight times a surrogate of how far the closed-form certified set falls short of the
+    state scales (training/certified_region.py; regulation only; 0: off), to enlarge the certificate.
     """
 
     mode: str = "regulation"
@@ -178,6 +181,7 @@ class ControllerConfig:
     model_spread: float = 0.0
     soft_band: float = 0.0
     local_radius: float = 0.0
+    certificate_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -217,6 +221,32 @@ class ValidationConfig:
     n_random: int = 200
     random_min: tuple[float, ...] = ()
     random_max: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class CertificateConfig:
+    """The stability certificate of the controller-imitator loop (the certify stage,
+    cosim/certificate.py) and its check on the FMU (cosim/certification.py).
+
+    ``margin`` in (0, 1): the required decrease V(x+) <= (1 - margin (1 - rho^2)) V(x) everywhere on
+    the certified set, rho the spectral radius of the loop linearized at the origin. ``grid``: chord segments of the MILP's bounds of the squares (tanh gets 4 x);
+    ``bisections`` on log c after growing by factors of 4 up to ``c_max_factor`` times the closed
+    form; ``time_limit`` s per MILP. ``n_error`` FMU one-step samples bound the plant's error, with
+    the sampled maximum multiplied by ``safety``; ``n_boundary`` FMU closed-loop runs of
+    ``duration`` s (0: the validation's) from the boundary of the plant's certified set, converged
+    when |x|_P has shrunk by the factor ``tolerance``.
+    """
+
+    margin: float = 0.5
+    grid: int = 24
+    bisections: int = 3
+    time_limit: float = 30.0
+    c_max_factor: float = 1e4
+    n_error: int = 2000
+    safety: float = 2.0
+    n_boundary: int = 1000
+    duration: float = 0.0
+    tolerance: float = 1e-3
 
 
 @dataclass(frozen=True)
@@ -265,6 +295,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     baseline: BaselineConfig = field(default_factory=BaselineConfig)
     validation: ValidationConfig = field(default_factory=ValidationConfig)
+    certificate: CertificateConfig = field(default_factory=CertificateConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     path: str = ""
@@ -318,6 +349,17 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "imitator.search_steps": (0, 100, True, True),
     "imitator.search_target": (0.0, 1.0, False, True),
     "controller.hidden[]": (1, 100_000, True, True),
+    "controller.certificate_weight": (0.0, None, True, False),
+    "certificate.margin": (0.0, 1.0, False, False),
+    "certificate.grid": (2, None, True, False),
+    "certificate.bisections": (0, None, True, False),
+    "certificate.time_limit": (0.0, None, False, False),
+    "certificate.c_max_factor": (1.0, None, True, False),
+    "certificate.n_error": (2, None, True, False),
+    "certificate.safety": (1.0, None, True, False),
+    "certificate.n_boundary": (1, None, True, False),
+    "certificate.duration": (0.0, None, True, False),
+    "certificate.tolerance": (0.0, 1.0, False, False),
     "controller.effort_weight": (0.0, None, True, False),
     "controller.horizon": (0.0, 1e6, False, True),
     "controller.n_train": (1, 10_000_000, True, True),

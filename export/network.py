@@ -215,12 +215,12 @@ def export_imitator(model, path: str | Path, *, units: dict[str, str] | None = N
 
 
 def controller_metadata(model, *, units: dict[str, str] | None = None,
-                        adaptation: dict | None = None) -> dict:
+                        adaptation: dict | None = None, certificate: dict | None = None) -> dict:
     """The controller contract's ``cosim.*`` props of a ``cosim.training.controller.Controller``:
     names, ts, mode, seed and scenario hash from ``model.info`` (as ``train_controller`` leaves
     it), the structure from ``model.spec()``, the training figures. ``units`` maps variable names
     to units (default ``model.info["meta"]["units"]``); ``adaptation``: the parameter overrides
-    of an adapted controller."""
+    of an adapted controller; ``certificate``: its certified set (``cosim.certificate``)."""
     from cosim.contract import network_metadata
 
     info = getattr(model, "info", {}) or {}
@@ -234,11 +234,13 @@ def controller_metadata(model, *, units: dict[str, str] | None = None,
         structure={**model.spec(), "layers": [model.n_x + model.n_ref, *model.hidden, model.n_u]},
         metrics={k: info.get(k) for k in ("best_epoch", "best_holdout_loss", "warm_start_error",
                                           "train_time_s")},
-        scenario_hash=meta.get("scenario_hash", ""), seed=info.get("seed"), adaptation=adaptation)
+        scenario_hash=meta.get("scenario_hash", ""), seed=info.get("seed"), adaptation=adaptation,
+        certificate=certificate)
 
 
 def export_controller(model, path: str | Path, *, units: dict[str, str] | None = None,
-                      adaptation: dict | None = None, **kwargs) -> Path:
+                      adaptation: dict | None = None, certificate: dict | None = None,
+                      **kwargs) -> Path:
     """Export a ``cosim.training.controller.Controller`` under the controller contract: input
     ``state`` (batch, n_x) (and ``reference`` (batch, n_y) in tracking mode), output ``u``
     (batch, n_u); metadata ``controller_metadata(model, units=, adaptation=)``. Other keywords go
@@ -246,7 +248,7 @@ def export_controller(model, path: str | Path, *, units: dict[str, str] | None =
     """
     from cosim.contract import TENSORS
 
-    props = controller_metadata(model, units=units, adaptation=adaptation)
+    props = controller_metadata(model, units=units, adaptation=adaptation, certificate=certificate)
     inputs, outputs = TENSORS["controller"][props["cosim.mode"]]
     return export_onnx(model, path, input_names=inputs, output_names=outputs, metadata=props,
                        **kwargs)

@@ -70,7 +70,7 @@ def test_usage_errors_exit_with_2(capsys):
 def test_run_help_names_the_stages(capsys):
     main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
-    assert "record, imitator, controller, export, validate, report" in out
+    assert "record, imitator, controller, certify, export, validate, report" in out
 
 
 def test_a_missing_scenario_file_is_one_line_and_exit_2(tmp_path, capsys):
@@ -550,3 +550,9 @@ def test_a_refused_connection_fails_within_seconds_in_one_line(tmp_path, capfd):
     elapsed = time.monotonic() - t0
     _one_line_error(capfd, code, f"tcp://127.0.0.1:{port}", "cannot reach the Dask scheduler")
     assert elapsed < 15, elapsed  # the connect timeout is 5 s; the rest is loading the scenario
+
+
+def test_certify_is_a_stage_command(capsys):
+    assert main(["certify", "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "Lyapunov function" in out and "--force" in out
