@@ -33,6 +33,7 @@ from cosim.scenario import PlantConfig
 
 __all__ = [
     "certify_and_check",
+    "limiter_level",
     "uncertified",
     "sample_ellipsoid",
     "measure_plant_error",
@@ -183,6 +184,18 @@ def uncertified(out_dir, reason: str, doc: dict | None = None, summary: dict | N
             "artifacts": {"certificate": "certificate.json"}}
 
 
+def limiter_level(P: np.ndarray, plant: PlantConfig) -> float:
+    """The largest level c whose ellipsoid {x' P x <= c} lies between every limiter's bounds:
+    c <= b^2 / (P^-1)_ii for a bound b of the limited state i (inf without limiters)."""
+    S = np.linalg.inv(P)
+    level = math.inf
+    for lim in plant.limiters:
+        i = list(plant.states).index(lim.variable)
+        b = min(abs(lim.lower), abs(lim.upper))
+        level = min(level, b * b / S[i, i])
+    return level
+
+
 def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, out_dir, *,
                       seed: int, duration: float, scale=None, held_out=None,
                       meta: dict | None = None, units: dict | None = None) -> dict:
@@ -202,7 +215,7 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
                         c_max_factor=config.c_max_factor)
     t_cert = time.perf_counter() - t0
     names = list(plant.states)
-    doc = {"imitator_loop": cert.to_dict(), "certify_wall_s": t_cert, "meta": dict(meta or {}),
+    doc = {"imitator_loop": cert.to_dict(), "meta": dict(meta or {}),
            "imitator_offset": None if loop.offset is None else loop.offset.tolist(),
            "state_names": names}
     summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
@@ -214,9 +227,13 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
         return uncertified(out_dir, cert.reason, doc, summary, rows)
     lam = math.sqrt(cert.lam2)
     held = None if held_out is None else (held_out[0], held_out[1])
-    error = measure_plant_error(fmu_path, plant, loop, cert.P, cert.c, n=config.n_error,
+    # A sublevel set of V inside the certified one is certified too; the plant can only be
+    # inside its limiters, so the set the FMU is run from is cut to fit between them.
+    c_fit = min(cert.c, limiter_level(cert.P, plant))
+    doc["c_limiters"] = c_fit
+    error = measure_plant_error(fmu_path, plant, loop, cert.P, c_fit, n=config.n_error,
                                 seed=seed, held_out=held)
-    c_plant, eta = plant_level(error, cert.c, lam, config.safety)
+    c_plant, eta = plant_level(error, c_fit, lam, config.safety)
     checks = None
     if c_plant > 0:
         checks = simulate_from_boundary(fmu_path, plant, loop, cert.P, c_plant,

@@ -55,9 +55,9 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     certificate = result.summary("certify")
     assert certificate["certified"] and certificate["c_plant"] > 0
     assert certificate["boundary_runs"]["non_converging"] == 0
-    from cosim.export.network import read_onnx_metadata
+    from cosim.contract import read_network_metadata
 
-    meta = read_onnx_metadata(run_dir / "export" / "controller.onnx")["cosim.certificate"]
+    meta = read_network_metadata(run_dir / "export" / "controller.onnx", kind="controller").certificate
     assert meta["c"] == certificate["c_plant"] and len(meta["P"]) == len(scenario.plant.states)
     for rel in ("export/imitator.onnx", "export/controller.onnx", "export/NeuralController.fmu",
                 "record/recording.npz", "report/report.html"):
@@ -98,12 +98,12 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
             "--fmi-version", "3"]
     assert main(argv) == 0
     err = capsys.readouterr().err
-    assert err.count("up to date, skipped") == 3  # record, imitator, controller
+    assert err.count("up to date, skipped") == 4  # record, imitator, controller, certify
     controller_fmu = run_dir / "export" / "NeuralController.fmu"
     assert read_model(controller_fmu).fmi_version == 3
     assert validate_fmu(str(controller_fmu)) == []
     assert main(argv) == 0
-    assert capsys.readouterr().err.count("up to date, skipped") == 4
+    assert capsys.readouterr().err.count("up to date, skipped") == 5
 
 
 def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
@@ -152,7 +152,7 @@ def test_read_run_gives_the_files_of_up_to_date_stages(exported):
     run = read_run(scenario, "export")
     assert run.artifact("export", "controller.onnx") == root / "out" / "saturation_link" / \
         "export" / "controller.onnx"
-    assert set(run.manifests) == {"record", "imitator", "controller", "export"}
+    assert set(run.manifests) == {"record", "imitator", "controller", "certify", "export"}
     # the pipeline's artifacts under their contracts (tests/test_contract.py: the spec itself)
     from cosim.contract import read_network_metadata
     from cosim.export.controller_fmu import read_controller_fmu_info
