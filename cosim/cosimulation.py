@@ -90,7 +90,8 @@ def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
     the order of the plant variables that feed the controller (the state, for our controllers).
     ``ts`` default: the controller FMU's default step. ``parameters``: plant parameters.
     ``external``: values held on controller inputs that no connection feeds (the reference of a
-    tracking controller, ``{"phi_ref": 2.0}``). ``record``: plant variables to record (default:
+    tracking controller, ``{"phi_ref": 2.0}``), or a signal per input, one value per
+    communication point t[k] (at least N of them: ``{"phi_ref": r}``, r (N,) or (N+1,)). ``record``: plant variables to record (default:
     every plant output). Raises ``ScenarioError`` for an unknown or unfed variable, ``FMUError``
     when an FMU call fails.
     """
@@ -149,7 +150,15 @@ def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
     y = np.empty((steps + 1, len(read)))
     c = np.empty((steps, len(ctl_outputs)))
     c_in = np.zeros(len(ctl_inputs))
-    c_in[ext_dst] = list(external.values())
+    # (n_ext, steps): a held value repeated, a signal read at each communication point
+    ext = np.zeros((len(external), steps))
+    for i, (name, value) in enumerate(external.items()):
+        v = np.asarray(value, dtype=float).reshape(-1)
+        if v.size != 1 and v.size < steps:
+            raise ScenarioError(f"the signal for {name!r} has {v.size} values for {steps} "
+                                "communication points", "external")
+        ext[i] = v[0] if v.size == 1 else v[:steps]
+    c_in[ext_dst] = ext[:, 0]
     with CoSimSession(plant_fmu, plant_inputs, read, ts, parameters=parameters) as session, \
             CoSimSession(ctl.path, ctl_inputs, ctl_outputs, ts,
                          instance_name="controller") as controller:
@@ -158,6 +167,7 @@ def cosimulate(plant_fmu: str | os.PathLike, controller_fmu: str | os.PathLike,
         for k in tqdm(range(steps), desc="co-simulation", unit="step", disable=not progress,
                       leave=False):
             c_in[feed_dst] = y[k, feed_cols]
+            c_in[ext_dst] = ext[:, k]
             c[k] = controller.exchange(c_in)
             y[k + 1] = session.step(c[k, drive_cols])
             controller.advance()

@@ -19,7 +19,6 @@ from typing import Callable
 
 from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
-from cosim.errors import ScenarioError
 from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
 from cosim.stages import RunContext, RunResult, Stage, StageResult, run_stages
 
@@ -185,6 +184,8 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
 
     s = ctx.scenario
     lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path)
+    if s.controller.mode == "tracking":
+        return _tracking_controller_run(ctx, d, lqr)
     write_json(d / "lqr.json", lqr.to_dict())
     imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
     # One torch thread, as the imitator trains: with tiny networks a second thread that waits for
@@ -206,6 +207,50 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
     }
 
 
+def _tracking_controller_run(ctx: RunContext, d: Path, lqr) -> dict:
+    """The tracking controller: the equilibrium map x_r = X r, u_r = U r from the linear model
+    (``lqr.json`` gets ``x_gain``/``u_gain`` for the tracking LQR), trained on reference profiles."""
+    from cosim.tracking import tracking_equilibrium
+    from cosim.training.imitator import limit_threads, load_imitator
+    from cosim.training.tracking import train_tracking_controller
+
+    s = ctx.scenario
+    x_gain, u_gain = tracking_equilibrium(lqr.a, lqr.b, [s.plant.states.index(n)
+                                                         for n in s.plant.outputs])
+    write_json(d / "lqr.json", {**lqr.to_dict(), "x_gain": x_gain.tolist(),
+                                "u_gain": u_gain.tolist()})
+    imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
+    with limit_threads(1):
+        result = train_tracking_controller(
+            imitator, s.plant, s.controller, s.validation, lqr_gain=lqr.K, x_gain=x_gain,
+            u_gain=u_gain, out_dir=d, seed=s.seed, meta={**_meta(ctx), "units": _units(ctx)},
+            progress=ctx.progress)
+    eq = result.equilibria
+    y_name = s.plant.outputs[0]
+    return {
+        "lqr_gain": lqr.K.tolist(), "x_gain": x_gain.tolist(), "u_gain": u_gain.tolist(),
+        "best_epoch": result.best_epoch, "best_holdout_loss": result.best_holdout_loss,
+        "warm_start_error": result.warm_start_error, "train_time_s": result.train_time_s,
+        "equilibria": eq,
+        "tables": [
+            {"title": "LQR baseline (designed on the linear model, limiters ignored)",
+             "columns": ["", *s.plant.states],
+             "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]},
+            {"title": f"Tracking equilibria: steady input from the linear model and from the "
+                      f"imitator's fixed point with {y_name} = r",
+             "columns": [f"r ({y_name})", *[f"u_r {n} linear" for n in s.plant.inputs],
+                         *[f"u_r {n} imitator" for n in s.plant.inputs],
+                         *[f"{n} imitator" for n in s.plant.states], "residual"],
+             "rows": [[r, *ul, *ui, *xi, res] for r, ul, ui, xi, res in zip(
+                 eq["reference"], eq["u_linear"], eq["u"], eq["x"], eq["residual"])]},
+            {"title": "Tracking controller training",
+             "columns": ["best epoch", "held-out loss", "warm-start error", "training time (s)"],
+             "rows": [[result.best_epoch, result.best_holdout_loss, result.warm_start_error,
+                       result.train_time_s]]}],
+        "artifacts": {"controller checkpoint": Path(result.path).name, "LQR design": "lqr.json"},
+    }
+
+
 # export ------------------------------------------------------------------------------------------
 
 
@@ -215,6 +260,8 @@ def _export_inputs(ctx: RunContext) -> dict:
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
+    import numpy as np
+
     from cosim.export.controller_fmu import export_controller_fmu
     from cosim.export.network import export_imitator, export_onnx
     from cosim.training.controller import initial_ranges, load_controller
@@ -229,15 +276,22 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
     roles = {"state": s.plant.states, "input": s.plant.inputs, "output": s.plant.outputs}
     variables = {role: [{"name": n, "unit": units.get(n, "")} for n in names]
                  for role, names in roles.items()}
-    export_onnx(controller, d / "controller.onnx", input_names=("state",), output_names=("u",),
-                input_ranges=[(low, high)], seed=s.seed,
+    names, ranges = ("state",), [(low, high)]
+    if s.controller.mode == "tracking":
+        # docs/design.md: the reference (batch, n_y) is the second input, the FMU's <output>_ref
+        names, ranges = ("state", "reference"), controller.input_ranges(factor=1.0)
+        variables["reference"] = variables["output"]
+    export_onnx(controller, d / "controller.onnx", input_names=names, output_names=("u",),
+                input_ranges=ranges, seed=s.seed,
                 metadata={"cosim.kind": "controller", "cosim.variables": variables,
                           "cosim.ts": s.plant.ts, "cosim.structure": dataclasses.asdict(s.controller),
                           "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
                           "cosim.metrics": ctx.manifests["controller"]["summary"].get(
                               "best_holdout_loss")})
+    fmu_ranges = (low, high) if len(ranges) == 1 else tuple(
+        np.concatenate([r[i] for r in ranges]) for i in (0, 1))
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
-                                input_ranges=(low, high), seed=s.seed)
+                                input_ranges=fmu_ranges, seed=s.seed)
     return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",
                           "controller FMU": Path(fmu).name}}
 
@@ -258,6 +312,8 @@ def _validate_run(ctx: RunContext, d: Path) -> dict:
 
     s = ctx.scenario
     lqr = json.loads(ctx.artifact("controller", "lqr.json").read_text())
+    if s.controller.mode == "tracking":
+        return _tracking_validate_run(ctx, d, lqr)
     result = validate_closed_loop(
         ctx.model.path, s.plant, s.validation, ctx.artifact("export", "controller.onnx"),
         LinearController(lqr["K"], s.plant.input_min, s.plant.input_max), d,
@@ -286,6 +342,76 @@ def _validate_run(ctx: RunContext, d: Path) -> dict:
                         "unsettled network", "unsettled LQR"],
             "rows": rows}]
     return summary
+
+
+def _tracking_validate_run(ctx: RunContext, d: Path, lqr: dict) -> dict:
+    """Network against the tracking LQR on the FMU: the scenario's profile, per step, and the
+    random step sequences; the summary is the report's tracking section."""
+    from cosim.metrics import band_label
+    from cosim.tracking import TrackingLinearController, validate_tracking
+
+    s = ctx.scenario
+    baseline = TrackingLinearController(lqr["K"], lqr["x_gain"], lqr["u_gain"], s.plant.input_min,
+                                        s.plant.input_max)
+    result = validate_tracking(ctx.model.path, s.plant, s.validation, s.controller,
+                               ctx.artifact("export", "controller.onnx"), baseline, d,
+                               seed=s.seed, meta=_meta(ctx))
+    bands = [band_label(b) for b in s.validation.bands]
+    y_name = s.plant.outputs[0]
+    rows = []
+    for label, key in (("network", "network"), ("LQR", "lqr")):
+        for st in result["profile"][key]:
+            rows.append([label, st["t_step"], st["size"], *[st["settling_time"][b] for b in bands],
+                         st["rise_time"], 100 * st["overshoot"], 100 * st["steady_state_error"],
+                         st["iae"], *st["limiter_time"].values()])
+    limiters = [lim.name for lim in s.plant.limiters]
+    tables = [{"title": f"Tracking: each step of the reference profile ({y_name}) on the FMU",
+               "columns": ["controller", "t (s)", "step", *[f"settling {b} (s)" for b in bands],
+                           "rise 10-90 % (s)", "overshoot (% of step)",
+                           "steady-state error (% of step)", "IAE",
+                           *[f"at {n} (s)" for n in limiters]],
+               "rows": rows}]
+    summary_p = result["profile"]["summary"]
+    ratio_rows = [[b, summary_p[b]["median_ratio"], summary_p[b]["worst_ratio"]] for b in bands]
+    sine = [(label, result["profile"].get(f"sine_{key}")) for label, key in
+            (("network", "network"), ("LQR", "lqr"))]
+    if all(v for _, v in sine):
+        tables.append({"title": "Tracking: the sine segment of the profile",
+                       "columns": ["controller", "RMS error", "max |error|"],
+                       "rows": [[label, v["rms_error"], v["max_error"]] for label, v in sine]})
+    seq = result.get("sequences", {}).get("summary")
+    if seq:
+        tables.append({
+            "title": f"Tracking: {result['sequences']['n']} random step sequences "
+                     f"({seq['n_steps']} steps, held out from training)",
+            "columns": ["band", "median settling network (s)", "median settling LQR (s)",
+                        "median ratio network/LQR", "worst ratio", "unsettled network",
+                        "unsettled LQR"],
+            "rows": [[b, seq[b]["median_network"], seq[b]["median_lqr"], seq[b]["median_ratio"],
+                      seq[b]["worst_ratio"], seq[b]["unsettled_network"],
+                      seq[b]["unsettled_lqr"]] for b in bands]})
+    # the headline table (what `cosim run` prints): the profile's largest step
+    big = max(range(len(result["profile"]["network"])), default=None,
+              key=lambda i: abs(result["profile"]["network"][i]["size"]))
+    comparison = {} if big is None else {"network": result["profile"]["network"][big],
+                                         "LQR": result["profile"]["lqr"][big]}
+    step = result["profile"]["network"][big] if big is not None else {}
+    return {
+        "comparison_title": f"Largest step of the profile ({step.get('size', 0):+g} at "
+                            f"{step.get('t_step', 0):g} s): network vs tracking LQR on the FMU",
+        "comparison": comparison,
+        "section_title": "Tracking on the FMU: network vs tracking LQR",
+        "mode": "tracking",
+        "settling_ratio": {b: r for b, r, _ in ratio_rows},
+        "profile_summary": summary_p, "sequences_summary": seq or {},
+        "tables": tables,
+        "figures": [{"file": "closed_loop.png",
+                     "caption": "Reference profile on the FMU: reference and output, tracking "
+                                "error, u and limiter activity, network vs tracking LQR"}],
+        "artifacts": {"validation metrics": "validation.json",
+                      "closed-loop trajectories": "validation.npz",
+                      "closed-loop plot": "closed_loop.png"},
+    }
 
 
 # report ------------------------------------------------------------------------------------------
@@ -326,12 +452,6 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     model = check_scenario(scenario)
-    if scenario.controller.mode != "regulation":
-        # The validation compares with an LQR regulating to zero, and the exports name only the
-        # state input: a tracking controller has no counterpart in this chain yet.
-        raise ScenarioError("the pipeline runs regulation controllers only; train a tracking "
-                            "controller with cosim.training.controller.train_controller",
-                            "controller.mode", scenario.path or None)
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
     return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)

@@ -169,7 +169,8 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
         for fig in summary.get("figures", []):
             section.append(_figure(stage_dir / fig["file"], fig.get("caption", fig["file"])))
         if section:
-            parts.append(f"<h2>{html.escape(_TITLES.get(stage, stage))}</h2>")
+            title = summary.get("section_title") or _TITLES.get(stage, stage)
+            parts.append(f"<h2>{html.escape(title)}</h2>")
             parts.extend(section)
 
     parts.append("<h2>Where the artifacts are</h2>")

@@ -28,6 +28,7 @@ __all__ = [
     "ImitatorConfig",
     "ControllerConfig",
     "BaselineConfig",
+    "ReferenceConfig",
     "ValidationConfig",
     "SweepConfig",
     "Scenario",
@@ -186,6 +187,34 @@ class BaselineConfig:
 
 
 @dataclass(frozen=True)
+class ReferenceConfig:
+    """The reference profile of a tracking validation (``[validation.reference]``, units of the
+    controlled output, times in s).
+
+    Steps at given times: r = ``values[i]`` from ``times[i]`` on (0 before ``times[0]``). A sine
+    of ``sine_amplitude`` at ``sine_frequency`` Hz starting at ``sine_start`` (0: none) rides on
+    the level held then. Or ``csv`` (relative to the scenario file): columns ``t`` and one per
+    controlled output, each row held until the next. The profile runs ``duration`` s (0: the
+    validation's). Random step sequences: ``n_sequences`` runs of ``sequence_steps`` steps,
+    ``step_interval`` s apart, sizes uniform in [``step_min``, ``step_max``] with a random sign,
+    levels kept in the controller's [reference_min, reference_max].
+    """
+
+    times: tuple[float, ...] = ()
+    values: tuple[float, ...] = ()
+    sine_amplitude: float = 0.0
+    sine_frequency: float = 0.0
+    sine_start: float = 0.0
+    csv: str = ""
+    duration: float = 0.0
+    n_sequences: int = 200
+    sequence_steps: int = 3
+    step_interval: float = 2.0
+    step_min: float = 0.5
+    step_max: float = 0.0
+
+
+@dataclass(frozen=True)
 class ValidationConfig:
     """Closed-loop validation on the real FMU.
 
@@ -200,6 +229,7 @@ class ValidationConfig:
     n_random: int = 200
     random_min: tuple[float, ...] = ()
     random_max: tuple[float, ...] = ()
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
 
 
 @dataclass(frozen=True)
@@ -408,6 +438,43 @@ def _check(s: Scenario) -> None:
         raise ScenarioError("must be positive", "validation.duration")
     if s.controller.horizon <= 0:
         raise ScenarioError("must be positive", "controller.horizon")
+    _check_reference(s)
+
+
+def _check_reference(s: Scenario) -> None:
+    """The tracking keys: a reference range, and a ``[validation.reference]`` that fits it."""
+    ref, c = s.validation.reference, s.controller
+    if c.mode == "tracking" and not c.reference_min < c.reference_max:
+        raise ScenarioError("tracking needs reference_min < reference_max",
+                            "controller.reference_max")
+    if len(ref.times) != len(ref.values):
+        raise ScenarioError(f"{len(ref.times)} times for {len(ref.values)} values",
+                            "validation.reference.values")
+    if any(b <= a for a, b in zip(ref.times, ref.times[1:])) or any(t < 0 for t in ref.times):
+        raise ScenarioError("times must be >= 0 and increasing", "validation.reference.times")
+    if ref.csv and ref.times:
+        raise ScenarioError("give steps (times, values) or a csv, not both", "validation.reference.csv")
+    for key in ("sine_amplitude", "sine_frequency", "sine_start", "duration", "step_min",
+                "step_max"):
+        if getattr(ref, key) < 0:
+            raise ScenarioError("must be >= 0", f"validation.reference.{key}")
+    if ref.sine_amplitude > 0 and ref.sine_frequency <= 0:
+        raise ScenarioError("a sine needs a positive frequency", "validation.reference.sine_frequency")
+    if ref.n_sequences < 0 or ref.sequence_steps < 1:
+        raise ScenarioError("n_sequences must be >= 0 and sequence_steps >= 1",
+                            "validation.reference.sequence_steps")
+    if ref.step_interval <= 0:
+        raise ScenarioError("must be positive", "validation.reference.step_interval")
+    if ref.step_max and ref.step_max < ref.step_min:
+        raise ScenarioError("step_max must be 0 (the reference span) or >= step_min",
+                            "validation.reference.step_max")
+    if c.mode == "tracking":
+        levels = [v for v in ref.values]
+        for i, v in enumerate(levels):
+            if not c.reference_min <= v <= c.reference_max:
+                raise ScenarioError(f"{v} lies outside controller.reference_min/max "
+                                    f"[{c.reference_min}, {c.reference_max}]",
+                                    f"validation.reference.values[{i}]")
 
 
 def section_hash(obj: Any) -> str:
@@ -436,6 +503,13 @@ def parse_scenario(table: dict, path: str | Path = "", base_dir: str | Path | No
                 raise ScenarioError(f"FMU file not found: {resolved}", "plant.fmu")
             scenario = dataclasses.replace(
                 scenario, plant=dataclasses.replace(scenario.plant, fmu=str(resolved)))
+        ref = scenario.validation.reference
+        if ref.csv:
+            csv = (Path(base_dir) / ref.csv).resolve()
+            if not csv.is_file():
+                raise ScenarioError(f"reference CSV not found: {csv}", "validation.reference.csv")
+            scenario = dataclasses.replace(scenario, validation=dataclasses.replace(
+                scenario.validation, reference=dataclasses.replace(ref, csv=str(csv))))
         _check(scenario)
     except ScenarioError as err:
         if path and err.path is None:

@@ -64,18 +64,3 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     # --from redoes that stage and the later ones only.
     again = run_pipeline(scenario, from_stage="validate", progress=False)
     assert again.ran == ["validate", "report"]
-
-
-def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
-    from cosim.errors import ScenarioError
-    from cosim.pipeline import run_pipeline
-    from cosim.scenario import load_scenario
-
-    scenario = load_scenario(ROOT / "scenarios" / "saturation_link.toml")
-    scenario = dataclasses.replace(
-        scenario, output=str(tmp_path),
-        controller=dataclasses.replace(scenario.controller, mode="tracking"))
-    with pytest.raises(ScenarioError) as info:
-        run_pipeline(scenario, progress=False)
-    assert info.value.key == "controller.mode"
-    assert not (tmp_path / "saturation_link").exists()

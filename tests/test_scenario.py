@@ -121,6 +121,16 @@ def test_fmu_path_is_relative_to_the_scenario_file(tmp_path):
     ("validation", {"initial_state": [0.0, 1.0]}, "validation.initial_state"),
     ("excitation", {"signals": ["square"]}, "excitation.signals[0]"),
     ("excitation", {"test_fraction": 1.0}, "excitation.test_fraction"),
+    ("controller", {"mode": "tracking"}, "controller.reference_max"),
+    ("validation", {"reference": {"times": [0.0, 1.0], "values": [1.0]}},
+     "validation.reference.values"),
+    ("validation", {"reference": {"times": [1.0, 0.5], "values": [1.0, 2.0]}},
+     "validation.reference.times"),
+    ("validation", {"reference": {"sine_amplitude": 1.0}}, "validation.reference.sine_frequency"),
+    ("validation", {"reference": {"step_min": 2.0, "step_max": 1.0}},
+     "validation.reference.step_max"),
+    ("validation", {"reference": {"n_sequences": 5, "sequence_steps": 0}},
+     "validation.reference.sequence_steps"),
 ])
 def test_cross_field_checks(path, value, key):
     err = error_of(with_(path, value))
@@ -189,3 +199,22 @@ def test_an_unknown_plant_name_suggests_ours():
     with pytest.raises(ScenarioError, match="did you mean 'SaturationLink'") as info:
         check_scenario(scenario)
     assert info.value.key == "plant.fmu"
+
+
+def test_hydraulic_drive_tracking_is_the_issue_example():
+    s = load_scenario(ROOT / "scenarios" / "hydraulic_drive_tracking.toml")
+    ref = s.validation.reference
+    assert s.controller.mode == "tracking"
+    levels = (0.0, *ref.values)
+    assert [b - a for a, b in zip(levels, levels[1:])] == [1.0, -3.0, 6.0]
+    assert (ref.sine_amplitude, ref.sine_frequency) == (2.0, 0.2)
+    assert ref.n_sequences == 200
+
+
+def test_reference_csv_is_relative_to_the_scenario_and_must_exist(tmp_path):
+    table = with_("validation", {"reference": {"csv": "r.csv"}})
+    err = error_of(table, base_dir=tmp_path)
+    assert err.key == "validation.reference.csv"
+    (tmp_path / "r.csv").write_text("t,x\n0,0.5\n")
+    s = parse_scenario(table, base_dir=tmp_path)
+    assert s.validation.reference.csv == str(tmp_path / "r.csv")

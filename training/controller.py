@@ -285,6 +285,10 @@ def load_controller(path: str | Path) -> Controller:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
         raise TrainingError(f"{path}: not a readable checkpoint ({err})") from None
+    if isinstance(ckpt, dict) and ckpt.get("format") == "cosim.tracking_controller/1":
+        from cosim.training.tracking import load_tracking_controller
+
+        return load_tracking_controller(path)
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise TrainingError(f"{path}: not a controller checkpoint (expected format {FORMAT!r})")
     spec = dict(ckpt["spec"])
