@@ -169,7 +169,8 @@ def saturation_tracking(tmp_path_factory):
         s, output=str(out),
         controller=dataclasses.replace(s.controller, mode="tracking", reference_min=-0.8,
                                        reference_max=0.8, initial_min=(-0.2,),
-                                       initial_max=(0.2,), n_train=64, epochs=30),
+                                       initial_max=(0.2,), n_train=32, batch_size=32,
+                                       epochs=20),
         validation=dataclasses.replace(
             s.validation, initial_state=(0.0,), duration=3.0,
             reference=ReferenceConfig(times=(0.0, 1.0, 2.0), values=(0.5, -0.3, 0.6),
@@ -222,6 +223,8 @@ def _plant_fmu(s):
 
 
 def test_onnx_and_controller_fmu_give_torch_u_for_state_reference_pairs(saturation_tracking):
+    import json
+
     import torch
 
     from cosim.closed_loop import OnnxController
@@ -235,7 +238,9 @@ def test_onnx_and_controller_fmu_give_torch_u_for_state_reference_pairs(saturati
     r = rng.uniform(-0.8, 0.8, (200, 1))
     with torch.no_grad():
         want = model(torch.as_tensor(x), torch.as_tensor(r)).numpy()
-    onnx_u = OnnxController(run_dir / "export" / "controller.onnx")(x, r)
+    onnx = OnnxController(run_dir / "export" / "controller.onnx")
+    assert json.loads(onnx.metadata["cosim.variables"])["reference"][0]["name"] == "x"
+    onnx_u = onnx(x, r)
     # float32 graph: inputs and weights rounded to 1.2e-7 relative, |u| <= 1
     np.testing.assert_allclose(onnx_u, want, rtol=0, atol=2e-6)
     fmu = run_dir / "export" / "NeuralController.fmu"
@@ -263,3 +268,24 @@ def test_two_fmu_cosimulation_follows_a_reference_signal(saturation_tracking):
                             np.zeros((1, 1)), sig.r[None])
     # the FMU runs the network in double, onnxruntime in float32: 1e-5 of the range of x
     np.testing.assert_allclose(co["x"], ref.y[0, :, 0], rtol=0, atol=1e-5)
+
+
+def test_tracking_lqr_steps_on_the_fmu_match_plants_md():
+    """plants.md: steps from rest, u = clip(-K (x - [0, 0, 0, r])), 2 % settling 0.55 / 0.58 /
+    0.63 s for r = 1 / 3 / 6 (on the 0.01 s grid: within one sample)."""
+    from cosim.plants import resolve_fmu
+    from cosim.tracking import ReferenceSignal, TrackingLinearController, run_tracking_loop, step_metrics
+
+    s = load_scenario(ROOT / "scenarios" / "hydraulic_drive_tracking.toml")
+    lqr = TrackingLinearController([[55.74, 0.4566, 0.8879, 6.524]], [[0], [0], [0], [1]], [[0]],
+                                   [-10.0], [10.0])
+    refs = np.zeros((3, 201, 1))
+    refs[:, :, 0] = np.array([1.0, 3.0, 6.0])[:, None]
+    res = run_tracking_loop(resolve_fmu("HydraulicDrive", fmi_version=2), s.plant, lqr,
+                            np.zeros((3, 4)), refs)
+    got = []
+    for i in range(3):
+        sig = ReferenceSignal(res.t, refs[i], [{"k": 0, "end": 201, "size": refs[i, 0, 0],
+                                                "level": refs[i, 0, 0]}])
+        got.append(step_metrics(res.t, res.y[i, :, 0], res.active[i], sig)[0]["settling_time"]["2%"])
+    np.testing.assert_allclose(got, [0.55, 0.58, 0.63], rtol=0, atol=0.0101)
