@@ -10,9 +10,12 @@ is found by :func:`imitator_equilibria` and reported next to the linear model's.
 
 Profiles (batch, steps + 1, n_ref), one reference per sample, u[k] from (x[k], r[k]) and the loss
 on y[k+1] - r[k+1]: steps of several sizes and signs, step sequences, ramps and slow sines inside
-[reference_min, reference_max]. The loss is the regulation's (``training.rollout``): the soft band
-b log(1 + |e| / b), the time weighting restarted at every jump of r, the hinge on the spectral
-radius of the loop linearized at equilibria spread over the reference range.
+[reference_min, reference_max]. The loss is the regulation's (``training.rollout``) with the error
+counted in fractions of the step it belongs to (as the settling bands and the overshoot are): the
+soft band b log(1 + |e| / b), the time weighting restarted at every jump of r, the hinge on the
+spectral radius of the loop linearized at equilibria spread over the reference range. With the
+error in absolute units instead, a first HydraulicDrive run overshot the +1 rad step by 12 % while
+the +6 rad step stayed at 1 %.
 """
 
 from __future__ import annotations
@@ -188,32 +191,62 @@ def rollout_tracking(controller: nn.Module, imitator: Callable, x0: torch.Tensor
     return torch.stack(xs, 1), torch.stack(us, 1)
 
 
-def _time_since_jump(profile: torch.Tensor, ts: float) -> torch.Tensor:
-    """(b, steps) seconds since the last jump of r at or before each predicted sample k+1 (the
-    start counts as a jump), plus one sample."""
+def _jumps(profile: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(index (b, steps + 1) of the last jump of r at or before each sample, ramp_like (b,)): the
+    start counts as a jump; a ramp or sine (r moves at more than a fifth of the samples) has no
+    jump but the start."""
     r = profile[..., 0]
     b, n1 = r.shape
     jump = torch.zeros(b, n1, dtype=torch.bool)
     jump[:, 0] = True
     jump[:, 1:] = (r[:, 1:] - r[:, :-1]).abs() > 1e-9 * (1.0 + r.abs().max())
-    ramp_like = jump[:, 1:].sum(1) > 0.2 * (n1 - 1)   # a ramp or sine moves every sample
+    ramp_like = jump[:, 1:].sum(1) > 0.2 * (n1 - 1)
     jump[ramp_like, 1:] = False
     k = torch.arange(n1).expand(b, n1)
-    last = torch.cummax(torch.where(jump, k, torch.zeros_like(k)), dim=1).values
+    return torch.cummax(torch.where(jump, k, torch.zeros_like(k)), dim=1).values, ramp_like
+
+
+def _time_since_jump(profile: torch.Tensor, ts: float) -> torch.Tensor:
+    """(b, steps) seconds since the last jump of r at or before each predicted sample k+1, plus
+    one sample."""
+    last, _ = _jumps(profile)
+    k = torch.arange(profile.shape[1]).expand_as(last)
     return ((k - last)[:, 1:] + 1).to(profile.dtype) * ts
+
+
+def _step_scale(profile: torch.Tensor, y0: torch.Tensor, floor: float) -> torch.Tensor:
+    """(b, steps) the size of the step each predicted sample k+1 belongs to, at least ``floor``:
+    the jump of r there (the first from the initial output ``y0`` (b,)); for a ramp or sine its
+    largest distance from y0."""
+    r = profile[..., 0]
+    last, ramp_like = _jumps(profile)
+    before = torch.cat([y0[:, None], r[:, :-1]], dim=1)
+    size = (r - before).abs().gather(1, last)
+    size = torch.where(ramp_like[:, None], (r - y0[:, None]).abs().amax(1, keepdim=True), size)
+    return torch.clamp(size[:, 1:], min=floor)
 
 
 def tracking_loss(xs: torch.Tensor, us: torch.Tensor, profile: torch.Tensor, x_ref: torch.Tensor,
                   *, output_index: int, y_scale: float, state_scale: torch.Tensor,
                   u_scale: torch.Tensor, ts: float, loss: str = "itae", effort_weight: float = 0.0,
-                  terminal_weight: float = 0.0, soft_band: float = 0.0) -> torch.Tensor:
-    """Mean tracking loss of a batch (dimensionless; about 1 for an error of ``y_scale`` held).
+                  terminal_weight: float = 0.0, soft_band: float = 0.0,
+                  step_floor: float = 0.0) -> torch.Tensor:
+    """Mean tracking loss of a batch (dimensionless; about 1 for an error of the step held).
 
-    e[k] = (y[k+1] - r[k+1]) / y_scale. ``itae`` weights |e| by the time since the last jump of
-    r (a ramp or sine: since the start), normalized per trajectory; ``iae`` plain; ``mse`` e^2.
-    ``soft_band`` (units of y) as in ``training.rollout.rollout_loss``. ``terminal_weight`` adds
+    e[k] = (y[k+1] - r[k+1]) / s[k]: with ``step_floor`` > 0, s is the size of the step the
+    sample belongs to (at least ``step_floor``, :func:`_step_scale`), so that the error counts
+    in fractions of the step as the settling bands and the overshoot do and a small step's
+    overshoot weighs as much as a large one's; else s = ``y_scale``. ``itae`` weights |e| by the
+    time since the last jump of r (a ramp or sine: since the start), normalized per trajectory;
+    ``iae`` plain; ``mse`` e^2. ``soft_band`` (units of y, a fraction soft_band / y_scale of the
+    step with ``step_floor``) as in ``training.rollout.rollout_loss``. ``terminal_weight`` adds
     the mean |x - x_r| / state_scale over the last tenth (``x_ref`` (b, steps + 1, n_x))."""
-    e = (xs[:, 1:, output_index] - profile[:, 1:, 0]) / y_scale
+    y = xs[:, 1:, output_index]
+    if step_floor > 0:
+        scale = _step_scale(profile, xs[:, 0, output_index].detach(), step_floor)
+    else:
+        scale = y_scale
+    e = (y - profile[:, 1:, 0]) / scale
     a = e.abs()
     if soft_band > 0:
         band = soft_band / y_scale
@@ -400,7 +433,8 @@ def train_tracking_controller(
     loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
                    u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
                    ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
-                   terminal_weight=config.terminal_weight, soft_band=config.soft_band)
+                   terminal_weight=config.terminal_weight, soft_band=config.soft_band,
+                   step_floor=step_min)
     lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
     hinge_refs = torch.linspace(config.reference_min, config.reference_max, 3,
                                 dtype=dtype)[:, None].expand(3, n_ref)
