@@ -20,8 +20,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
+from cosim.contract import decode_network_metadata
 from cosim.errors import ExportError, ScenarioError
-from cosim.metrics import band_label, compute_metrics
+from cosim.metrics import band_label, compute_metrics, limiter_active
+from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
 __all__ = [
@@ -34,7 +36,6 @@ __all__ = [
     "plot_closed_loop",
 ]
 
-_BOUND_RTOL = 1e-9
 # 200 HydraulicDrive runs of 4 s with an onnxruntime controller on the 2-core machine: 2.2 s with
 # one session run state after state, 0.7 s with 8 to 32 sessions in lockstep, 1.0 s with 64 and
 # 1.3 s with 200 (opening an instance and its cache footprint outweigh the saved calls)
@@ -59,7 +60,8 @@ class LinearController:
 class OnnxController:
     """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) (and ``reference``
     (batch, n_y) for a tracking controller), output ``u`` (batch, n_u); float64 in and out whatever
-    the graph's precision. ``metadata`` holds the graph's metadata props."""
+    the graph's precision. ``contract``: its ``cosim.contract.NetworkContract`` (None for a graph
+    without cosim metadata); a graph whose metadata breaks the contract is an ``ExportError``."""
 
     def __init__(self, path: str | os.PathLike, *, threads: int = 1):
         import onnxruntime as ort
@@ -83,7 +85,11 @@ class OnnxController:
             raise ExportError(f"{self.path}: no output named 'u' (has {', '.join(outputs)})")
         self.tracking = "reference" in inputs
         self._dtype = np.float32 if inputs["state"].type == "tensor(float)" else np.float64
-        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        props = self.session.get_modelmeta().custom_metadata_map
+        self.contract = (decode_network_metadata(props, str(self.path))
+                         if any(k.startswith("cosim.") for k in props) else None)
+        if self.contract is not None and self.contract.kind != "controller":
+            raise ExportError(f"{self.path}: a {self.contract.kind} network, not a controller")
 
     def __call__(self, x: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
         feed = {"state": np.ascontiguousarray(np.atleast_2d(x), dtype=self._dtype)}
@@ -141,7 +147,8 @@ def run_closed_loop(
     start values; ``duration`` s; ``parameters`` override ``plant.parameters``. The control is
     clipped to the actuator limits before it reaches the FMU.
     """
-    from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables
+    from cosim.fmu import (CoSimSession, check_start, plant_parameters, read_model,
+                           require_variables, start_values)
 
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
     batch, n_x = x0s.shape
@@ -173,18 +180,18 @@ def run_closed_loop(
     u_all = np.empty((batch, steps, n_u))
     n_sessions = max(1, min(max_sessions, batch))
     sessions = []
-    from tqdm import tqdm
-
     try:
         for j in range(n_sessions):
             sessions.append(CoSimSession(fmu_path, plant.inputs, read, plant.ts, parameters=params,
                                          instance_name=f"closed_loop_{j}"))
-        bar = tqdm(total=batch, desc="closed loop", unit="run", disable=not progress, leave=False)
+        bar = progress_bar(total=batch, desc="closed loop", unit="run", progress=progress,
+                           leave=False)
         for start in range(0, batch, n_sessions):
             chunk = range(start, min(batch, start + n_sessions))
             active_sessions = sessions[:len(chunk)]
             for s, i in zip(active_sessions, chunk):
-                raw[i, 0] = s.reset({name: float(v) for name, v in zip(plant.states, x0s[i])})
+                raw[i, 0] = s.reset(start_values(plant, x0s[i]))
+                check_start(plant, x0s[i], raw[i, 0, cols_x], fmu=model.path.name)
             r_chunk = None if ref is None else ref[chunk.start:chunk.stop]
             for k in range(steps):
                 x_k = raw[chunk.start:chunk.stop, k][:, cols_x]
@@ -201,12 +208,8 @@ def run_closed_loop(
 
     active = np.zeros((batch, steps + 1, len(plant.limiters)), dtype=bool)
     for j, lim in enumerate(plant.limiters):
-        if lim.activity:
-            active[..., j] = raw[..., read.index(lim.activity)] != 0
-        else:
-            v = raw[..., read.index(lim.variable)]
-            tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-            active[..., j] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+        active[..., j] = limiter_active(raw[..., read.index(lim.activity or lim.variable)],
+                                        lim.lower, lim.upper, activity_output=bool(lim.activity))
     return ClosedLoopResult(
         t=np.arange(steps + 1) * plant.ts, x=raw[..., cols_x], y=raw[..., cols_y], u=u_all,
         active=active, x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),
@@ -324,6 +327,10 @@ def validate_closed_loop(
     out_dir = Path(out_dir)
     if not callable(network):
         network = OnnxController(network)
+    contract = getattr(network, "contract", None)
+    if contract is not None and contract.variables["state"] != tuple(plant.states):
+        raise ExportError(f"{network.path} reads the states {list(contract.variables['state'])}, "
+                          f"the plant has {list(plant.states)}")
     bands = tuple(validation.bands)
     if not validation.initial_state:
         raise ScenarioError("the test case is missing", "validation.initial_state")

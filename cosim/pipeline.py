@@ -2,9 +2,10 @@
 
 Each stage is a ``cosim.stages.Stage``: its inputs name the scenario sections it uses (the plant's
 FMU by content), the seed and the outputs of the stages upstream, so that ``run_pipeline`` skips
-what is up to date, reruns what changed and resumes an interrupted stage (the imitator's trainer
-continues from its checkpoint; the controller's starts over). Manifests, markers and the rules of
-skipping live in ``cosim/stages.py``.
+what is up to date, reruns what changed and resumes an interrupted stage (both trainers, the
+imitator's and the controller's, continue from the checkpoint of their last finished epoch).
+Manifests, markers and the rules of skipping live in ``cosim/stages.py``; ``read_run`` reads a
+finished run back through them (``cosim sweep``, ``cosim adapt``).
 
 The stages import ``training`` and ``export`` only inside their run functions, so importing this
 module stays light (no torch, fmpy or onnxruntime).
@@ -14,18 +15,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from typing import Callable
 
 from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
+from cosim.errors import TrainingError
 from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
-from cosim.stages import RunContext, RunResult, Stage, StageResult, run_stages
+from cosim.stages import RunContext, RunResult, Stage, StageResult, read_finished, run_stages
 
 __all__ = [
     "STAGE_NAMES",
     "default_stages",
     "run_pipeline",
+    "read_run",
     "run_record",
     "run_imitator",
     "run_controller",
@@ -124,16 +128,16 @@ def _imitator_pairs(ctx: RunContext):
 
 
 def _imitator_run(ctx: RunContext, d: Path) -> dict:
-    from cosim.training.imitator import evaluate_imitator, plot_fidelity, train_imitator
+    from cosim.training.fidelity import evaluate_imitator, fit_imitator, plot_fidelity
 
     s = ctx.scenario
     recording, pairs = _imitator_pairs(ctx)
     # Eq. 7 counts one saturated coordinate per limiter and a linear one for every other state.
     n_sat = len(s.plant.limiters)
     n_lin = max(len(s.plant.states) - n_sat, 0)
-    result = train_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
-                            meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
-                            recording=recording)
+    result = fit_imitator(pairs, s.imitator, n_sat=n_sat, n_lin=n_lin, out_dir=d, seed=s.seed,
+                          meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress,
+                          recording=recording)
     fidelity = evaluate_imitator(result.model, recording, pairs.test_runs)
     figures = plot_fidelity(result.model, recording, pairs.test_runs, d)
     captions = {"fidelity-linear.png": "Fig. 6: FMU (solid) and imitator free run (dashed) "
@@ -149,6 +153,16 @@ def _imitator_run(ctx: RunContext, d: Path) -> dict:
                + [f"free run {n}" for n in names])
     tables = [{"title": "Imitator error on held-out runs (NRMSE: RMS error / range)",
                "columns": columns, "rows": rows}]
+    warns = []
+    if result.metrics.get("search") and not result.metrics.get("search_met", True):
+        best = min(r["error"] for r in result.metrics["search"])
+        text = (f"the imitator's structure search missed its target: the best worst free-run NRMSE "
+                f"is {best:.4g} > imitator.search_target {s.imitator.search_target:g} after "
+                f"{len(result.metrics['search'])} structures")
+        if s.imitator.require_target:
+            raise TrainingError(text + " (imitator.require_target = true)")
+        warnings.warn(text, UserWarning, stacklevel=2)
+        warns.append(text)
     if result.metrics.get("search"):
         tables.append({
             "title": "Structure search: grown from the eq. 7 minimum until the worst free-run "
@@ -159,6 +173,7 @@ def _imitator_run(ctx: RunContext, d: Path) -> dict:
                       "yes" if r["meets"] else "no"] for r in result.metrics["search"]]})
     return {
         "metrics": result.metrics,
+        "warnings": warns,
         "fidelity": fidelity,
         "tables": tables,
         "figures": [{"file": Path(f).name, "caption": captions.get(Path(f).name, Path(f).name)}
@@ -183,7 +198,8 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
     from cosim.training.imitator import limit_threads, load_imitator
 
     s = ctx.scenario
-    lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path)
+    lqr = design_baseline(s.plant, s.baseline, s.validation, fmu_path=ctx.model.path,
+                          recording=ctx.artifact("record", "recording.npz"))
     if s.controller.mode == "tracking":
         return _tracking_controller_run(ctx, d, lqr)
     write_json(d / "lqr.json", lqr.to_dict())
@@ -200,9 +216,13 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
         "best_holdout_loss": result.best_holdout_loss,
         "warm_start_error": result.warm_start_error,
         "train_time_s": result.train_time_s,
-        "tables": [{"title": "LQR baseline (designed on the linear model, limiters ignored)",
+        "linear_model": lqr.linear_model,
+        "tables": [{"title": "LQR baseline (designed on the "
+                             f"{_MODEL_WORDS.get(lqr.linear_model, lqr.linear_model)} linear "
+                             "model, limiters ignored)",
                     "columns": ["", *s.plant.states],
-                    "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}],
+                    "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}]
+        + _identification_tables(lqr, s.plant),
         "artifacts": {"controller checkpoint": Path(result.path).name, "LQR design": "lqr.json"},
     }
 
@@ -251,19 +271,40 @@ def _tracking_controller_run(ctx: RunContext, d: Path, lqr) -> dict:
     }
 
 
+_MODEL_WORDS = {"identify": "identified", "linearize": "linearized", "given": "given"}
+
+
+def _identification_tables(lqr, plant) -> list[dict]:
+    ident = lqr.identification
+    if ident is None:
+        return []
+    rows = [[f"Ad[{i}]", *row] for i, row in enumerate(lqr.ad.tolist())]
+    rows += [[f"Bd[:, {j}] ({name})", *lqr.bd[:, j].tolist()] for j, name in enumerate(plant.inputs)]
+    rows.append(["one-step NRMSE", *[ident["residual_nrmse"][n] for n in plant.states]])
+    eig = ", ".join(f"{re:.6g}{im:+.3g}j" if im else f"{re:.6g}" for re, im in ident["eigenvalues"])
+    return [{"title": f"Identified linear model x[k+1] = Ad x[k] + Bd u[k] at ts = {lqr.ts:g} s "
+                      f"({ident['n_pairs']} limiter-free steps of {ident['n_runs']} runs, "
+                      f"{ident['n_outliers']} outliers left out; "
+                      f"eigenvalues of Ad: {eig})",
+             "columns": ["", *plant.states], "rows": rows}]
+
+
 # export ------------------------------------------------------------------------------------------
 
 
 def _export_inputs(ctx: RunContext) -> dict:
+    from cosim.contract import CONTRACT_VERSION
+
     return {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller")}
+            "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export"),
+            "contract": CONTRACT_VERSION}
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
     import numpy as np
 
     from cosim.export.controller_fmu import export_controller_fmu
-    from cosim.export.network import export_imitator, export_onnx
+    from cosim.export.network import export_controller, export_imitator
     from cosim.training.controller import initial_ranges, load_controller
     from cosim.training.imitator import load_imitator
 
@@ -273,25 +314,17 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
                     units=units, seed=s.seed)
     controller = load_controller(ctx.artifact("controller", "controller.pt"))
     low, high = initial_ranges(s.plant, s.controller, s.validation)
-    roles = {"state": s.plant.states, "input": s.plant.inputs, "output": s.plant.outputs}
-    variables = {role: [{"name": n, "unit": units.get(n, "")} for n in names]
-                 for role, names in roles.items()}
-    names, ranges = ("state",), [(low, high)]
+    ranges = [(low, high)]
     if s.controller.mode == "tracking":
-        # docs/design.md: the reference (batch, n_y) is the second input, the FMU's <output>_ref
-        names, ranges = ("state", "reference"), controller.input_ranges(factor=1.0)
-        variables["reference"] = variables["output"]
-    export_onnx(controller, d / "controller.onnx", input_names=names, output_names=("u",),
-                input_ranges=ranges, seed=s.seed,
-                metadata={"cosim.kind": "controller", "cosim.variables": variables,
-                          "cosim.ts": s.plant.ts, "cosim.structure": dataclasses.asdict(s.controller),
-                          "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
-                          "cosim.metrics": ctx.manifests["controller"]["summary"].get(
-                              "best_holdout_loss")})
+        # the contract's second input reference (batch, n_y): the FMU's <output>_ref
+        ranges = controller.input_ranges(factor=1.0)
+    export_controller(controller, d / "controller.onnx", units=units, input_ranges=ranges,
+                      seed=s.seed)
     fmu_ranges = (low, high) if len(ranges) == 1 else tuple(
         np.concatenate([r[i] for r in ranges]) for i in (0, 1))
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
-                                input_ranges=fmu_ranges, seed=s.seed)
+                                fmi_version=s.export.fmi_version, input_ranges=fmu_ranges,
+                                seed=s.seed)
     return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",
                           "controller FMU": Path(fmu).name}}
 
@@ -455,6 +488,20 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
     return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+
+
+def read_run(scenario, until: str, *, run_dir=None) -> RunContext:
+    """The finished run of ``scenario`` (a ``Scenario`` or its TOML file) through the stage
+    ``until``, read through the stage manifests: ``ctx.artifact(stage, file)`` gives the files.
+    Nothing runs. Raises ``CosimError`` naming the stage and its folder when a stage up to
+    ``until`` has not finished, is stale (its inputs no longer match the scenario) or its files
+    changed. ``run_dir`` default: ``scenario.run_dir``."""
+    if not isinstance(scenario, Scenario):
+        scenario = load_scenario(scenario)
+    model = check_scenario(scenario)
+    ctx = RunContext(run_dir=Path(run_dir) if run_dir is not None else scenario.run_dir,
+                     scenario=scenario, model=model, progress=False)
+    return read_finished(default_stages(), ctx, until)
 
 
 def _stage_function(name: str) -> Callable[..., StageResult]:

@@ -7,6 +7,8 @@ nothing but the folder. A manifest's ``summary`` may hold, by convention:
   embedded as base64 so that the page reads offline;
 - ``tables``: ``[{"title": "...", "columns": [...], "rows": [[...], ...]}]``;
 - ``artifacts``: ``{"controller ONNX": "controller.onnx"}``, the files a user looks for;
+- ``warnings``: ``["..."]``, what the user must not miss (a structure search that missed its
+  target): a banner at the top of the page;
 - ``comparison``: ``{"network": metrics, "LQR": metrics}`` with metrics as
   ``cosim.metrics.compute_metrics`` returns them (the validate stage): the headline table.
 """
@@ -20,14 +22,13 @@ import os
 from datetime import datetime, timezone
 from pathlib import Path
 
-# The run folder's layout is the pipeline's (a light module: it loads the stages' heavy code only
-# when a stage runs).
 from cosim.artifacts import write_atomic
-from cosim.pipeline import STAGE_NAMES
 from cosim.stages import read_manifest
 
 __all__ = ["write_report", "format_comparison", "comparison_rows"]
 
+# The section of each stage of the cosim chain, in chain order (cosim.pipeline.STAGE_NAMES, which
+# runs this module's report as its last stage: the pipeline imports the report, not the reverse).
 _TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
            "controller": "Controller and LQR baseline", "export": "Export",
            "validate": "Closed-loop validation on the FMU", "report": "Report"}
@@ -44,6 +45,7 @@ figure { margin: 1rem 0; } figure img { max-width: 100%; border: 1px solid #ddd;
 figcaption { font-size: 0.9rem; color: #555; }
 code { font-size: 0.85rem; word-break: break-all; }
 .muted { color: #777; font-size: 0.9rem; }
+.banner { background: #fff3cd; border: 1px solid #e0b000; padding: 0.5rem 0.8rem; margin: 0.5rem 0; }
 """
 
 
@@ -123,8 +125,8 @@ def _figure(path: Path, caption: str) -> str:
 
 def _read_manifests(run_dir: Path) -> dict[str, dict]:
     """Manifests of the finished stages, in chain order, then any other folder that has one."""
-    names = list(STAGE_NAMES) + sorted(p.name for p in run_dir.iterdir()
-                                       if p.is_dir() and p.name not in STAGE_NAMES)
+    names = list(_TITLES) + sorted(p.name for p in run_dir.iterdir()
+                                   if p.is_dir() and p.name not in _TITLES)
     manifests = {name: read_manifest(run_dir / name) for name in names}
     return {name: m for name, m in manifests.items() if m is not None}
 
@@ -152,6 +154,10 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
              f'<p class="muted">scenario hash <code>{html.escape(str(first.get("scenario_hash", "")))}'
              f"</code>, seed {html.escape(str(first.get('seed')))}, written "
              f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}</p>"]
+    for stage, manifest in manifests.items():
+        for text in manifest.get("summary", {}).get("warnings", []):
+            parts.append(f'<div class="banner"><b>warning ({html.escape(stage)}):</b> '
+                         f"{html.escape(str(text))}</div>")
 
     validate = manifests.get("validate", {}).get("summary", {})
     columns, rows = comparison_rows(validate.get("comparison", {}))

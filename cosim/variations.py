@@ -18,13 +18,12 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from cosim.errors import FMUError, ScenarioError
-from cosim.metrics import compute_metrics
+from cosim.metrics import compute_metrics, limiter_active
 from cosim.scenario import PlantConfig
 
 __all__ = ["nominal_parameters", "sample_variations", "run_variations", "close_sessions"]
 
 _STREAM = 0x5EE9  # the variations' own stream of the scenario seed
-_BOUND_RTOL = 1e-9  # as cosim.closed_loop: our plants clamp exactly onto the bound
 _LOCAL = threading.local()
 
 
@@ -135,6 +134,8 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
     Returns (metrics per variation: ``compute_metrics`` of the first output with ``bands``, plus
     ``final_state`` (n_x,); None where the FMU failed) and the failures (j -> message).
     """
+    from cosim.fmu import check_start, start_values
+
     x0 = np.atleast_2d(np.asarray(x0, dtype=float))
     parameters = np.asarray(parameters, dtype=float).reshape(len(x0), len(parameter_names))
     read = list(dict.fromkeys([*plant.states, *plant.outputs,
@@ -154,9 +155,10 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
     alive = []
     for j, s in enumerate(sessions):
         start = dict(zip(parameter_names, map(float, parameters[j])))
-        start.update(zip(plant.states, map(float, x0[j])))
+        start.update(start_values(plant, x0[j]))
         try:
             raw[j, 0] = s.reset(start)
+            check_start(plant, x0[j], raw[j, 0, cols_x], fmu=str(path))
             alive.append(j)
         except FMUError as err:
             errors[j] = f"reset: {err}"
@@ -185,12 +187,8 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
             continue
         active = np.zeros((steps + 1, len(plant.limiters)), dtype=bool)
         for i, lim in enumerate(plant.limiters):
-            v = raw[j, :, read.index(lim.activity or lim.variable)]
-            if lim.activity:
-                active[:, i] = v != 0
-            else:
-                tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-                active[:, i] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+            active[:, i] = limiter_active(raw[j, :, read.index(lim.activity or lim.variable)],
+                                          lim.lower, lim.upper, activity_output=bool(lim.activity))
         metrics = compute_metrics(t, raw[j, :, col_y], u_all[j], active, bands=tuple(bands),
                                   limiter_names=names)
         metrics["final_state"] = raw[j, -1, cols_x].tolist()

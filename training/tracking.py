@@ -524,19 +524,16 @@ def train_tracking_controller(
 
 
 def load_tracking_controller(path: str | Path) -> TrackingController:
-    """Rebuild a tracking controller from its checkpoint (``FORMAT``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise TrainingError(f"controller checkpoint not found: {path}")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise TrainingError(f"{path}: not a readable checkpoint ({err})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise TrainingError(f"{path}: not a tracking controller checkpoint (expected {FORMAT!r})")
-    spec = dict(ckpt["spec"])
-    dtype = getattr(torch, spec.pop("dtype"))
-    model = TrackingController(dtype=dtype, **spec)
-    model.load_state_dict(ckpt["state_dict"])
+    """Rebuild a tracking controller from its checkpoint (``FORMAT``); ``TrainingError`` names
+    the file when it is missing, unreadable or not a tracking controller's."""
+    from cosim.training.checkpoint import read_checkpoint, restore_network
+
+    ckpt = read_checkpoint(path, FORMAT, "tracking controller")
+
+    def build() -> TrackingController:
+        spec = dict(ckpt["spec"])
+        return TrackingController(dtype=getattr(torch, spec.pop("dtype")), **spec)
+
+    model = restore_network(path, "tracking controller", build, ckpt.get("state_dict", {}))
     model.info = dict(ckpt.get("info", {}))
     return model
