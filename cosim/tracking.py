@@ -25,7 +25,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
 from cosim.errors import ScenarioError
-from cosim.metrics import band_label, settling_time
+from cosim.metrics import band_label, limiter_active, settling_time
 from cosim.scenario import ControllerConfig, PlantConfig, ReferenceConfig, ValidationConfig
 
 __all__ = [
@@ -192,8 +192,9 @@ def run_tracking_loop(fmu_path: str | os.PathLike, plant: PlantConfig, controlle
     ``plant.ts`` from each row of ``x0s`` (batch, n_x) along ``references`` (batch, N+1, n_y),
     chunks of up to ``max_sessions`` FMU instances stepped in lockstep. Returns a
     ``cosim.closed_loop.ClosedLoopResult`` whose ``reference`` is (batch, N+1, n_y)."""
-    from cosim.closed_loop import _BOUND_RTOL, ClosedLoopResult
-    from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables
+    from cosim.closed_loop import ClosedLoopResult
+    from cosim.fmu import (CoSimSession, check_start, plant_parameters, read_model,
+                           require_variables, start_values)
 
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
     refs = np.asarray(references, dtype=float)
@@ -224,7 +225,8 @@ def run_tracking_loop(fmu_path: str | os.PathLike, plant: PlantConfig, controlle
             chunk = range(start, min(batch, start + n_sessions))
             active = sessions[:len(chunk)]
             for s, i in zip(active, chunk):
-                raw[i, 0] = s.reset({name: float(v) for name, v in zip(plant.states, x0s[i])})
+                raw[i, 0] = s.reset(start_values(plant, x0s[i]))
+                check_start(plant, x0s[i], raw[i, 0, cols_x], fmu=model.path.name)
             for k in range(steps):
                 x_k = raw[chunk.start:chunk.stop, k][:, cols_x]
                 u = controller(x_k, refs[chunk.start:chunk.stop, k])
@@ -237,12 +239,8 @@ def run_tracking_loop(fmu_path: str | os.PathLike, plant: PlantConfig, controlle
             s.close()
     act = np.zeros((batch, steps + 1, len(plant.limiters)), dtype=bool)
     for j, lim in enumerate(plant.limiters):
-        if lim.activity:
-            act[..., j] = raw[..., read.index(lim.activity)] != 0
-        else:
-            v = raw[..., read.index(lim.variable)]
-            tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-            act[..., j] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+        act[..., j] = limiter_active(raw[..., read.index(lim.activity or lim.variable)],
+                                     lim.lower, lim.upper, activity_output=bool(lim.activity))
     return ClosedLoopResult(
         t=np.arange(steps + 1) * plant.ts, x=raw[..., cols_x], y=raw[..., cols_y], u=u_all,
         active=act, x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),

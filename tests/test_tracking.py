@@ -223,11 +223,10 @@ def _plant_fmu(s):
 
 
 def test_onnx_and_controller_fmu_give_torch_u_for_state_reference_pairs(saturation_tracking):
-    import json
-
     import torch
 
     from cosim.closed_loop import OnnxController
+    from cosim.contract import read_network_metadata
     from cosim.fmu import CoSimSession
     from cosim.training.controller import load_controller
 
@@ -238,9 +237,10 @@ def test_onnx_and_controller_fmu_give_torch_u_for_state_reference_pairs(saturati
     r = rng.uniform(-0.8, 0.8, (200, 1))
     with torch.no_grad():
         want = model(torch.as_tensor(x), torch.as_tensor(r)).numpy()
-    onnx = OnnxController(run_dir / "export" / "controller.onnx")
-    assert json.loads(onnx.metadata["cosim.variables"])["reference"][0]["name"] == "x"
-    onnx_u = onnx(x, r)
+    contract = read_network_metadata(run_dir / "export" / "controller.onnx", kind="controller")
+    assert (contract.mode, contract.inputs) == ("tracking", ("state", "reference"))
+    assert contract.variables["reference"] == ("x",)
+    onnx_u = OnnxController(run_dir / "export" / "controller.onnx")(x, r)
     # float32 graph: inputs and weights rounded to 1.2e-7 relative, |u| <= 1
     np.testing.assert_allclose(onnx_u, want, rtol=0, atol=2e-6)
     fmu = run_dir / "export" / "NeuralController.fmu"
