@@ -19,7 +19,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from cosim.artifacts import atomic_path, jsonable, write_json
+from cosim.artifacts import atomic_path, jsonable, write_json, write_npz
 from cosim.contract import decode_network_metadata
 from cosim.errors import ExportError, ScenarioError
 from cosim.metrics import band_label, compute_metrics, limiter_active
@@ -371,14 +371,14 @@ def validate_closed_loop(
         "meta": dict(meta or {}),
     }
     if isinstance(network, OnnxController):
-        result["network_onnx"] = str(network.path)
+        # relative: an artifact names no absolute path (the same run elsewhere gives the same bytes)
+        result["network_onnx"] = os.path.relpath(network.path, out_dir)
     write_json(out_dir / "validation.json", jsonable(result), indent=1, sort_keys=True)
     arrays = {"t": runs["network"].t, "x0": x0s}
     for label, r in runs.items():
         arrays.update({f"{label}_x": r.x, f"{label}_y": r.y, f"{label}_u": r.u,
                        f"{label}_active": r.active})
-    with atomic_path(out_dir / "validation.npz") as tmp:
-        np.savez_compressed(tmp, **arrays)
+    write_npz(out_dir / "validation.npz", arrays, compress=True)
     if plot:
         plot_closed_loop(runs, out_dir / "closed_loop.png", index=0,
                          title=f"from {x_test[0].tolist()}: network vs LQR")

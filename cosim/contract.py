@@ -53,7 +53,7 @@ TENSORS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
 # keys every network carries (besides cosim.versions and cosim.check, added by the exporter)
 _REQUIRED = ("cosim.contract", "cosim.kind", "cosim.mode", "cosim.variables", "cosim.units",
              "cosim.ts", "cosim.structure", "cosim.metrics", "cosim.scenario_hash", "cosim.seed")
-_OPTIONAL = ("cosim.versions", "cosim.check", "cosim.adaptation")
+_OPTIONAL = ("cosim.versions", "cosim.check", "cosim.adaptation", "cosim.certificate")
 _COLUMN = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*)(?:\[k(?:-([1-9][0-9]*))?\])?$")
 
 
@@ -85,6 +85,7 @@ class NetworkContract:
     versions: dict = field(default_factory=dict)
     check: dict = field(default_factory=dict)
     adaptation: dict | None = None
+    certificate: dict | None = None
 
     def width(self, tensor: str) -> int:
         return len(self.variables[tensor])
@@ -149,6 +150,9 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
     adaptation = values.get("cosim.adaptation")
     if adaptation is not None and not isinstance(adaptation, dict):
         raise ExportError(f"{where}: cosim.adaptation must be an object of parameter overrides")
+    certificate = values.get("cosim.certificate")
+    if certificate is not None:
+        _check_certificate(certificate, values["cosim.variables"].get("state", []), where)
     return NetworkContract(
         kind=kind, mode=mode, inputs=inputs, outputs=outputs,
         variables={t: tuple(variables[t]) for t in inputs + outputs},
@@ -156,20 +160,39 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
         structure=values["cosim.structure"], metrics=values["cosim.metrics"],
         scenario_hash=values["cosim.scenario_hash"], seed=seed,
         versions=values.get("cosim.versions") or {}, check=values.get("cosim.check") or {},
-        adaptation=adaptation)
+        adaptation=adaptation, certificate=certificate)
+
+
+def _check_certificate(cert, states, where: str) -> None:
+    """``cosim.certificate``: {"P": n_x x n_x, "c": > 0, "states": the state columns,
+    "spectral_radius": number}, the certified set {x : x' P x <= c} in physical units."""
+    if not isinstance(cert, dict) or set(cert) != {"P", "c", "states", "spectral_radius"}:
+        raise ExportError(f"{where}: cosim.certificate must be an object with exactly P, c, "
+                          "states and spectral_radius")
+    n = len(cert["states"])
+    if list(cert["states"]) != list(states):
+        raise ExportError(f"{where}: cosim.certificate.states {cert['states']} are not the "
+                          f"controller's state columns {list(states)}")
+    rows = cert["P"]
+    if not (isinstance(rows, list) and len(rows) == n
+            and all(isinstance(r, list) and len(r) == n for r in rows)):
+        raise ExportError(f"{where}: cosim.certificate.P must be {n} x {n}")
+    if not isinstance(cert["c"], (int, float)) or not cert["c"] > 0:
+        raise ExportError(f"{where}: cosim.certificate.c must be a level > 0, got {cert['c']!r}")
 
 
 def network_metadata(kind: str, mode: str, *, variables: Mapping[str, Sequence[str]],
                      units: Mapping[str, str], ts: float, structure: Mapping,
                      metrics: Mapping | None = None, scenario_hash: str = "",
-                     seed: int | None = None, adaptation: Mapping | None = None) -> dict:
+                     seed: int | None = None, adaptation: Mapping | None = None,
+                     certificate: Mapping | None = None) -> dict:
     """The ``cosim.*`` metadata props of a network (values not yet JSON-encoded): the writer.
 
     ``variables``: graph tensor -> its column names (see ``parse_column``), one entry per tensor of
     ``TENSORS[kind][mode]``; ``units``: variable name -> unit (a delayed column takes its
     variable's unit; unknown is ""); ``ts`` (s); ``structure``: the network's shape (``layers``
     among it); ``metrics``: training figures; ``adaptation``: the parameter overrides of an
-    adapted network. Raises ``ExportError`` where the result would break the contract.
+    adapted network; ``certificate``: a controller's certified set (``_check_certificate``). Raises ``ExportError`` where the result would break the contract.
     """
     cols = {t: [str(c) for c in v] for t, v in variables.items()}
     unit_lists = {}
@@ -188,6 +211,8 @@ def network_metadata(kind: str, mode: str, *, variables: Mapping[str, Sequence[s
               "cosim.seed": None if seed is None else int(seed)}
     if adaptation is not None:
         values["cosim.adaptation"] = {str(k): float(v) for k, v in adaptation.items()}
+    if certificate is not None:
+        values["cosim.certificate"] = dict(certificate)
     # JSON round trip: what the reader will see (tuples become lists, numpy floats plain floats)
     values = json.loads(json.dumps(values, default=float))
     _check_values(values, f"{kind} metadata")

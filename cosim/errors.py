@@ -14,6 +14,7 @@ __all__ = [
     "TrainingError",
     "ExportError",
     "ExportMismatchError",
+    "FMUWarning",
 ]
 
 
@@ -37,6 +38,10 @@ class ScenarioError(CosimError):
         if key:
             where += f"[{key}] "
         super().__init__(where + message)
+
+    def __reduce__(self):
+        # Raised in a worker process, it must arrive with its key and file, not as bare text.
+        return (type(self), (self.reason, self.key, self.path))
 
 
 class FMUError(CosimError):
@@ -63,9 +68,13 @@ class FMUError(CosimError):
             text = f"{function} returned {status or 'an error'}: {message}"
         if fmu:
             text = f"{fmu}: {text}"
+        self.message = message
         if log:
             text += "\nFMU log:\n" + log.rstrip()
         super().__init__(text)
+
+    def __reduce__(self):
+        return (type(self), (self.message, self.function, self.status, self.log, self.fmu))
 
 
 class BuildError(CosimError):
@@ -91,3 +100,7 @@ class ExportMismatchError(ExportError):
         self.max_error = max_error
         self.tolerance = tolerance
         super().__init__(message)
+
+
+class FMUWarning(UserWarning):
+    """An FMU call returned Warning (our plants: the solver lost accuracy); the run goes on."""

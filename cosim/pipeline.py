@@ -1,4 +1,4 @@
-"""The cosim chain record -> imitator -> controller -> export -> validate -> report.
+"""The cosim chain record -> imitator -> controller -> certify -> export -> validate -> report.
 
 Each stage is a ``cosim.stages.Stage``: its inputs name the scenario sections it uses (the plant's
 FMU by content), the seed and the outputs of the stages upstream, so that ``run_pipeline`` skips
@@ -21,8 +21,9 @@ from typing import Callable
 
 from cosim import __version__
 from cosim.artifacts import collect_versions, write_json
-from cosim.errors import TrainingError
-from cosim.scenario import Scenario, check_scenario, load_scenario, section_hash
+from cosim.errors import ScenarioError, TrainingError
+from cosim.feasibility import check_scenario
+from cosim.scenario import Scenario, load_scenario, section_hash
 from cosim.stages import RunContext, RunResult, Stage, StageResult, read_finished, run_stages
 
 __all__ = [
@@ -33,13 +34,14 @@ __all__ = [
     "run_record",
     "run_imitator",
     "run_controller",
+    "run_certify",
     "run_export",
     "run_validate",
     "run_report",
 ]
 
 
-STAGE_NAMES = ("record", "imitator", "controller", "export", "validate", "report")
+STAGE_NAMES = ("record", "imitator", "controller", "certify", "export", "validate", "report")
 
 
 def _plant_inputs(ctx: RunContext) -> dict:
@@ -289,15 +291,69 @@ def _identification_tables(lqr, plant) -> list[dict]:
              "columns": ["", *plant.states], "rows": rows}]
 
 
+# certify -----------------------------------------------------------------------------------------
+
+
+def _certify_inputs(ctx: RunContext) -> dict:
+    s = ctx.scenario
+    return {**_plant_inputs(ctx), "certificate": _section(ctx, "certificate"),
+            "validation_duration": s.validation.duration, "seed": s.seed,
+            "record": ctx.outputs_hash("record"), "imitator": ctx.outputs_hash("imitator"),
+            "controller": ctx.outputs_hash("controller")}
+
+
+def _certify_run(ctx: RunContext, d: Path) -> dict:
+    from cosim.certificate import CertificateError, loop_from_models
+    from cosim.certification import certify_and_check, uncertified
+    from cosim.training.controller import load_controller
+    from cosim.training.imitator import load_imitator
+    from cosim.training.rollout import limiter_bounds
+
+    s = ctx.scenario
+    controller = load_controller(ctx.artifact("controller", "controller.pt"))
+    imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
+    # the loop the controller was trained in: the predicted states clamped as in its rollouts
+    lower = upper = None
+    if s.controller.clamp_limiters:
+        lower, upper = (b.numpy() for b in limiter_bounds(s.plant))
+    try:
+        loop = loop_from_models(controller, imitator, lower=lower, upper=upper,
+                                state_names=s.plant.states)
+    except CertificateError as err:
+        # a loop the method does not cover (a tanh controller, say) is reported, not fatal
+        return uncertified(d, str(err), {"meta": _meta(ctx)})
+    _, pairs = _imitator_pairs(ctx)
+    return certify_and_check(loop, _resolved_plant(ctx), s.certificate, ctx.model.path, d,
+                             seed=s.seed, duration=s.certificate.duration or s.validation.duration,
+                             scale=controller.state_scale.numpy(),
+                             held_out=(pairs.x_test, pairs.y_test), meta=_meta(ctx),
+                             units=_units(ctx))
+
+
 # export ------------------------------------------------------------------------------------------
 
 
 def _export_inputs(ctx: RunContext) -> dict:
     from cosim.contract import CONTRACT_VERSION
 
-    return {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export"),
-            "contract": CONTRACT_VERSION}
+    inputs = {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
+              "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export"),
+              "contract": CONTRACT_VERSION}
+    if "certify" in ctx.manifests:
+        inputs["certify"] = ctx.outputs_hash("certify")
+    return inputs
+
+
+def _certificate(ctx: RunContext) -> dict | None:
+    """The plant's certified set {x' P x <= c} for ``cosim.certificate`` (docs/design.md), when
+    the certify stage ran and certified the loop."""
+    if "certify" not in ctx.manifests:
+        return None
+    doc = json.loads(ctx.artifact("certify", "certificate.json").read_text())
+    if "P" not in doc:
+        return None
+    return {"P": doc["P"], "c": doc["c"], "states": doc["state_names"],
+            "spectral_radius": doc["imitator_loop"]["spectral_radius"]}
 
 
 def _export_run(ctx: RunContext, d: Path) -> dict:
@@ -319,7 +375,7 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
         # the contract's second input reference (batch, n_y): the FMU's <output>_ref
         ranges = controller.input_ranges(factor=1.0)
     export_controller(controller, d / "controller.onnx", units=units, input_ranges=ranges,
-                      seed=s.seed)
+                      seed=s.seed, certificate=_certificate(ctx))
     fmu_ranges = (low, high) if len(ranges) == 1 else tuple(
         np.concatenate([r[i] for r in ranges]) for i in (0, 1))
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
@@ -467,6 +523,7 @@ def default_stages() -> tuple[Stage, ...]:
         Stage("record", _record_inputs, _record_run, ("recording.npz", "coverage.png")),
         Stage("imitator", _imitator_inputs, _imitator_run, ("imitator.pt",)),
         Stage("controller", _controller_inputs, _controller_run, ("controller.pt", "lqr.json")),
+        Stage("certify", _certify_inputs, _certify_run, ("certificate.json",)),
         Stage("export", _export_inputs, _export_run, ("imitator.onnx", "controller.onnx")),
         Stage("validate", _validate_inputs, _validate_run, ("validation.json", "closed_loop.png")),
         Stage("report", _report_inputs, _report_run, ("report.html",)),
@@ -487,7 +544,13 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     model = check_scenario(scenario)
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
-    return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+    try:
+        return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+    except ScenarioError as err:
+        # raised deep in a stage (or in a worker): the file it is about is this scenario's
+        if err.path is None and scenario.path:
+            raise ScenarioError(err.reason, key=err.key, path=scenario.path) from None
+        raise
 
 
 def read_run(scenario, until: str, *, run_dir=None) -> RunContext:
@@ -520,6 +583,7 @@ def _stage_function(name: str) -> Callable[..., StageResult]:
 run_record = _stage_function("record")
 run_imitator = _stage_function("imitator")
 run_controller = _stage_function("controller")
+run_certify = _stage_function("certify")
 run_export = _stage_function("export")
 run_validate = _stage_function("validate")
 run_report = _stage_function("report")

@@ -19,7 +19,6 @@ import base64
 import html
 import math
 import os
-from datetime import datetime, timezone
 from pathlib import Path
 
 from cosim.artifacts import write_atomic
@@ -30,7 +29,8 @@ __all__ = ["write_report", "format_comparison", "comparison_rows"]
 # The section of each stage of the cosim chain, in chain order (cosim.pipeline.STAGE_NAMES, which
 # runs this module's report as its last stage: the pipeline imports the report, not the reverse).
 _TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
-           "controller": "Controller and LQR baseline", "export": "Export",
+           "controller": "Controller and LQR baseline",
+           "certify": "Stability certificate (Lyapunov function V = x' P x)", "export": "Export",
            "validate": "Closed-loop validation on the FMU", "report": "Report"}
 
 _CSS = """
@@ -152,8 +152,7 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
     name = first.get("scenario") or run_dir.name
     parts = [f"<h1>{html.escape(title or f'cosim run: {name}')}</h1>",
              f'<p class="muted">scenario hash <code>{html.escape(str(first.get("scenario_hash", "")))}'
-             f"</code>, seed {html.escape(str(first.get('seed')))}, written "
-             f"{datetime.now(timezone.utc).isoformat(timespec='seconds')}</p>"]
+             f"</code>, seed {html.escape(str(first.get('seed')))}</p>"]
     for stage, manifest in manifests.items():
         for text in manifest.get("summary", {}).get("warnings", []):
             parts.append(f'<div class="banner"><b>warning ({html.escape(stage)}):</b> '
@@ -190,15 +189,15 @@ def write_report(run_dir: str | Path, out_path: str | Path | None = None, *,
             rel = os.path.relpath(path, out_path.parent)
             parts.append(f"<tr><td>{html.escape(stage)}</td><td>{html.escape(label)}</td>"
                          f'<td style="text-align:left"><a href="{html.escape(rel)}"><code>'
-                         f"{html.escape(str(path))}</code></a></td></tr>")
+                         f"{html.escape(path.relative_to(run_dir).as_posix())}</code></a></td></tr>")
         parts.append("</tbody></table>")
 
     parts.append("<h2>Stages</h2>")
-    stage_rows = [[stage, m.get("wall_s", math.nan), m.get("finished", ""),
-                   "yes" if m.get("resumed") else "no", len(m.get("artifacts", {})),
-                   str(m.get("inputs_hash", ""))[:12]] for stage, m in manifests.items()]
-    parts.append(_table(["stage", "wall time (s)", "finished", "resumed", "files", "inputs hash"],
-                        stage_rows))
+    # No wall times or dates here (the manifests keep them): the same run gives the same page.
+    stage_rows = [[stage, "yes" if m.get("resumed") else "no", len(m.get("artifacts", {})),
+                   str(m.get("inputs_hash", ""))[:12], str(m.get("outputs_hash", ""))[:12]]
+                  for stage, m in manifests.items()]
+    parts.append(_table(["stage", "resumed", "files", "inputs hash", "outputs hash"], stage_rows))
     versions = first.get("versions", {})
     if versions:
         parts.append('<p class="muted">versions: ' + html.escape(
