@@ -292,6 +292,7 @@ _CROSS_FIELD = {
     "excitation.offsets[]", "controller.initial_min[]", "controller.initial_max[]",
     "controller.reference_min", "controller.reference_max", "validation.initial_state[]",
     "validation.random_min[]", "validation.random_max[]", "sweep.range_min.*", "sweep.range_max.*",
+    "validation.reference.values[]",  # inside controller.reference_min/max in tracking mode
 }
 
 

@@ -184,7 +184,9 @@ def test_tracking_runs_through_the_pipeline(saturation_tracking):
     import json
 
     s, result, run_dir = saturation_tracking
-    assert [st.status for st in result.stages.values()] == ["ran"] * 6
+    from cosim.pipeline import STAGE_NAMES
+
+    assert [st.status for st in result.stages.values()] == ["ran"] * len(STAGE_NAMES)
     summary = result.summary("validate")
     assert summary["mode"] == "tracking"
     val = json.loads((run_dir / "validate" / "validation.json").read_text())
