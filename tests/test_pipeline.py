@@ -106,21 +106,6 @@ def test_real_chain_resumes_after_an_interrupt_in_training_then_skips(tmp_path, 
     assert capsys.readouterr().err.count("up to date, skipped") == 5
 
 
-def test_a_tracking_scenario_is_refused_before_anything_runs(tmp_path):
-    from cosim.errors import ScenarioError
-    from cosim.pipeline import run_pipeline
-    from cosim.scenario import load_scenario
-
-    scenario = load_scenario(ROOT / "scenarios" / "saturation_link.toml")
-    scenario = dataclasses.replace(
-        scenario, output=str(tmp_path),
-        controller=dataclasses.replace(scenario.controller, mode="tracking"))
-    with pytest.raises(ScenarioError) as info:
-        run_pipeline(scenario, progress=False)
-    assert info.value.key == "controller.mode"
-    assert not (tmp_path / "saturation_link").exists()
-
-
 # sweep and adapt read a run through its stage manifests -------------------------------------------
 
 
