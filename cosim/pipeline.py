@@ -305,12 +305,12 @@ def _certify_inputs(ctx: RunContext) -> dict:
 def _certify_run(ctx: RunContext, d: Path) -> dict:
     from cosim.certificate import CertificateError, loop_from_models
     from cosim.certification import certify_and_check, uncertified
-    from cosim.training.controller import load_controller
+    from cosim.training.tracking import load_any_controller
     from cosim.training.imitator import load_imitator
     from cosim.training.rollout import limiter_bounds
 
     s = ctx.scenario
-    controller = load_controller(ctx.artifact("controller", "controller.pt"))
+    controller = load_any_controller(ctx.artifact("controller", "controller.pt"))
     imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
     # the loop the controller was trained in: the predicted states clamped as in its rollouts
     lower = upper = None
@@ -361,14 +361,15 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
 
     from cosim.export.controller_fmu import export_controller_fmu
     from cosim.export.network import export_controller, export_imitator
-    from cosim.training.controller import initial_ranges, load_controller
+    from cosim.training.controller import initial_ranges
+    from cosim.training.tracking import load_any_controller
     from cosim.training.imitator import load_imitator
 
     s = ctx.scenario
     units = _units(ctx)
     export_imitator(load_imitator(ctx.artifact("imitator", "imitator.pt")), d / "imitator.onnx",
                     units=units, seed=s.seed)
-    controller = load_controller(ctx.artifact("controller", "controller.pt"))
+    controller = load_any_controller(ctx.artifact("controller", "controller.pt"))
     low, high = initial_ranges(s.plant, s.controller, s.validation)
     ranges = [(low, high)]
     if s.controller.mode == "tracking":

@@ -230,10 +230,10 @@ def test_onnx_and_controller_fmu_give_torch_u_for_state_reference_pairs(saturati
     from cosim.closed_loop import OnnxController
     from cosim.contract import read_network_metadata
     from cosim.fmu import CoSimSession
-    from cosim.training.controller import load_controller
+    from cosim.training.tracking import load_tracking_controller
 
     s, _, run_dir = saturation_tracking
-    model = load_controller(run_dir / "controller" / "controller.pt")
+    model = load_tracking_controller(run_dir / "controller" / "controller.pt")
     rng = np.random.default_rng(5)
     x = rng.uniform(-1.0, 1.0, (200, 1))
     r = rng.uniform(-0.8, 0.8, (200, 1))

@@ -247,25 +247,11 @@ def _load_checkpoint(path: Path, key: str) -> dict | None:
     return read_training_state(path, key, "controller", key="key")
 
 
-def _is_tracking_checkpoint(path: Path) -> bool:
-    """Whether ``path`` holds a tracking controller (``training/tracking.py``'s format); a file
-    that cannot be read is left to ``read_checkpoint`` to report."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # torch raises pickle, zip and runtime errors alike
-        return False
-    return isinstance(ckpt, dict) and ckpt.get("format") == "cosim.tracking_controller/1"
-
-
 def load_controller(path: str | Path) -> Controller:
     """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta.
     Raises ``TrainingError`` naming the file when it is missing, unreadable or not a
     controller's."""
     path = Path(path)
-    if _is_tracking_checkpoint(path):
-        from cosim.training.tracking import load_tracking_controller
-
-        return load_tracking_controller(path)
     ckpt = read_checkpoint(path, FORMAT, "controller")
 
     def build() -> Controller:

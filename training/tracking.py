@@ -48,6 +48,7 @@ __all__ = [
     "imitator_equilibria",
     "train_tracking_controller",
     "load_tracking_controller",
+    "load_any_controller",
 ]
 
 FORMAT = "cosim.tracking_controller/1"
@@ -537,3 +538,19 @@ def load_tracking_controller(path: str | Path) -> TrackingController:
     model = restore_network(path, "tracking controller", build, ckpt.get("state_dict", {}))
     model.info = dict(ckpt.get("info", {}))
     return model
+
+
+def load_any_controller(path: str | Path):
+    """The controller at ``path``, a tracking one (``FORMAT``) or a regulating one
+    (``cosim.training.controller.load_controller``), told apart by the checkpoint's format;
+    ``TrainingError`` names the file when it is neither."""
+    from cosim.training.checkpoint import read_checkpoint
+    from cosim.training.controller import FORMAT as REGULATION_FORMAT
+    from cosim.training.controller import load_controller
+
+    try:
+        read_checkpoint(path, FORMAT, "tracking controller")
+    except TrainingError:
+        read_checkpoint(path, REGULATION_FORMAT, "controller")
+        return load_controller(path)
+    return load_tracking_controller(path)
