@@ -1,9 +1,12 @@
-"""Closed loop of the real plant FMU (Co-Simulation at ts) with a controller: the network run by
-onnxruntime from its ONNX file, or the clipped LQR; validation of the two side by side.
+"""Closed loop of the real plant FMU (Co-Simulation at ts) with a controller: the network from its
+ONNX file, or the clipped LQR; validation of the two side by side. The one closed loop of the
+package: validation, sweeps and variations (``cosim.variations``) all run ``run_closed_loop``.
 
-Many initial states run at once: one FMU instance per state of a chunk, stepped in lockstep, so the
-controller is called once per sample for the whole chunk (one onnxruntime call instead of one per
-state). Torch is never imported here.
+Two engines run it. The native one (``cosim.native_loop``) steps the FMU through its C API and the
+controller as generated C in one compiled loop, every run of a batch after the other. The Python
+one is the reference: one FMU instance per run of a chunk, stepped in lockstep through FMPy's
+ctypes, so the controller (onnxruntime, or any callable) is called once per sample for the whole
+chunk. Torch is never imported here.
 
 Time grid (docs/design.md): ``t[k] = k ts``; ``x`` and ``y`` at t[k], ``u[k]`` held over
 [t[k], t[k+1]).
@@ -13,14 +16,15 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
-from cosim.errors import ExportError, ScenarioError
+from cosim.errors import ExportError, FMUError, ScenarioError
 from cosim.metrics import band_label, compute_metrics
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
@@ -29,6 +33,8 @@ __all__ = [
     "OnnxController",
     "ClosedLoopResult",
     "run_closed_loop",
+    "limiter_activity",
+    "close_sessions",
     "draw_initial_states",
     "validate_closed_loop",
     "plot_closed_loop",
@@ -39,6 +45,7 @@ _BOUND_RTOL = 1e-9
 # one session run state after state, 0.7 s with 8 to 32 sessions in lockstep, 1.0 s with 64 and
 # 1.3 s with 200 (opening an instance and its cache footprint outweigh the saved calls)
 _MAX_SESSIONS = 16
+_LOCAL = threading.local()
 
 
 class LinearController:
@@ -98,7 +105,8 @@ class OnnxController:
 class ClosedLoopResult:
     """Closed-loop runs from ``x0`` (batch, n_x): ``t`` (N+1,) s, ``x`` (batch, N+1, n_x),
     ``y`` (batch, N+1, n_y), ``u`` (batch, N, n_u), ``active`` (batch, N+1, n_lim) bool;
-    ``reference`` (batch, n_y) or None."""
+    ``reference`` (batch, n_y) or None; ``errors`` run -> message of an FMU failure (its rows NaN
+    from the failure on)."""
 
     t: np.ndarray
     x: np.ndarray
@@ -110,6 +118,7 @@ class ClosedLoopResult:
     output_names: tuple[str, ...]
     limiter_names: tuple[str, ...]
     reference: np.ndarray | None = None
+    errors: dict[int, str] = field(default_factory=dict)
 
     def metrics(self, bands: Sequence[float] = (0.02, 0.05)) -> list[dict]:
         """plants.md metrics of every run (of y - r in tracking mode)."""
@@ -121,29 +130,41 @@ class ClosedLoopResult:
         return out
 
 
-def run_closed_loop(
-    fmu_path: str | os.PathLike,
-    plant: PlantConfig,
-    controller: Callable,
-    x0s,
-    duration: float,
-    *,
-    parameters: dict[str, float] | None = None,
-    reference=None,
-    max_sessions: int = _MAX_SESSIONS,
-    progress: bool = False,
-) -> ClosedLoopResult:
-    """Run ``controller`` on the FMU in Co-Simulation at ``plant.ts`` from each row of ``x0s``.
+def limiter_activity(plant: PlantConfig, raw: np.ndarray, read: Sequence[str]) -> np.ndarray:
+    """(..., n_lim) bool: each limiter active where its activity output is nonzero, else where its
+    variable sits on a bound (within ``_BOUND_RTOL`` of the span: our plants clamp exactly onto
+    it). ``raw`` (..., n_read) holds the variables ``read``."""
+    active = np.zeros(raw.shape[:-1] + (len(plant.limiters),), dtype=bool)
+    for j, lim in enumerate(plant.limiters):
+        v = raw[..., list(read).index(lim.activity or lim.variable)]
+        if lim.activity:
+            active[..., j] = v != 0
+        else:
+            tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
+            active[..., j] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+    return active
 
-    ``controller(x (b, n_x)[, reference (b, n_y)]) -> u (b, n_u)`` is called once per sample for
-    a chunk of up to ``max_sessions`` initial states, each on its own FMU instance (reset, never
-    re-instantiated, between chunks). ``x0s`` (batch, n_x) in the order of ``plant.states``, set as
-    start values; ``duration`` s; ``parameters`` override ``plant.parameters``. The control is
-    clipped to the actuator limits before it reaches the FMU.
-    """
-    from cosim.fmu import CoSimSession, plant_parameters, read_model, require_variables
 
-    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+@dataclass(frozen=True)
+class _Loop:
+    """What every run of a call shares: the variables read each sample (states, outputs, limiter
+    activity), the names set before initialization (parameters, then the initial states) and one
+    row of their values per run."""
+
+    read: tuple[str, ...]
+    cols_x: tuple[int, ...]
+    cols_y: tuple[int, ...]
+    start_names: tuple[str, ...]
+    starts: np.ndarray
+    steps: int
+    u_min: np.ndarray
+    u_max: np.ndarray
+
+
+def _prepare(fmu_path, plant: PlantConfig, x0s: np.ndarray, duration: float, parameters,
+             variations) -> _Loop:
+    from cosim.fmu import plant_parameters, read_model, require_variables
+
     batch, n_x = x0s.shape
     if n_x != len(plant.states):
         raise ScenarioError(f"initial states have {n_x} columns, the plant {len(plant.states)} states",
@@ -154,63 +175,178 @@ def run_closed_loop(
     for i, lim in enumerate(plant.limiters):
         require_variables(model, [lim.activity or lim.variable],
                           f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
-    read = list(dict.fromkeys([*plant.states, *plant.outputs,
-                               *[lim.activity or lim.variable for lim in plant.limiters]]))
-    cols_x = [read.index(v) for v in plant.states]
-    cols_y = [read.index(v) for v in plant.outputs]
-    params = {**plant_parameters(plant, model), **(parameters or {})}
+    read = tuple(dict.fromkeys([*plant.states, *plant.outputs,
+                                *[lim.activity or lim.variable for lim in plant.limiters]]))
     steps = int(round(duration / plant.ts))
     if steps < 1:
         raise ScenarioError(f"duration {duration} s is shorter than one sample", "validation.duration")
-    u_min = np.asarray(plant.input_min, dtype=float)
-    u_max = np.asarray(plant.input_max, dtype=float)
-    n_u = u_min.size
-    ref = None
-    if reference is not None:
-        ref = np.broadcast_to(np.asarray(reference, dtype=float), (batch, len(plant.outputs))).copy()
+    base = {**plant_parameters(plant, model), **(parameters or {})}
+    names, values = variations if variations is not None else ((), np.zeros((batch, 0)))
+    names = tuple(names)
+    values = np.asarray(values, dtype=float).reshape(batch, len(names))
+    fixed = [n for n in base if n not in names and n not in plant.states]
+    starts = np.hstack([np.tile([float(base[n]) for n in fixed], (batch, 1)).reshape(batch, len(fixed)),
+                        values, x0s])
+    return _Loop(read=read, cols_x=tuple(read.index(v) for v in plant.states),
+                 cols_y=tuple(read.index(v) for v in plant.outputs),
+                 start_names=(*fixed, *names, *plant.states), starts=starts, steps=steps,
+                 u_min=np.asarray(plant.input_min, dtype=float),
+                 u_max=np.asarray(plant.input_max, dtype=float))
 
-    raw = np.empty((batch, steps + 1, len(read)))
-    u_all = np.empty((batch, steps, n_u))
-    n_sessions = max(1, min(max_sessions, batch))
-    sessions = []
-    from tqdm import tqdm
 
-    try:
-        for j in range(n_sessions):
-            sessions.append(CoSimSession(fmu_path, plant.inputs, read, plant.ts, parameters=params,
-                                         instance_name=f"closed_loop_{j}"))
-        bar = tqdm(total=batch, desc="closed loop", unit="run", disable=not progress, leave=False)
-        for start in range(0, batch, n_sessions):
-            chunk = range(start, min(batch, start + n_sessions))
-            active_sessions = sessions[:len(chunk)]
-            for s, i in zip(active_sessions, chunk):
-                raw[i, 0] = s.reset({name: float(v) for name, v in zip(plant.states, x0s[i])})
-            r_chunk = None if ref is None else ref[chunk.start:chunk.stop]
-            for k in range(steps):
-                x_k = raw[chunk.start:chunk.stop, k][:, cols_x]
-                u = controller(x_k) if r_chunk is None else controller(x_k, r_chunk)
-                u = np.clip(np.asarray(u, dtype=float).reshape(len(chunk), n_u), u_min, u_max)
-                u_all[chunk.start:chunk.stop, k] = u
-                for s, i, u_i in zip(active_sessions, chunk, u):
-                    raw[i, k + 1] = s.step(u_i)
-            bar.update(len(chunk))
-        bar.close()
-    finally:
+def _pooled(kind: str, key: tuple, n: int, make: Callable[[int], object]) -> list:
+    """``n`` open FMU instances of this thread for ``key``, kept between calls (opening one costs
+    about half a closed-loop run of the HydraulicDrive); another key closes the old ones."""
+    pools = _LOCAL.__dict__.setdefault("pools", {})
+    pool = pools.get(kind)
+    if pool is None or pool[0] != key:
+        for s in pool[1] if pool else ():
+            s.close()
+        pool = pools[kind] = (key, [])
+    while len(pool[1]) < n:
+        pool[1].append(make(len(pool[1])))
+    return pool[1][:n]
+
+
+def _drop(kind: str, session) -> None:
+    pool = _LOCAL.__dict__.get("pools", {}).get(kind)
+    if pool is not None and session in pool[1]:
+        pool[1].remove(session)
+    session.close()
+
+
+def close_sessions() -> None:
+    """Close the FMU instances this thread keeps open between closed-loop calls."""
+    pools = _LOCAL.__dict__.pop("pools", {})
+    for _, sessions in pools.values():
         for s in sessions:
             s.close()
 
-    active = np.zeros((batch, steps + 1, len(plant.limiters)), dtype=bool)
-    for j, lim in enumerate(plant.limiters):
-        if lim.activity:
-            active[..., j] = raw[..., read.index(lim.activity)] != 0
-        else:
-            v = raw[..., read.index(lim.variable)]
-            tol = _BOUND_RTOL * max(lim.upper - lim.lower, 1.0)
-            active[..., j] = (v >= lim.upper - tol) | (v <= lim.lower + tol)
+
+def _run_native(fmu_path, plant: PlantConfig, loop: _Loop, controller, reference):
+    from cosim.native_loop import NativePlant
+
+    key = (str(fmu_path), plant.inputs, loop.read, loop.start_names)
+    (native,) = _pooled("native", key, 1, lambda j: NativePlant(
+        fmu_path, plant.inputs, loop.read, loop.start_names, instance_name=f"closed_loop_{j}"))
+    # a failed instance is freed and replaced inside the C loop
+    run = native.run(controller, loop.starts, loop.steps, plant.ts, loop.cols_x, loop.u_min,
+                     loop.u_max, reference)
+    return run.raw, run.u, run.errors
+
+
+def _run_python(fmu_path, plant: PlantConfig, loop: _Loop, controller: Callable, reference,
+                max_sessions: int, progress: bool):
+    """The lockstep loop: one CoSimSession per run of a chunk, the controller called once per
+    sample for the whole chunk (one onnxruntime call instead of one per run)."""
+    from tqdm import tqdm
+
+    from cosim.fmu import CoSimSession
+
+    batch, n_u = loop.starts.shape[0], loop.u_min.size
+    raw = np.full((batch, loop.steps + 1, len(loop.read)), np.nan)
+    u_all = np.full((batch, loop.steps, n_u), np.nan)
+    errors: dict[int, str] = {}
+    n_sessions = max(1, min(max_sessions, batch))
+    key = (str(fmu_path), plant.inputs, loop.read, plant.ts)
+    bar = tqdm(total=batch, desc="closed loop", unit="run", disable=not progress, leave=False)
+    for first in range(0, batch, n_sessions):
+        rows = list(range(first, min(batch, first + n_sessions)))
+        sessions = dict(zip(rows, _pooled("python", key, len(rows), lambda j: CoSimSession(
+            fmu_path, plant.inputs, loop.read, plant.ts, instance_name=f"closed_loop_{j}"))))
+        alive = []
+        for i in rows:
+            try:
+                raw[i, 0] = sessions[i].reset(dict(zip(loop.start_names, map(float, loop.starts[i]))))
+                alive.append(i)
+            except FMUError as err:
+                errors[i] = f"reset: {err}"
+                _drop("python", sessions[i])
+        for k in range(loop.steps):
+            if not alive:
+                break
+            x = raw[alive, k][:, list(loop.cols_x)]
+            u = controller(x) if reference is None else controller(x, reference[alive])
+            u = np.clip(np.asarray(u, dtype=float).reshape(len(alive), n_u), loop.u_min, loop.u_max)
+            still = []
+            for i, u_i in zip(alive, u):
+                u_all[i, k] = u_i
+                try:
+                    raw[i, k + 1] = sessions[i].step(u_i)
+                    still.append(i)
+                except FMUError as err:
+                    errors[i] = f"step {k} (t = {k * plant.ts:g} s): {err}"
+                    _drop("python", sessions[i])
+            alive = still
+        bar.update(len(rows))
+    bar.close()
+    return raw, u_all, errors
+
+
+def run_closed_loop(
+    fmu_path: str | os.PathLike,
+    plant: PlantConfig,
+    controller: Callable,
+    x0s,
+    duration: float,
+    *,
+    parameters: dict[str, float] | None = None,
+    variations: tuple[Sequence[str], np.ndarray] | None = None,
+    reference=None,
+    engine: str = "auto",
+    on_error: str = "raise",
+    max_sessions: int = _MAX_SESSIONS,
+    progress: bool = False,
+) -> ClosedLoopResult:
+    """Run ``controller`` on the FMU in Co-Simulation at ``plant.ts`` from each row of ``x0s``.
+
+    ``x0s`` (batch, n_x) in the order of ``plant.states``, set as start values; ``duration`` s;
+    ``parameters`` (name -> value) override ``plant.parameters`` for every run, ``variations``
+    (names, values (batch, n_p)) per run on top. ``controller(x (b, n_x)[, reference (b, n_y)])
+    -> u (b, n_u)``; the control is clipped to the actuator limits before it reaches the FMU.
+
+    ``engine``: ``"native"`` steps FMU and controller in one C loop (``cosim.native_loop``; the
+    controller an ``OnnxController``, a ``LinearController`` or a ``NativeController``),
+    ``"python"`` the lockstep loop through FMPy's ctypes (any callable; chunks of up to
+    ``max_sessions`` runs, one FMU instance each, the controller called once per sample for the
+    chunk), ``"auto"`` native where the controller has a C form. The two agree to rounding (a test
+    holds them to 1e-9 on the states). FMU instances stay open in this thread between calls
+    (``close_sessions``). ``on_error="raise"`` raises the first FMU failure; ``"record"`` keeps
+    it in ``result.errors`` (run -> message; NaN in its rows from the failure on).
+    """
+    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+    if engine not in ("auto", "native", "python") or on_error not in ("raise", "record"):
+        raise ValueError(f"engine must be auto, native or python and on_error raise or record, got "
+                         f"{engine!r}, {on_error!r}")
+    loop = _prepare(fmu_path, plant, x0s, duration, parameters, variations)
+    batch = x0s.shape[0]
+    ref = None
+    if reference is not None:
+        ref = np.broadcast_to(np.asarray(reference, dtype=float), (batch, len(plant.outputs))).copy()
+    native = None
+    if engine != "python":
+        from cosim.native_loop import native_controller
+
+        try:
+            native = native_controller(controller)
+        except ExportError:
+            # a graph with an operator the C translation lacks runs on onnxruntime
+            if engine == "native":
+                raise
+        if native is None and engine == "native":
+            raise ExportError(f"{type(controller).__name__} has no C form for the native loop")
+    if native is not None:
+        raw, u_all, errors = _run_native(fmu_path, plant, loop, native, ref)
+    else:
+        raw, u_all, errors = _run_python(fmu_path, plant, loop, controller, ref, max_sessions, progress)
+    if errors and on_error == "raise":
+        j = min(errors)
+        raise FMUError(f"run {j} from {x0s[j].tolist()}: {errors[j]}", fmu=Path(fmu_path).name)
     return ClosedLoopResult(
-        t=np.arange(steps + 1) * plant.ts, x=raw[..., cols_x], y=raw[..., cols_y], u=u_all,
-        active=active, x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),
-        limiter_names=tuple(lim.name for lim in plant.limiters), reference=ref)
+        t=np.arange(loop.steps + 1) * plant.ts, x=raw[..., list(loop.cols_x)],
+        y=raw[..., list(loop.cols_y)], u=u_all, active=limiter_activity(plant, raw, loop.read),
+        x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),
+        limiter_names=tuple(lim.name for lim in plant.limiters), reference=ref, errors=errors)
 
 
 def draw_initial_states(low, high, n: int, seed: int) -> np.ndarray:

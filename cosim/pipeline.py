@@ -37,6 +37,11 @@ __all__ = [
 
 
 STAGE_NAMES = ("record", "imitator", "controller", "export", "validate", "report")
+# The controller graph in double: the controller FMU and the native validation loop compute it in
+# double, so onnxruntime, the FMU and the validation are the same arithmetic (the two loops agree
+# to 1e-9 on the states). The parity check against torch allows 1e-7, since ONNX holds the
+# LeakyRelu slope as a float32 attribute (0.01 is off by a relative 2e-8 there).
+CONTROLLER_ONNX = {"dtype": "float64", "tolerance": 1e-7}
 
 
 def _plant_inputs(ctx: RunContext) -> dict:
@@ -230,7 +235,7 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
     variables = {role: [{"name": n, "unit": units.get(n, "")} for n in names]
                  for role, names in roles.items()}
     export_onnx(controller, d / "controller.onnx", input_names=("state",), output_names=("u",),
-                input_ranges=[(low, high)], seed=s.seed,
+                input_ranges=[(low, high)], seed=s.seed, **CONTROLLER_ONNX,
                 metadata={"cosim.kind": "controller", "cosim.variables": variables,
                           "cosim.ts": s.plant.ts, "cosim.structure": dataclasses.asdict(s.controller),
                           "cosim.scenario_hash": s.hash, "cosim.seed": s.seed,
