@@ -54,3 +54,80 @@ def test_rollout_clamps_to_limiter_bounds_and_spreads():
     f = draw_spread(1000, 3, 0.1, g)
     assert f.shape == (1000, 3) and f.min() >= 0.9 and f.max() <= 1.1
     assert draw_spread(4, 3, 0.0, g) is None
+
+
+def _random_imitator(linear: int, hidden, residual: bool, seed: int):
+    """A state-mode HydraulicDrive-sized imitator with random weights and a nontrivial
+    normalization (shifts and scales of the order of the plant's units)."""
+    from cosim.training.imitator import Imitator
+    from cosim.training.structure import Structure
+
+    torch.manual_seed(seed)
+    model = Imitator(Structure(mode="state", n_state=4, n_input=1, n_output=4, hidden=tuple(hidden),
+                               linear=linear, residual=residual))
+    with torch.no_grad():
+        for layer in model.layers():
+            layer.weight.mul_(0.3)
+        model.state_shift.copy_(torch.tensor([0.01, -0.5, 2.0, 0.1], dtype=torch.float64))
+        model.state_scale.copy_(torch.tensor([0.2, 12.0, 30.0, 0.8], dtype=torch.float64))
+        model.input_shift.fill_(0.2)
+        model.input_scale.fill_(6.0)
+        model.output_shift.copy_(torch.tensor([1e-4, 0.01, 0.02, 1e-3], dtype=torch.float64))
+        model.output_scale.copy_(torch.tensor([0.01, 0.5, 0.6, 0.05], dtype=torch.float64))
+    return model.eval().requires_grad_(False)
+
+
+@pytest.mark.parametrize("linear, hidden, residual, n_ref, spread, origin, activation", [
+    (4, (24,), True, 0, 0.1, True, "leaky_relu"),    # the main scenario's imitator and controller
+    (0, (12, 8), True, 0, 0.0, False, "tanh"),
+    (4, (12,), False, 1, 0.2, True, "relu"),         # tracking, no increment
+])
+def test_fused_rollout_equals_module_rollout(linear, hidden, residual, n_ref, spread, origin,
+                                             activation):
+    """The fused step has the module path's mathematics: states, controls, the loss and its
+    gradient in every controller weight agree to 1e-12 (float64; 100 steps of a loop whose
+    states reach 60 rad/s and 20 MPa, so the bound is relative to those magnitudes)."""
+    from cosim.training.rollout import fuse_imitator, fused_rollout
+
+    imitator = _random_imitator(linear, hidden, residual, seed=1)
+    torch.manual_seed(2)
+    ctl = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[0.3, 20.0, 60.0, 1.5],
+                     n_ref=n_ref, reference_scale=[2.0] * n_ref or None, hidden=(24, 8),
+                     activation=activation, zero_at_origin=origin)
+    g = torch.Generator().manual_seed(3)
+    x0 = (torch.rand(16, 4, generator=g, dtype=torch.float64) - 0.5) * torch.tensor(
+        [0.6, 40.0, 120.0, 3.0], dtype=torch.float64)
+    ref = torch.rand(16, n_ref, generator=g, dtype=torch.float64) if n_ref else None
+    s = draw_spread(16, 4, spread, g)
+    lower = torch.tensor([-0.3, -20.0, -math.inf, -math.inf], dtype=torch.float64)
+    upper = -lower
+    kw = dict(lower=lower, upper=upper, spread=s)
+    fused = fuse_imitator(imitator)
+    assert fused is not None
+    outs = []
+    for run in (lambda: rollout(ctl, imitator, x0, 100, ref, **kw),
+                lambda: fused_rollout(ctl, fused, x0, 100, ref, **kw)):
+        ctl.zero_grad()
+        xs, us = run()
+        loss = rollout_loss(xs, us, output_index=3, y_scale=1.5, state_scale=ctl.state_scale,
+                            u_scale=torch.tensor([10.0], dtype=torch.float64), ts=0.01,
+                            soft_band=0.1, reference=ref)
+        loss.backward()
+        outs.append((xs, us, loss.detach(), [p.grad.clone() for p in ctl.parameters()]))
+    (xa, ua, la, ga), (xb, ub, lb, gb) = outs
+    assert xa.abs().max() > 10.0  # the loop does move
+    assert torch.allclose(xa, xb, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(ua, ub, rtol=1e-12, atol=1e-12)
+    assert abs(la.item() - lb.item()) <= 1e-12 * abs(la.item())
+    for a, b in zip(ga, gb):
+        assert torch.allclose(a, b, rtol=1e-12, atol=1e-12 * a.abs().max().item())
+
+
+def test_fuse_imitator_declines_what_it_cannot_fuse():
+    from cosim.training.rollout import fuse_imitator
+
+    class StandIn(torch.nn.Module):
+        def forward(self, state, input):
+            return state
+
+    assert fuse_imitator(StandIn()) is None

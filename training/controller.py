@@ -29,8 +29,8 @@ from torch import nn
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
-from cosim.training.rollout import (draw_spread, limiter_bounds, linearize_imitator, local_spectral_radius,
-                              rollout, rollout_loss)
+from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
+                                   linearize_imitator, local_spectral_radius, rollout, rollout_loss)
 
 __all__ = [
     "Controller",
@@ -46,6 +46,8 @@ __all__ = [
 FORMAT = "cosim.controller/1"
 FINAL_NAME = "controller.pt"
 CHECKPOINT_NAME = "controller-checkpoint.pt"
+# seconds of training between two checkpoints (an interruption writes one at once)
+CHECKPOINT_INTERVAL_S = 30.0
 _ACTIVATIONS = {"leaky_relu": lambda: nn.LeakyReLU(0.01), "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -324,32 +326,65 @@ def train_controller(
     units, a step of ``plant.ts``; its parameters get ``requires_grad`` off and are never changed.
     A sequence of imitators (an ensemble, e.g. trained with different seeds) makes each training
     batch run through one member in turn and the held-out loss the mean over the members, so the
-    controller cannot exploit one imitator's particular errors.
+    controller cannot exploit one imitator's particular errors. An ``Imitator`` is rolled out by
+    the fused step (``cosim.training.rollout.fused_rollout``), any other module as it is.
     Initial states (``config.n_train`` for training, ``config.n_holdout`` held out) are uniform in
     :func:`initial_ranges`; each epoch runs ``n_train / batch_size`` rollouts of ``horizon`` s,
     Adam with a cosine decay of the learning rate to a tenth and the gradient norm clipped to
     ``config.grad_clip``. With ``warm_start="lqr"`` the controller first fits u = clip(-K x) for
     ``lqr_gain`` K (n_u, n_x). ``initial``: continue training a copy of this controller instead
     (fine-tuning): its shape and scales replace those of ``config`` and no warm start is fitted.
-    The epoch of lowest held-out loss is kept, saved to
-    ``out_dir/controller.pt`` (atomic, with the config, names, seed, versions and ``meta``).
-    After every epoch the whole training state goes to ``out_dir/controller-checkpoint.pt``; with
-    ``resume`` an interrupted training with the same inputs (config, seed, ranges, imitators,
-    initial weights)
-    continues from there and ends where an uninterrupted one would. ``callback(epoch,
-    holdout_loss)`` is called after each epoch (and may raise to stop the training).
+    The epoch of lowest held-out loss is kept, saved to ``out_dir/controller.pt`` (atomic, with
+    the config, names, seed, versions and ``meta``).
+    The whole training state goes to ``out_dir/controller-checkpoint.pt`` every
+    ``CHECKPOINT_INTERVAL_S`` seconds and when the training is interrupted (an exception, e.g.
+    KeyboardInterrupt or one raised by ``callback``); with ``resume`` a training with the same
+    inputs (config, seed, ranges, imitators, initial weights) continues from there and ends where
+    an uninterrupted one would. ``callback(epoch, holdout_loss)`` is called after each epoch.
     """
     t_start = time.perf_counter()
+    members, dtype = _frozen_members(imitator, plant, config)
+    torch.manual_seed(seed)
+    low, high = initial_ranges(plant, config, validation)
+    controller = _starting_controller(plant, config, initial, low, high, dtype)
+    data = _draw_training_states(config, controller, low, high, seed, dtype)
+    out_dir = Path(out_dir)
+    ckpt_path = out_dir / CHECKPOINT_NAME
+    key = _training_key(config, plant, seed, low, high,
+                        members + ([] if initial is None else [controller]), lqr_gain)
+    ckpt = _load_checkpoint(ckpt_path, key) if resume else None
+    if config.warm_start not in ("lqr", "none"):
+        raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")
+    if config.warm_start == "lqr" and lqr_gain is None and initial is None:
+        raise TrainingError("warm_start = 'lqr' needs the LQR gain (lqr_gain)")
+    warm_err = None
+    # A resumed training takes the weights the warm start led to from its checkpoint.
+    if config.warm_start == "lqr" and ckpt is None and initial is None:
+        warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=data.generator)
+    run = _Training(controller, members, plant, config, data)
+    if ckpt is not None:
+        start_epoch = run.restore(ckpt)
+    else:
+        run.begin(warm_err, t_start)
+        start_epoch = 0
+    _run_epochs(run, start_epoch, key, ckpt_path, t_start, progress, callback)
+    return _finish_training(run, plant, config, low, high, seed, meta, out_dir, ckpt_path,
+                            time.perf_counter() - t_start)
+
+
+def _frozen_members(imitator, plant: PlantConfig, config: ControllerConfig
+                    ) -> tuple[list[nn.Module], torch.dtype]:
+    """The imitators of the ensemble, checked, in eval mode and without gradients, and their dtype."""
     if config.mode not in ("regulation", "tracking"):
         raise TrainingError(f"unknown controller mode {config.mode!r}")
     if plant.outputs[0] not in plant.states:
         raise TrainingError(f"the controlled output {plant.outputs[0]!r} must be one of the states "
                             f"{list(plant.states)}: the imitator predicts states")
-    out_dir = Path(out_dir)
+    if config.mode == "tracking" and config.reference_max <= config.reference_min:
+        raise TrainingError("tracking needs controller.reference_min < reference_max")
     members = list(imitator) if isinstance(imitator, (list, tuple)) else [imitator]
     if not members:
         raise TrainingError("train_controller needs at least one imitator")
-    dtype = _imitator_dtype(members[0])
     for m in members:
         mode = getattr(getattr(m, "structure", None), "mode", "state")
         if mode != "state":
@@ -357,161 +392,220 @@ def train_controller(
                                 f"(x[k], u[k]) -> x[k+1]; this one is in {mode!r} mode")
         m.eval()
         m.requires_grad_(False)
-    torch.manual_seed(seed)
-    low, high = initial_ranges(plant, config, validation)
-    tracking = config.mode == "tracking"
-    if tracking and config.reference_max <= config.reference_min:
-        raise TrainingError("tracking needs controller.reference_min < reference_max")
+    return members, _imitator_dtype(members[0])
+
+
+def _starting_controller(plant: PlantConfig, config: ControllerConfig, initial: Controller | None,
+                         low, high, dtype: torch.dtype) -> Controller:
+    """A fresh controller, or a trainable copy of ``initial`` checked against plant and mode."""
     if initial is None:
-        controller = build_controller(plant, config, low, high, dtype=dtype)
-    else:
-        if (initial.n_x, initial.n_u) != (len(plant.states), len(plant.inputs)) or \
-                initial.n_ref != (len(plant.outputs) if tracking else 0):
-            raise TrainingError(f"the initial controller ({initial.n_x} states, {initial.n_ref} "
-                                f"references -> {initial.n_u} inputs) does not fit the plant and "
-                                f"mode {config.mode!r}")
-        controller = copy.deepcopy(initial).to(dtype)
-        controller.requires_grad_(True)
-        controller.train()
+        return build_controller(plant, config, low, high, dtype=dtype)
+    n_ref = len(plant.outputs) if config.mode == "tracking" else 0
+    if (initial.n_x, initial.n_u) != (len(plant.states), len(plant.inputs)) or initial.n_ref != n_ref:
+        raise TrainingError(f"the initial controller ({initial.n_x} states, {initial.n_ref} "
+                            f"references -> {initial.n_u} inputs) does not fit the plant and "
+                            f"mode {config.mode!r}")
+    controller = copy.deepcopy(initial).to(dtype)
+    controller.requires_grad_(True)
+    controller.train()
+    return controller
+
+
+@dataclass
+class _States:
+    """Training and held-out initial states (n, n_x) and references (n, n_ref) or None, and the
+    training stream (batch order, spread draws) that a checkpoint carries on."""
+
+    x_train: torch.Tensor
+    x_hold: torch.Tensor
+    r_train: torch.Tensor | None
+    r_hold: torch.Tensor | None
+    generator: torch.Generator
+
+
+def _draw_training_states(config: ControllerConfig, controller: Controller, low, high, seed: int,
+                          dtype: torch.dtype) -> _States:
     g_train = torch.Generator().manual_seed(seed)
     g_hold = torch.Generator().manual_seed(seed + 7_919)
     x_train = sample_initial_states(low, high, config.n_train, g_train, dtype)
     x_hold = sample_initial_states(low, high, config.n_holdout, g_hold, dtype)
-    n_ref = controller.n_ref
-    if tracking:
+    r_train = r_hold = None
+    if controller.n_ref:
         def refs(n, g):
             return config.reference_min + (config.reference_max - config.reference_min) * \
-                torch.rand(n, n_ref, generator=g, dtype=dtype)
+                torch.rand(n, controller.n_ref, generator=g, dtype=dtype)
         r_train, r_hold = refs(config.n_train, g_train), refs(config.n_holdout, g_hold)
-    else:
-        r_train = r_hold = None
+    return _States(x_train, x_hold, r_train, r_hold, g_train)
 
-    ckpt_path = out_dir / CHECKPOINT_NAME
-    key = _training_key(config, plant, seed, low, high,
-                        members + ([] if initial is None else [controller]), lqr_gain)
-    ckpt = _load_checkpoint(ckpt_path, key) if resume else None
-    warm_err = None
-    if config.warm_start not in ("lqr", "none"):
-        raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")
-    if config.warm_start == "lqr" and lqr_gain is None and initial is None:
-        raise TrainingError("warm_start = 'lqr' needs the LQR gain (lqr_gain)")
-    # A resumed training takes the weights the warm start led to from its checkpoint.
-    if config.warm_start == "lqr" and ckpt is None and initial is None:
-        warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=g_train)
 
-    steps = max(1, int(round(config.horizon / plant.ts)))
-    out_idx = plant.states.index(plant.outputs[0])
-    y_scale = float(controller.state_scale[out_idx])
-    if tracking:
-        y_scale = float(max(abs(config.reference_min), abs(config.reference_max), y_scale))
-    loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
-                   u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
-                   ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
-                   terminal_weight=config.terminal_weight, soft_band=config.soft_band)
-    batch = max(1, min(config.batch_size, config.n_train))
-    n_batches = max(1, config.n_train // batch)
-    total = max(1, config.epochs * n_batches)
-    opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+class _Training:
+    """One controller training: the loss, the rollouts (fused where the imitator allows), Adam
+    with its schedule, the running best and the history."""
 
-    lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
-    clamp = dict(lower=lower, upper=upper)
-    local = []
-    if config.local_radius > 0 and not tracking:
-        local = [linearize_imitator(m, controller.n_x, controller.n_u, dtype) for m in members]
+    def __init__(self, controller: Controller, members: list[nn.Module], plant: PlantConfig,
+                 config: ControllerConfig, data: _States):
+        self.controller, self.members, self.config, self.data = controller, members, config, data
+        dtype = controller.u_min.dtype
+        self.steps = max(1, int(round(config.horizon / plant.ts)))
+        out_idx = plant.states.index(plant.outputs[0])
+        y_scale = float(controller.state_scale[out_idx])
+        if controller.n_ref:
+            y_scale = float(max(abs(config.reference_min), abs(config.reference_max), y_scale))
+        self.loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
+                            u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
+                            ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
+                            terminal_weight=config.terminal_weight, soft_band=config.soft_band)
+        self.batch = max(1, min(config.batch_size, config.n_train))
+        self.n_batches = max(1, config.n_train // self.batch)
+        total = max(1, config.epochs * self.n_batches)
+        self.opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+        lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
+        self.clamp = dict(lower=lower, upper=upper)
+        self.fused = [fuse_imitator(m) for m in members]
+        self.local = []
+        if config.local_radius > 0 and not controller.n_ref:
+            self.local = [linearize_imitator(m, controller.n_x, controller.n_u, dtype) for m in members]
+        self.best_loss, self.best_epoch, self.best_state = math.inf, -1, None
+        self.history: list[dict] = []
+        self.warm_err: float | None = None
 
-    def stability_penalty() -> torch.Tensor:
+    def rollout(self, member: int, x0, reference, spread=None):
+        fused = self.fused[member]
+        if fused is not None:
+            return fused_rollout(self.controller, fused, x0, self.steps, reference, spread=spread,
+                                 **self.clamp)
+        return rollout(self.controller, self.members[member], x0, self.steps, reference,
+                       spread=spread, **self.clamp)
+
+    def stability_penalty(self) -> torch.Tensor:
         """Hinge on the origin's local spectral radius in the imitator loop (worst member): a
         controller that is near bang-bang far away can still leave the origin unstable, which
         the loss barely sees (a limit cycle of a few mrad) but the settling bands do."""
-        rho = torch.stack([local_spectral_radius(controller, a, b) for a, b in local]).max()
-        return torch.relu(rho - config.local_radius)
+        rho = torch.stack([local_spectral_radius(self.controller, a, b) for a, b in self.local]).max()
+        return torch.relu(rho - self.config.local_radius)
 
-    def holdout_loss() -> float:
+    def holdout_loss(self) -> float:
+        d = self.data
         with torch.no_grad():
-            losses = []
-            for m in members:
-                xs, us = rollout(controller, m, x_hold, steps, r_hold, **clamp)
-                losses.append(float(rollout_loss(xs, us, reference=r_hold, **loss_kw)))
-        penalty = stability_penalty().detach().item() if local else 0.0
+            losses = [float(rollout_loss(*self.rollout(i, d.x_hold, d.r_hold), reference=d.r_hold,
+                                         **self.loss_kw)) for i in range(len(self.members))]
+        penalty = self.stability_penalty().detach().item() if self.local else 0.0
         return sum(losses) / len(losses) + penalty
 
-    start_epoch = 0
-    if ckpt is not None:
-        controller.load_state_dict(ckpt["controller"])
-        opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
-        g_train.set_state(ckpt["generator"])
-        best_loss, best_epoch, best_state = ckpt["best_loss"], ckpt["best_epoch"], ckpt["best_state"]
-        history, warm_err = ckpt["history"], ckpt["warm_start_error"]
-        start_epoch = ckpt["epoch"] + 1
-    else:
-        best_loss = holdout_loss()
-        best_state = {k: v.clone() for k, v in controller.state_dict().items()}
-        best_epoch = -1
-        history = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
-                    "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
-    from tqdm import tqdm
-
-    bar = tqdm(range(start_epoch, config.epochs), desc="controller", disable=not progress,
-               leave=False, initial=start_epoch, total=config.epochs)
-    for epoch in bar:
-        perm = torch.randperm(config.n_train, generator=g_train)
+    def train_epoch(self, epoch: int) -> float:
+        """One pass over the training states in batches; the mean batch loss."""
+        d, c, cfg = self.data, self.controller, self.config
+        perm = torch.randperm(cfg.n_train, generator=d.generator)
         running = 0.0
-        for b in range(n_batches):
-            idx = perm[b * batch:(b + 1) * batch]
-            r = r_train[idx] if tracking else None
-            spread = draw_spread(len(idx), controller.n_x, config.model_spread, g_train, dtype)
-            member = members[(epoch * n_batches + b) % len(members)]
-            xs, us = rollout(controller, member, x_train[idx], steps, r, spread=spread, **clamp)
-            loss = rollout_loss(xs, us, reference=r, **loss_kw)
-            if local:
-                loss = loss + stability_penalty()
+        for b in range(self.n_batches):
+            idx = perm[b * self.batch:(b + 1) * self.batch]
+            r = d.r_train[idx] if d.r_train is not None else None
+            spread = draw_spread(len(idx), c.n_x, cfg.model_spread, d.generator, c.u_min.dtype)
+            member = (epoch * self.n_batches + b) % len(self.members)
+            xs, us = self.rollout(member, d.x_train[idx], r, spread)
+            loss = rollout_loss(xs, us, reference=r, **self.loss_kw)
+            if self.local:
+                loss = loss + self.stability_penalty()
             if not torch.isfinite(loss):
                 raise TrainingError(f"controller loss diverged at epoch {epoch} ({loss.item()}); "
                                     "lower controller.learning_rate or shorten the horizon")
-            opt.zero_grad()
+            self.opt.zero_grad()
             loss.backward()
-            if config.grad_clip > 0:
-                nn.utils.clip_grad_norm_(controller.parameters(), config.grad_clip)
-            opt.step()
-            sched.step()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(c.parameters(), cfg.grad_clip)
+            self.opt.step()
+            self.sched.step()
             running += loss.item()
-        h_loss = holdout_loss()
-        history.append({"epoch": epoch, "train_loss": running / n_batches, "holdout_loss": h_loss,
-                        "lr": opt.param_groups[0]["lr"], "time_s": time.perf_counter() - t_start})
-        if h_loss < best_loss:
-            best_loss, best_epoch = h_loss, epoch
-            best_state = {k: v.clone() for k, v in controller.state_dict().items()}
-        bar.set_postfix(train=f"{running / n_batches:.4g}", holdout=f"{h_loss:.4g}")
-        _save_atomic({"key": key, "epoch": epoch, "controller": controller.state_dict(),
-                      "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                      "generator": g_train.get_state(), "best_loss": best_loss,
-                      "best_epoch": best_epoch, "best_state": best_state, "history": history,
-                      "warm_start_error": warm_err}, ckpt_path)
-        if callback is not None:
-            callback(epoch, h_loss)
-    controller.load_state_dict(best_state)
+        return running / self.n_batches
+
+    def record(self, epoch: int, train_loss: float, holdout: float, elapsed: float) -> None:
+        self.history.append({"epoch": epoch, "train_loss": train_loss, "holdout_loss": holdout,
+                             "lr": self.opt.param_groups[0]["lr"], "time_s": elapsed})
+        if holdout < self.best_loss:
+            self.best_loss, self.best_epoch = holdout, epoch
+            self.best_state = {k: v.clone() for k, v in self.controller.state_dict().items()}
+
+    def begin(self, warm_err: float | None, t_start: float) -> None:
+        """The start (epoch -1) as the first best, scored on the held-out states."""
+        self.warm_err = warm_err
+        holdout = self.holdout_loss()
+        self.record(-1, math.nan, holdout, time.perf_counter() - t_start)
+
+    def snapshot(self, key: str, epoch: int) -> dict:
+        return {"key": key, "epoch": epoch, "controller": self.controller.state_dict(),
+                "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+                "generator": self.data.generator.get_state(), "best_loss": self.best_loss,
+                "best_epoch": self.best_epoch, "best_state": self.best_state,
+                "history": self.history, "warm_start_error": self.warm_err}
+
+    def restore(self, ckpt: dict) -> int:
+        """Continue from a checkpoint; returns the first epoch still to train."""
+        self.controller.load_state_dict(ckpt["controller"])
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.sched.load_state_dict(ckpt["scheduler"])
+        self.data.generator.set_state(ckpt["generator"])
+        self.best_loss, self.best_epoch = ckpt["best_loss"], ckpt["best_epoch"]
+        self.best_state, self.history = ckpt["best_state"], ckpt["history"]
+        self.warm_err = ckpt["warm_start_error"]
+        return ckpt["epoch"] + 1
+
+
+def _run_epochs(run: _Training, start_epoch: int, key: str, ckpt_path: Path, t_start: float,
+                progress: bool, callback) -> None:
+    """The epochs from ``start_epoch``, checkpointed every ``CHECKPOINT_INTERVAL_S`` seconds
+    (writing one costs about as much as a rollout batch of the main scenario, so not every
+    epoch) and, when an exception ends the training, at the last finished epoch."""
+    from tqdm import tqdm
+
+    epochs = run.config.epochs
+    bar = tqdm(range(start_epoch, epochs), desc="controller", disable=not progress,
+               leave=False, initial=start_epoch, total=epochs)
+    done, saved, last_save = start_epoch - 1, start_epoch - 1, time.perf_counter()
+    try:
+        for epoch in bar:
+            train_loss = run.train_epoch(epoch)
+            h_loss = run.holdout_loss()
+            run.record(epoch, train_loss, h_loss, time.perf_counter() - t_start)
+            done = epoch
+            bar.set_postfix(train=f"{train_loss:.4g}", holdout=f"{h_loss:.4g}")
+            if time.perf_counter() - last_save > CHECKPOINT_INTERVAL_S and epoch < epochs - 1:
+                _save_atomic(run.snapshot(key, epoch), ckpt_path)
+                saved, last_save = epoch, time.perf_counter()
+            if callback is not None:
+                callback(epoch, h_loss)
+    except BaseException:
+        if done > saved:
+            _save_atomic(run.snapshot(key, done), ckpt_path)
+        raise
+
+
+def _finish_training(run: _Training, plant: PlantConfig, config: ControllerConfig, low, high,
+                     seed: int, meta, out_dir: Path, ckpt_path: Path,
+                     train_time: float) -> ControllerResult:
+    """The best epoch's controller with its info, saved; the checkpoint removed."""
+    controller = run.controller
+    controller.load_state_dict(run.best_state)
+    dtype = controller.u_min.dtype
     radii = None
-    if not tracking:
+    if not controller.n_ref:
         radii = [local_spectral_radius(controller, *linearize_imitator(
-            m, controller.n_x, controller.n_u, dtype)).detach().item() for m in members]
-    train_time = time.perf_counter() - t_start
+            m, controller.n_x, controller.n_u, dtype)).detach().item() for m in run.members]
     # plain JSON types only, so that load_controller can use torch.load(weights_only=True)
     controller.info = json.loads(json.dumps({
         "states": list(plant.states), "inputs": list(plant.inputs), "outputs": list(plant.outputs),
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
-        "best_epoch": best_epoch, "best_holdout_loss": best_loss, "warm_start_error": warm_err,
-        "train_time_s": train_time, "n_imitators": len(members), "local_radius": radii,
-        "versions": collect_versions(),
+        "best_epoch": run.best_epoch, "best_holdout_loss": run.best_loss,
+        "warm_start_error": run.warm_err, "train_time_s": train_time,
+        "n_imitators": len(run.members), "local_radius": radii, "versions": collect_versions(),
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
-                  "info": controller.info, "history": history}, path)
+                  "info": controller.info, "history": run.history}, path)
     ckpt_path.unlink(missing_ok=True)
-    return ControllerResult(model=controller, path=path, history=history, best_epoch=best_epoch,
-                            best_holdout_loss=best_loss, warm_start_error=warm_err,
-                            train_time_s=train_time)
+    return ControllerResult(model=controller, path=path, history=run.history,
+                            best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,
+                            warm_start_error=run.warm_err, train_time_s=train_time)

@@ -56,8 +56,13 @@ FINAL_NAME = "imitator.pt"
 CHECKPOINT_NAME = "imitator-checkpoint.pt"
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 # dead ReLUs are revived during the first part of the epoch budget only, so that the end of the
-# training settles on the structure it has
+# training settles on the structure it has, and only every REVIVE_EVERY epochs: a pass over all
+# pairs to find them costs about a tenth of an epoch, and a neuron dead for a few epochs loses
+# nothing but those epochs
 REVIVE_UNTIL = 0.7
+REVIVE_EVERY = 5
+# seconds of training between two checkpoints (an interruption writes one at once)
+CHECKPOINT_INTERVAL_S = 30.0
 
 
 @contextlib.contextmanager
@@ -250,12 +255,13 @@ def _lr_at(config, epoch: int) -> float:
     return config.learning_rate * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * epoch / max(1, config.epochs))))
 
 
-def _mse(model: Imitator, s, u, t, chunk: int = 65536) -> float:
+def _mse(model: Imitator, z, t, chunk: int = 65536) -> float:
+    """Mean squared error of the network on normalized inputs ``z`` against targets ``t``."""
     with torch.no_grad():
         total = 0.0
-        for i in range(0, len(s), chunk):
-            total += float(((model.normalized(s[i:i + chunk], u[i:i + chunk]) - t[i:i + chunk]) ** 2).sum())
-        return total / (len(s) * t.shape[1])
+        for i in range(0, len(z), chunk):
+            total += float(((model.net(z[i:i + chunk]) - t[i:i + chunk]) ** 2).sum())
+        return total / (len(z) * t.shape[1])
 
 
 def _one_step_nrmse(model: Imitator, s, u, y, ranges: np.ndarray) -> np.ndarray:
@@ -264,18 +270,18 @@ def _one_step_nrmse(model: Imitator, s, u, y, ranges: np.ndarray) -> np.ndarray:
     return np.sqrt(((pred - y.cpu().numpy()) ** 2).mean(axis=0)) / ranges
 
 
-def _polish_lbfgs(model: Imitator, s, u, t, s_te, u_te, t_te, rounds: int = 8,
+def _polish_lbfgs(model: Imitator, z, t, z_te, t_te, rounds: int = 8,
                   max_iter: int = 40) -> tuple[float, int]:
-    """Full-batch L-BFGS from the Adam result; keeps the best state on the test part.
-    Returns (test loss, rounds that improved it)."""
-    best = _mse(model, s_te, u_te, t_te)
+    """Full-batch L-BFGS from the Adam result on the normalized pairs; keeps the best state on the
+    test part. Returns (test loss, rounds that improved it)."""
+    best = _mse(model, z_te, t_te)
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=max_iter, history_size=50,
                             tolerance_grad=1e-14, tolerance_change=1e-16, line_search_fn="strong_wolfe")
 
     def closure():
         opt.zero_grad()
-        loss = ((model.normalized(s, u) - t) ** 2).mean()
+        loss = ((model.net(z) - t) ** 2).mean()
         loss.backward()
         return loss
 
@@ -284,7 +290,7 @@ def _polish_lbfgs(model: Imitator, s, u, t, s_te, u_te, t_te, rounds: int = 8,
         loss = opt.step(closure)
         if not torch.isfinite(loss):
             break
-        test = _mse(model, s_te, u_te, t_te)
+        test = _mse(model, z_te, t_te)
         if test < best:
             best, improved, worse = test, improved + 1, 0
             best_state = {k: v.clone() for k, v in model.state_dict().items()}
@@ -354,6 +360,49 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
     out_dir = Path(out_dir)
     # plain JSON types only: the checkpoint is read back with torch.load(weights_only=True)
     meta = json.loads(json.dumps(meta or {}, default=str))
+    plan = _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta)
+    final_path, ckpt_path = out_dir / FINAL_NAME, out_dir / CHECKPOINT_NAME
+    if resume and final_path.is_file():
+        done = _load(final_path)
+        if done.get("fingerprint") == plan.fingerprint:
+            model = _build(done)
+            model.eval()
+            return ImitatorResult(model, final_path, done["metrics"], done["history"])
+    model, data, structured = _start_model(pairs, config, plan, seed, meta)
+    run = _AdamRun(model, config, plan, data, seed, structured)
+    if resume and ckpt_path.is_file():
+        ckpt = _load(ckpt_path)
+        if ckpt.get("fingerprint") == plan.fingerprint:
+            run.restore(ckpt)
+    if run.phase == "adam":
+        run.train(lambda extra: _checkpoint_record(plan, pairs, run, meta, extra), ckpt_path,
+                  progress, callback)
+    metrics = _polish_and_score(run, pairs, config)
+    _save_atomic(_checkpoint_record(plan, pairs, run, meta, {
+        "phase": "done", "stop_reason": run.stop_reason, "model": model.state_dict(),
+        "epoch": len(run.history), "metrics": metrics}), final_path)
+    ckpt_path.unlink(missing_ok=True)
+    return ImitatorResult(load_imitator(final_path), final_path, metrics, run.history)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What a training is: its structure, dtype, the given start (fine-tuning) or None, the
+    columns of the pairs, and the fingerprint that makes two trainings the same one."""
+
+    structure: Structure
+    dtype_name: str
+    given: Imitator | None
+    init: str
+    n_state: int
+    n_input: int
+    n_sat: int
+    n_lin: int
+    fingerprint: str
+    data_hash: str
+
+
+def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _Plan:
     n_state, n_input = split_columns(pairs)
     given = init if isinstance(init, Imitator) else None
     if given is not None:
@@ -364,172 +413,238 @@ def _train(pairs, config, *, n_sat, n_lin, out_dir, seed, meta, progress, resume
                                 f"+{structure.n_input} -> {structure.n_output}) does not fit the "
                                 f"pairs ({pairs.mode} mode, {n_state}+{n_input} -> "
                                 f"{pairs.y_train.shape[1]})")
-        residual = structure.residual
         init_key = ["given", _hash_state(given)]
     else:
         if init not in ("structured", "random"):
             raise TrainingError(f"init must be 'structured', 'random' or an Imitator, got {init!r}")
-        if residual is None:
-            residual = config.residual
         structure = resolve_structure(config, n_state=n_state, n_input=n_input,
                                       n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
-                                      residual=residual)
+                                      residual=config.residual if residual is None else residual)
         dtype_name, init_key = config.dtype, init
-    td = _DTYPES[dtype_name]
     data_hash = _hash_data(pairs)
-    config_dict = dataclasses.asdict(config)
-    fingerprint = hashlib.sha256(json.dumps(  # what makes two trainings the same one
-        [FORMAT, structure.to_dict(), config_dict, int(seed), data_hash, init_key,
+    fingerprint = hashlib.sha256(json.dumps(
+        [FORMAT, structure.to_dict(), dataclasses.asdict(config), int(seed), data_hash, init_key,
          meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
-    final_path, ckpt_path = out_dir / FINAL_NAME, out_dir / CHECKPOINT_NAME
+    return _Plan(structure, dtype_name, given, "given" if given is not None else init, n_state,
+                 n_input, n_sat, n_lin, fingerprint, data_hash)
 
-    if resume and final_path.is_file():
-        done = _load(final_path)
-        if done.get("fingerprint") == fingerprint:
-            model = _build(done)
-            model.eval()
-            return ImitatorResult(model, final_path, done["metrics"], done["history"])
 
-    s_np, u_np = _columns(pairs, pairs.x_train, n_state)
-    s_te_np, u_te_np = _columns(pairs, pairs.x_test, n_state)
-    model = Imitator(structure, dtype=dtype_name)
-    if given is not None:
-        model.load_state_dict(given.state_dict())
+@dataclass
+class _Data:
+    """The pairs as tensors, precomputed once: physical ``s``, ``u``, ``y`` and the network's
+    normalized input ``z`` (n, n_state + n_input) and target ``t`` (n, n_output), for the training
+    and the test part (``*_te``); ``ranges`` (n_output,) of y, for the NRMSE."""
+
+    s: torch.Tensor
+    u: torch.Tensor
+    y: torch.Tensor
+    z: torch.Tensor
+    t: torch.Tensor
+    s_te: torch.Tensor
+    u_te: torch.Tensor
+    y_te: torch.Tensor
+    z_te: torch.Tensor
+    t_te: torch.Tensor
+    ranges: np.ndarray
+
+
+def _start_model(pairs, config, plan: _Plan, seed, meta) -> tuple[Imitator, _Data, bool]:
+    """The model with its normalization and starting weights, the data in its units, and
+    whether the structured start was built."""
+    s_np, u_np = _columns(pairs, pairs.x_train, plan.n_state)
+    s_te_np, u_te_np = _columns(pairs, pairs.x_test, plan.n_state)
+    model = Imitator(plan.structure, dtype=plan.dtype_name)
+    if plan.given is not None:
+        model.load_state_dict(plan.given.state_dict())
     else:
         _fit_normalization(model, s_np, u_np, pairs.y_train)
+    td = _DTYPES[plan.dtype_name]
 
     def tensors(s, u, y):
         s, u, y = (torch.as_tensor(np.ascontiguousarray(a), dtype=td) for a in (s, u, y))
-        base = s[:, : y.shape[1]] if residual else 0.0
-        return s, u, y, (y - base - model.output_shift) / model.output_scale
+        base = s[:, : y.shape[1]] if plan.structure.residual else 0.0
+        with torch.no_grad():
+            return s, u, y, model.features(s, u), (y - base - model.output_shift) / model.output_scale
 
-    s, u, y, t = tensors(s_np, u_np, pairs.y_train)
-    s_te, u_te, y_te, t_te = tensors(s_te_np, u_te_np, pairs.y_test)
-    structured = False
-    if given is None:
+    s, u, y, z, t = tensors(s_np, u_np, pairs.y_train)
+    s_te, u_te, y_te, z_te, t_te = tensors(s_te_np, u_te_np, pairs.y_test)
+    if plan.given is None:
         draw_default_weights(model, seed, s, u)
-    if init == "structured":
-        limited = find_limited_states(pairs.output_names, pairs.y_train, n_sat, meta)
+    structured = False
+    if plan.init == "structured":
+        limited = find_limited_states(pairs.output_names, pairs.y_train, plan.n_sat, meta)
         structured = build_structured_start(model, s_np, u_np, pairs.y_train, limited,
                                             torch.Generator().manual_seed(int(seed) + 1))
-    all_y = np.concatenate([pairs.y_train, pairs.y_test])
-    ranges = np.ptp(all_y, axis=0)
-    ranges = np.where(ranges > 0, ranges, 1.0)
+    ranges = np.ptp(np.concatenate([pairs.y_train, pairs.y_test]), axis=0)
+    data = _Data(s, u, y, z, t, s_te, u_te, y_te, z_te, t_te, np.where(ranges > 0, ranges, 1.0))
+    return model, data, structured
 
-    opt = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    start_epoch, history = 0, []
-    # the start counts as epoch 0: a structured start may already beat what Adam finds
-    initial_loss = _mse(model, s_te, u_te, t_te)
-    best_loss, best_epoch, since_best = initial_loss, 0, 0
-    best_state = {k: v.clone() for k, v in model.state_dict().items()}
-    phase, stop_reason, train_time = "adam", "epochs", 0.0
-    resumed_from = None
-    if resume and ckpt_path.is_file():
-        ckpt = _load(ckpt_path)
-        if ckpt.get("fingerprint") == fingerprint:
-            model.load_state_dict(ckpt["model"])
-            opt.load_state_dict(ckpt["optimizer"])
-            best_state = ckpt["best_model"]
-            start_epoch, history = ckpt["epoch"], list(ckpt["history"])
-            best_loss, best_epoch, since_best = ckpt["best_test_loss"], ckpt["best_epoch"], ckpt["since_best"]
-            phase, stop_reason, train_time = ckpt["phase"], ckpt["stop_reason"], ckpt["train_time_s"]
-            resumed_from = start_epoch
 
-    def record(extra: dict) -> dict:
-        return {"format": FORMAT, "fingerprint": fingerprint, "structure": structure.to_dict(),
-                "dtype": dtype_name, "config": config_dict, "seed": int(seed), "n_sat": n_sat,
-                "n_lin": n_lin, "data_hash": data_hash, "scenario_hash": meta.get("scenario_hash", ""),
-                "names": {"state": list(pairs.input_names[:n_state]) if pairs.mode == "state"
-                          else list(pairs.input_names[n_input:]),
-                          "input": list(pairs.input_names[n_state:]) if pairs.mode == "state"
-                          else list(pairs.input_names[:n_input]),
-                          "output": list(pairs.output_names)},
-                "meta": meta, "versions": collect_versions(), "history": history, **extra}
+def _make_adam(model: Imitator, lr: float) -> torch.optim.Adam:
+    # one fused kernel for all parameters instead of a loop of small ones per tensor
+    try:
+        return torch.optim.Adam(model.parameters(), lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # a build or dtype without the fused CPU kernel
+        return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
 
-    n, batch = len(s), max(1, min(config.batch_size, len(s)))
-    bar = None
-    if progress and phase == "adam":
-        from tqdm.auto import tqdm
 
-        bar = tqdm(total=config.epochs, initial=start_epoch, desc="imitator", unit="epoch", leave=False)
-    t0 = time.perf_counter()
-    epoch = start_epoch
-    while phase == "adam" and epoch < config.epochs:
-        lr = _lr_at(config, epoch)
-        for group in opt.param_groups:
+class _AdamRun:
+    """The mini-batch Adam phase: state (epoch, best, patience count, phase), one epoch, the
+    early stopping rule, and the checkpoints."""
+
+    def __init__(self, model: Imitator, config, plan: _Plan, data: _Data, seed: int,
+                 structured: bool):
+        self.model, self.config, self.plan, self.data, self.seed = model, config, plan, data, int(seed)
+        self.structured = structured
+        self.opt = _make_adam(model, config.learning_rate)
+        # the start counts as epoch 0: a structured start may already beat what Adam finds
+        self.initial_loss = _mse(model, data.z_te, data.t_te)
+        self.best_loss, self.best_epoch, self.since_best = self.initial_loss, 0, 0
+        self.best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        self.epoch, self.history = 0, []
+        self.phase, self.stop_reason, self.train_time = "adam", "epochs", 0.0
+        self.resumed_from = None
+
+    def restore(self, ckpt: dict) -> None:
+        self.model.load_state_dict(ckpt["model"])
+        self.opt.load_state_dict(ckpt["optimizer"])
+        self.best_state = ckpt["best_model"]
+        self.epoch, self.history = ckpt["epoch"], list(ckpt["history"])
+        self.best_loss, self.best_epoch = ckpt["best_test_loss"], ckpt["best_epoch"]
+        self.since_best, self.phase = ckpt["since_best"], ckpt["phase"]
+        self.stop_reason, self.train_time = ckpt["stop_reason"], ckpt["train_time_s"]
+        self.resumed_from = self.epoch
+
+    def snapshot(self) -> dict:
+        return {"phase": self.phase, "stop_reason": self.stop_reason,
+                "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "best_model": self.best_state, "epoch": self.epoch,
+                "best_test_loss": self.best_loss, "best_epoch": self.best_epoch,
+                "since_best": self.since_best, "train_time_s": self.train_time}
+
+    def run_epoch(self) -> dict:
+        """One epoch of mini-batch Adam (and, every ``REVIVE_EVERY`` epochs of the first
+        ``REVIVE_UNTIL`` of the budget, the dead-ReLU revival); its history record."""
+        cfg, d, model, epoch = self.config, self.data, self.model, self.epoch
+        lr = _lr_at(cfg, epoch)
+        for group in self.opt.param_groups:
             group["lr"] = lr
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch))
+        n, batch = len(d.z), max(1, min(cfg.batch_size, len(d.z)))
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(self.seed * 1_000_003 + epoch))
         model.train()
-        total = 0.0
+        total = torch.zeros((), dtype=d.z.dtype)
         for i in range(0, n, batch):
             idx = perm[i:i + batch]
-            opt.zero_grad(set_to_none=True)
-            loss = ((model.normalized(s[idx], u[idx]) - t[idx]) ** 2).mean()
+            self.opt.zero_grad(set_to_none=True)
+            loss = ((model.net(d.z[idx]) - d.t[idx]) ** 2).mean()
             loss.backward()
-            opt.step()
-            total += loss.item() * len(idx)
-        train_loss = total / n
+            self.opt.step()
+            total += loss.detach() * len(idx)
+        train_loss = float(total) / n
         if not math.isfinite(train_loss):
             raise TrainingError(f"the training loss diverged at epoch {epoch} (lr {lr:g}); "
                                 "lower imitator.learning_rate")
         revived = 0
         # a given model keeps its units: the controller trained through it relies on them
-        if given is None and epoch < config.epochs * REVIVE_UNTIL:
-            g = torch.Generator().manual_seed(int(seed) * 1_000_003 + epoch + 7)
-            revived = revive_dead_relus(model, opt, s, u, g)
-        test_loss = _mse(model, s_te, u_te, t_te)
-        epoch += 1
-        elapsed = train_time + time.perf_counter() - t0
-        rec = {"epoch": epoch, "train_loss": train_loss, "test_loss": test_loss, "lr": lr,
-               "revived": revived, "time_s": elapsed}
-        history.append(rec)
-        if test_loss < best_loss:
-            best_loss, best_epoch, since_best = test_loss, epoch, 0
-            best_state = {k: v.clone() for k, v in model.state_dict().items()}
-        else:
-            since_best += 1
-        if config.target_loss > 0 and test_loss <= config.target_loss:
-            phase, stop_reason = "polish", "target_loss"
-        elif since_best > config.patience:
-            phase, stop_reason = "polish", "early_stopping"
-        elif epoch >= config.epochs:
-            phase = "polish"
-        _save_atomic(record({"phase": phase, "stop_reason": stop_reason, "model": model.state_dict(),
-                             "optimizer": opt.state_dict(), "best_model": best_state, "epoch": epoch,
-                             "best_test_loss": best_loss, "best_epoch": best_epoch,
-                             "since_best": since_best, "train_time_s": elapsed}), ckpt_path)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(train=f"{train_loss:.2e}", test=f"{test_loss:.2e}")
-        if callback is not None:
-            callback(epoch, rec)
-    if bar is not None:
-        bar.close()
-    train_time += time.perf_counter() - t0
+        if self.plan.given is None and epoch < cfg.epochs * REVIVE_UNTIL and epoch % REVIVE_EVERY == 0:
+            g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch + 7)
+            revived = revive_dead_relus(model, self.opt, d.s, d.u, g, features=d.z)
+        test_loss = _mse(model, d.z_te, d.t_te)
+        self.epoch += 1
+        return {"epoch": self.epoch, "train_loss": train_loss, "test_loss": test_loss, "lr": lr,
+                "revived": revived}
 
+    def judge(self, test_loss: float) -> None:
+        """Keep the best epoch; end the phase at the target loss, after ``patience`` epochs
+        without a better test loss, or at the epoch budget."""
+        cfg = self.config
+        if test_loss < self.best_loss:
+            self.best_loss, self.best_epoch, self.since_best = test_loss, self.epoch, 0
+            self.best_state = {k: v.clone() for k, v in self.model.state_dict().items()}
+        else:
+            self.since_best += 1
+        if cfg.target_loss > 0 and test_loss <= cfg.target_loss:
+            self.phase, self.stop_reason = "polish", "target_loss"
+        elif self.since_best > cfg.patience:
+            self.phase, self.stop_reason = "polish", "early_stopping"
+        elif self.epoch >= cfg.epochs:
+            self.phase = "polish"
+
+    def train(self, record: Callable[[dict], dict], ckpt_path: Path, progress: bool, callback) -> None:
+        """Epochs until the phase ends; a checkpoint every ``CHECKPOINT_INTERVAL_S`` s and when
+        an exception ends the training."""
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=self.config.epochs, initial=self.epoch, desc="imitator", unit="epoch",
+                       leave=False)
+        t0, saved, last_save = time.perf_counter(), self.epoch, time.perf_counter()
+        base = self.train_time
+        try:
+            while self.phase == "adam" and self.epoch < self.config.epochs:
+                rec = self.run_epoch()
+                self.train_time = base + time.perf_counter() - t0
+                rec["time_s"] = self.train_time
+                self.history.append(rec)
+                self.judge(rec["test_loss"])
+                if self.phase == "adam" and time.perf_counter() - last_save > CHECKPOINT_INTERVAL_S:
+                    _save_atomic(record(self.snapshot()), ckpt_path)
+                    saved, last_save = self.epoch, time.perf_counter()
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(train=f"{rec['train_loss']:.2e}", test=f"{rec['test_loss']:.2e}")
+                if callback is not None:
+                    callback(self.epoch, rec)
+        except BaseException:
+            if self.epoch > saved:
+                _save_atomic(record(self.snapshot()), ckpt_path)
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        self.phase = "polish"
+
+
+def _checkpoint_record(plan: _Plan, pairs, run: _AdamRun, meta: dict, extra: dict) -> dict:
+    """A checkpoint or final file: what describes the training, and ``extra``."""
+    n_state, n_input = plan.n_state, plan.n_input
+    state_mode = pairs.mode == "state"
+    return {"format": FORMAT, "fingerprint": plan.fingerprint, "structure": plan.structure.to_dict(),
+            "dtype": plan.dtype_name, "config": dataclasses.asdict(run.config), "seed": run.seed,
+            "n_sat": plan.n_sat, "n_lin": plan.n_lin, "data_hash": plan.data_hash,
+            "scenario_hash": meta.get("scenario_hash", ""),
+            "names": {"state": list(pairs.input_names[:n_state]) if state_mode
+                      else list(pairs.input_names[n_input:]),
+                      "input": list(pairs.input_names[n_state:]) if state_mode
+                      else list(pairs.input_names[:n_input]),
+                      "output": list(pairs.output_names)},
+            "meta": meta, "versions": collect_versions(), "history": run.history, **extra}
+
+
+def _polish_and_score(run: _AdamRun, pairs, config) -> dict:
+    """The best Adam epoch, polished by L-BFGS unless the target is met; its metrics."""
+    model, d = run.model, run.data
     t1 = time.perf_counter()
-    model.load_state_dict(best_state)
-    adam_loss = _mse(model, s_te, u_te, t_te)
+    model.load_state_dict(run.best_state)
+    adam_loss = _mse(model, d.z_te, d.t_te)
     lbfgs_rounds = 0
     if config.lbfgs and not (config.target_loss > 0 and adam_loss <= config.target_loss):
-        _, lbfgs_rounds = _polish_lbfgs(model, s, u, t, s_te, u_te, t_te)
-    train_time += time.perf_counter() - t1
+        _, lbfgs_rounds = _polish_lbfgs(model, d.z, d.t, d.z_te, d.t_te)
+    train_time = run.train_time + time.perf_counter() - t1
     model.eval()
-    nrmse = _one_step_nrmse(model, s_te, u_te, y_te, ranges)
-    metrics = {"train_loss": _mse(model, s, u, t), "test_loss": _mse(model, s_te, u_te, t_te),
-               "adam_test_loss": adam_loss, "lbfgs_rounds": lbfgs_rounds,
-               "test_one_step_nrmse": dict(zip(pairs.output_names, map(float, nrmse))),
-               "epochs": len(history), "best_epoch": best_epoch, "stop_reason": stop_reason,
-               "train_time_s": train_time, "parameters": model.parameter_count(),
-               "structure": structure.describe(), "resumed_from": resumed_from,
-               "init": "given" if given is not None else "structured" if structured else "random",
-               "initial_test_loss": initial_loss,
-               "n_train": int(len(s)), "n_test": int(len(s_te))}
-    _save_atomic(record({"phase": "done", "stop_reason": stop_reason, "model": model.state_dict(),
-                         "epoch": len(history), "metrics": metrics}), final_path)
-    ckpt_path.unlink(missing_ok=True)
-    model = load_imitator(final_path)
-    return ImitatorResult(model, final_path, metrics, history)
+    nrmse = _one_step_nrmse(model, d.s_te, d.u_te, d.y_te, d.ranges)
+    return {"train_loss": _mse(model, d.z, d.t), "test_loss": _mse(model, d.z_te, d.t_te),
+            "adam_test_loss": adam_loss, "lbfgs_rounds": lbfgs_rounds,
+            "test_one_step_nrmse": dict(zip(pairs.output_names, map(float, nrmse))),
+            "epochs": len(run.history), "best_epoch": run.best_epoch,
+            "stop_reason": run.stop_reason, "train_time_s": train_time,
+            "parameters": model.parameter_count(), "structure": run.plan.structure.describe(),
+            "resumed_from": run.resumed_from,
+            "init": "given" if run.plan.given is not None else
+            "structured" if run.structured else "random",
+            "initial_test_loss": run.initial_loss, "n_train": int(len(d.z)),
+            "n_test": int(len(d.z_te))}
 
 
 # The fidelity functions live in training/fidelity.py; they are re-exported here, the module the

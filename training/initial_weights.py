@@ -159,14 +159,15 @@ def build_structured_start(model, s: np.ndarray, u: np.ndarray, y: np.ndarray,
 
 
 def revive_dead_relus(model, opt: torch.optim.Adam, s: torch.Tensor, u: torch.Tensor,
-                 g: torch.Generator) -> int:
+                 g: torch.Generator, features: torch.Tensor | None = None) -> int:
     """Re-aim the ReLUs that are off on every training pair (Adam kills a few of a small layer,
     and a dead one never comes back, leaving the structure below eq. 7): fresh input weights, the
     kink through a data point, zero output weights, so the network's function does not change and
-    the neuron learns again. Their Adam moments are cleared. Returns how many were revived."""
+    the neuron learns again. Their Adam moments are cleared. ``features``: ``model.features(s,
+    u)`` when the caller has it already. Returns how many were revived."""
     revived = 0
     with torch.no_grad():
-        h = model.features(s, u)
+        h = model.features(s, u) if features is None else features
         modules = list(model.net)
         i = 0
         while i < len(modules):

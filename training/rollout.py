@@ -7,15 +7,20 @@ Shapes: states (batch, steps+1, n_x), controls (batch, steps, n_u), physical uni
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
+import torch.nn.functional as F
 
 from cosim.errors import TrainingError
 from cosim.scenario import PlantConfig
 
 __all__ = [
     "rollout",
+    "FusedImitator",
+    "fuse_imitator",
+    "fused_rollout",
     "limiter_bounds",
     "draw_spread",
     "rollout_loss",
@@ -43,6 +48,110 @@ def rollout(controller: torch.nn.Module, imitator: Callable, x0: torch.Tensor, s
         x_next = imitator(x, u)
         if spread is not None:
             x_next = x + spread * (x_next - x)
+        if lower is not None:
+            x_next = torch.maximum(torch.minimum(x_next, upper), lower)
+        x = x_next
+        xs.append(x)
+        us.append(u)
+    return torch.stack(xs, 1), torch.stack(us, 1)
+
+
+@dataclass(frozen=True)
+class FusedImitator:
+    """A frozen state-mode ReLU imitator as plain tensors, every affine map before its first ReLU
+    (the input normalization, the bias-free linear layer, the first hidden layer) folded into one:
+    ``h = relu(x @ a_x + u @ a_u + c)``, then ``h = relu(h @ w + b)`` per further hidden layer and
+    ``x_next = x + h @ w_out + b_out`` (the output scaling folded into the last layer; without
+    ``residual`` the ``x +`` is left out). Shapes: ``a_x`` (n_x, H), ``a_u`` (n_u, H), ``c`` (H,)."""
+
+    a_x: torch.Tensor
+    a_u: torch.Tensor
+    c: torch.Tensor
+    hidden: tuple[tuple[torch.Tensor, torch.Tensor], ...]
+    w_out: torch.Tensor
+    b_out: torch.Tensor
+    residual: bool
+
+
+def fuse_imitator(imitator) -> FusedImitator | None:
+    """The fused form of ``imitator`` (a ``cosim.training.imitator.Imitator`` in state mode that
+    predicts every state), None for anything else (the module path then runs it as it is)."""
+    structure = getattr(imitator, "structure", None)
+    if structure is None or structure.mode != "state" or structure.n_output != structure.n_state \
+            or not hasattr(imitator, "layers"):
+        return None
+    with torch.no_grad():
+        layers = imitator.layers()
+        n_x = structure.n_state
+        # affine maps compose: z = W1 (W0 ((v - shift) / scale)) + b1 = v @ A + c
+        a = torch.diag(1.0 / torch.cat([imitator.state_scale, imitator.input_scale]))
+        c = -torch.cat([imitator.state_shift, imitator.input_shift]) @ a
+        first = 0
+        if structure.linear:
+            a, c = a @ layers[0].weight.T, c @ layers[0].weight.T
+            first = 1
+        a, c = a @ layers[first].weight.T, c @ layers[first].weight.T + layers[first].bias
+        hidden = tuple((m.weight.T.clone(), m.bias.clone()) for m in layers[first + 1:-1])
+        last = layers[-1]
+        scale, shift = imitator.output_scale, imitator.output_shift
+        w_out = (last.weight * scale[:, None]).T.contiguous()
+        b_out = last.bias * scale + shift
+    return FusedImitator(a_x=a[:n_x].contiguous(), a_u=a[n_x:].contiguous(), c=c, hidden=hidden,
+                         w_out=w_out, b_out=b_out, residual=bool(structure.residual))
+
+
+_ACTIVATION = {"leaky_relu": lambda z: F.leaky_relu(z, 0.01), "relu": torch.relu, "tanh": torch.tanh}
+
+
+def fused_rollout(controller: torch.nn.Module, imitator: FusedImitator, x0: torch.Tensor,
+                  steps: int, reference: torch.Tensor | None = None, *,
+                  lower: torch.Tensor | None = None, upper: torch.Tensor | None = None,
+                  spread: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """``rollout`` with the same mathematics in fewer operations: the controller's input scales
+    folded into its first layer (and a tracking reference's share of it computed once), its value
+    at the origin computed once per rollout, the imitator fused (``fuse_imitator``). Gradients
+    flow into the controller's weights as through ``rollout``; equal to it to rounding (a test
+    holds them to 1e-12 in float64)."""
+    act = _ACTIVATION[controller.activation]
+    layers = [m for m in controller.net if isinstance(m, torch.nn.Linear)]
+    n_ref = controller.n_ref
+    scale = torch.cat([controller.reference_scale, controller.state_scale]) if n_ref \
+        else controller.state_scale
+    w_in = (layers[0].weight / scale).T
+    b_in = layers[0].bias
+    if n_ref:
+        b_in = b_in + reference @ w_in[:n_ref]
+    w_x = w_in[n_ref:]
+    rest = [(m.weight.T, m.bias) for m in layers[1:]]
+    origin = None
+    if controller.zero_at_origin:
+        h = layers[0].bias
+        for w, b in rest:
+            h = act(h) @ w + b
+        origin = h
+        pos, neg = controller.u_max, -controller.u_min
+    else:
+        center = 0.5 * (controller.u_max + controller.u_min)
+        half = 0.5 * (controller.u_max - controller.u_min)
+    x = x0
+    xs, us = [x0], []
+    for _ in range(steps):
+        h = torch.addmm(b_in, x, w_x)
+        for w, b in rest:
+            h = torch.addmm(b, act(h), w)
+        if origin is not None:
+            z = h - origin
+            u = torch.where(z >= 0, pos, neg) * torch.tanh(z)
+        else:
+            u = center + half * torch.tanh(h)
+        g = torch.relu(torch.addmm(torch.addmm(imitator.c, x, imitator.a_x), u, imitator.a_u))
+        for w, b in imitator.hidden:
+            g = torch.relu(torch.addmm(b, g, w))
+        d = torch.addmm(imitator.b_out, g, imitator.w_out)
+        if imitator.residual:
+            x_next = x + d if spread is None else x + spread * d
+        else:
+            x_next = d if spread is None else x + spread * (d - x)
         if lower is not None:
             x_next = torch.maximum(torch.minimum(x_next, upper), lower)
         x = x_next
