@@ -1,8 +1,17 @@
-"""Acceptance of issue 5: a controller trained only through the imitator beats the LQR on the FMU.
+"""Acceptance of issue 5: a controller trained only through the imitator beats the LQR on the FMU;
+and the cost of a training epoch, fused rollout against the module path (issue 15).
 
     python bench/controller.py [scenarios/hydraulic_drive.toml] [--out DIR] [--n-random 200]
                                [--imitator PATH] [--recording PATH] [--seed N] [--threads 1]
                                [--epochs N] [--scenario-only] [--set SECTION.KEY=JSON ...]
+                               [--rollout-only] [--rollout-epochs 3]
+
+First, seconds per training epoch of the scenario's controller section (n_train / batch_size
+rollouts of the horizon, forward, backward and Adam, then the held-out rollout) with the fused
+rollout and with the module path, the same epochs on the same imitator (``--imitator`` or one of
+the scenario's structure with random weights: the cost does not depend on the weights), CPU and
+wall seconds (the machine is shared: CPU seconds are the steadier figure), and the ratio;
+``--rollout-only`` stops there.
 
 Runs the chain on the real HydraulicDrive FMU: LQR design (linearized FMU, Bryson weights),
 excitation recording, imitator, controller training through the frozen imitator, ONNX export, and
@@ -44,6 +53,58 @@ RECIPE = {
 }
 
 
+def bench_rollout(sc, imitator, epochs: int) -> None:
+    """Seconds per epoch of the controller training, fused and module rollout, side by side."""
+    import torch
+
+    from cosim.training.controller import (_draw_training_states, _Training, build_controller,
+                                           initial_ranges)
+
+    low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
+    print(f"controller epoch: {sc.controller.n_train} training states in batches of "
+          f"{sc.controller.batch_size}, {sc.controller.n_holdout} held out, "
+          f"{round(sc.controller.horizon / sc.plant.ts)} steps, imitator "
+          f"{imitator.structure.describe()}, torch threads {torch.get_num_threads()}")
+    timing = {}
+    for label in ("module", "fused", "module ", "fused "):
+        torch.manual_seed(0)
+        controller = build_controller(sc.plant, sc.controller, low, high)
+        data = _draw_training_states(sc.controller, controller, low, high, 0, torch.float64)
+        run = _Training(controller, [imitator], sc.plant, sc.controller, data)
+        if label.strip() == "module":
+            run.fused = [None]
+        run.train_epoch(0)  # warm-up: first-call allocations
+        w0, c0 = time.perf_counter(), time.process_time()
+        for e in range(epochs):
+            run.train_epoch(e + 1)
+            run.holdout_loss()
+        timing.setdefault(label.strip(), []).append(
+            ((time.perf_counter() - w0) / epochs, (time.process_time() - c0) / epochs))
+    best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in timing.items()}
+    for k, (w, c) in best.items():
+        print(f"  {k:7s} rollout: {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
+    (wm, cm), (wf, cf) = best["module"], best["fused"]
+    print(f"  ratio module / fused: {cm / cf:.2f} CPU, {wm / wf:.2f} wall; {sc.controller.epochs} "
+          f"epochs: about {sc.controller.epochs * cf:.0f} s CPU fused vs "
+          f"{sc.controller.epochs * cm:.0f} s module")
+
+
+def random_imitator(sc):
+    """An imitator of the scenario's structure with random weights (timing only)."""
+    from cosim.training.imitator import Imitator
+    from cosim.training.structure import resolve_structure
+
+    n_sat = len(sc.plant.limiters)
+    hidden = sc.imitator.hidden
+    if sc.imitator.search:
+        hidden = (2 * hidden[0],) * len(hidden)  # where the search ends on this plant (5-4L-24-4)
+    cfg = dataclasses.replace(sc.imitator, hidden=tuple(hidden))
+    structure = resolve_structure(cfg, n_state=len(sc.plant.states), n_input=len(sc.plant.inputs),
+                                  n_output=len(sc.plant.states), n_sat=n_sat,
+                                  n_lin=len(sc.plant.states) - n_sat)
+    return Imitator(structure).eval().requires_grad_(False)
+
+
 def model_info_radius(result) -> str:
     radii = result.model.info.get("local_radius")
     return "n/a" if not radii else ", ".join(f"{r:.4f}" for r in radii)
@@ -66,6 +127,9 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=0, help="override controller.epochs")
     parser.add_argument("--scenario-only", action="store_true",
                         help="use the scenario as it is, without the RECIPE overrides")
+    parser.add_argument("--rollout-only", action="store_true",
+                        help="only time the training epoch, fused vs module rollout")
+    parser.add_argument("--rollout-epochs", type=int, default=3, help="epochs timed per variant")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
                         help="override one scenario value, e.g. imitator.hidden=[12] (repeatable)")
     args = parser.parse_args()
@@ -114,6 +178,10 @@ def main() -> int:
 
         sc = dataclasses.replace(sc, hash=section_hash(dataclasses.replace(sc, path="", hash="")))
         print(f"set: {args.set}")
+    bench_rollout(sc, load_imitator(args.imitator) if args.imitator else random_imitator(sc),
+                  args.rollout_epochs)
+    if args.rollout_only:
+        return 0
     seed = sc.seed if args.seed is None else args.seed
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench-controller-"))
     out.mkdir(parents=True, exist_ok=True)

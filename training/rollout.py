@@ -123,37 +123,42 @@ def fused_rollout(controller: torch.nn.Module, imitator: FusedImitator, x0: torc
         b_in = b_in + reference @ w_in[:n_ref]
     w_x = w_in[n_ref:]
     rest = [(m.weight.T, m.bias) for m in layers[1:]]
-    origin = None
     if controller.zero_at_origin:
+        # the network's value at the origin, subtracted through the last bias: once per rollout
         h = layers[0].bias
         for w, b in rest:
             h = act(h) @ w + b
-        origin = h
-        pos, neg = controller.u_max, -controller.u_min
+        if rest:
+            rest[-1] = (rest[-1][0], rest[-1][1] - h)
+        else:
+            b_in = b_in - h
+        symmetric = bool(torch.equal(controller.u_max, -controller.u_min))
+        gain, pos, neg = controller.u_max, controller.u_max, -controller.u_min
     else:
         center = 0.5 * (controller.u_max + controller.u_min)
         half = 0.5 * (controller.u_max - controller.u_min)
     x = x0
     xs, us = [x0], []
     for _ in range(steps):
-        h = torch.addmm(b_in, x, w_x)
+        z = torch.addmm(b_in, x, w_x)
         for w, b in rest:
-            h = torch.addmm(b, act(h), w)
-        if origin is not None:
-            z = h - origin
-            u = torch.where(z >= 0, pos, neg) * torch.tanh(z)
+            z = torch.addmm(b, act(z), w)
+        if not controller.zero_at_origin:
+            u = torch.addcmul(center, half, torch.tanh(z))
+        elif symmetric:
+            u = torch.tanh(z) * gain
         else:
-            u = center + half * torch.tanh(h)
+            u = torch.where(z >= 0, pos, neg) * torch.tanh(z)
         g = torch.relu(torch.addmm(torch.addmm(imitator.c, x, imitator.a_x), u, imitator.a_u))
         for w, b in imitator.hidden:
             g = torch.relu(torch.addmm(b, g, w))
         d = torch.addmm(imitator.b_out, g, imitator.w_out)
         if imitator.residual:
-            x_next = x + d if spread is None else x + spread * d
+            x_next = x + d if spread is None else torch.addcmul(x, spread, d)
         else:
-            x_next = d if spread is None else x + spread * (d - x)
+            x_next = d if spread is None else torch.addcmul(x, spread, d - x)
         if lower is not None:
-            x_next = torch.maximum(torch.minimum(x_next, upper), lower)
+            x_next = torch.clamp(x_next, lower, upper)
         x = x_next
         xs.append(x)
         us.append(u)
