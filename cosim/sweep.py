@@ -69,6 +69,7 @@ class _Setup:
     lqr_gain: np.ndarray
     duration: float
     bands: tuple[float, ...]
+    engine: str = "auto"
 
 
 _NETWORKS: dict = {}
@@ -94,7 +95,8 @@ def _run_chunk(setup: _Setup, fmu: ShippedFile, network, chunk: _Chunk) -> dict:
     result: dict = {"index": chunk.index, "rows": list(chunk.rows), "errors": {}}
     for label, ctl in (("network", _network(network)), ("lqr", lqr)):
         metrics, errors = run_variations(path, setup.plant, ctl, chunk.x0, chunk.params,
-                                         setup.parameter_names, setup.duration, bands=setup.bands)
+                                         setup.parameter_names, setup.duration, bands=setup.bands,
+                                         engine=setup.engine)
         result[label] = metrics
         result["errors"].update({chunk.rows[j]: f"{label}: {msg}" for j, msg in errors.items()})
     return result
@@ -278,6 +280,7 @@ def run_sweep(
     out_dir: str | os.PathLike | None = None,
     plot: bool = True,
     progress: bool = False,
+    engine: str = "auto",
 ) -> SweepResult:
     """Run the network and the LQR on ``n_variations`` variations of the scenario's plant.
 
@@ -291,6 +294,8 @@ def run_sweep(
     Writes ``sweep.json`` (summary, failures, per-variation inputs and metrics, infinities as
     null, scenario hash, versions and seed), ``sweep.npz`` (x0, parameters, settling times) and,
     with ``plot``, ``sweep.png`` into ``out_dir`` (default ``<run_dir>/sweep``). Only regulation.
+    ``engine``: the closed loop's (``cosim.closed_loop.run_closed_loop``): the compiled loop
+    where the controllers have a C form (``"auto"``), else the Python loop.
     """
     from cosim.fmu import read_model
     from cosim.plants import resolve_fmu
@@ -329,7 +334,8 @@ def run_sweep(
         raise ScenarioError(f"the LQR gain is {gain.shape}, expected "
                             f"({len(plant.inputs)}, {len(plant.states)})", "baseline")
     setup = _Setup(plant=dataclasses.replace(plant, fmu=str(fmu_path)), parameter_names=names,
-                   lqr_gain=gain, duration=duration, bands=tuple(scenario.validation.bands))
+                   lqr_gain=gain, duration=duration, bands=tuple(scenario.validation.bands),
+                   engine=engine)
     network = controller_onnx if callable(controller_onnx) else ShippedFile.read(controller_onnx)
     chunks = [_Chunk(index=i, rows=tuple(range(a, min(n, a + chunk_size))),
                      x0=x0[a:a + chunk_size], params=params[a:a + chunk_size])
