@@ -25,7 +25,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
 from cosim.errors import ExportError, FMUError, ScenarioError
-from cosim.metrics import band_label, compute_metrics
+from cosim.metrics import band_label, compute_metrics_batch
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
 __all__ = [
@@ -122,12 +122,9 @@ class ClosedLoopResult:
 
     def metrics(self, bands: Sequence[float] = (0.02, 0.05)) -> list[dict]:
         """plants.md metrics of every run (of y - r in tracking mode)."""
-        out = []
-        for i in range(self.x.shape[0]):
-            e = self.y[i, :, 0] - (0.0 if self.reference is None else self.reference[i, 0])
-            out.append(compute_metrics(self.t, e, self.u[i], self.active[i], bands=tuple(bands),
-                                       limiter_names=self.limiter_names))
-        return out
+        e = self.y[:, :, 0] - (0.0 if self.reference is None else self.reference[:, :1])
+        return compute_metrics_batch(self.t, e, self.u, self.active, bands=tuple(bands),
+                                     limiter_names=self.limiter_names)
 
 
 def limiter_activity(plant: PlantConfig, raw: np.ndarray, read: Sequence[str]) -> np.ndarray:

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-__all__ = ["band_label", "compute_metrics", "settling_time"]
+__all__ = ["band_label", "compute_metrics", "compute_metrics_batch", "settling_time"]
 
 
 def band_label(band: float) -> str:
@@ -100,3 +100,62 @@ def compute_metrics(
         "limiter_time": {n: float(np.sum(dt[active[:-1, j]])) for j, n in enumerate(names)},
         "limiter_hit": {n: bool(np.any(active[:, j])) for j, n in enumerate(names)},
     }
+
+
+def _settling_batch(t: np.ndarray, y: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """``settling_time`` of each row of ``y`` (m, N+1) with its own ``bound`` (m,)."""
+    outside = np.abs(y) > bound[:, None]
+    n = y.shape[1]
+    # index of the last sample outside the band, -1 where none is
+    last = np.where(outside.any(axis=1), n - 1 - np.argmax(outside[:, ::-1], axis=1), -1)
+    out = np.where(last == n - 1, math.inf, t[np.minimum(last + 1, n - 1)])
+    return np.where(last < 0, 0.0, out)
+
+
+def compute_metrics_batch(
+    t: np.ndarray,
+    y: np.ndarray,
+    u: np.ndarray,
+    active: np.ndarray,
+    *,
+    bands: tuple[float, ...] = (0.02, 0.05),
+    limiter_names: tuple[str, ...] = (),
+) -> list[dict]:
+    """``compute_metrics`` of m runs at once, the same values (each row's own y[0] as y0): ``y``
+    (m, N+1), ``u`` (m, N, n_u), ``active`` (m, N+1, n_lim). A sweep computes tens of thousands,
+    and per run the numpy calls cost as much as the closed loop itself."""
+    t = np.asarray(t, dtype=float)
+    y = np.ascontiguousarray(y, dtype=float)
+    u = np.asarray(u, dtype=float)
+    u = u[..., None] if u.ndim == 2 else u
+    active = np.asarray(active, dtype=bool)
+    active = active[..., None] if active.ndim == 2 else active
+    m = y.shape[0]
+    names = tuple(limiter_names) or tuple(f"limiter{j}" for j in range(active.shape[2]))
+    y0 = y[:, 0]
+    scale = np.abs(y0)
+    settling = {band_label(b): _settling_batch(t, y, b * scale) for b in bands}
+    with np.errstate(divide="ignore", invalid="ignore"):
+        opposite = -np.copysign(1.0, y0)[:, None] * y
+        overshoot = np.maximum(0.0, opposite.max(axis=1)) / scale
+    overshoot = np.where(y0 != 0.0, overshoot, np.where(np.any(y != 0.0, axis=1), math.inf, 0.0))
+    abs_y = np.abs(y)
+    dt = np.diff(t)
+    iae = np.sum(0.5 * (abs_y[:, 1:] + abs_y[:, :-1]) * dt, axis=1)
+    ty = t * abs_y
+    itae = np.sum(0.5 * (ty[:, 1:] + ty[:, :-1]) * dt, axis=1)
+    peak = y[np.arange(m), np.argmax(abs_y, axis=1)]
+    max_u = np.max(np.abs(u), axis=(1, 2)) if u.size else np.zeros(m)
+    lim_time = [[float(np.sum(dt[active[i, :-1, j]])) for j in range(len(names))] for i in range(m)]
+    lim_hit = active.any(axis=1)
+    out = []
+    for i in range(m):
+        st = {k: float(v[i]) for k, v in settling.items()}
+        out.append({
+            "settling_time": st, "settled": {k: math.isfinite(v) for k, v in st.items()},
+            "overshoot": float(overshoot[i]), "iae": float(iae[i]), "itae": float(itae[i]),
+            "peak": float(peak[i]), "max_abs_u": float(max_u[i]),
+            "limiter_time": dict(zip(names, lim_time[i])),
+            "limiter_hit": {n: bool(lim_hit[i, j]) for j, n in enumerate(names)},
+        })
+    return out

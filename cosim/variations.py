@@ -15,7 +15,7 @@ import numpy as np
 
 from cosim.closed_loop import close_sessions, run_closed_loop
 from cosim.errors import ScenarioError
-from cosim.metrics import compute_metrics
+from cosim.metrics import compute_metrics_batch
 from cosim.scenario import PlantConfig
 
 __all__ = ["nominal_parameters", "sample_variations", "run_variations", "close_sessions"]
@@ -101,13 +101,11 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
     result = run_closed_loop(path, plant, controller, x0, duration,
                              variations=(tuple(parameter_names), parameters), engine=engine,
                              on_error="record")
-    out: list[dict | None] = []
-    for j in range(len(x0)):
-        if j in result.errors:
-            out.append(None)
-            continue
-        metrics = compute_metrics(result.t, result.y[j, :, 0], result.u[j], result.active[j],
-                                  bands=tuple(bands), limiter_names=result.limiter_names)
-        metrics["final_state"] = result.x[j, -1].tolist()
-        out.append(metrics)
+    ok = [j for j in range(len(x0)) if j not in result.errors]
+    out: list[dict | None] = [None] * len(x0)
+    metrics = compute_metrics_batch(result.t, result.y[ok, :, 0], result.u[ok], result.active[ok],
+                                    bands=tuple(bands), limiter_names=result.limiter_names)
+    for j, m in zip(ok, metrics):
+        m["final_state"] = result.x[j, -1].tolist()
+        out[j] = m
     return out, result.errors

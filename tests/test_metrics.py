@@ -82,3 +82,22 @@ def test_shape_errors_name_the_argument():
         compute_metrics(t, np.zeros(5), np.zeros(5), np.zeros((5, 0), bool))
     with pytest.raises(ValueError, match="limiter names"):
         compute_metrics(t, np.zeros(5), np.zeros(4), np.zeros((5, 1), bool), limiter_names=("a", "b"))
+
+
+def test_batch_metrics_equal_the_single_run_ones():
+    """compute_metrics_batch gives every run the value compute_metrics gives it, bit for bit,
+    including the edge cases: y0 = 0, a run at zero throughout, one unsettled at the end."""
+    from cosim.metrics import compute_metrics_batch
+
+    rng = np.random.default_rng(0)
+    m, n = 60, 300
+    t = np.arange(n + 1) * 0.01
+    y = np.cumsum(rng.normal(size=(m, n + 1)), axis=1) * 0.01 * np.exp(-5 * t * rng.random((m, 1)))
+    y[0] = 0.0
+    y[1, 0] = 0.0
+    y[2, -1] = 5.0
+    u = rng.normal(size=(m, n, 1))
+    active = rng.random((m, n + 1, 2)) > 0.8
+    single = [compute_metrics(t, y[i], u[i], active[i], limiter_names=("a", "b")) for i in range(m)]
+    assert compute_metrics_batch(t, y, u, active, limiter_names=("a", "b")) == single
+    assert math.isinf(single[2]["settling_time"]["2%"]) and single[0]["overshoot"] == 0.0
