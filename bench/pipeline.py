@@ -10,7 +10,9 @@ Per seed: one line per stage (wall s), the total, and the figures the main job m
 (issue 15: test-case 2 % settling <= 1.00 s, median random-state settling ratio network / LQR
 <= 0.66, none unsettled), PASS/FAIL each. With ``--baseline-root`` the same seeds run first in
 that checkout (its own interpreter, ``--baseline-python``, default its ``.venv``), and the stage
-table shows both and their ratio. The machine may be shared: the load average is printed.
+table shows both and their ratio. Wall and CPU seconds per stage (CPU of the pipeline's own
+process: the recorder's worker processes are not in it); on a shared machine the CPU seconds are
+the steadier figure. The load average is printed.
 Target for hydraulic_drive on a quiet 2-core machine: at most 60 s per seed.
 """
 
@@ -45,13 +47,24 @@ _RUN = textwrap.dedent("""
         t_check = time.perf_counter() - t0
         out = keep or tempfile.mkdtemp(prefix="cosim-bench-")
         s = dataclasses.replace(s, output=out)
+        cpu, started = {}, {}
+
+        def notify(message):
+            # CPU seconds of this process per stage (the recorder's worker processes not counted)
+            name, _, event = message.partition(": ")
+            if event.startswith("running"):
+                started[name] = time.process_time()
+            elif event.startswith("done") and name in started:
+                cpu[name] = time.process_time() - started[name]
+
         t0 = time.perf_counter()
-        result = run_pipeline(s, progress=False)
+        result = run_pipeline(s, progress=False, notify=notify)
         total = time.perf_counter() - t0
         v = json.loads((s.run_dir / "validate" / "validation.json").read_text())
         band = v["random"]["summary"]["2%"]
         print("RESULT " + json.dumps({
             "stages": {"check+build": t_check, **{k: st.wall_s for k, st in result.stages.items()}},
+            "cpu": cpu,
             "pipeline": total,
             "settling_2pct_s": v["test_case"]["network"]["settling_time"]["2%"],
             "median_ratio_2pct": band["median_ratio"],
@@ -104,13 +117,20 @@ def main() -> int:
             results[label] = run_one(python, root, scenario, seed, keep, args.threads)
         new = results["new"]
         names = list(new["stages"])
-        head = f"{'stage':<12}" + "".join(f"{k + ' (s)':>11}" for k in results)
-        print(f"\nseed {seed}, {Path(scenario).name}\n{head}" + ("   old/new" if "old" in results else ""))
+        head = f"{'stage':<12}" + "".join(f"{k + ' wall':>10}{k + ' CPU':>10}" for k in results)
+        print(f"\nseed {seed}, {Path(scenario).name} (s)\n{head}"
+              + ("  old/new wall  old/new CPU" if "old" in results else ""))
         for name in [*names, "pipeline"]:
             vals = {k: (r["stages"].get(name) if name != "pipeline" else r["pipeline"]) for k, r in results.items()}
-            line = f"{name:<12}" + "".join(f"{v:>11.1f}" if v is not None else f"{'-':>11}" for v in vals.values())
+            cpus = {k: (r["cpu"].get(name) if name != "pipeline" else sum(r["cpu"].values()))
+                    for k, r in results.items()}
+            line = f"{name:<12}" + "".join(
+                (f"{vals[k]:>10.1f}" if vals[k] is not None else f"{'-':>10}")
+                + (f"{cpus[k]:>10.1f}" if cpus[k] is not None else f"{'-':>10}") for k in results)
             if "old" in vals and vals["old"] and vals["new"]:
-                line += f"   {vals['old'] / vals['new']:7.2f}"
+                line += f"  {vals['old'] / vals['new']:12.2f}"
+                if cpus["old"] and cpus["new"]:
+                    line += f"  {cpus['old'] / cpus['new']:11.2f}"
             print(line)
         for label, r in results.items():
             checks = [("test-case 2 % settling", r["settling_2pct_s"], r["settling_2pct_s"] <= LIMITS["settling_2pct_s"], "s <= 1.00"),

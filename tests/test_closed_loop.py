@@ -58,11 +58,13 @@ def _linear_onnx(path, K, u_min, u_max, dtype=np.float64):
     return path
 
 
-def test_saturation_link_loop_matches_discrete_solution(sat_fmu):
+@pytest.mark.parametrize("engine", ["native", "python"])
+def test_saturation_link_loop_matches_discrete_solution(sat_fmu, engine):
     # Below the limit, T x' = k u - x with u held over ts is exactly x+ = a x + (1 - a) k u,
     # a = exp(-ts/T) (plants.md: k = 2, T = 0.1). u = clip(-0.4 x) keeps x inside |x| <= 1.
     gain = 0.4
-    res = run_closed_loop(sat_fmu, SAT, LinearController([[gain]], [-1.0], [1.0]), [[0.8], [-0.5]], 0.5)
+    res = run_closed_loop(sat_fmu, SAT, LinearController([[gain]], [-1.0], [1.0]), [[0.8], [-0.5]], 0.5,
+                          engine=engine)
     a = math.exp(-0.01 / 0.1)
     x = np.array([0.8, -0.5])
     ref = [x.copy()]
@@ -87,8 +89,8 @@ def test_limiter_activity_is_read_back(sat_fmu):
 def test_batched_sessions_equal_sequential(hd_fmu):
     x0s = draw_initial_states([-0.3, -20, -60, -1.5], [0.3, 20, 60, 1.5], 5, seed=3)
     lqr = LinearController(K_HD, [-10.0], [10.0])
-    seq = run_closed_loop(hd_fmu, HD, lqr, x0s, 1.0, max_sessions=1)
-    bat = run_closed_loop(hd_fmu, HD, lqr, x0s, 1.0, max_sessions=3)
+    seq = run_closed_loop(hd_fmu, HD, lqr, x0s, 1.0, max_sessions=1, engine="python")
+    bat = run_closed_loop(hd_fmu, HD, lqr, x0s, 1.0, max_sessions=3, engine="python")
     # the same FMU steps; only the controller's matrix product rounds differently for a batch of
     # one and of three (last-bit differences, amplified a little over 100 steps)
     np.testing.assert_allclose(seq.x, bat.x, rtol=1e-10, atol=1e-10)
@@ -117,14 +119,19 @@ def test_onnx_controller_matches_linear_controller(tmp_path):
         assert net(x).dtype == np.float64
 
 
-def test_closed_loop_never_imports_torch(tmp_path, sat_fmu):
+def test_closed_loop_never_imports_torch(tmp_path, sat_fmu, hd_fmu):
     path = _linear_onnx(tmp_path / "lin.onnx", [[0.4]], -1.0, 1.0)
+    hd_path = _linear_onnx(tmp_path / "lin_hd.onnx", K_HD, -10.0, 10.0)
     code = textwrap.dedent(f"""
         import sys
         from cosim.closed_loop import OnnxController, run_closed_loop
-        from tests.test_closed_loop import SAT
+        from tests.test_closed_loop import HD, SAT
         res = run_closed_loop({str(sat_fmu)!r}, SAT, OnnxController({str(path)!r}), [[0.8]], 0.2)
         assert res.x.shape == (1, 21, 1)
+        # the compiled loop too: the ONNX graph translated to C needs onnx, not torch
+        res = run_closed_loop({str(hd_fmu)!r}, HD, OnnxController({str(hd_path)!r}),
+                              [[0.0, 0.0, 50.0, 1.0]], 0.2, engine="native")
+        assert res.x.shape == (1, 21, 4)
         print("torch" in sys.modules)
     """)
     import pathlib
