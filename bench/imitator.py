@@ -2,6 +2,12 @@
 
     python bench/imitator.py [--plant hydraulic_drive] [--duration 5] [--runs-per-category N]
                              [--steps 4] [--target 0.01] [--no-variants]
+    python bench/imitator.py --epoch-cost RECORDING.npz [--epochs 5]
+
+``--epoch-cost``: seconds per Adam epoch of the hydraulic_drive imitator (5-4L-24-4, its batch
+size) on that recording, the trainer's epoch (features normalized once, fused Adam, dead-ReLU
+revival every REVIVE_EVERY epochs) against the loop it replaced (normalization per batch, Adam's
+per-tensor loop, revival every epoch), the same epochs side by side, CPU and wall; nothing else.
 
 For each scenario (scenarios/<plant>.toml): records the excitation through the real FMU and the
 recorder (cached under .cache/bench-imitator/), then times the imitator stage as the pipeline runs
@@ -138,8 +144,66 @@ def bench_scenario(name: str, args) -> None:
               f"{chosen}")
 
 
+def bench_epoch_cost(recording: str, epochs: int) -> None:
+    """The trainer's Adam epoch against the loop it replaced, same model start and data."""
+    import copy
+
+    from cosim.recording import load_recording
+    from cosim.training import imitator as im
+    from cosim.training.initial_weights import revive_dead_relus
+
+    s = load_scenario(ROOT / "scenarios" / "hydraulic_drive.toml")
+    rec = load_recording(recording)
+    pairs = make_pairs(rec, mode=s.imitator.mode, test_fraction=s.excitation.test_fraction, seed=s.seed)
+    cfg = dataclasses.replace(s.imitator, hidden=(24,), search=False)
+    n_sat = len(s.plant.limiters)
+    meta = {"limiters": rec.meta.get("limiters", [])}
+    plan = im._plan_training(pairs, cfg, "structured", None, n_sat, len(s.plant.states) - n_sat, 0, meta)
+    model, data, structured = im._start_model(pairs, cfg, plan, 0, meta)
+
+    def legacy(run):
+        # the loop before issue 15: normalization per batch, per-tensor Adam, revival each epoch
+        d, m = run.data, run.model
+        perm = torch.randperm(len(d.s), generator=torch.Generator().manual_seed(run.epoch))
+        batch = cfg.batch_size
+        for i in range(0, len(d.s), batch):
+            idx = perm[i:i + batch]
+            run.opt.zero_grad(set_to_none=True)
+            loss = ((m.normalized(d.s[idx], d.u[idx]) - d.t[idx]) ** 2).mean()
+            loss.backward()
+            run.opt.step()
+            loss.item()
+        revive_dead_relus(m, run.opt, d.s, d.u, torch.Generator().manual_seed(run.epoch + 7))
+        with torch.no_grad():
+            ((m.normalized(d.s_te, d.u_te) - d.t_te) ** 2).mean().item()
+        run.epoch += 1
+
+    timing = {}
+    for label in ("before", "trainer", "before ", "trainer "):
+        run = im._AdamRun(copy.deepcopy(model), cfg, plan, data, 0, structured)
+        if label.strip() == "before":
+            run.opt = torch.optim.Adam(run.model.parameters(), lr=cfg.learning_rate, foreach=False)
+        step = (lambda r=run: legacy(r)) if label.strip() == "before" else run.run_epoch
+        step()
+        w0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(epochs):
+            step()
+        timing.setdefault(label.strip(), []).append(((time.perf_counter() - w0) / epochs,
+                                                     (time.process_time() - c0) / epochs))
+    print(f"imitator epoch, {plan.structure.describe()}, {len(data.z)} training pairs in batches of "
+          f"{cfg.batch_size}, {len(data.z_te)} test pairs, torch threads {torch.get_num_threads()}:")
+    best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in timing.items()}
+    for k, (w, c) in best.items():
+        print(f"  {k:8s} {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
+    print(f"  ratio before / trainer: {best['before'][1] / best['trainer'][1]:.2f} CPU, "
+          f"{best['before'][0] / best['trainer'][0]:.2f} wall")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--epoch-cost", metavar="RECORDING", default="",
+                        help="only time the Adam epoch on this recording, trainer vs before")
+    parser.add_argument("--epochs", type=int, default=5, help="epochs per variant (--epoch-cost)")
     parser.add_argument("--plant", action="append", choices=("hydraulic_drive", "saturation_link"),
                         help="scenario(s) to bench (default: both)")
     parser.add_argument("--duration", type=float, default=5.0,
@@ -152,6 +216,9 @@ def main() -> None:
                         help="skip the increment/absolute x structured/random comparison")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.epoch_cost:
+        bench_epoch_cost(args.epoch_cost, args.epochs)
+        return
     for name in args.plant or ("saturation_link", "hydraulic_drive"):
         bench_scenario(name, args)
 
