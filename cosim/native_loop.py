@@ -71,14 +71,19 @@ def _compile_cached(source: str, stem: str, extra: Sequence[str] = ()) -> Path:
     if library.is_file():
         return library
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / f"{stem}.c").write_text(source)
+    # private source and library names until the rename: another process may be compiling too
+    fd, c_file = tempfile.mkstemp(suffix=".c", dir=folder)
+    with os.fdopen(fd, "w") as f:
+        f.write(source)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
-    cmd = [compiler, *flags, "-o", tmp, str(folder / f"{stem}.c"), "-lm", "-ldl"]
+    cmd = [compiler, *flags, "-o", tmp, c_file, "-lm", "-ldl"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         os.unlink(tmp)
+        os.unlink(c_file)
         raise BuildError(f"compiling {stem} failed:\n{' '.join(cmd)}\n{proc.stderr}")
+    os.replace(c_file, folder / f"{stem}.c")
     os.replace(tmp, library)
     return library
 
