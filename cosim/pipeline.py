@@ -42,6 +42,11 @@ __all__ = [
 
 
 STAGE_NAMES = ("record", "imitator", "controller", "certify", "export", "validate", "report")
+# The controller graph in double: the controller FMU and the native validation loop compute it in
+# double, so onnxruntime, the FMU and the validation are the same arithmetic (the two loops agree
+# to 1e-9 on the states). The parity check against torch allows 1e-7, since ONNX holds the
+# LeakyRelu slope as a float32 attribute (0.01 is off by a relative 2e-8 there).
+CONTROLLER_ONNX = {"dtype": "float64", "tolerance": 1e-7}
 
 
 def _plant_inputs(ctx: RunContext) -> dict:
@@ -376,7 +381,7 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
         # the contract's second input reference (batch, n_y): the FMU's <output>_ref
         ranges = controller.input_ranges(factor=1.0)
     export_controller(controller, d / "controller.onnx", units=units, input_ranges=ranges,
-                      seed=s.seed, certificate=_certificate(ctx))
+                      seed=s.seed, certificate=_certificate(ctx), **CONTROLLER_ONNX)
     fmu_ranges = (low, high) if len(ranges) == 1 else tuple(
         np.concatenate([r[i] for r in ranges]) for i in (0, 1))
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
