@@ -42,7 +42,7 @@ K_HD = np.array([[55.74, 0.4566, 0.8879, 6.524]])
 def make_controller(path: Path) -> Path:
     import torch
 
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
     from cosim.pipeline import CONTROLLER_ONNX
     from cosim.training.controller import Controller, fit_linear_gain
 
@@ -50,9 +50,8 @@ def make_controller(path: Path) -> Path:
     c = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[0.3, 20.0, 60.0, 1.5])
     fit_linear_gain(c, K_HD, [-0.3, -20.0, -60.0, -1.5], [0.3, 20.0, 60.0, 1.5], steps=300,
                     generator=torch.Generator().manual_seed(0))
-    sig = c.onnx_signature()
-    return export_onnx(c, path, input_names=sig["input_names"], output_names=sig["output_names"],
-                       metadata=c.onnx_metadata(), **CONTROLLER_ONNX)
+    c.info = {"states": ["gamma", "p", "omega", "phi"], "inputs": ["u"], "ts": 0.01}
+    return export_controller(c, path, **CONTROLLER_ONNX)
 
 
 def fmpy_loop(fmu: Path, plant, onnx: Path, x0s: np.ndarray, steps: int) -> np.ndarray:

@@ -37,6 +37,7 @@ __all__ = [
     "run_closed_loop",
     "limiter_activity",
     "close_sessions",
+    "native_controller",
     "draw_initial_states",
     "validate_closed_loop",
     "plot_closed_loop",
@@ -323,8 +324,6 @@ def run_closed_loop(
         ref = np.broadcast_to(np.asarray(reference, dtype=float), (batch, len(plant.outputs))).copy()
     native = None
     if engine != "python":
-        from cosim.native_loop import native_controller
-
         try:
             native = native_controller(controller)
         except ExportError:
@@ -355,6 +354,27 @@ def run_closed_loop(
         y=raw[..., list(loop.cols_y)], u=u_all, active=limiter_activity(plant, raw, loop.read),
         x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),
         limiter_names=tuple(lim.name for lim in plant.limiters), reference=ref, errors=errors)
+
+
+def native_controller(controller):
+    """The C form (``cosim.native_loop.NativeController``) of ``controller``: an
+    ``OnnxController`` (its ONNX graph translated to C and compiled, cached by the C's hash), a
+    ``LinearController`` (its gain), an object with a ``native()`` method returning one, else None
+    (a Python callable: no C form)."""
+    from cosim.native_loop import NativeController, compile_onnx_controller
+
+    if isinstance(controller, NativeController):
+        return controller
+    if isinstance(controller, LinearController):
+        return NativeController(n_x=controller.K.shape[1], n_u=controller.K.shape[0],
+                                gain=np.ascontiguousarray(controller.K, dtype=float))
+    if isinstance(controller, OnnxController):
+        cached = getattr(controller, "_native", None)
+        if cached is None:
+            cached = controller._native = compile_onnx_controller(controller.path)
+        return cached
+    make = getattr(controller, "native", None)
+    return make() if callable(make) else None
 
 
 def draw_initial_states(low, high, n: int, seed: int) -> np.ndarray:

@@ -34,7 +34,7 @@ __all__ = [
     "NativeController",
     "NativeRun",
     "NativePlant",
-    "native_controller",
+    "compile_onnx_controller",
     "load_loop_library",
 ]
 
@@ -125,27 +125,9 @@ class NativeController:
     keep: object = None
 
 
-def native_controller(controller) -> NativeController | None:
-    """The C form of ``controller``: an ``OnnxController`` (its ONNX graph translated to C and
-    compiled, cached by the C's hash), a ``LinearController`` (its gain), an object with a
-    ``native()`` method returning one, else None (a Python callable: no C form)."""
-    from cosim.closed_loop import LinearController, OnnxController
-
-    if isinstance(controller, NativeController):
-        return controller
-    if isinstance(controller, LinearController):
-        return NativeController(n_x=controller.K.shape[1], n_u=controller.K.shape[0],
-                                gain=np.ascontiguousarray(controller.K, dtype=float))
-    if isinstance(controller, OnnxController):
-        cached = getattr(controller, "_native", None)
-        if cached is None:
-            cached = controller._native = _compile_onnx(controller.path)
-        return cached
-    make = getattr(controller, "native", None)
-    return make() if callable(make) else None
-
-
-def _compile_onnx(path: Path) -> NativeController:
+def compile_onnx_controller(path: Path) -> NativeController:
+    """The C form of the controller ONNX graph at ``path``: translated to C, compiled, cached by
+    the C's hash."""
     from cosim.export.network_c import generate_network_c
 
     network = generate_network_c(path, prefix="cosim_controller")

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from cosim.closed_loop import LinearController, OnnxController, close_sessions, run_closed_loop
-from cosim.native_loop import NativePlant, native_controller
+from cosim.closed_loop import (LinearController, OnnxController, close_sessions, native_controller,
+                               run_closed_loop)
+from cosim.native_loop import NativePlant
 from cosim.pipeline import CONTROLLER_ONNX
 from cosim.plants import resolve_fmu
 from cosim.scenario import Limiter, PlantConfig
@@ -31,17 +32,16 @@ def controller_onnx(tmp_path_factory):
     """A controller of the main scenario's shape (4-24-8-1 leaky ReLU, bound and origin shift
     inside) warm-started on the LQR as the pipeline does (so the loop is stable and rounding is not
     amplified), exported as the pipeline exports it."""
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
     from cosim.training.controller import Controller, fit_linear_gain
 
     torch.manual_seed(0)
     c = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[0.3, 20.0, 60.0, 1.5])
     fit_linear_gain(c, K_HD, [-0.3, -20.0, -60.0, -1.5], [0.3, 20.0, 60.0, 1.5], steps=300,
                     generator=torch.Generator().manual_seed(0))
-    sig = c.onnx_signature()
-    return export_onnx(c, tmp_path_factory.mktemp("onnx") / "controller.onnx",
-                       input_names=sig["input_names"], output_names=sig["output_names"],
-                       metadata=c.onnx_metadata(), **CONTROLLER_ONNX)
+    c.info = {"states": ["gamma", "p", "omega", "phi"], "inputs": ["u"], "ts": 0.01}
+    return export_controller(c, tmp_path_factory.mktemp("onnx") / "controller.onnx",
+                             **CONTROLLER_ONNX)
 
 
 def _assert_same(a, b):
@@ -85,16 +85,14 @@ def test_native_loop_with_parameter_variations(controller_onnx):
 def test_native_loop_tracking_reference(tmp_path):
     """A tracking graph takes [state, reference]; the bound-based activity rule (no activity
     output) gives the same flags as the reference loop."""
-    from cosim.export.network import export_onnx
+    from cosim.export.network import export_controller
     from cosim.training.controller import Controller
 
     torch.manual_seed(1)
     c = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], n_ref=1,
                    reference_scale=[1.0], hidden=(8,))
-    sig = c.onnx_signature()
-    path = export_onnx(c, tmp_path / "tracking.onnx", input_names=sig["input_names"],
-                       output_names=sig["output_names"], metadata=c.onnx_metadata(),
-                       **CONTROLLER_ONNX)
+    c.info = {"states": ["x"], "inputs": ["u"], "outputs": ["x"], "ts": 0.01}
+    path = export_controller(c, tmp_path / "tracking.onnx", **CONTROLLER_ONNX)
     fmu = resolve_fmu("SaturationLink")
     ctl = OnnxController(path)
     x0 = [[0.5], [-0.2], [0.9]]
