@@ -18,7 +18,7 @@ excitation recording, imitator, controller training through the frozen imitator,
 the onnxruntime closed loop against the FMU from the test case [0, 0, 50, 1] and from
 ``--n-random`` held-out random initial states. Prints every figure and the acceptance checks:
 
-- LQR: 2 % / 5 % settling and overshoot within 2 % of plants.md (1.58 s / 1.47 s / 138 %);
+- LQR: 2 % / 5 % settling and overshoot within 2 % of docs/plants.md (1.58 s / 1.47 s / 138 %);
 - network: 2 % settling <= 1.10 s and <= 0.71 x the LQR's; overshoot <= 15 % of phi0 and
   <= 1/10 of the LQR's;
 - random states: median per-state settling ratio network / LQR < 1, none unsettled;
@@ -196,7 +196,7 @@ def main() -> int:
     lqr_design = design_baseline(plant, sc.baseline, sc.validation, fmu)
     times["LQR design"] = time.perf_counter() - t0
     np.set_printoptions(precision=5, suppress=True)
-    print(f"LQR K = {lqr_design.K.ravel()}  (plants.md: [55.74, 0.4566, 0.8879, 6.524])")
+    print(f"LQR K = {lqr_design.K.ravel()}  (docs/plants.md: [55.74, 0.4566, 0.8879, 6.524])")
     lqr = LinearController(lqr_design.K, plant.input_min, plant.input_max)
 
     t0 = time.perf_counter()
@@ -271,9 +271,9 @@ def main() -> int:
     ok = True
     for key in ("2%", "5%"):
         v = lqr_m["settling_time"][key]
-        ok &= _check(f"LQR {key} settling vs plants.md", abs(v / PLANTS_MD_LQR[key] - 1) <= 0.02,
+        ok &= _check(f"LQR {key} settling vs docs/plants.md", abs(v / PLANTS_MD_LQR[key] - 1) <= 0.02,
                      f"{v:.3f} s vs {PLANTS_MD_LQR[key]} s")
-    ok &= _check("LQR overshoot vs plants.md",
+    ok &= _check("LQR overshoot vs docs/plants.md",
                  abs(lqr_m["overshoot"] / PLANTS_MD_LQR["overshoot"] - 1) <= 0.02,
                  f"{100 * lqr_m['overshoot']:.1f} % vs {100 * PLANTS_MD_LQR['overshoot']:.0f} %")
     sn, sl = net_m["settling_time"]["2%"], lqr_m["settling_time"]["2%"]

@@ -128,7 +128,7 @@ class ClosedLoopResult:
     errors: dict[int, str] = field(default_factory=dict)
 
     def metrics(self, bands: Sequence[float] = (0.02, 0.05)) -> list[dict]:
-        """plants.md metrics of every run (of y - r in tracking mode)."""
+        """docs/plants.md metrics of every run (of y - r in tracking mode)."""
         e = self.y[:, :, 0] - (0.0 if self.reference is None else self.reference[:, :1])
         return compute_metrics_batch(self.t, e, self.u, self.active, bands=tuple(bands),
                                      limiter_names=self.limiter_names)
