@@ -23,7 +23,8 @@ import torch
 from cosim.artifacts import write_atomic
 from cosim.errors import TrainingError
 
-__all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore_network"]
+__all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore_network",
+           "load_controller_network"]
 
 T = TypeVar("T")
 
@@ -91,4 +92,20 @@ def restore_network(path: str | Path, what: str, build: Callable[[], T],
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as err:
         raise TrainingError(f"{path}: the {what} checkpoint does not describe a network it can "
                             f"rebuild ({type(err).__name__}: {err})") from None
+    return model
+
+
+def load_controller_network(path: str | Path, fmt: str, what: str, cls: Callable[..., T],
+                            ckpt: dict | None = None) -> T:
+    """A controller of class ``cls`` rebuilt from the checkpoint at ``path`` of format ``fmt``
+    (its ``spec`` with the dtype by name, ``state_dict``, ``info``); ``ckpt`` when already read.
+    Raises ``TrainingError`` naming the file when it is missing, unreadable or of another kind."""
+    ckpt = read_checkpoint(path, fmt, what) if ckpt is None else ckpt
+
+    def build() -> T:
+        spec = dict(ckpt["spec"])
+        return cls(dtype=getattr(torch, spec.pop("dtype")), **spec)
+
+    model = restore_network(path, what, build, ckpt.get("state_dict", {}))
+    model.info = dict(ckpt.get("info", {}))
     return model

@@ -30,8 +30,7 @@ from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
-from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
-                                       save_checkpoint)
+from cosim.training.checkpoint import load_controller_network, read_training_state, save_checkpoint
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
                                    linearize_imitator, local_spectral_radius, rollout, rollout_loss)
 
@@ -253,16 +252,7 @@ def load_controller(path: str | Path) -> Controller:
     """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta.
     Raises ``TrainingError`` naming the file when it is missing, unreadable or not a
     controller's."""
-    path = Path(path)
-    ckpt = read_checkpoint(path, FORMAT, "controller")
-
-    def build() -> Controller:
-        spec = dict(ckpt["spec"])
-        return Controller(dtype=getattr(torch, spec.pop("dtype")), **spec)
-
-    model = restore_network(path, "controller", build, ckpt.get("state_dict", {}))
-    model.info = dict(ckpt.get("info", {}))
-    return model
+    return load_controller_network(path, FORMAT, "controller", Controller)
 
 
 def _imitator_dtype(imitator: nn.Module) -> torch.dtype:

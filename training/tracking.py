@@ -527,30 +527,22 @@ def train_tracking_controller(
 def load_tracking_controller(path: str | Path) -> TrackingController:
     """Rebuild a tracking controller from its checkpoint (``FORMAT``); ``TrainingError`` names
     the file when it is missing, unreadable or not a tracking controller's."""
-    from cosim.training.checkpoint import read_checkpoint, restore_network
+    from cosim.training.checkpoint import load_controller_network
 
-    ckpt = read_checkpoint(path, FORMAT, "tracking controller")
-
-    def build() -> TrackingController:
-        spec = dict(ckpt["spec"])
-        return TrackingController(dtype=getattr(torch, spec.pop("dtype")), **spec)
-
-    model = restore_network(path, "tracking controller", build, ckpt.get("state_dict", {}))
-    model.info = dict(ckpt.get("info", {}))
-    return model
+    return load_controller_network(path, FORMAT, "tracking controller", TrackingController)
 
 
 def load_any_controller(path: str | Path):
     """The controller at ``path``, a tracking one (``FORMAT``) or a regulating one
     (``cosim.training.controller.load_controller``), told apart by the checkpoint's format;
     ``TrainingError`` names the file when it is neither."""
-    from cosim.training.checkpoint import read_checkpoint
+    from cosim.training.checkpoint import load_controller_network, read_checkpoint
     from cosim.training.controller import FORMAT as REGULATION_FORMAT
-    from cosim.training.controller import load_controller
+    from cosim.training.controller import Controller
 
     try:
-        read_checkpoint(path, FORMAT, "tracking controller")
+        ckpt = read_checkpoint(path, FORMAT, "tracking controller")
     except TrainingError:
-        read_checkpoint(path, REGULATION_FORMAT, "controller")
-        return load_controller(path)
-    return load_tracking_controller(path)
+        return load_controller_network(path, REGULATION_FORMAT, "controller", Controller)
+    return load_controller_network(path, FORMAT, "tracking controller", TrackingController,
+                                   ckpt=ckpt)
