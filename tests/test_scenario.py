@@ -255,7 +255,7 @@ def test_a_misspelt_state_is_reported_at_plant_states_not_at_the_limiter():
     assert error_of(with_("plant.limiters.0.variable", "speed")).key == "plant.limiters[0].variable"
 
 
-# ---- physical ranges (cosim.scenario.RANGES) ---------------------------------------------------
+# ---- physical ranges (cosim.schema.RANGES) ---------------------------------------------------
 
 def _numeric_keys() -> list[str]:
     """Every numeric key of the schema, lists as ``key[]`` and tables of numbers as ``key.*``."""
@@ -297,7 +297,7 @@ _CROSS_FIELD = {
 
 
 def test_every_numeric_key_has_a_range_or_a_cross_field_check():
-    from cosim.scenario import RANGES
+    from cosim.schema import RANGES
 
     keys = set(_numeric_keys())
     assert keys - set(RANGES) - _CROSS_FIELD == set()
@@ -329,9 +329,9 @@ def _table_for(key: str, value):
     return with_(path, value)
 
 
-@pytest.mark.parametrize("key", sorted(__import__("cosim.scenario", fromlist=["RANGES"]).RANGES))
+@pytest.mark.parametrize("key", sorted(__import__("cosim.schema", fromlist=["RANGES"]).RANGES))
 def test_each_range_refuses_just_outside_and_accepts_just_inside(key):
-    from cosim.scenario import RANGES
+    from cosim.schema import RANGES
 
     bounds = RANGES[key]
     integer = all(isinstance(b, int) for b in bounds[:2] if b is not None)

@@ -1,0 +1,218 @@
+"""The scenario schema's rules: each numeric key's physical range, each string key's choices, and
+the conversion of a TOML table into the frozen dataclasses of ``cosim.scenario``.
+
+The dataclasses (fields, types, defaults, docs) are in ``cosim.scenario``; this module knows the
+rules that the annotations alone cannot state, keyed by the dotted key path (``plant.ts``,
+``baseline.q[]`` for each item of a list, ``sweep.spread_percent.*`` for each value of a table).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from typing import Any
+
+from cosim.errors import ScenarioError
+
+__all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text"]
+
+_INTERNAL = {"path", "hash"}
+CHOICES = {
+    "plant.interface": ("cs", "me"),
+    "plant.fmi_version": (2, 3),
+    "excitation.interface": ("", "cs", "me"),
+    "imitator.mode": ("state", "delay"),
+    "imitator.dtype": ("float32", "float64"),
+    "controller.mode": ("regulation", "tracking"),
+    "controller.activation": ("leaky_relu", "relu", "tanh"),
+    "controller.loss": ("itae", "iae", "mse"),
+    "controller.warm_start": ("lqr", "none"),
+    "baseline.linear_model": ("auto", "linearize", "identify", "given"),
+    "excitation.zero_mean": ("auto", "always", "never"),
+    "sweep.initial": ("random", "test_case"),
+    "export.fmi_version": (2, 3),
+}
+SIGNALS = ("sine", "meander", "centered_meander", "doublets")
+
+# The physical range of every numeric key: (low, high, low included, high included), None for no
+# bound; a list key ("x[]") bounds each item, a table key ("x.*") each value. Units as the schema
+# docstrings give them. Cross-field bounds (step_size <= ts, frequencies below the Nyquist limit
+# 1 / (2 ts), min below max, offsets inside the actuator limits) are in _check.
+RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
+    "seed": (0, 2**32 - 1, True, True),
+    "plant.ts": (0.0, 3600.0, False, True),
+    "plant.step_size": (0.0, None, True, False),
+    "excitation.frequencies[]": (0.0, None, False, False),
+    "excitation.amplitudes[]": (0.0, None, False, False),
+    "excitation.duration": (0.0, 1e6, False, True),
+    "excitation.runs_per_category": (1, 100_000, True, True),
+    "excitation.workers": (1, 1024, True, True),
+    "excitation.test_fraction": (0.0, 1.0, False, False),
+    "imitator.hidden[]": (1, 100_000, True, True),
+    "imitator.linear": (0, 100_000, True, True),
+    "imitator.epochs": (1, 10_000_000, True, True),
+    "imitator.batch_size": (1, None, True, False),
+    "imitator.learning_rate": (0.0, 10.0, False, True),
+    "imitator.target_loss": (0.0, None, True, False),
+    "imitator.patience": (1, None, True, False),
+    "imitator.search_steps": (0, 100, True, True),
+    "imitator.search_target": (0.0, 1.0, False, True),
+    "controller.hidden[]": (1, 100_000, True, True),
+    "controller.certificate_weight": (0.0, None, True, False),
+    "certificate.margin": (0.0, 1.0, False, False),
+    "certificate.grid": (2, None, True, False),
+    "certificate.bisections": (0, None, True, False),
+    "certificate.time_limit": (0.0, None, False, False),
+    "certificate.c_max_factor": (1.0, None, True, False),
+    "certificate.n_error": (2, None, True, False),
+    "certificate.safety": (1.0, None, True, False),
+    "certificate.n_boundary": (1, None, True, False),
+    "certificate.duration": (0.0, None, True, False),
+    "certificate.tolerance": (0.0, 1.0, False, False),
+    "controller.effort_weight": (0.0, None, True, False),
+    "controller.horizon": (0.0, 1e6, False, True),
+    "controller.n_train": (1, 10_000_000, True, True),
+    "controller.n_holdout": (1, 10_000_000, True, True),
+    "controller.epochs": (1, 10_000_000, True, True),
+    "controller.batch_size": (1, None, True, False),
+    "controller.learning_rate": (0.0, 10.0, False, True),
+    "controller.terminal_weight": (0.0, None, True, False),
+    "controller.grad_clip": (0.0, None, True, False),
+    "controller.model_spread": (0.0, 1.0, True, False),
+    "controller.soft_band": (0.0, None, True, False),
+    "controller.local_radius": (0.0, 1.0, True, False),
+    "baseline.q[]": (0.0, None, True, False),
+    "baseline.r[]": (0.0, None, False, False),
+    "baseline.state_max[]": (0.0, None, False, False),
+    "baseline.input_max[]": (0.0, None, False, False),
+    "validation.duration": (0.0, 1e6, False, True),
+    "validation.bands[]": (0.0, 1.0, False, False),
+    "validation.n_random": (0, 10_000_000, True, True),
+    "validation.reference.times[]": (0.0, 1e6, True, True),
+    "validation.reference.sine_amplitude": (0.0, None, True, False),
+    "validation.reference.sine_frequency": (0.0, 1e3, True, True),
+    "validation.reference.sine_start": (0.0, 1e6, True, True),
+    "validation.reference.duration": (0.0, 1e6, True, True),
+    "validation.reference.n_sequences": (0, 100_000, True, True),
+    "validation.reference.sequence_steps": (1, 1000, True, True),
+    "validation.reference.step_interval": (0.0, 1e6, False, True),
+    "validation.reference.step_min": (0.0, None, True, False),
+    "validation.reference.step_max": (0.0, None, True, False),
+    "sweep.n_variations": (1, 100_000_000, True, True),
+    "sweep.spread_percent.*": (0.0, 100.0, True, False),
+    "sweep.duration": (0.0, 1e6, True, True),
+    "sweep.workers": (1, 1024, True, True),
+    "sweep.chunk_size": (1, 1_000_000, True, True),
+    "sweep.retries": (0, 100, True, True),
+}
+def range_text(bounds: tuple) -> str:
+    low, high, low_in, high_in = bounds
+    left = ("[" if low_in else "(") + ("-inf" if low is None else f"{low:g}")
+    right = ("inf" if high is None else f"{high:g}") + ("]" if high_in else ")")
+    return f"{left}, {right}"
+
+
+def _in_range(value: float, bounds: tuple) -> bool:
+    low, high, low_in, high_in = bounds
+    if low is not None and (value < low or (value == low and not low_in)):
+        return False
+    return not (high is not None and (value > high or (value == high and not high_in)))
+
+
+def _check_range(path: str, value: Any) -> None:
+    """Raise ``ScenarioError`` when ``value`` at ``path`` (or an item of it) leaves RANGES."""
+    if isinstance(value, tuple):
+        bounds = RANGES.get(f"{path}[]")
+        items = [(f"{path}[{i}]", v) for i, v in enumerate(value)]
+    elif isinstance(value, dict):
+        bounds = RANGES.get(f"{path}.*")
+        items = [(f"{path}.{k}", v) for k, v in value.items()]
+    else:
+        bounds = RANGES.get(path)
+        items = [(path, value)]
+    if bounds is None:
+        return
+    for key, v in items:
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and not _in_range(v, bounds):
+            raise ScenarioError(f"{v!r} is outside its range {range_text(bounds)}", key)
+
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        return f"list of {_type_name(args[0])}"
+    if origin is dict:
+        return f"table of {_type_name(typing.get_args(tp)[1])}s"
+    if dataclasses.is_dataclass(tp):
+        return "table"
+    return {float: "number", int: "integer", str: "string", bool: "boolean"}.get(tp, str(tp))
+
+
+def _convert(value: Any, tp: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it in the dataclass's form."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError("unions are not used in the schema")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ScenarioError(f"expected a table, got {type(value).__name__}", key)
+        return build_table(tp, value, key)
+    if origin is tuple:
+        (item,) = typing.get_args(tp)[:1]
+        if not isinstance(value, list):
+            raise ScenarioError(f"expected a {_type_name(tp)}, got {type(value).__name__}", key)
+        return tuple(_convert(v, item, f"{key}[{i}]") for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"expected a table, got {type(value).__name__}", key)
+        return {str(k): _convert(v, typing.get_args(tp)[1], f"{key}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"expected true or false, got {value!r}", key)
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"expected an integer, got {value!r}", key)
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"expected a number, got {value!r}", key)
+        if not math.isfinite(value):
+            raise ScenarioError(f"expected a finite number, got {value!r}", key)
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"expected a string, got {value!r}", key)
+        return value
+    raise TypeError(f"unsupported schema type {tp!r}")
+
+
+def build_table(cls: type, table: dict, prefix: str) -> Any:
+    """An instance of the dataclass ``cls`` from ``table``: unknown keys, wrong types, values out of
+    range and choices not offered are ``ScenarioError``s naming the key path under ``prefix``."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _INTERNAL}
+    for key in table:
+        if key not in fields:
+            path = f"{prefix}.{key}" if prefix else key
+            near = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f"; did you mean '{near[0]}'?" if near else f"; valid keys: {', '.join(fields)}"
+            raise ScenarioError(f"unknown key '{key}'{hint}", path)
+    kwargs = {}
+    for name, f in fields.items():
+        path = f"{prefix}.{name}" if prefix else name
+        if name in table:
+            kwargs[name] = _convert(table[name], hints[name], path)
+            _check_range(path, kwargs[name])
+            choices = CHOICES.get(path)
+            if choices is not None and kwargs[name] not in choices:
+                raise ScenarioError(
+                    f"{kwargs[name]!r} is not one of {', '.join(map(repr, choices))}", path
+                )
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise ScenarioError(f"missing required key '{name}'", path)
+    return cls(**kwargs)
