@@ -283,6 +283,8 @@ def _cmd_sweep(args) -> int:
     else:
         run = _read_run(args, "export", "export-fmu")
         onnx = run.artifact("export", "controller.onnx")
+        if scenario.controller.robust:  # the robust controller and the nominal side by side
+            onnx = {"robust": onnx, "nominal": run.artifact("export", "nominal-controller.onnx")}
     gain = load_lqr_gain(scenario, resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version), run)
     cfg = scenario.sweep
     with make_executor(args.scheduler or cfg.scheduler, args.workers or cfg.workers,
@@ -290,7 +292,8 @@ def _cmd_sweep(args) -> int:
         result = run_sweep(scenario, onnx, gain, n_variations=args.variations, client=client,
                            progress=not args.no_progress, notify=_say)
     print(format_sweep(result.summary))
-    print(f"{result.runs_per_s:.1f} closed-loop runs/s; sweep: {result.json_path}")
+    print(f"{result.runs_per_s:.1f} closed-loop runs/s; sweep: {result.json_path}"
+          + (f", report: {result.report_path}" if result.report_path else ""))
     if result.lost_workers:
         kept = "all results kept" if not result.failures else "see the failed tasks below"
         print(f"cosim: {len(result.lost_workers)} Dask worker(s) lost during the sweep; chunks "

@@ -53,7 +53,8 @@ TENSORS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
 # keys every network carries (besides cosim.versions and cosim.check, added by the exporter)
 _REQUIRED = ("cosim.contract", "cosim.kind", "cosim.mode", "cosim.variables", "cosim.units",
              "cosim.ts", "cosim.structure", "cosim.metrics", "cosim.scenario_hash", "cosim.seed")
-_OPTIONAL = ("cosim.versions", "cosim.check", "cosim.adaptation", "cosim.certificate")
+_OPTIONAL = ("cosim.versions", "cosim.check", "cosim.adaptation", "cosim.certificate",
+             "cosim.robust")
 _COLUMN = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*)(?:\[k(?:-([1-9][0-9]*))?\])?$")
 
 
@@ -86,6 +87,7 @@ class NetworkContract:
     check: dict = field(default_factory=dict)
     adaptation: dict | None = None
     certificate: dict | None = None
+    robust: dict | None = None
 
     def width(self, tensor: str) -> int:
         return len(self.variables[tensor])
@@ -153,6 +155,9 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
     certificate = values.get("cosim.certificate")
     if certificate is not None:
         _check_certificate(certificate, values["cosim.variables"].get("state", []), where)
+    robust = values.get("cosim.robust")
+    if robust is not None:
+        _check_robust(robust, where)
     return NetworkContract(
         kind=kind, mode=mode, inputs=inputs, outputs=outputs,
         variables={t: tuple(variables[t]) for t in inputs + outputs},
@@ -160,7 +165,28 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
         structure=values["cosim.structure"], metrics=values["cosim.metrics"],
         scenario_hash=values["cosim.scenario_hash"], seed=seed,
         versions=values.get("cosim.versions") or {}, check=values.get("cosim.check") or {},
-        adaptation=adaptation, certificate=certificate)
+        adaptation=adaptation, certificate=certificate, robust=robust)
+
+
+def _check_robust(robust, where: str) -> None:
+    """``cosim.robust``: {"parameters": names, "nominal": name -> value, "variants": one row of
+    values per FMU variant trained through, "loss": "mean" or "quantile", "quantile": q or null}."""
+    if not isinstance(robust, dict) or set(robust) != {"parameters", "nominal", "variants", "loss",
+                                                       "quantile"}:
+        raise ExportError(f"{where}: cosim.robust must be an object with exactly parameters, "
+                          "nominal, variants, loss and quantile")
+    names = robust["parameters"]
+    if not (isinstance(names, list) and names and isinstance(robust["nominal"], dict)
+            and set(robust["nominal"]) == set(names)):
+        raise ExportError(f"{where}: cosim.robust.parameters must name the nominal's parameters")
+    rows = robust["variants"]
+    if not (isinstance(rows, list) and rows and all(isinstance(r, list) and len(r) == len(names)
+                                                    for r in rows)):
+        raise ExportError(f"{where}: cosim.robust.variants must be rows of {len(names)} values")
+    q = robust["quantile"]
+    if robust["loss"] not in ("mean", "quantile") or (robust["loss"] == "quantile") != (q is not None):
+        raise ExportError(f"{where}: cosim.robust.loss must be 'mean' (quantile null) or "
+                          f"'quantile' (with its quantile), got {robust['loss']!r}, {q!r}")
 
 
 def _check_certificate(cert, states, where: str) -> None:
@@ -185,14 +211,15 @@ def network_metadata(kind: str, mode: str, *, variables: Mapping[str, Sequence[s
                      units: Mapping[str, str], ts: float, structure: Mapping,
                      metrics: Mapping | None = None, scenario_hash: str = "",
                      seed: int | None = None, adaptation: Mapping | None = None,
-                     certificate: Mapping | None = None) -> dict:
+                     certificate: Mapping | None = None, robust: Mapping | None = None) -> dict:
     """The ``cosim.*`` metadata props of a network (values not yet JSON-encoded): the writer.
 
     ``variables``: graph tensor -> its column names (see ``parse_column``), one entry per tensor of
     ``TENSORS[kind][mode]``; ``units``: variable name -> unit (a delayed column takes its
     variable's unit; unknown is ""); ``ts`` (s); ``structure``: the network's shape (``layers``
     among it); ``metrics``: training figures; ``adaptation``: the parameter overrides of an
-    adapted network; ``certificate``: a controller's certified set (``_check_certificate``). Raises ``ExportError`` where the result would break the contract.
+    adapted network; ``certificate``: a controller's certified set (``_check_certificate``);
+    ``robust``: the spread a robust controller was trained over (``_check_robust``). Raises ``ExportError`` where the result would break the contract.
     """
     cols = {t: [str(c) for c in v] for t, v in variables.items()}
     unit_lists = {}
@@ -213,6 +240,8 @@ def network_metadata(kind: str, mode: str, *, variables: Mapping[str, Sequence[s
         values["cosim.adaptation"] = {str(k): float(v) for k, v in adaptation.items()}
     if certificate is not None:
         values["cosim.certificate"] = dict(certificate)
+    if robust is not None:
+        values["cosim.robust"] = dict(robust)
     # JSON round trip: what the reader will see (tuples become lists, numpy floats plain floats)
     values = json.loads(json.dumps(values, default=float))
     _check_values(values, f"{kind} metadata")

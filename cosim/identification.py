@@ -23,6 +23,7 @@ __all__ = [
     "identify_linear_model",
     "continuous_equivalent",
     "resolve_linear_model",
+    "identification_tables",
 ]
 
 
@@ -174,3 +175,20 @@ def resolve_linear_model(linear_model: str, interfaces) -> str:
             " or leave the key out (\"auto\")", "baseline.linear_model")
     return linear_model
 
+
+def identification_tables(lqr, plant) -> list[dict]:
+    """The report tables of an LQR design whose linear model was identified (``lqr`` a
+    ``cosim.baseline`` design with ``identification``): Ad, Bd, one-step NRMSE per state and the
+    eigenvalues of Ad; none for a linearized or given model."""
+    ident = lqr.identification
+    if ident is None:
+        return []
+    rows = [[f"Ad[{i}]", *row] for i, row in enumerate(lqr.ad.tolist())]
+    rows += [[f"Bd[:, {j}] ({name})", *lqr.bd[:, j].tolist()] for j, name in enumerate(plant.inputs)]
+    rows.append(["one-step NRMSE", *[ident["residual_nrmse"][n] for n in plant.states]])
+    eig = ", ".join(f"{re:.6g}{im:+.3g}j" if im else f"{re:.6g}" for re, im in ident["eigenvalues"])
+    return [{"title": f"Identified linear model x[k+1] = Ad x[k] + Bd u[k] at ts = {lqr.ts:g} s "
+                      f"({ident['n_pairs']} limiter-free steps of {ident['n_runs']} runs, "
+                      f"{ident['n_outliers']} outliers left out; "
+                      f"eigenvalues of Ad: {eig})",
+             "columns": ["", *plant.states], "rows": rows}]

@@ -196,11 +196,14 @@ def _controller_inputs(ctx: RunContext) -> dict:
     s = ctx.scenario
     return {**_plant_inputs(ctx), "controller": _section(ctx, "controller"),
             "baseline": _section(ctx, "baseline"), "validation": _section(ctx, "validation"),
-            "seed": s.seed, "imitator": ctx.outputs_hash("imitator")}
+            "seed": s.seed, "imitator": ctx.outputs_hash("imitator"),
+            **({"robust_spread": section_hash([s.sweep.spread_percent, s.sweep.range_min,
+                                               s.sweep.range_max])} if s.controller.robust else {})}
 
 
 def _controller_run(ctx: RunContext, d: Path) -> dict:
     from cosim.baseline import design_baseline
+    from cosim.identification import identification_tables
     from cosim.training.controller import train_controller
     from cosim.training.imitator import limit_threads, load_imitator
 
@@ -213,10 +216,18 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
     imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
     # One torch thread, as the imitator trains: with tiny networks a second thread that waits for
     # a busy core made this stage five times slower on the 2-core machine (4.4 s against 23 s).
+    # robust: the nominal controller in nominal/, the robust one trained on from it is the stage's
+    nominal = d / "nominal" if s.controller.robust else d
     with limit_threads(1):
         result = train_controller(imitator, s.plant, s.controller, s.validation, lqr_gain=lqr.K,
-                                  out_dir=d, seed=s.seed,
+                                  out_dir=nominal, seed=s.seed,
                                   meta={**_meta(ctx), "units": _units(ctx)}, progress=ctx.progress)
+    robust = {}
+    if s.controller.robust:
+        from cosim.training.robust import run_robust_stage
+
+        robust = run_robust_stage(s, ctx.model.path, ctx.artifact("imitator", "imitator.pt"),
+                                  nominal / "controller.pt", d, progress=ctx.progress)
     return {
         "lqr_gain": lqr.K.tolist(),
         "best_epoch": result.best_epoch,
@@ -229,8 +240,9 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
                              "model, limiters ignored)",
                     "columns": ["", *s.plant.states],
                     "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}]
-        + _identification_tables(lqr, s.plant),
-        "artifacts": {"controller checkpoint": Path(result.path).name, "LQR design": "lqr.json"},
+        + identification_tables(lqr, s.plant) + ([robust["table"]] if robust else []),
+        **({"robust": robust["robust"]} if robust else {}),
+        "artifacts": {"controller checkpoint": "controller.pt", "LQR design": "lqr.json"},
     }
 
 
@@ -279,21 +291,6 @@ def _tracking_controller_run(ctx: RunContext, d: Path, lqr) -> dict:
 
 
 _MODEL_WORDS = {"identify": "identified", "linearize": "linearized", "given": "given"}
-
-
-def _identification_tables(lqr, plant) -> list[dict]:
-    ident = lqr.identification
-    if ident is None:
-        return []
-    rows = [[f"Ad[{i}]", *row] for i, row in enumerate(lqr.ad.tolist())]
-    rows += [[f"Bd[:, {j}] ({name})", *lqr.bd[:, j].tolist()] for j, name in enumerate(plant.inputs)]
-    rows.append(["one-step NRMSE", *[ident["residual_nrmse"][n] for n in plant.states]])
-    eig = ", ".join(f"{re:.6g}{im:+.3g}j" if im else f"{re:.6g}" for re, im in ident["eigenvalues"])
-    return [{"title": f"Identified linear model x[k+1] = Ad x[k] + Bd u[k] at ts = {lqr.ts:g} s "
-                      f"({ident['n_pairs']} limiter-free steps of {ident['n_runs']} runs, "
-                      f"{ident['n_outliers']} outliers left out; "
-                      f"eigenvalues of Ad: {eig})",
-             "columns": ["", *plant.states], "rows": rows}]
 
 
 # certify -----------------------------------------------------------------------------------------
@@ -382,6 +379,10 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
         ranges = controller.input_ranges(factor=1.0)
     export_controller(controller, d / "controller.onnx", units=units, input_ranges=ranges,
                       seed=s.seed, certificate=_certificate(ctx), **CONTROLLER_ONNX)
+    if s.controller.robust:  # the nominal one too, for the sweep's side-by-side
+        export_controller(load_any_controller(ctx.artifact("controller", "nominal/controller.pt")),
+                          d / "nominal-controller.onnx", units=units, input_ranges=ranges,
+                          seed=s.seed, **CONTROLLER_ONNX)
     fmu_ranges = (low, high) if len(ranges) == 1 else tuple(
         np.concatenate([r[i] for r in ranges]) for i in (0, 1))
     fmu = export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",

@@ -154,6 +154,9 @@ class ControllerConfig:
     at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
     that weight times a surrogate of how far the closed-form certified set falls short of the
     state scales (training/certified_region.py; regulation only; 0: off), to enlarge the certificate.
+    ``robust``: then train on from it through imitators of ``robust_variants`` FMU variants of the
+    ``[sweep]`` spread for ``robust_epochs`` (0: epochs / 3), the loss over them their ``"mean"``
+    or ``"quantile"`` at ``robust_quantile`` (1: the worst) (``robust_loss``; training/robust.py).
     """
 
     mode: str = "regulation"
@@ -180,6 +183,11 @@ class ControllerConfig:
     soft_band: float = 0.0
     local_radius: float = 0.0
     certificate_weight: float = 0.0
+    robust: bool = False
+    robust_variants: int = 8
+    robust_loss: str = "mean"
+    robust_quantile: float = 0.9
+    robust_epochs: int = 0
 
 
 @dataclass(frozen=True)
@@ -383,12 +391,6 @@ def _check(s: Scenario) -> None:
         if sig not in SIGNALS:
             raise ScenarioError(f"unknown signal {sig!r}; one of {', '.join(SIGNALS)}",
                                 f"excitation.signals[{i}]")
-    if e.duration <= 0:
-        raise ScenarioError("must be positive", "excitation.duration")
-    if not 0 < e.test_fraction < 1:
-        raise ScenarioError("must lie strictly between 0 and 1", "excitation.test_fraction")
-    if e.workers < 1:
-        raise ScenarioError("must be at least 1", "excitation.workers")
     if any(f <= 0 for f in e.frequencies):
         raise ScenarioError("frequencies must be positive", "excitation.frequencies")
     for key, vec in (("controller.initial_min", s.controller.initial_min),
@@ -409,10 +411,6 @@ def _check(s: Scenario) -> None:
             raise ScenarioError(f"expected a {n_x} x {n_x} matrix", "baseline.a")
         if len(b.b) != n_x or any(len(row) != n_u for row in b.b):
             raise ScenarioError(f"expected a {n_x} x {n_u} matrix", "baseline.b")
-    if s.validation.duration <= 0:
-        raise ScenarioError("must be positive", "validation.duration")
-    if s.controller.horizon <= 0:
-        raise ScenarioError("must be positive", "controller.horizon")
     _check_meaning(s)
     _check_reference(s)
 
@@ -420,6 +418,9 @@ def _check(s: Scenario) -> None:
 def _check_reference(s: Scenario) -> None:
     """The tracking keys: a reference range, and a ``[validation.reference]`` that fits it."""
     ref, c = s.validation.reference, s.controller
+    if c.robust and (c.mode != "regulation" or not (s.sweep.spread_percent or s.sweep.range_min)):
+        raise ScenarioError("a robust controller is a regulation controller over the [sweep] "
+                            "spread: give sweep.spread_percent or ranges", "controller.robust")
     if c.mode == "tracking" and not c.reference_min < c.reference_max:
         raise ScenarioError("tracking needs reference_min < reference_max",
                             "controller.reference_max")

@@ -37,18 +37,21 @@ from cosim.errors import CosimError, ScenarioError
 from cosim.metrics import band_label
 from cosim.scenario import PlantConfig, Scenario
 from cosim.variations import nominal_parameters, run_variations, sample_variations
+from cosim.sweep_view import format_sweep, plot_sweep, plot_sweep_map, write_sweep_report
 
 __all__ = [
     "SweepResult",
     "run_sweep",
     "summarize_sweep",
     "plot_sweep",
+    "plot_sweep_map",
+    "write_sweep_report",
     "format_sweep",
     "load_lqr_gain",
 ]
 
 FORMAT = "cosim.sweep/1"
-_LABELS = ("network", "lqr")
+_WORST = 20  # variations listed (and marked in the map) as the network's worst
 # ---------------------------------------------------------------------------------------------
 # Tasks (top level and picklable: they run on the workers)
 
@@ -89,14 +92,15 @@ def _network(spec) -> Callable:
     return _NETWORKS[spec.sha256]
 
 
-def _run_chunk(setup: _Setup, fmu: ShippedFile, network, chunk: _Chunk) -> dict:
-    """One task: the network and the LQR on every variation of ``chunk``."""
+def _run_chunk(setup: _Setup, fmu: ShippedFile, networks: dict, chunk: _Chunk) -> dict:
+    """One task: each network (label -> spec) and then the LQR on every variation of ``chunk``."""
     from cosim.closed_loop import LinearController
 
     path = str(fmu.materialize())
     lqr = LinearController(setup.lqr_gain, setup.plant.input_min, setup.plant.input_max)
     result: dict = {"index": chunk.index, "rows": list(chunk.rows), "errors": {}}
-    for label, ctl in (("network", _network(network)), ("lqr", lqr)):
+    controllers = [(label, _network(spec)) for label, spec in networks.items()] + [("lqr", lqr)]
+    for label, ctl in controllers:
         metrics, errors = run_variations(path, setup.plant, ctl, chunk.x0, chunk.params,
                                          setup.parameter_names, setup.duration, bands=setup.bands,
                                          engine=setup.engine)
@@ -112,8 +116,8 @@ def _run_chunk(setup: _Setup, fmu: ShippedFile, network, chunk: _Chunk) -> dict:
 @dataclass
 class SweepResult:
     """A robustness sweep: variation i started from ``x0[i]`` (n, n_x) with parameters
-    ``parameters[i]`` (n, n_p, named ``parameter_names``). ``metrics[label][i]`` (label
-    ``"network"`` or ``"lqr"``) is the run's ``compute_metrics`` dict, or None when its task failed
+    ``parameters[i]`` (n, n_p, named ``parameter_names``). ``metrics[label][i]`` (label a
+    network's, ``"network"`` by default, or ``"lqr"``, the last) is the run's ``compute_metrics`` dict, or None when its task failed
     for good (``failures``: chunk index, rows, attempts, error) or its FMU failed (``errors``: row
     -> message). ``summary`` as written to ``json_path``; ``wall_s`` the time the runs took and
     ``runs_per_s`` closed-loop runs (two per variation) per second of it."""
@@ -131,8 +135,26 @@ class SweepResult:
     runs_per_s: float
     json_path: Path | None = None
     plot_path: Path | None = None
+    map_path: Path | None = None
+    report_path: Path | None = None
     lost_workers: list[dict] = dataclasses.field(default_factory=list)
     retried_chunks: list[int] = dataclasses.field(default_factory=list)
+
+    @property
+    def networks(self) -> tuple[str, ...]:
+        """The networks' labels, in the order given (every label but ``"lqr"``)."""
+        return tuple(label for label in self.metrics if label != "lqr")
+
+    def ratio(self, label: str, band: float) -> np.ndarray:
+        """(n,) settling time of network ``label`` over the LQR's in ``band``: inf where the
+        network did not settle and the LQR did, 0 where only the LQR did not, nan where either
+        did not run (or neither settled)."""
+        sn, sl = self.settling(label, band), self.settling("lqr", band)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = sn / np.where(sl > 0, sl, np.nan)
+        r[np.isinf(sn) & np.isfinite(sl)] = math.inf
+        r[np.isfinite(sn) & np.isinf(sl)] = 0.0
+        return r
 
     def settling(self, label: str, band: float) -> np.ndarray:
         """(n,) settling times (s) of ``label`` in ``band``: inf unsettled, nan where it did not run."""
@@ -160,95 +182,63 @@ def _distribution(a: np.ndarray) -> dict:
             "share_unsettled": float(np.mean(~np.isfinite(a))) if a.size else math.nan}
 
 
+def _comparison(result: SweepResult, label: str, band: float) -> dict:
+    sn, sl = result.settling(label, band), result.settling("lqr", band)
+    both = ~np.isnan(sn) & ~np.isnan(sl)
+    sn, sl = sn[both], sl[both]
+    finite = np.isfinite(sn) & np.isfinite(sl) & (sl > 0)
+    return {"n": int(both.sum()),
+            "share_network_faster": float(np.mean(sn < sl)) if both.any() else math.nan,
+            "share_network_slower": float(np.mean(sn > sl)) if both.any() else math.nan,
+            "median_ratio": float(np.median(sn[finite] / sl[finite])) if finite.any() else math.nan}
+
+
+def _losses(result: SweepResult, label: str, band: float, n_bins: int = 5) -> dict:
+    """Where network ``label`` loses to the LQR in ``band``: its ``_WORST`` variations by
+    settling ratio (row, parameters, ratio; inf: only the network unsettled) and, per parameter,
+    the share of variations where it is slower in each of ``n_bins`` equal parts of the
+    parameter's interval (``edges``), the worst part named."""
+    ratio = result.ratio(label, band)
+    ok = ~np.isnan(ratio)
+    order = [int(i) for i in np.argsort(np.where(ok, ratio, -1.0))[::-1][:_WORST] if ok[i]]
+    worst = [{"row": i, "ratio": float(ratio[i]),
+              "parameters": dict(zip(result.parameter_names, result.parameters[i].tolist()))}
+             for i in order]
+    by_parameter = {}
+    for j, name in enumerate(result.parameter_names):
+        v = result.parameters[:, j]
+        edges = np.linspace(v.min(), v.max(), n_bins + 1) if v.size else np.zeros(n_bins + 1)
+        part = np.clip(np.searchsorted(edges, v, side="right") - 1, 0, n_bins - 1)
+        shares = [float(np.mean(ratio[ok & (part == k)] > 1.0)) if np.any(ok & (part == k))
+                  else math.nan for k in range(n_bins)]
+        k = int(np.nanargmax(shares)) if not np.all(np.isnan(shares)) else 0
+        by_parameter[name] = {"edges": edges.tolist(), "share_slower": shares,
+                              "worst_part": [float(edges[k]), float(edges[k + 1])],
+                              "worst_share_slower": shares[k]}
+    return {"worst": worst, "by_parameter": by_parameter}
+
+
 def summarize_sweep(result: SweepResult) -> dict:
-    """Distributions per controller: settling per band, overshoot, IAE, ITAE (median, 95th
-    percentile, worst, share unsettled; quantiles are sample values, so an infinite settling time
-    counts as the slowest) and, per band, the share of variations where the network settles
-    faster than the LQR (an unsettled LQR run counts as slower than any settled one)."""
+    """Distributions per controller (each network and the LQR): settling per band, overshoot,
+    IAE, ITAE (median, 95th percentile, worst, share unsettled; quantiles are sample values, so
+    an infinite settling time counts as the slowest); per network and band, the share of
+    variations where it settles faster than the LQR (an unsettled LQR run counts as slower than
+    any settled one) in ``comparisons[label]`` (the first network's also as ``comparison``),
+    and where it loses (``losses[label][band]``, ``_losses``)."""
     out: dict = {"n_variations": int(result.x0.shape[0]), "failed_tasks": len(result.failures),
-                 "failed_runs": len(result.errors)}
-    for label in _LABELS:
+                 "failed_runs": len(result.errors), "networks": list(result.networks)}
+    for label in result.metrics:
         entry = {band_label(b): _distribution(result.settling(label, b)) for b in result.bands}
         for name in ("overshoot", "iae", "itae", "max_abs_u"):
             d = _distribution(result.values(label, name))
             entry[name] = {k: d[k] for k in ("n", "median", "p95", "worst")}
         out[label] = entry
-    comparison = {}
-    for b in result.bands:
-        sn, sl = result.settling("network", b), result.settling("lqr", b)
-        both = ~np.isnan(sn) & ~np.isnan(sl)
-        sn, sl = sn[both], sl[both]
-        finite = np.isfinite(sn) & np.isfinite(sl) & (sl > 0)
-        comparison[band_label(b)] = {
-            "n": int(both.sum()),
-            "share_network_faster": float(np.mean(sn < sl)) if both.any() else math.nan,
-            "share_network_slower": float(np.mean(sn > sl)) if both.any() else math.nan,
-            "median_ratio": float(np.median(sn[finite] / sl[finite])) if finite.any() else math.nan,
-        }
-    out["comparison"] = comparison
+    out["comparisons"] = {label: {band_label(b): _comparison(result, label, b) for b in result.bands}
+                          for label in result.networks}
+    out["comparison"] = out["comparisons"][result.networks[0]]
+    out["losses"] = {label: {band_label(b): _losses(result, label, b) for b in result.bands}
+                     for label in result.networks}
     return out
-
-
-def plot_sweep(result: SweepResult, path: str | os.PathLike) -> Path:
-    """Histograms and CDFs of the settling times, network vs LQR, and the overshoot histogram;
-    a PNG (matplotlib Agg) written atomically."""
-    from matplotlib.figure import Figure
-
-    path = Path(path)
-    fig = Figure(figsize=(10, 7), layout="tight")
-    axes = fig.subplots(2, 2)
-    band = result.bands[0]
-    colors = {"network": "C0", "lqr": "C1"}
-    finite_all = np.concatenate([s[np.isfinite(s)] for s in
-                                 (result.settling(lb, band) for lb in _LABELS)] or [np.zeros(0)])
-    bins = np.linspace(0.0, finite_all.max() if finite_all.size else 1.0, 41)
-    # overshoot is relative to |y0|: a variation starting next to zero can have an enormous one,
-    # so the axis stops at the 99th percentile
-    o_all = 100.0 * np.concatenate([result.values(lb, "overshoot") for lb in _LABELS])
-    o_all = o_all[np.isfinite(o_all)]
-    o_top = float(np.quantile(o_all, 0.99)) if o_all.size and np.quantile(o_all, 0.99) > 0 else 1.0
-    for label in _LABELS:
-        s = result.settling(label, band)
-        s = s[~np.isnan(s)]
-        unsettled = np.mean(~np.isfinite(s)) if s.size else 0.0
-        axes[0, 0].hist(s[np.isfinite(s)], bins=bins, alpha=0.55, color=colors[label],
-                        label=f"{label} ({100 * unsettled:.1f} % unsettled)")
-        for b, style in zip(result.bands, ("-", "--", ":")):
-            sb = np.sort(result.settling(label, b))
-            sb = sb[~np.isnan(sb)]
-            if sb.size:
-                cdf = np.arange(1, sb.size + 1) / sb.size
-                keep = np.isfinite(sb)
-                axes[0, 1].step(sb[keep], cdf[keep], where="post", ls=style, color=colors[label],
-                                label=f"{label}, {band_label(b)}")
-        o = 100.0 * result.values(label, "overshoot")
-        o = o[np.isfinite(o)]
-        beyond = int(np.sum(o > o_top))
-        axes[1, 0].hist(np.minimum(o, o_top), bins=40, range=(0.0, o_top), alpha=0.55,
-                        color=colors[label],
-                        label=f"{label} ({beyond} beyond, in the last bin)" if beyond else label)
-    axes[0, 0].set_xlabel(f"settling time {band_label(band)} (s)")
-    axes[0, 0].set_ylabel("variations")
-    axes[0, 0].legend()
-    axes[0, 1].set_xlabel("settling time (s)")
-    axes[0, 1].set_ylabel("share settled")
-    axes[0, 1].set_ylim(0.0, 1.02)
-    axes[0, 1].legend(fontsize="small")
-    axes[1, 0].set_xlabel("overshoot (% of the initial deviation)")
-    axes[1, 0].set_ylabel("variations")
-    axes[1, 0].legend()
-    sn, sl = result.settling("network", band), result.settling("lqr", band)
-    ok = np.isfinite(sn) & np.isfinite(sl)
-    axes[1, 1].scatter(sl[ok], sn[ok], s=4, alpha=0.5)
-    if ok.any():
-        top = float(max(sl[ok].max(), sn[ok].max()))
-        axes[1, 1].plot([0, top], [0, top], "k", lw=0.7)
-    axes[1, 1].set_xlabel(f"LQR settling {band_label(band)} (s)")
-    axes[1, 1].set_ylabel(f"network settling {band_label(band)} (s)")
-    fig.suptitle(f"{result.x0.shape[0]} variations of {', '.join(result.parameter_names) or 'the initial state'}")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    return path
 
 
 def _initial_box(scenario: Scenario, initial: str) -> tuple[np.ndarray, np.ndarray]:
@@ -267,9 +257,135 @@ def _initial_box(scenario: Scenario, initial: str) -> tuple[np.ndarray, np.ndarr
     return np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """A sweep's resolved settings and its variations: x0 (n, n_x), params (n, n_p)."""
+
+    n: int
+    spread: dict
+    ranges: dict
+    seed: int
+    initial: str
+    duration: float
+    chunk_size: int
+    retries: int
+    nominal: dict
+    x_low: np.ndarray
+    x_high: np.ndarray
+    x0: np.ndarray
+    params: np.ndarray
+    names: tuple[str, ...]
+
+
+def _plan_sweep(scenario: Scenario, model, *, n_variations, spread_percent, ranges, seed, initial,
+                duration, chunk_size, retries) -> _Plan:
+    """The keywords of ``run_sweep`` resolved against the scenario's ``[sweep]`` and checked,
+    and the variations drawn."""
+    cfg, plant = scenario.sweep, scenario.plant
+    if scenario.controller.mode != "regulation":
+        raise ScenarioError("sweeps run regulation controllers only", "controller.mode")
+    n = int(cfg.n_variations if n_variations is None else n_variations)
+    if n < 1:
+        raise ScenarioError(f"need at least one variation, got {n}", "sweep.n_variations")
+    spread = dict(cfg.spread_percent if spread_percent is None else spread_percent)
+    if ranges is None:
+        missing = sorted(set(cfg.range_min) ^ set(cfg.range_max))
+        if missing:
+            raise ScenarioError(f"{missing[0]!r} needs both range_min and range_max", "sweep.range_min")
+        ranges = {k: (cfg.range_min[k], cfg.range_max[k]) for k in cfg.range_min}
+    chunk_size = int(chunk_size or cfg.chunk_size)
+    retries = int(cfg.retries if retries is None else retries)
+    if chunk_size < 1 or retries < 0:
+        raise ScenarioError("chunk_size must be >= 1 and retries >= 0", "sweep.chunk_size")
+    seed = int(scenario.seed if seed is None else seed)
+    nominal = nominal_parameters(model, plant, [*spread, *ranges])
+    initial = initial or cfg.initial
+    x_low, x_high = _initial_box(scenario, initial)
+    if x_low.size != len(plant.states):
+        raise ScenarioError(f"initial states have {x_low.size} values, the plant "
+                            f"{len(plant.states)} states", "validation.initial_state")
+    x0, params, names = sample_variations(n, seed, x_low=x_low, x_high=x_high, nominal=nominal,
+                                          spread_percent=spread, ranges=ranges)
+    return _Plan(n=n, spread=spread, ranges=dict(ranges), seed=seed, initial=initial,
+                 duration=float(duration or cfg.duration or scenario.validation.duration),
+                 chunk_size=chunk_size, retries=retries, nominal=nominal, x_low=x_low,
+                 x_high=x_high, x0=x0, params=params, names=names)
+
+
+def _network_specs(controllers) -> dict:
+    """label -> what a task runs: a callable as it is, an ONNX file as shipped bytes."""
+    if not isinstance(controllers, Mapping):
+        controllers = {"network": controllers}
+    if not controllers or "lqr" in controllers:
+        raise ScenarioError("the sweep's networks need labels other than 'lqr'", "sweep")
+    return {str(k): v if callable(v) else ShippedFile.read(v) for k, v in controllers.items()}
+
+
+def _collect(results, failed, chunks, labels, n) -> tuple[dict, dict, list]:
+    """The tasks' results in variation order: metrics per label (None where missing), FMU
+    errors by row, failed tasks."""
+    failures = [{"chunk": f["task"], "rows": list(chunks[f["task"]].rows),
+                 "attempts": f["attempts"], "error": f["error"]} for f in failed]
+    metrics: dict[str, list] = {label: [None] * n for label in labels}
+    errors: dict[int, str] = {}
+    for res in (r for r in results if r is not None):
+        for label in labels:
+            for row, m in zip(res["rows"], res[label]):
+                metrics[label][row] = m
+        errors.update({int(k): v for k, v in res["errors"].items()})
+    return metrics, errors, failures
+
+
+def _sweep_document(scenario, plan: _Plan, model, specs, controllers, gain, result, report) -> dict:
+    """``sweep.json``: settings, summary, failures and every variation's inputs and metrics."""
+    def name(v):
+        return Path(v).name if not callable(v) else type(v).__name__
+
+    items = controllers.items() if isinstance(controllers, Mapping) else [("network", controllers)]
+    labels = list(result.metrics)
+    return {"format": FORMAT, "scenario": scenario.name, "scenario_hash": scenario.hash,
+            "seed": plan.seed, "versions": collect_versions("dask", "distributed"),
+            "fmu_sha256": model.sha256, "networks": {k: name(v) for k, v in items},
+            "network_sha256": {k: v.sha256 if isinstance(v, ShippedFile) else None
+                               for k, v in specs.items()},
+            "lqr_gain": gain.tolist(), "duration": plan.duration, "ts": scenario.plant.ts,
+            "bands": list(result.bands), "initial": plan.initial,
+            "initial_low": plan.x_low.tolist(), "initial_high": plan.x_high.tolist(),
+            "spread_percent": plan.spread, "ranges": {k: list(v) for k, v in plan.ranges.items()},
+            "nominal": plan.nominal, "chunk_size": plan.chunk_size, "retries": plan.retries,
+            "wall_s": result.wall_s, "runs_per_s": result.runs_per_s, "summary": result.summary,
+            "failures": result.failures, "errors": result.errors,
+            "lost_workers": result.lost_workers, "retried_chunks": result.retried_chunks,
+            "cluster_lost": report.get("cluster_lost"),
+            "state_names": list(scenario.plant.states), "parameter_names": list(plan.names),
+            "variations": [{"x0": plan.x0[i].tolist(), "parameters": plan.params[i].tolist(),
+                            **{lb: result.metrics[lb][i] for lb in labels}}
+                           for i in range(plan.n)]}
+
+
+def _write_sweep(result: SweepResult, doc: dict, out: Path, plot: bool) -> None:
+    """``sweep.json``, ``sweep.npz`` and, with ``plot``, the figures and ``sweep.html``."""
+    result.json_path = out / "sweep.json"
+    write_json(result.json_path, jsonable(doc), indent=1, sort_keys=True)
+    arrays = {"x0": result.x0, "parameters": result.parameters}
+    for label in result.metrics:
+        for b in result.bands:
+            arrays[f"{label}_settling_{band_label(b).rstrip('%')}"] = result.settling(label, b)
+        arrays[f"{label}_overshoot"] = result.values(label, "overshoot")
+    write_npz(out / "sweep.npz", arrays, compress=True)
+    if plot:
+        result.plot_path = plot_sweep(result, out / "sweep.png")
+        figures = [(result.plot_path, "Settling and overshoot distributions")]
+        if result.parameter_names:
+            result.map_path = plot_sweep_map(result, out / "sweep_map.png")
+            figures.append((result.map_path, "Where the network loses: settling ratio "
+                                             "network / LQR over the parameter space"))
+        result.report_path = write_sweep_report(result, out / "sweep.html", figures)
+
+
 def run_sweep(
     scenario: Scenario,
-    controller_onnx: str | os.PathLike | Callable,
+    controller_onnx,
     lqr_gain,
     *,
     n_variations: int | None = None,
@@ -289,10 +405,12 @@ def run_sweep(
     lost_after: float = 20.0,
     engine: str = "auto",
 ) -> SweepResult:
-    """Run the network and the LQR on ``n_variations`` variations of the scenario's plant.
+    """Run the network(s) and the LQR on ``n_variations`` variations of the scenario's plant.
 
-    ``controller_onnx``: the controller's ONNX file (input ``state``, output ``u``), or any
-    picklable controller callable ``(batch, n_x) -> (batch, n_u)``. ``lqr_gain`` K (n_u, n_x):
+    ``controller_onnx``: the controller's ONNX file (input ``state``, output ``u``) or any
+    picklable controller callable ``(batch, n_x) -> (batch, n_u)``, labelled ``"network"``; or a
+    mapping label -> either (``{"robust": ..., "nominal": ...}``: side by side, each compared
+    with the LQR). ``lqr_gain`` K (n_u, n_x):
     u = clip(-K x). Unset keywords take the scenario's ``[sweep]`` section (``ranges`` its
     ``range_min``/``range_max``; ``seed`` the scenario's). Tasks of ``chunk_size`` variations go to
     ``client`` (a ``distributed.Client``, retried by Dask) or ``executor`` (any
@@ -300,7 +418,8 @@ def run_sweep(
 
     Writes ``sweep.json`` (summary, failures, per-variation inputs and metrics, infinities as
     null, scenario hash, versions and seed), ``sweep.npz`` (x0, parameters, settling times) and,
-    with ``plot``, ``sweep.png`` into ``out_dir`` (default ``<run_dir>/sweep``). Only regulation.
+    with ``plot``, ``sweep.png``, ``sweep_map.png`` (``plot_sweep_map``) and ``sweep.html``
+    showing them into ``out_dir`` (default ``<run_dir>/sweep``). Only regulation.
     Lost workers and the chunks run again go to ``notify`` (one line each) and into
     ``sweep.json``; with no worker left for ``lost_after`` s the finished chunks are written and
     ``CosimError`` (one line) is raised.
@@ -310,103 +429,45 @@ def run_sweep(
     from cosim.fmu import read_model
     from cosim.plants import resolve_fmu
 
-    cfg = scenario.sweep
     plant = scenario.plant
-    if scenario.controller.mode != "regulation":
-        raise ScenarioError("sweeps run regulation controllers only", "controller.mode")
-    n = int(cfg.n_variations if n_variations is None else n_variations)
-    if n < 1:
-        raise ScenarioError(f"need at least one variation, got {n}", "sweep.n_variations")
-    spread = dict(cfg.spread_percent if spread_percent is None else spread_percent)
-    if ranges is None:
-        missing = sorted(set(cfg.range_min) ^ set(cfg.range_max))
-        if missing:
-            raise ScenarioError(f"{missing[0]!r} needs both range_min and range_max", "sweep.range_min")
-        ranges = {k: (cfg.range_min[k], cfg.range_max[k]) for k in cfg.range_min}
-    seed = int(scenario.seed if seed is None else seed)
-    duration = float(duration or cfg.duration or scenario.validation.duration)
-    chunk_size = int(chunk_size or cfg.chunk_size)
-    retries = int(cfg.retries if retries is None else retries)
-    if chunk_size < 1 or retries < 0:
-        raise ScenarioError("chunk_size must be >= 1 and retries >= 0", "sweep.chunk_size")
-
     fmu_path = resolve_fmu(plant.fmu, plant.fmi_version)
     model = read_model(fmu_path)
-    nominal = nominal_parameters(model, plant, [*spread, *ranges])
-    x_low, x_high = _initial_box(scenario, initial or cfg.initial)
-    if x_low.size != len(plant.states):
-        raise ScenarioError(f"initial states have {x_low.size} values, the plant "
-                            f"{len(plant.states)} states", "validation.initial_state")
-    x0, params, names = sample_variations(n, seed, x_low=x_low, x_high=x_high, nominal=nominal,
-                                          spread_percent=spread, ranges=ranges)
+    plan = _plan_sweep(scenario, model, n_variations=n_variations, spread_percent=spread_percent,
+                       ranges=ranges, seed=seed, initial=initial, duration=duration,
+                       chunk_size=chunk_size, retries=retries)
     gain = np.atleast_2d(np.asarray(lqr_gain, dtype=float))
     if gain.shape != (len(plant.inputs), len(plant.states)):
         raise ScenarioError(f"the LQR gain is {gain.shape}, expected "
                             f"({len(plant.inputs)}, {len(plant.states)})", "baseline")
-    setup = _Setup(plant=dataclasses.replace(plant, fmu=str(fmu_path)), parameter_names=names,
-                   lqr_gain=gain, duration=duration, bands=tuple(scenario.validation.bands),
+    specs = _network_specs(controller_onnx)
+    labels = (*specs, "lqr")
+    setup = _Setup(plant=dataclasses.replace(plant, fmu=str(fmu_path)), parameter_names=plan.names,
+                   lqr_gain=gain, duration=plan.duration, bands=tuple(scenario.validation.bands),
                    engine=engine)
-    network = controller_onnx if callable(controller_onnx) else ShippedFile.read(controller_onnx)
-    chunks = [_Chunk(index=i, rows=tuple(range(a, min(n, a + chunk_size))),
-                     x0=x0[a:a + chunk_size], params=params[a:a + chunk_size])
-              for i, a in enumerate(range(0, n, chunk_size))]
+    n, size = plan.n, plan.chunk_size
+    chunks = [_Chunk(index=i, rows=tuple(range(a, min(n, a + size))), x0=plan.x0[a:a + size],
+                     params=plan.params[a:a + size]) for i, a in enumerate(range(0, n, size))]
 
     t0 = time.perf_counter()
     report: dict = {}
-    results, failed = run_tasks(_run_chunk, chunks,
-                                shared=(setup, ShippedFile.read(fmu_path), network),
-                                client=client, executor=executor, retries=retries,
+    results, failed = run_tasks(_run_chunk, chunks, shared=(setup, ShippedFile.read(fmu_path), specs),
+                                client=client, executor=executor, retries=plan.retries,
                                 weights=[len(c.rows) for c in chunks], progress=progress,
                                 desc="sweep", unit="variation", report=report, notify=notify,
                                 lost_after=lost_after)
     wall = time.perf_counter() - t0
-    failures = [{"chunk": f["task"], "rows": list(chunks[f["task"]].rows),
-                 "attempts": f["attempts"], "error": f["error"]} for f in failed]
-    metrics: dict[str, list] = {label: [None] * n for label in _LABELS}
-    errors: dict[int, str] = {}
-    for res in (r for r in results if r is not None):
-        for label in _LABELS:
-            for row, m in zip(res["rows"], res[label]):
-                metrics[label][row] = m
-        errors.update({int(k): v for k, v in res["errors"].items()})
-    n_runs = sum(m is not None for label in _LABELS for m in metrics[label])
-    result = SweepResult(x0=x0, parameters=params, parameter_names=names,
+    metrics, errors, failures = _collect(results, failed, chunks, labels, n)
+    n_runs = sum(m is not None for label in labels for m in metrics[label])
+    result = SweepResult(x0=plan.x0, parameters=plan.params, parameter_names=plan.names,
                          state_names=tuple(plant.states), bands=setup.bands, metrics=metrics,
-                         failures=failures, errors=errors,
-                         summary={}, wall_s=wall, runs_per_s=n_runs / wall if wall > 0 else math.nan,
+                         failures=failures, errors=errors, summary={}, wall_s=wall,
+                         runs_per_s=n_runs / wall if wall > 0 else math.nan,
                          lost_workers=report.get("lost_workers", []),
                          retried_chunks=report.get("retried", []))
     result.summary = summarize_sweep(result)
-
     out = Path(out_dir) if out_dir is not None else scenario.run_dir / "sweep"
-    doc = {"format": FORMAT, "scenario": scenario.name, "scenario_hash": scenario.hash,
-           "seed": seed, "versions": collect_versions("dask", "distributed"), "fmu_sha256": model.sha256,
-           "network": (Path(controller_onnx).name if not callable(controller_onnx)
-                       else type(controller_onnx).__name__),
-           "network_sha256": network.sha256 if isinstance(network, ShippedFile) else None,
-           "lqr_gain": gain.tolist(), "duration": duration, "ts": plant.ts,
-           "bands": list(setup.bands), "initial": initial or cfg.initial,
-           "initial_low": x_low.tolist(), "initial_high": x_high.tolist(),
-           "spread_percent": spread, "ranges": {k: list(v) for k, v in ranges.items()},
-           "nominal": nominal, "chunk_size": chunk_size, "retries": retries,
-           "wall_s": wall, "runs_per_s": result.runs_per_s, "summary": result.summary,
-           "failures": result.failures, "errors": errors,
-           "lost_workers": result.lost_workers, "retried_chunks": result.retried_chunks,
-           "cluster_lost": report.get("cluster_lost"),
-           "state_names": list(plant.states), "parameter_names": list(names),
-           "variations": [{"x0": x0[i].tolist(), "parameters": params[i].tolist(),
-                           "network": metrics["network"][i], "lqr": metrics["lqr"][i]}
-                          for i in range(n)]}
-    result.json_path = out / "sweep.json"
-    write_json(result.json_path, jsonable(doc), indent=1, sort_keys=True)
-    arrays = {"x0": x0, "parameters": params}
-    for label in _LABELS:
-        for b in setup.bands:
-            arrays[f"{label}_settling_{band_label(b).rstrip('%')}"] = result.settling(label, b)
-        arrays[f"{label}_overshoot"] = result.values(label, "overshoot")
-    write_npz(out / "sweep.npz", arrays, compress=True)
-    if plot:
-        result.plot_path = plot_sweep(result, out / "sweep.png")
+    doc = _sweep_document(scenario, plan, model, specs, controller_onnx, gain, result, report)
+    _write_sweep(result, doc, out, plot)
     if report.get("cluster_lost"):
         done = sum(r is not None for r in results)
         raise CosimError(f"sweep stopped, {report['cluster_lost']}: the {done} of {len(chunks)} "
@@ -416,26 +477,6 @@ def run_sweep(
 
 # ---------------------------------------------------------------------------------------------
 # Command line (registered by cosim.cli through ``add_cli_commands``)
-
-
-def format_sweep(summary: dict) -> str:
-    """The summary of a sweep as a text table: settling per band (median, 95th percentile, worst
-    settled, share unsettled) of the network and the LQR, and the share where the network is faster."""
-    def fmt(v: float) -> str:
-        return "inf" if v == math.inf else ("-" if v is None or math.isnan(v) else f"{v:.3g}")
-
-    lines = [f"{summary['n_variations']} variations, {summary['failed_tasks']} failed tasks, "
-             f"{summary['failed_runs']} failed runs",
-             f"{'':8}{'band':>5} {'median':>8} {'p95':>8} {'worst':>8} {'unsettled':>10}"]
-    for label in _LABELS:
-        for band, d in summary[label].items():
-            if "share_unsettled" in d:
-                lines.append(f"{label:8}{band:>5} {fmt(d['median']):>8} {fmt(d['p95']):>8} "
-                             f"{fmt(d['worst_settled']):>8} {100 * d['share_unsettled']:>9.1f}%")
-    for band, c in summary["comparison"].items():
-        lines.append(f"network settles faster than the LQR ({band}): "
-                     f"{100 * c['share_network_faster']:.1f} % of {c['n']}")
-    return "\n".join(lines)
 
 
 def load_lqr_gain(scenario: Scenario, fmu_path, run=None) -> np.ndarray:

@@ -220,7 +220,9 @@ def controller_metadata(model, *, units: dict[str, str] | None = None,
     names, ts, mode, seed and scenario hash from ``model.info`` (as ``train_controller`` leaves
     it), the structure from ``model.spec()``, the training figures. ``units`` maps variable names
     to units (default ``model.info["meta"]["units"]``); ``adaptation``: the parameter overrides
-    of an adapted controller; ``certificate``: its certified set (``cosim.certificate``)."""
+    of an adapted controller; ``certificate``: its certified set (``cosim.certificate``). A robust
+    controller's spread (``model.info["meta"]["robust"]``, training/robust.py) goes to
+    ``cosim.robust``."""
     from cosim.contract import network_metadata
 
     info = getattr(model, "info", {}) or {}
@@ -235,7 +237,7 @@ def controller_metadata(model, *, units: dict[str, str] | None = None,
         metrics={k: info.get(k) for k in ("best_epoch", "best_holdout_loss", "warm_start_error",
                                           "train_time_s")},
         scenario_hash=meta.get("scenario_hash", ""), seed=info.get("seed"), adaptation=adaptation,
-        certificate=certificate)
+        certificate=certificate, robust=meta.get("robust"))
 
 
 def export_controller(model, path: str | Path, *, units: dict[str, str] | None = None,

@@ -152,11 +152,29 @@ def _props(change: dict | None = None) -> dict:
     ({"cosim.mode": "feedback"}, "mode of a controller"),
     ({"cosim.ts": -1.0}, "sample time"),
     ({"cosim.seed": 1.5}, "seed"),
+    ({"cosim.robust": {"parameters": ["J"], "nominal": {"J": 1.0}, "variants": [[1.1]]}},
+     "exactly parameters"),
+    ({"cosim.robust": {"parameters": ["J"], "nominal": {"b": 1.0}, "variants": [[1.1]],
+                       "loss": "mean", "quantile": None}}, "name the nominal"),
+    ({"cosim.robust": {"parameters": ["J", "b"], "nominal": {"J": 1.0, "b": 2.0},
+                       "variants": [[1.1]], "loss": "mean", "quantile": None}}, "rows of 2"),
+    ({"cosim.robust": {"parameters": ["J"], "nominal": {"J": 1.0}, "variants": [[1.1]],
+                       "loss": "quantile", "quantile": None}}, "with its quantile"),
 ])
 def test_the_reader_refuses_what_breaks_the_contract(change, match):
     assert decode_network_metadata(_props(), "c.onnx").kind == "controller"
     with pytest.raises(ExportError, match=match):
         decode_network_metadata(_props(change), "c.onnx")
+
+
+def test_a_robust_controller_carries_its_spread():
+    spread = {"parameters": ["J", "b"], "nominal": {"J": 1.0, "b": 2.0},
+              "variants": [[1.1, 1.9], [0.9, 2.2]], "loss": "quantile", "quantile": 0.9}
+    props = network_metadata("controller", "regulation", variables={"state": ["x"], "u": ["u"]},
+                             units={}, ts=0.01, structure={"layers": [1, 1]}, robust=spread)
+    contract = decode_network_metadata({k: json.dumps(v) for k, v in props.items()})
+    assert contract.robust == spread
+    assert decode_network_metadata(_props()).robust is None
 
 
 def test_the_reader_checks_the_graph_and_the_kind(tmp_path):

@@ -131,3 +131,55 @@ def test_fuse_imitator_declines_what_it_cannot_fuse():
             return state
 
     assert fuse_imitator(StandIn()) is None
+
+
+@pytest.mark.parametrize("n_ref", [0, 1])
+def test_stacked_ensemble_rollout_equals_each_member(n_ref):
+    """Three imitators of different weights stacked: the batched rollout gives each member's own
+    fused rollout (states, controls) and the gradient of the members' summed loss, to 1e-12."""
+    from cosim.training.rollout import fuse_imitator, fused_rollout, stack_imitators
+
+    members = [fuse_imitator(_random_imitator(4, (12,), True, seed=s)) for s in (1, 4, 5)]
+    stacked = stack_imitators(members)
+    assert stacked is not None and stacked.a_x.shape == (3, 4, members[0].a_x.shape[1])
+    torch.manual_seed(2)
+    ctl = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[0.3, 20.0, 60.0, 1.5],
+                     n_ref=n_ref, reference_scale=[2.0] * n_ref or None, hidden=(24, 8))
+    g = torch.Generator().manual_seed(3)
+    x0 = (torch.rand(8, 4, generator=g, dtype=torch.float64) - 0.5) * torch.tensor(
+        [0.6, 40.0, 120.0, 3.0], dtype=torch.float64)
+    ref = torch.rand(8, n_ref, generator=g, dtype=torch.float64) if n_ref else None
+    kw = dict(lower=torch.tensor([-0.3, -20.0, -math.inf, -math.inf], dtype=torch.float64),
+              upper=torch.tensor([0.3, 20.0, math.inf, math.inf], dtype=torch.float64),
+              spread=draw_spread(8, 4, 0.1, g))
+    loss_kw = dict(output_index=3, y_scale=1.5, state_scale=ctl.state_scale,
+                   u_scale=torch.tensor([10.0], dtype=torch.float64), ts=0.01, reference=ref)
+    xs, us = fused_rollout(ctl, stacked, x0.expand(3, -1, -1), 60, ref, **kw)
+    sum(rollout_loss(x, u, **loss_kw) for x, u in zip(xs, us)).backward()
+    grads = [p.grad.clone() for p in ctl.parameters()]
+    ctl.zero_grad()
+    total = 0.0
+    for k, m in enumerate(members):
+        xk, uk = fused_rollout(ctl, m, x0, 60, ref, **kw)
+        assert torch.allclose(xs[k], xk, rtol=1e-12, atol=1e-12)
+        assert torch.allclose(us[k], uk, rtol=1e-12, atol=1e-12)
+        total = total + rollout_loss(xk, uk, **loss_kw)
+    total.backward()
+    for a, p in zip(grads, ctl.parameters()):
+        assert torch.allclose(a, p.grad, rtol=1e-12, atol=1e-12 * a.abs().max().item())
+    # members of different shapes cannot stack
+    other = fuse_imitator(_random_imitator(4, (8,), True, seed=1))
+    assert stack_imitators([members[0], other]) is None and stack_imitators([None]) is None
+
+
+def test_spread_loss_is_the_mean_or_the_quantile():
+    from cosim.training.rollout import spread_loss
+
+    losses = torch.tensor([1.0, 4.0, 2.0, 3.0], dtype=torch.float64, requires_grad=True)
+    assert spread_loss(losses).item() == pytest.approx(2.5, rel=1e-15)
+    assert spread_loss(losses, 1.0).item() == 4.0
+    # q = 0.5 of 4 values: halfway between the 2nd and 3rd order statistics (2 and 3)
+    q = spread_loss(losses, 0.5)
+    assert q.item() == pytest.approx(2.5, rel=1e-15)
+    q.backward()
+    assert losses.grad.tolist() == [0.0, 0.0, 0.5, 0.5]

@@ -99,6 +99,44 @@ def test_serial_sweep_writes_its_summary_and_files(tmp_path):
     assert s["median"] == np.sort(finite)[9]  # the 10th of 20: a sample value, not interpolated
 
 
+def test_networks_side_by_side_and_where_they_lose(tmp_path):
+    """Two networks against the LQR (gain 0.5) on the first-order link T x' = k u - x: gain 2
+    is faster everywhere; gain 0.3 (never saturating from |x0| <= 0.9) is slower everywhere,
+    by the closed-loop time constants' ratio (1 + 0.5 k) / (1 + 0.3 k), which grows with k: its
+    worst variations are the ones of large k, whatever T and x0."""
+    from cosim.sweep_view import format_sweep
+
+    sc = _scenario(tmp_path, n_variations=40)
+    slow = LinearController([[0.3]], [-1.0], [1.0])
+    res = run_sweep(sc, {"fast": _network(), "slow": slow}, K_LQR, out_dir=tmp_path / "sweep")
+    assert res.networks == ("fast", "slow") and list(res.metrics) == ["fast", "slow", "lqr"]
+    alone = run_sweep(sc, _network(), K_LQR, out_dir=tmp_path / "alone", plot=False)
+    np.testing.assert_array_equal(res.values("fast", "iae"), alone.values("network", "iae"))
+    c = res.summary["comparisons"]
+    assert c["fast"]["2%"]["share_network_faster"] == 1.0 == c["fast"]["5%"]["share_network_faster"]
+    assert c["slow"]["2%"]["share_network_slower"] == 1.0
+    assert res.summary["comparison"] == c["fast"]
+    ratio = res.ratio("slow", 0.02)
+    np.testing.assert_array_equal(ratio, res.settling("slow", 0.02) / res.settling("lqr", 0.02))
+    worst = res.summary["losses"]["slow"]["2%"]["worst"]
+    assert worst[0]["ratio"] == ratio.max() and len(worst) == 20
+    k = res.parameters[:, res.parameter_names.index("k")]
+    # settling times are whole samples (about 0.2 s of 0.01 s each here): the ratio follows the
+    # analytic one up to that rounding, so the worst ones lie at large k
+    analytic = (1 + 0.5 * k) / (1 + 0.3 * k)
+    assert np.corrcoef(ratio, analytic)[0, 1] > 0.5  # 0.69 measured; about 0 +- 0.16 if unrelated
+    assert np.mean([w["parameters"]["k"] for w in worst[:10]]) > np.mean(k)
+    assert res.summary["losses"]["slow"]["2%"]["by_parameter"]["k"]["share_slower"] == [1.0] * 5
+    # the map and the page that shows it, with the text table
+    assert res.map_path.stat().st_size > 10_000
+    page = res.report_path.read_text()
+    assert page.count("data:image/png;base64,") == 2
+    assert "slow settles faster than the LQR (2%): 0.0 %" in format_sweep(res.summary)
+    assert "slow loses most (2%) at" in page
+    doc = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert set(doc["variations"][0]) == {"x0", "parameters", "fast", "slow", "lqr"}
+
+
 def test_dask_two_workers_equal_serial(tmp_path, client):
     assert len(client.scheduler_info()["workers"]) == 2
     sc = _scenario(tmp_path, n_variations=24)

@@ -38,6 +38,7 @@ __all__ = [
     "AdaptationResult",
     "fine_tune_imitator",
     "fine_tune_controller",
+    "record_variant",
     "evaluate_controllers",
     "adapt_plant",
     "format_adaptation",
@@ -159,6 +160,30 @@ def evaluate_controllers(fmu_path, plant: PlantConfig, controllers: Mapping[str,
 # The whole adaptation
 
 
+def record_variant(scenario: Scenario, fmu_path, overrides: Mapping[str, float], out_path, *,
+                   client=None, progress: bool = False):
+    """The scenario's excitation recorded on its FMU (``fmu_path``) with the parameters
+    ``overrides`` set as start values (on ``client``'s workers, the FMU shipped, else the
+    recorder's process pool) into ``out_path``. Returns (the variant's plant, the recording, its
+    training pairs). Adaptation and robust training (training/robust.py) make their variants so."""
+    from cosim.recording import make_pairs, record_excitation
+
+    s = scenario
+    plant = dataclasses.replace(s.plant, fmu=str(fmu_path),
+                                parameters={**s.plant.parameters, **overrides})
+    executor = None
+    if client is not None:
+        from cosim.cluster import ship_fmu
+
+        plant = dataclasses.replace(plant, fmu=str(ship_fmu(client, fmu_path)))
+        executor = client.get_executor(retries=s.sweep.retries, pure=False)
+    recording = record_excitation(plant, s.excitation, out_path, seed=s.seed, scenario_hash=s.hash,
+                                  executor=executor, progress=progress)
+    pairs = make_pairs(recording, mode=s.imitator.mode, test_fraction=s.excitation.test_fraction,
+                       seed=s.seed)
+    return plant, recording, pairs
+
+
 def _overrides_key(overrides: Mapping[str, float]) -> str:
     return ",".join(f"{k}={overrides[k]:g}" for k in sorted(overrides))
 
@@ -198,7 +223,6 @@ def adapt_plant(
     from cosim.closed_loop import LinearController, draw_initial_states
     from cosim.fmu import read_model, require_variables
     from cosim.plants import resolve_fmu
-    from cosim.recording import make_pairs, record_excitation
     from cosim.export.network import export_controller
 
     t_start = time.perf_counter()
@@ -224,20 +248,9 @@ def adapt_plant(
         if var.causality != "parameter":
             raise ScenarioError(f"{name!r} has causality {var.causality!r}, expected 'parameter'",
                                 f"plant.parameters.{name}")
-    plant = dataclasses.replace(scenario.plant, fmu=str(fmu_path),
-                                parameters={**scenario.plant.parameters, **overrides})
     s = scenario
-
-    executor = None
-    if client is not None:
-        from cosim.cluster import ship_fmu
-
-        plant = dataclasses.replace(plant, fmu=str(ship_fmu(client, fmu_path)))
-        executor = client.get_executor(retries=s.sweep.retries, pure=False)
-    recording = record_excitation(plant, s.excitation, out / "recording.npz", seed=s.seed,
-                                  scenario_hash=s.hash, executor=executor, progress=progress)
-    pairs = make_pairs(recording, mode=s.imitator.mode, test_fraction=s.excitation.test_fraction,
-                       seed=s.seed)
+    plant, recording, pairs = record_variant(s, fmu_path, overrides, out / "recording.npz",
+                                             client=client, progress=progress)
 
     extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
              "source_sha256": hash_file(src_imitator)}

@@ -32,7 +32,8 @@ from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import load_controller_network, read_training_state, save_checkpoint
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
-                                   linearize_imitator, local_spectral_radius, rollout, rollout_loss)
+                                   linearize_imitator, local_spectral_radius, rollout, rollout_loss,
+                                   spread_loss, stack_imitators)
 
 __all__ = [
     "Controller",
@@ -221,8 +222,7 @@ def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 150
     return err
 
 
-def _save_atomic(obj: dict, path: Path) -> None:
-    save_checkpoint(obj, path)
+_save_atomic = save_checkpoint  # the tracking trainer's name for it
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
@@ -240,12 +240,6 @@ def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
             h.update(name.encode())
             h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
-
-
-def _load_checkpoint(path: Path, key: str) -> dict | None:
-    """The training state at ``path`` if the same training wrote it, None if there is none or
-    another training wrote it; an unreadable file raises ``TrainingError`` naming it."""
-    return read_training_state(path, key, "controller", key="key")
 
 
 def load_controller(path: str | Path) -> Controller:
@@ -310,7 +304,8 @@ def train_controller(
     ckpt_path = out_dir / CHECKPOINT_NAME
     key = _training_key(config, plant, seed, low, high,
                         members + ([] if initial is None else [controller]), lqr_gain)
-    ckpt = _load_checkpoint(ckpt_path, key) if resume else None
+    # the state of the very training that wrote it, else None; an unreadable file raises
+    ckpt = read_training_state(ckpt_path, key, "controller", key="key") if resume else None
     if config.warm_start not in ("lqr", "none"):
         raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")
     if config.warm_start == "lqr" and lqr_gain is None and initial is None:
@@ -422,6 +417,11 @@ class _Training:
         lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
         self.clamp = dict(lower=lower, upper=upper)
         self.fused = [fuse_imitator(m) for m in members]
+        # robust: every batch through every member (one batched rollout where they stack), the
+        # loss taken over the spread; else the members take the batches in turn
+        self.robust = bool(config.robust) and len(members) > 1
+        self.stacked = stack_imitators(self.fused) if self.robust else None
+        self.quantile = config.robust_quantile if config.robust_loss == "quantile" else None
         self.local = []
         if config.local_radius > 0 and not controller.n_ref:
             self.local = [linearize_imitator(m, controller.n_x, controller.n_u, dtype) for m in members]
@@ -444,6 +444,17 @@ class _Training:
         return rollout(self.controller, self.members[member], x0, self.steps, reference,
                        spread=spread, **self.clamp)
 
+    def member_losses(self, x0, reference, spread=None) -> torch.Tensor:
+        """(K,) the loss of the batch through each member."""
+        if self.stacked is None:
+            return torch.stack([rollout_loss(*self.rollout(i, x0, reference, spread),
+                                             reference=reference, **self.loss_kw)
+                                for i in range(len(self.members))])
+        xs, us = fused_rollout(self.controller, self.stacked, x0.expand(len(self.members), -1, -1),
+                               self.steps, reference, spread=spread, **self.clamp)
+        return torch.stack([rollout_loss(x, u, reference=reference, **self.loss_kw)
+                            for x, u in zip(xs, us)])
+
     def stability_penalty(self) -> torch.Tensor:
         """Hinge on the origin's local spectral radius in the imitator loop (worst member): a
         controller that is near bang-bang far away can still leave the origin unstable, which
@@ -459,11 +470,10 @@ class _Training:
     def holdout_loss(self) -> float:
         d = self.data
         with torch.no_grad():
-            losses = [float(rollout_loss(*self.rollout(i, d.x_hold, d.r_hold), reference=d.r_hold,
-                                         **self.loss_kw)) for i in range(len(self.members))]
+            losses = self.member_losses(d.x_hold, d.r_hold)
         penalty = self.stability_penalty().detach().item() if self.local else 0.0
         penalty += self.region_penalty().detach().item() if self.region else 0.0
-        return sum(losses) / len(losses) + penalty
+        return float(spread_loss(losses, self.quantile if self.robust else None)) + penalty
 
     def train_epoch(self, epoch: int) -> float:
         """One pass over the training states in batches; the mean batch loss."""
@@ -474,9 +484,12 @@ class _Training:
             idx = perm[b * self.batch:(b + 1) * self.batch]
             r = d.r_train[idx] if d.r_train is not None else None
             spread = draw_spread(len(idx), c.n_x, cfg.model_spread, d.generator, c.u_min.dtype)
-            member = (epoch * self.n_batches + b) % len(self.members)
-            xs, us = self.rollout(member, d.x_train[idx], r, spread)
-            loss = rollout_loss(xs, us, reference=r, **self.loss_kw)
+            if self.robust:
+                loss = spread_loss(self.member_losses(d.x_train[idx], r, spread), self.quantile)
+            else:
+                member = (epoch * self.n_batches + b) % len(self.members)
+                xs, us = self.rollout(member, d.x_train[idx], r, spread)
+                loss = rollout_loss(xs, us, reference=r, **self.loss_kw)
             if self.local:
                 loss = loss + self.stability_penalty()
             if self.region:
@@ -542,13 +555,13 @@ def _run_epochs(run: _Training, start_epoch: int, key: str, ckpt_path: Path, t_s
             done = epoch
             bar.set_postfix(train=f"{train_loss:.4g}", holdout=f"{h_loss:.4g}")
             if time.perf_counter() - last_save > CHECKPOINT_INTERVAL_S and epoch < epochs - 1:
-                _save_atomic(run.snapshot(key, epoch), ckpt_path)
+                save_checkpoint(run.snapshot(key, epoch), ckpt_path)
                 saved, last_save = epoch, time.perf_counter()
             if callback is not None:
                 callback(epoch, h_loss)
     except BaseException:
         if done > saved:
-            _save_atomic(run.snapshot(key, done), ckpt_path)
+            save_checkpoint(run.snapshot(key, done), ckpt_path)
         raise
 
 
@@ -574,7 +587,7 @@ def _finish_training(run: _Training, plant: PlantConfig, config: ControllerConfi
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
-    _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
+    save_checkpoint({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
                   "info": controller.info,
                   "history": [{k: v for k, v in h.items() if k != "time_s"} for h in run.history]},
                  path)

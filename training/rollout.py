@@ -21,6 +21,8 @@ __all__ = [
     "FusedImitator",
     "fuse_imitator",
     "fused_rollout",
+    "stack_imitators",
+    "spread_loss",
     "limiter_bounds",
     "draw_spread",
     "rollout_loss",
@@ -111,7 +113,8 @@ def fused_rollout(controller: torch.nn.Module, imitator: FusedImitator, x0: torc
     folded into its first layer (and a tracking reference's share of it computed once), its value
     at the origin computed once per rollout, the imitator fused (``fuse_imitator``). Gradients
     flow into the controller's weights as through ``rollout``; equal to it to rounding (a test
-    holds them to 1e-12 in float64)."""
+    holds them to 1e-12 in float64). With a stacked ensemble (``stack_imitators``) ``x0`` is
+    (K, batch, n_x) and the results (K, batch, steps+1, n_x), (K, batch, steps, n_u)."""
     act = _ACTIVATION[controller.activation]
     layers = [m for m in controller.net if isinstance(m, torch.nn.Linear)]
     n_ref = controller.n_ref
@@ -139,20 +142,33 @@ def fused_rollout(controller: torch.nn.Module, imitator: FusedImitator, x0: torc
         half = 0.5 * (controller.u_max - controller.u_min)
     x = x0
     xs, us = [x0], []
+    # a stacked ensemble (stack_imitators): states (K, batch, n_x), the controller shared
+    stacked = imitator.a_x.dim() == 3
     for _ in range(steps):
-        z = torch.addmm(b_in, x, w_x)
-        for w, b in rest:
-            z = torch.addmm(b, act(z), w)
+        if stacked:
+            z = torch.matmul(x, w_x) + b_in
+            for w, b in rest:
+                z = torch.matmul(act(z), w) + b
+        else:
+            z = torch.addmm(b_in, x, w_x)
+            for w, b in rest:
+                z = torch.addmm(b, act(z), w)
         if not controller.zero_at_origin:
             u = torch.addcmul(center, half, torch.tanh(z))
         elif symmetric:
             u = torch.tanh(z) * gain
         else:
             u = torch.where(z >= 0, pos, neg) * torch.tanh(z)
-        g = torch.relu(torch.addmm(torch.addmm(imitator.c, x, imitator.a_x), u, imitator.a_u))
-        for w, b in imitator.hidden:
-            g = torch.relu(torch.addmm(b, g, w))
-        d = torch.addmm(imitator.b_out, g, imitator.w_out)
+        if stacked:
+            g = torch.relu(torch.baddbmm(torch.baddbmm(imitator.c, x, imitator.a_x), u, imitator.a_u))
+            for w, b in imitator.hidden:
+                g = torch.relu(torch.baddbmm(b, g, w))
+            d = torch.baddbmm(imitator.b_out, g, imitator.w_out)
+        else:
+            g = torch.relu(torch.addmm(torch.addmm(imitator.c, x, imitator.a_x), u, imitator.a_u))
+            for w, b in imitator.hidden:
+                g = torch.relu(torch.addmm(b, g, w))
+            d = torch.addmm(imitator.b_out, g, imitator.w_out)
         if imitator.residual:
             x_next = x + d if spread is None else torch.addcmul(x, spread, d)
         else:
@@ -162,7 +178,40 @@ def fused_rollout(controller: torch.nn.Module, imitator: FusedImitator, x0: torc
         x = x_next
         xs.append(x)
         us.append(u)
-    return torch.stack(xs, 1), torch.stack(us, 1)
+    return torch.stack(xs, -2), torch.stack(us, -2)
+
+
+def stack_imitators(members: list[FusedImitator]) -> FusedImitator | None:
+    """The fused imitators of an ensemble as one, every tensor with a leading member axis K
+    (``a_x`` (K, n_x, H), ``c`` (K, 1, H), ...), so that ``fused_rollout`` of states
+    (K, batch, n_x) steps every member in one batched product. None when a member is not fused
+    or the members differ in shape (they then roll out one by one)."""
+    if not members or any(m is None for m in members):
+        return None
+    first = members[0]
+    shapes = [(m.a_x.shape, m.a_u.shape, tuple(w.shape for w, _ in m.hidden), m.w_out.shape,
+               m.residual) for m in members]
+    if any(sh != shapes[0] for sh in shapes):
+        return None
+
+    def stack(get, row: bool = False):
+        t = torch.stack([get(m) for m in members])
+        return t[:, None, :] if row else t
+
+    hidden = tuple((stack(lambda m, i=i: m.hidden[i][0]), stack(lambda m, i=i: m.hidden[i][1], True))
+                   for i in range(len(first.hidden)))
+    return FusedImitator(a_x=stack(lambda m: m.a_x), a_u=stack(lambda m: m.a_u),
+                         c=stack(lambda m: m.c, True), hidden=hidden, w_out=stack(lambda m: m.w_out),
+                         b_out=stack(lambda m: m.b_out, True), residual=first.residual)
+
+
+def spread_loss(losses: torch.Tensor, quantile: float | None = None) -> torch.Tensor:
+    """The loss over a plant's spread from the per-member losses (K,): their mean, or with
+    ``quantile`` q in (0, 1] their q-quantile (linear between order statistics, so the gradient
+    flows into the one or two members at that level; q = 1 is the worst member)."""
+    if quantile is None:
+        return losses.mean()
+    return torch.quantile(losses, float(quantile))
 
 
 def limiter_bounds(plant: PlantConfig, dtype: torch.dtype = torch.float64

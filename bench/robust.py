@@ -1,0 +1,166 @@
+"""Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
+side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
+
+    python bench/robust.py [--output DIR] [--variants 8] [--epochs N] [--loss mean|quantile]
+                           [--quantile 0.9] [--spread 20] [--variations 10000] [--workers 2]
+
+Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator and controller
+checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
+1. ``--variants`` FMU variants of +-``--spread`` % on J, b, L, E (a Latin hypercube), each recorded
+   and the nominal imitator fine-tuned on it; the robust controller trained on from the nominal one
+   through them and the nominal imitator (``cosim.training.robust.train_robust_controller``).
+2. Both controllers exported (contract ONNX, float64) and run on the FMU: the nominal test case
+   (target: robust settling <= 1.00 s at 2 %) and the test case with J + 30 % (outside the trained
+   spread, no fine-tuning; target: overshoot <= 10 %).
+3. The sweep (``cosim.sweep.run_sweep``, compiled loop, a local Dask cluster of ``--workers``):
+   ``--variations`` variations, random initial states; target: the robust network settles faster
+   than the LQR in >= 99 % at 2 % and at 5 %, none unsettled. Writes sweep.json, sweep.png,
+   sweep_map.png and sweep.html into ``<run>/robust-bench/sweep``.
+The machine may be shared: timings are wall times under its load (printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "scenarios" / "hydraulic_drive.toml"
+SPREAD = ("J", "b", "L", "E")
+
+
+def _test_case(fmu, plant, onnx: dict, x0, duration, bands, parameters=None) -> dict:
+    """label -> metrics of the controllers from the test case (on the changed plant with
+    ``parameters``)."""
+    from cosim.closed_loop import OnnxController, run_closed_loop
+
+    plant = dataclasses.replace(plant, parameters={**plant.parameters, **(parameters or {})})
+    out = {}
+    for label, path in onnx.items():
+        ctl = OnnxController(path) if isinstance(path, Path) else path
+        res = run_closed_loop(fmu, plant, ctl, np.asarray([x0], dtype=float), duration)
+        out[label] = res.metrics(bands)[0]
+    return out
+
+
+def _print_case(title: str, metrics: dict) -> None:
+    print(f"\n{title}")
+    for label, m in metrics.items():
+        st = ", ".join(f"{b}: {v:.2f} s" for b, v in m["settling_time"].items())
+        print(f"  {label:8} settling {st}; overshoot {100 * m['overshoot']:.1f} %")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--output", default=None, help="parent of the run folder")
+    parser.add_argument("--variants", type=int, default=8)
+    parser.add_argument("--epochs", type=int, default=None, help="robust epochs (default: the "
+                                                                 "scenario's rule)")
+    parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
+    parser.add_argument("--quantile", type=float, default=0.9)
+    parser.add_argument("--spread", type=float, default=20.0)
+    parser.add_argument("--variations", type=int, default=10000)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+
+    import torch
+
+    from cosim.closed_loop import LinearController
+    from cosim.cluster import make_executor
+    from cosim.export.network import export_controller
+    from cosim.pipeline import CONTROLLER_ONNX
+    from cosim.plants import resolve_fmu
+    from cosim.recording import BalanceWarning
+    from cosim.scenario import load_scenario
+    from cosim.sweep import format_sweep, run_sweep
+    from cosim.training.controller import initial_ranges, load_controller
+    from cosim.training.robust import train_robust_controller
+
+    torch.set_num_threads(1)
+    s = load_scenario(SCENARIO)
+    if args.output:
+        s = dataclasses.replace(s, output=args.output)
+    s = dataclasses.replace(
+        s, sweep=dataclasses.replace(s.sweep, spread_percent={n: args.spread for n in SPREAD},
+                                     initial="random", chunk_size=500),
+        controller=dataclasses.replace(s.controller, robust=True, robust_variants=args.variants,
+                                       robust_loss=args.loss, robust_quantile=args.quantile,
+                                       robust_epochs=args.epochs or 0))
+    run = s.run_dir
+    fmu = resolve_fmu(s.plant.fmu, s.plant.fmi_version)
+    out = run / "robust-bench"
+    gain = np.asarray(json.loads((run / "controller" / "lqr.json").read_text())["K"])
+    print(f"run {run}; +-{args.spread:g} % on {', '.join(SPREAD)}; {args.variants} variants, "
+          f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
+          f"load average {os.getloadavg()[0]:.1f}")
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BalanceWarning)
+        robust = train_robust_controller(s, fmu, run / "imitator" / "imitator.pt",
+                                         run / "controller" / "controller.pt", out)
+    t_train = time.perf_counter() - t0
+    r = robust.result
+    print(f"\nvariants (J, b, L, E as {robust.parameter_names}):")
+    for f in robust.imitators:
+        print(f"  {', '.join(f'{k}={v:.4g}' for k, v in f['parameters'].items())}: imitator test "
+              f"MSE {f['test_loss_before']:.3g} -> {f['test_loss_after']:.3g}")
+    print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
+          f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
+    t = robust.times
+    print(f"time: recording {t['record']:.0f} s, imitators {t['imitators']:.0f} s, controller "
+          f"{t['controller']:.0f} s, total {t_train:.0f} s")
+
+    low, high = initial_ranges(s.plant, s.controller, s.validation)
+    t0 = time.perf_counter()
+    onnx = {}
+    for label, pt in (("robust", out / "controller.pt"), ("nominal", run / "controller" / "controller.pt")):
+        onnx[label] = Path(export_controller(load_controller(pt), out / f"{label}.onnx",
+                                             input_ranges=[(low, high)], seed=s.seed,
+                                             **CONTROLLER_ONNX))
+    lqr = LinearController(gain, s.plant.input_min, s.plant.input_max)
+    x0, dur, bands = s.validation.initial_state, s.validation.duration, s.validation.bands
+    nominal_case = _test_case(fmu, s.plant, {**onnx, "lqr": lqr}, x0, dur, bands)
+    heavy_case = _test_case(fmu, s.plant, {**onnx, "lqr": lqr}, x0, dur, bands, {"J": 1.3})
+    t_cases = time.perf_counter() - t0
+    _print_case("test case, nominal plant:", nominal_case)
+    _print_case("test case, J + 30 % (1.3 kg m^2), no fine-tuning:", heavy_case)
+    print(f"time: export and test cases {t_cases:.1f} s")
+
+    t0 = time.perf_counter()
+    with make_executor(workers=args.workers) as client:
+        t_start = time.perf_counter() - t0
+        res = run_sweep(s, {"robust": onnx["robust"], "nominal": onnx["nominal"]}, gain,
+                        n_variations=args.variations, client=client, out_dir=out / "sweep")
+    t_sweep = time.perf_counter() - t0
+    print(f"\nsweep: {args.variations} variations x 3 controllers, runs {res.wall_s:.1f} s, whole "
+          f"{t_sweep:.1f} s (cluster start {t_start:.1f} s); load average {os.getloadavg()[0]:.1f}")
+    print(format_sweep(res.summary))
+    print(f"written: {res.report_path} ({res.map_path.name}, {res.plot_path.name})")
+
+    cmp, rob = res.summary["comparisons"], res.summary["robust"]
+    print("\nacceptance:")
+    for band in cmp["robust"]:
+        share = cmp["robust"][band]["share_network_faster"]
+        unsettled = rob[band]["share_unsettled"]
+        print(f"  robust faster than LQR ({band}): {100 * share:.2f} % (target >= 99 %, nominal "
+              f"{100 * cmp['nominal'][band]['share_network_faster']:.2f} %) "
+              f"{'PASS' if share >= 0.99 else 'FAIL'}; unsettled {100 * unsettled:.2f} % "
+              f"{'PASS' if unsettled == 0 else 'FAIL'}")
+    st = nominal_case["robust"]["settling_time"]["2%"]
+    print(f"  robust nominal test case settling (2 %): {st:.2f} s (target <= 1.00 s) "
+          f"{'PASS' if st <= 1.0 else 'FAIL'}")
+    ov = heavy_case["robust"]["overshoot"]
+    print(f"  robust J + 30 % overshoot: {100 * ov:.1f} % (target <= 10 %) "
+          f"{'PASS' if ov <= 0.10 else 'FAIL'}")
+
+
+if __name__ == "__main__":
+    main()

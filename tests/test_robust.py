@@ -1,0 +1,134 @@
+"""Robust training on a tiny SaturationLink case: a nominal imitator and controller (k = 2,
+T = 0.1 s), then the robust controller through imitators of FMU variants of k and T +-30 %.
+Checked from outside the trainer: the variants are the FMU with their parameters (replayed on a
+session), the objective is the mean (or quantile) over the members of their own rollout losses
+(recomputed through the module rollout), and the spread travels into the ONNX contract."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cosim.contract import read_network_metadata
+from cosim.fmu import CoSimSession
+from cosim.plants import resolve_fmu
+from cosim.recording import load_recording, make_pairs, record_excitation
+from cosim.scenario import (ControllerConfig, ExcitationConfig, ImitatorConfig, Limiter, PlantConfig,
+                            Scenario, SweepConfig, ValidationConfig)
+from cosim.training.controller import (_draw_training_states, initial_ranges, load_controller,
+                                       train_controller)
+from cosim.training.imitator import load_imitator, train_imitator
+from cosim.training.robust import draw_variants, spread_box, train_robust_controller
+from cosim.training.rollout import limiter_bounds, rollout, rollout_loss
+
+torch.set_num_threads(1)
+pytestmark = pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")
+
+
+def _scenario(tmp_path, **controller) -> Scenario:
+    plant = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",),
+                        input_min=(-1.0,), input_max=(1.0,), ts=0.01,
+                        limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
+    return Scenario(
+        name="sat", plant=plant, seed=1, output=str(tmp_path),
+        excitation=ExcitationConfig(frequencies=(0.5, 2.0), duration=1.0, runs_per_category=3,
+                                    workers=1, test_fraction=0.25),
+        imitator=ImitatorConfig(epochs=40, batch_size=256),
+        controller=ControllerConfig(hidden=(8,), horizon=0.5, initial_min=(-1.0,), initial_max=(1.0,),
+                                    n_train=32, n_holdout=16, epochs=6, batch_size=16,
+                                    robust=True, robust_variants=3, robust_epochs=3, **controller),
+        validation=ValidationConfig(initial_state=(0.8,), duration=0.8, n_random=4),
+        sweep=SweepConfig(spread_percent={"k": 30.0, "T": 30.0}))
+
+
+@pytest.fixture(scope="module")
+def nominal(tmp_path_factory):
+    """The nominal imitator and controller in a run folder, as the pipeline leaves them."""
+    tmp = tmp_path_factory.mktemp("run")
+    sc = _scenario(tmp)
+    run = sc.run_dir
+    rec = record_excitation(sc.plant, sc.excitation, run / "record" / "recording.npz", seed=1,
+                            progress=False)
+    pairs = make_pairs(rec, mode="state", test_fraction=0.25, seed=1)
+    train_imitator(pairs, sc.imitator, n_sat=1, n_lin=0, out_dir=run / "imitator", seed=1,
+                   progress=False)
+    train_controller(load_imitator(run / "imitator" / "imitator.pt"), sc.plant, sc.controller,
+                     sc.validation, lqr_gain=[[0.5]], out_dir=run / "controller", seed=1,
+                     progress=False)
+    return sc
+
+
+def test_variants_are_a_latin_hypercube_of_the_spread(tmp_path):
+    from cosim.fmu import read_model
+
+    sc = _scenario(tmp_path)
+    names, nominal, low, high = spread_box(sc, read_model(resolve_fmu("SaturationLink")))
+    # the FMU's start values (docs: k = 2, T = 0.1 s), +-30 %
+    assert names == ("T", "k") and nominal == {"T": 0.1, "k": 2.0}
+    np.testing.assert_allclose(low, [0.07, 1.4], rtol=1e-12)
+    np.testing.assert_allclose(high, [0.13, 2.6], rtol=1e-12)
+    v = draw_variants(5, 1, low, high)
+    assert v.shape == (5, 2)
+    # one value in each fifth of every parameter's interval
+    strata = np.floor((v - low) / (high - low) * 5).astype(int)
+    for j in range(2):
+        assert sorted(strata[:, j]) == [0, 1, 2, 3, 4]
+    np.testing.assert_array_equal(v, draw_variants(5, 1, low, high))
+    assert not np.array_equal(v, draw_variants(5, 2, low, high))
+
+
+def _member_losses(sc, controller, members) -> torch.Tensor:
+    """Each member's held-out loss of ``controller``, through the module rollout."""
+    low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
+    data = _draw_training_states(sc.controller, controller, low, high, sc.seed, torch.float64)
+    lower, upper = limiter_bounds(sc.plant)
+    steps = int(round(sc.controller.horizon / sc.plant.ts))
+    kw = dict(output_index=0, y_scale=float(controller.state_scale[0]),
+              state_scale=controller.state_scale,
+              u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()), ts=0.01,
+              loss=sc.controller.loss)
+    with torch.no_grad():
+        return torch.stack([rollout_loss(*rollout(controller, m, data.x_hold, steps, lower=lower,
+                                                  upper=upper), **kw) for m in members])
+
+
+@pytest.mark.parametrize("loss", ["mean", pytest.param("quantile", marks=pytest.mark.slow)])
+def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
+    from cosim.export.network import export_controller
+
+    sc = dataclasses.replace(nominal, controller=dataclasses.replace(
+        nominal.controller, robust_loss=loss, robust_quantile=0.75))
+    run = sc.run_dir
+    fmu = resolve_fmu("SaturationLink")
+    res = train_robust_controller(sc, fmu, run / "imitator" / "imitator.pt",
+                                  run / "controller" / "controller.pt", tmp_path)
+    assert res.variants.shape == (3, 2) and set(res.times) == {"record", "imitators", "controller"}
+    # each variant's recording is the FMU with its parameters: a run replays exactly
+    for i, row in enumerate(res.variants):
+        params = dict(zip(res.parameter_names, row.tolist()))
+        rec = load_recording(tmp_path / "variants" / f"variant-{i}" / "recording.npz")
+        assert rec.meta["plant"]["parameters"] == params
+        with CoSimSession(fmu, ["u"], ["x"], 0.01, parameters=params) as s:
+            np.testing.assert_array_equal(s.simulate(rec.runs[1].u)[:, 0], rec.runs[1].x[:, 0])
+    # the imitators learned their variants: fine-tuning brought each one's test error down
+    assert all(f["test_loss_after"] < f["test_loss_before"] for f in res.imitators)
+    # the objective: mean / 0.75-quantile over nominal + variants of each member's own loss
+    members = [load_imitator(run / "imitator" / "imitator.pt")] + [
+        load_imitator(tmp_path / "variants" / f"variant-{i}" / "imitator.pt") for i in range(3)]
+    robust = load_controller(tmp_path / "controller.pt")
+    losses = _member_losses(sc, robust, members)
+    expected = losses.mean() if loss == "mean" else torch.quantile(losses, 0.75)
+    assert res.result.best_holdout_loss == pytest.approx(expected.item(), rel=1e-9)
+    start = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members)
+    expected0 = start.mean() if loss == "mean" else torch.quantile(start, 0.75)
+    assert res.result.history[0]["holdout_loss"] == pytest.approx(expected0.item(), rel=1e-9)
+    # the spread is in the checkpoint and, through the one contract, in the ONNX metadata
+    assert robust.info["meta"]["robust"]["variants"] == res.variants.tolist()
+    low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
+    onnx = export_controller(robust, tmp_path / "robust.onnx", input_ranges=[(low, high)], seed=1)
+    spread = read_network_metadata(onnx, kind="controller").robust
+    assert spread["parameters"] == ["T", "k"] and spread["nominal"] == {"T": 0.1, "k": 2.0}
+    assert spread["loss"] == loss and spread["quantile"] == (0.75 if loss == "quantile" else None)
+    assert json.loads(json.dumps(spread["variants"])) == res.variants.tolist()
