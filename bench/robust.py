@@ -15,7 +15,7 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
 3. The sweep (``cosim.sweep.run_sweep``, compiled loop, a local Dask cluster of ``--workers``):
    ``--variations`` variations, random initial states; target: the robust network settles faster
    than the LQR in >= 99 % at 2 % and at 5 %, none unsettled. Writes sweep.json, sweep.png,
-   sweep_map.png and sweep.html into ``<run>/robust-bench/sweep``.
+   sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
 """
 
@@ -68,6 +68,12 @@ def main() -> None:
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--train-spread", action="append", default=[], metavar="NAME=PERCENT",
+                        help="train over a wider spread of this parameter than the sweep's "
+                             "(e.g. J=35 to cover J + 30 %%); its variants then live in the "
+                             "--name folder")
+    parser.add_argument("--name", default="mean", help="folder of this training's controller "
+                        "and sweep under <run>/robust-bench (the variants are shared)")
     args = parser.parse_args()
 
     import torch
@@ -87,17 +93,20 @@ def main() -> None:
     s = load_scenario(SCENARIO)
     if args.output:
         s = dataclasses.replace(s, output=args.output)
+    judged = {n: args.spread for n in SPREAD}
+    trained = {**judged, **{k: float(v) for k, v in (a.split("=") for a in args.train_spread)}}
     s = dataclasses.replace(
-        s, sweep=dataclasses.replace(s.sweep, spread_percent={n: args.spread for n in SPREAD},
-                                     initial="random", chunk_size=500),
+        s, sweep=dataclasses.replace(s.sweep, spread_percent=trained, initial="random",
+                                     chunk_size=500),
         controller=dataclasses.replace(s.controller, robust=True, robust_variants=args.variants,
                                        robust_loss=args.loss, robust_quantile=args.quantile,
                                        robust_epochs=args.epochs or 0))
     run = s.run_dir
     fmu = resolve_fmu(s.plant.fmu, s.plant.fmi_version)
-    out = run / "robust-bench"
+    out = run / "robust-bench" / args.name
     gain = np.asarray(json.loads((run / "controller" / "lqr.json").read_text())["K"])
-    print(f"run {run}; +-{args.spread:g} % on {', '.join(SPREAD)}; {args.variants} variants, "
+    print(f"run {run}; sweep +-{args.spread:g} % on {', '.join(SPREAD)}; trained over "
+          f"{', '.join(f'{k} +-{v:g} %' for k, v in trained.items())}; {args.variants} variants, "
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
 
@@ -105,10 +114,12 @@ def main() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", BalanceWarning)
         robust = train_robust_controller(s, fmu, run / "imitator" / "imitator.pt",
-                                         run / "controller" / "controller.pt", out)
+                                         run / "controller" / "controller.pt", out,
+                                         variants_dir=(out if args.train_spread else out.parent)
+                                         / "variants")
     t_train = time.perf_counter() - t0
     r = robust.result
-    print(f"\nvariants (J, b, L, E as {robust.parameter_names}):")
+    print("\nvariants:")
     for f in robust.imitators:
         print(f"  {', '.join(f'{k}={v:.4g}' for k, v in f['parameters'].items())}: imitator test "
               f"MSE {f['test_loss_before']:.3g} -> {f['test_loss_after']:.3g}")
@@ -138,7 +149,8 @@ def main() -> None:
     with make_executor(workers=args.workers) as client:
         t_start = time.perf_counter() - t0
         res = run_sweep(s, {"robust": onnx["robust"], "nominal": onnx["nominal"]}, gain,
-                        n_variations=args.variations, client=client, out_dir=out / "sweep")
+                        n_variations=args.variations, spread_percent=judged, client=client,
+                        out_dir=out / "sweep")
     t_sweep = time.perf_counter() - t0
     print(f"\nsweep: {args.variations} variations x 3 controllers, runs {res.wall_s:.1f} s, whole "
           f"{t_sweep:.1f} s (cluster start {t_start:.1f} s); load average {os.getloadavg()[0]:.1f}")

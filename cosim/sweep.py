@@ -2,8 +2,10 @@
 
 Each variation is an initial state and a set of plant parameters (each a spread in percent around
 its nominal value, or a range), drawn from the scenario's seed (``cosim.variations``). Variations
-run in chunks, one Dask task per chunk (``cosim.cluster.run_tasks``); a task runs the network and
-then the LQR on its variations in lockstep on FMU instances of its worker.
+run in chunks, one Dask task per chunk (``cosim.cluster.run_tasks``); a task runs each network
+(one, or several side by side: a robust and a nominal controller) and then the LQR on its
+variations in lockstep on FMU instances of its worker. The summary says where each network loses
+to the LQR (``_losses``); ``cosim.sweep_view`` draws it.
 
 Workers need not share a disk with the client: the FMU and the controller's ONNX file travel as
 bytes inside every task (so that they survive the loss of any worker), and each worker writes
@@ -341,11 +343,12 @@ def _sweep_document(scenario, plan: _Plan, model, specs, controllers, gain, resu
     def name(v):
         return Path(v).name if not callable(v) else type(v).__name__
 
-    items = controllers.items() if isinstance(controllers, Mapping) else [("network", controllers)]
+    items = list(controllers.items()) if isinstance(controllers, Mapping) else [("network", controllers)]
     labels = list(result.metrics)
     return {"format": FORMAT, "scenario": scenario.name, "scenario_hash": scenario.hash,
             "seed": plan.seed, "versions": collect_versions("dask", "distributed"),
             "fmu_sha256": model.sha256, "networks": {k: name(v) for k, v in items},
+            "network": name(items[0][1]),  # the first network's, as in one-network sweeps
             "network_sha256": {k: v.sha256 if isinstance(v, ShippedFile) else None
                                for k, v in specs.items()},
             "lqr_gain": gain.tolist(), "duration": plan.duration, "ts": scenario.plant.ts,

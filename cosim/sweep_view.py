@@ -106,6 +106,7 @@ def plot_sweep_map(result, path: str | os.PathLike, band: float | None = None) -
     fig = Figure(figsize=(3.2 * len(pairs) + 1.5, 3.0 * len(rows)), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(rows), len(pairs), squeeze=False))
     norm = LogNorm(vmin=0.5, vmax=2.0)
+    size = float(np.clip(3000.0 / max(len(p), 1), 3.0, 12.0))  # dots visible, not a blot
     for r, label in enumerate(rows):
         ratio = result.ratio(label, band)
         finite = np.isfinite(ratio) & (ratio > 0)
@@ -117,7 +118,7 @@ def plot_sweep_map(result, path: str | os.PathLike, band: float | None = None) -
             yv = p[:, j] if j is not None else np.where(finite, ratio, np.nan)
             sc = ax.scatter(p[finite, i], yv[finite],
                             c=np.clip(ratio[finite], norm.vmin, norm.vmax), cmap="RdBu_r",
-                            norm=norm, s=3, linewidths=0)
+                            norm=norm, s=size, linewidths=0)
             if j is not None:
                 ax.scatter(p[unsettled, i], p[unsettled, j], marker="x", color="k", s=14,
                            label="network unsettled")
@@ -133,8 +134,10 @@ def plot_sweep_map(result, path: str | os.PathLike, band: float | None = None) -
                 ax.set_title(f"{label}: slower in {100 * share:.1f} %", fontsize="small", loc="left")
                 if j is not None:
                     ax.legend(fontsize="x-small", loc="upper right")
-        fig.colorbar(sc, ax=axes[r, :].tolist(),
-                     label=f"settling ratio {band_label(band)} (network / LQR)")
+        bar = fig.colorbar(sc, ax=axes[r, :].tolist(),
+                           label=f"settling ratio {band_label(band)} (network / LQR)")
+        bar.set_ticks([0.5, 0.7, 1.0, 1.4, 2.0], labels=["<= 0.5", "0.7", "1", "1.4", ">= 2"])
+        bar.minorticks_off()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
     return path
@@ -159,6 +162,12 @@ def write_sweep_report(result, path: str | os.PathLike, figures) -> Path:
     with atomic_path(path) as tmp:
         Path(tmp).write_text(text, encoding="utf-8")
     return path
+
+
+def _contrast(part: dict) -> float:
+    """How much the share slower differs between the parts of one parameter's interval."""
+    shares = [v for v in part["share_slower"] if not math.isnan(v)]
+    return max(shares) - min(shares) if shares else -1.0
 
 
 def format_sweep(summary: dict) -> str:
@@ -188,13 +197,16 @@ def format_sweep(summary: dict) -> str:
         for band, loss in bands.items():
             if not loss["by_parameter"] or not loss["worst"]:
                 continue
-            name, part = max(loss["by_parameter"].items(),
-                             key=lambda kv: -1.0 if math.isnan(kv[1]["worst_share_slower"])
-                             else kv[1]["worst_share_slower"])
+            # the parameter along which the share slower changes most names the failure mode
+            name, part = max(loss["by_parameter"].items(), key=lambda kv: _contrast(kv[1]))
             w = loss["worst"][0]
-            lines.append(f"{label} loses most ({band}) at {name} in [{part['worst_part'][0]:.4g}, "
-                         f"{part['worst_part'][1]:.4g}]: slower in "
-                         f"{100 * part['worst_share_slower']:.1f} % there; worst ratio "
-                         f"{fmt(w['ratio'])} at " + ", ".join(f"{k}={v:.4g}" for k, v in
-                                                               w["parameters"].items()))
+            if w["ratio"] <= 1.0:
+                lines.append(f"{label} is slower than the LQR ({band}) nowhere; closest ratio "
+                             f"{fmt(w['ratio'])}")
+                continue
+            where = (f"at {name} in [{part['worst_part'][0]:.4g}, {part['worst_part'][1]:.4g}]: "
+                     f"slower in {100 * part['worst_share_slower']:.1f} % there"
+                     if _contrast(part) > 0 else "evenly over the parameters")
+            lines.append(f"{label} loses most ({band}) {where}; worst ratio {fmt(w['ratio'])} at "
+                         + ", ".join(f"{k}={v:.4g}" for k, v in w["parameters"].items()))
     return "\n".join(lines)

@@ -261,3 +261,36 @@ def test_two_runs_from_scratch_in_different_folders_give_identical_artifacts(tmp
         path = tmp_path / "second/deeper" / "saturation_link" / name.split("!")[0]
         if path.suffix in (".json", ".html"):
             assert str(tmp_path) not in path.read_text(), name
+
+
+@pytest.mark.slow
+def test_a_robust_run_and_its_side_by_side_sweep(tmp_path, capsys):
+    """controller.robust through the command line: the controller stage keeps the nominal
+    controller and trains the robust one over the [sweep] spread, the export carries both (the
+    robust one with its spread in the contract), and `cosim sweep` runs them side by side."""
+    import json
+
+    from cosim.cli import main
+    from cosim.contract import read_network_metadata
+
+    scenario = _write_scenario(tmp_path / "sat.toml", tmp_path / "out")
+    text = scenario.read_text().replace(
+        "batch_size = 32", "batch_size = 32\nrobust = true\nrobust_variants = 2\nrobust_epochs = 2")
+    scenario.write_text(text.replace("spread_percent = { k = 10.0 }",
+                                     "spread_percent = { k = 20.0, T = 20.0 }"))
+    assert main(["export-fmu", str(scenario), "--no-progress"]) == 0
+    run_dir = tmp_path / "out" / "saturation_link"
+    robust = read_network_metadata(run_dir / "export" / "controller.onnx", kind="controller").robust
+    assert robust["parameters"] == ["T", "k"] and len(robust["variants"]) == 2
+    assert read_network_metadata(run_dir / "export" / "nominal-controller.onnx",
+                                 kind="controller").robust is None
+    summary = read_manifest(run_dir / "controller")["summary"]
+    assert summary["robust"]["variants"] == robust["variants"]
+    assert (run_dir / "controller" / "nominal" / "controller.pt").is_file()
+    capsys.readouterr()
+    assert main(["sweep", str(scenario), "--workers", "1", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "robust settles faster than the LQR" in out and "nominal settles faster" in out
+    doc = json.loads((run_dir / "sweep" / "sweep.json").read_text())
+    assert doc["networks"] == {"robust": "controller.onnx", "nominal": "nominal-controller.onnx"}
+    assert (run_dir / "sweep" / "sweep_map.png").is_file() and (run_dir / "sweep" / "sweep.html").is_file()

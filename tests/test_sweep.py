@@ -132,7 +132,7 @@ def test_networks_side_by_side_and_where_they_lose(tmp_path):
     page = res.report_path.read_text()
     assert page.count("data:image/png;base64,") == 2
     assert "slow settles faster than the LQR (2%): 0.0 %" in format_sweep(res.summary)
-    assert "slow loses most (2%) at" in page
+    assert "slow loses most (2%) evenly" in page and "fast is slower than the LQR (2%) nowhere" in page
     doc = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
     assert set(doc["variations"][0]) == {"x0", "parameters", "fast", "slow", "lqr"}
 

@@ -125,12 +125,13 @@ def fit_variant_imitators(scenario: Scenario, fmu_path, imitator_path, names, va
 
 def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, controller_path, out_dir,
                             *, n_variants: int | None = None, epochs: int | None = None,
-                            client=None, meta: Mapping | None = None,
+                            client=None, meta: Mapping | None = None, variants_dir=None,
                             progress: bool = False) -> RobustResult:
     """The robust controller of ``scenario`` (regulation), trained on from the nominal controller
     at ``controller_path`` through the nominal imitator at ``imitator_path`` and those of
     ``n_variants`` (default ``controller.robust_variants``) FMU variants of the ``[sweep]``
-    spread (``fit_variant_imitators``, into ``out_dir/variants``), for ``epochs`` (default
+    spread (``fit_variant_imitators``, into ``variants_dir``, default ``out_dir/variants``: a
+    finished recording or imitator there is reused), for ``epochs`` (default
     ``controller.robust_epochs``, 0: a third of ``controller.epochs``) at the configured rate, the
     loss over the members as ``controller.robust_loss`` says. Saved as ``out_dir/controller.pt``
     with ``meta`` and ``meta["robust"]`` (the spread: parameters, nominal, variants, loss,
@@ -145,7 +146,8 @@ def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, control
     variants = draw_variants(n_variants or c.robust_variants, s.seed, low, high)
     out_dir = Path(out_dir)
     members, figures, times = fit_variant_imitators(s, fmu_path, imitator_path, names, variants,
-                                                    out_dir / "variants", client=client,
+                                                    variants_dir or out_dir / "variants",
+                                                    client=client,
                                                     progress=progress)
     quantile = c.robust_quantile if c.robust_loss == "quantile" else None
     spread = {"parameters": list(names), "nominal": {n: nominal[n] for n in names},
