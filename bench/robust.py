@@ -57,7 +57,7 @@ def _print_case(title: str, metrics: dict) -> None:
         print(f"  {label:8} settling {st}; overshoot {100 * m['overshoot']:.1f} %")
 
 
-def main() -> None:
+def _arguments():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=None, help="parent of the run folder")
     parser.add_argument("--variants", type=int, default=8)
@@ -74,20 +74,83 @@ def main() -> None:
                              "--name folder")
     parser.add_argument("--name", default="mean", help="folder of this training's controller "
                         "and sweep under <run>/robust-bench (the variants are shared)")
-    args = parser.parse_args()
+    return parser.parse_args()
 
-    import torch
 
+def _train(s, args, fmu, run: Path, out: Path):
+    """Step 1: the variants' imitators and the robust controller, with their times."""
+    from cosim.recording import BalanceWarning
+    from cosim.training.robust import train_robust_controller
+
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", BalanceWarning)
+        robust = train_robust_controller(s, fmu, run / "imitator" / "imitator.pt",
+                                         run / "controller" / "controller.pt", out,
+                                         variants_dir=(out if args.train_spread else out.parent)
+                                         / "variants")
+    t_train = time.perf_counter() - t0
+    r = robust.result
+    print("\nvariants:")
+    for f in robust.imitators:
+        print(f"  {', '.join(f'{k}={v:.4g}' for k, v in f['parameters'].items())}: imitator test "
+              f"MSE {f['test_loss_before']:.3g} -> {f['test_loss_after']:.3g}")
+    print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
+          f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
+    t = robust.times
+    print(f"time: recording {t['record']:.0f} s, imitators {t['imitators']:.0f} s, controller "
+          f"{t['controller']:.0f} s, total {t_train:.0f} s")
+
+
+def _cases(s, fmu, run: Path, out: Path, gain) -> tuple[dict, dict, dict]:
+    """Step 2: both controllers exported; the test case on the nominal plant and with J + 30 %."""
     from cosim.closed_loop import LinearController
-    from cosim.cluster import make_executor
     from cosim.export.network import export_controller
     from cosim.pipeline import CONTROLLER_ONNX
-    from cosim.plants import resolve_fmu
-    from cosim.recording import BalanceWarning
-    from cosim.scenario import load_scenario
-    from cosim.sweep import format_sweep, run_sweep
     from cosim.training.controller import initial_ranges, load_controller
-    from cosim.training.robust import train_robust_controller
+
+    low, high = initial_ranges(s.plant, s.controller, s.validation)
+    t0 = time.perf_counter()
+    onnx = {}
+    for label, pt in (("robust", out / "controller.pt"), ("nominal", run / "controller" / "controller.pt")):
+        onnx[label] = Path(export_controller(load_controller(pt), out / f"{label}.onnx",
+                                             input_ranges=[(low, high)], seed=s.seed,
+                                             **CONTROLLER_ONNX))
+    lqr = LinearController(gain, s.plant.input_min, s.plant.input_max)
+    x0, dur, bands = s.validation.initial_state, s.validation.duration, s.validation.bands
+    nominal_case = _test_case(fmu, s.plant, {**onnx, "lqr": lqr}, x0, dur, bands)
+    heavy_case = _test_case(fmu, s.plant, {**onnx, "lqr": lqr}, x0, dur, bands, {"J": 1.3})
+    _print_case("test case, nominal plant:", nominal_case)
+    _print_case("test case, J + 30 % (1.3 kg m^2), no fine-tuning:", heavy_case)
+    print(f"time: export and test cases {time.perf_counter() - t0:.1f} s")
+    return onnx, nominal_case, heavy_case
+
+
+def _sweep(s, args, onnx: dict, gain, judged: dict, out: Path):
+    """Step 3: the sweep, robust and nominal side by side."""
+    from cosim.cluster import make_executor
+    from cosim.sweep import format_sweep, run_sweep
+
+    t0 = time.perf_counter()
+    with make_executor(workers=args.workers) as client:
+        t_start = time.perf_counter() - t0
+        res = run_sweep(s, {"robust": onnx["robust"], "nominal": onnx["nominal"]}, gain,
+                        n_variations=args.variations, spread_percent=judged, client=client,
+                        out_dir=out / "sweep")
+    print(f"\nsweep: {args.variations} variations x 3 controllers, runs {res.wall_s:.1f} s, whole "
+          f"{time.perf_counter() - t0:.1f} s (cluster start {t_start:.1f} s); load average "
+          f"{os.getloadavg()[0]:.1f}")
+    print(format_sweep(res.summary))
+    print(f"written: {res.report_path} ({res.map_path.name}, {res.plot_path.name})")
+    return res
+
+
+def main() -> None:
+    args = _arguments()
+    import torch
+
+    from cosim.plants import resolve_fmu
+    from cosim.scenario import load_scenario
 
     torch.set_num_threads(1)
     s = load_scenario(SCENARIO)
@@ -109,53 +172,9 @@ def main() -> None:
           f"{', '.join(f'{k} +-{v:g} %' for k, v in trained.items())}; {args.variants} variants, "
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
-
-    t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", BalanceWarning)
-        robust = train_robust_controller(s, fmu, run / "imitator" / "imitator.pt",
-                                         run / "controller" / "controller.pt", out,
-                                         variants_dir=(out if args.train_spread else out.parent)
-                                         / "variants")
-    t_train = time.perf_counter() - t0
-    r = robust.result
-    print("\nvariants:")
-    for f in robust.imitators:
-        print(f"  {', '.join(f'{k}={v:.4g}' for k, v in f['parameters'].items())}: imitator test "
-              f"MSE {f['test_loss_before']:.3g} -> {f['test_loss_after']:.3g}")
-    print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
-          f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
-    t = robust.times
-    print(f"time: recording {t['record']:.0f} s, imitators {t['imitators']:.0f} s, controller "
-          f"{t['controller']:.0f} s, total {t_train:.0f} s")
-
-    low, high = initial_ranges(s.plant, s.controller, s.validation)
-    t0 = time.perf_counter()
-    onnx = {}
-    for label, pt in (("robust", out / "controller.pt"), ("nominal", run / "controller" / "controller.pt")):
-        onnx[label] = Path(export_controller(load_controller(pt), out / f"{label}.onnx",
-                                             input_ranges=[(low, high)], seed=s.seed,
-                                             **CONTROLLER_ONNX))
-    lqr = LinearController(gain, s.plant.input_min, s.plant.input_max)
-    x0, dur, bands = s.validation.initial_state, s.validation.duration, s.validation.bands
-    nominal_case = _test_case(fmu, s.plant, {**onnx, "lqr": lqr}, x0, dur, bands)
-    heavy_case = _test_case(fmu, s.plant, {**onnx, "lqr": lqr}, x0, dur, bands, {"J": 1.3})
-    t_cases = time.perf_counter() - t0
-    _print_case("test case, nominal plant:", nominal_case)
-    _print_case("test case, J + 30 % (1.3 kg m^2), no fine-tuning:", heavy_case)
-    print(f"time: export and test cases {t_cases:.1f} s")
-
-    t0 = time.perf_counter()
-    with make_executor(workers=args.workers) as client:
-        t_start = time.perf_counter() - t0
-        res = run_sweep(s, {"robust": onnx["robust"], "nominal": onnx["nominal"]}, gain,
-                        n_variations=args.variations, spread_percent=judged, client=client,
-                        out_dir=out / "sweep")
-    t_sweep = time.perf_counter() - t0
-    print(f"\nsweep: {args.variations} variations x 3 controllers, runs {res.wall_s:.1f} s, whole "
-          f"{t_sweep:.1f} s (cluster start {t_start:.1f} s); load average {os.getloadavg()[0]:.1f}")
-    print(format_sweep(res.summary))
-    print(f"written: {res.report_path} ({res.map_path.name}, {res.plot_path.name})")
+    _train(s, args, fmu, run, out)
+    onnx, nominal_case, heavy_case = _cases(s, fmu, run, out, gain)
+    res = _sweep(s, args, onnx, gain, judged, out)
 
     cmp, rob = res.summary["comparisons"], res.summary["robust"]
     print("\nacceptance:")

@@ -33,7 +33,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from cosim.artifacts import atomic_path, collect_versions, jsonable, write_json, write_npz
+from cosim.artifacts import collect_versions, jsonable, write_json, write_npz
 from cosim.cluster import ShippedFile, run_tasks
 from cosim.errors import CosimError, ScenarioError
 from cosim.metrics import band_label
