@@ -154,9 +154,8 @@ class ControllerConfig:
     at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
     that weight times a surrogate of how far the closed-form certified set falls short of the
     state scales (training/certified_region.py; regulation only; 0: off), to enlarge the certificate.
-    ``robust``: then train on from it through imitators of ``robust_variants`` FMU variants of the
-    ``[sweep]`` spread for ``robust_epochs`` (0: epochs / 3), the loss over them their ``"mean"``
-    or ``"quantile"`` at ``robust_quantile`` (1: the worst) (``robust_loss``; training/robust.py).
+    ``robust``: go on training through imitators of ``robust_variants`` FMU variants of [sweep]
+    for ``robust_epochs`` (0: epochs/3), ``robust_loss`` over them (mean or ``robust_quantile``).
     """
 
     mode: str = "regulation"
