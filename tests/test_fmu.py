@@ -199,7 +199,7 @@ def test_model_exchange_instance_frees_what_a_failed_open_made(fmus, monkeypatch
 
     removed = []
     real_rmtree = shutil_module.rmtree
-    monkeypatch.setattr("cosim.fmu.shutil.rmtree",
+    monkeypatch.setattr("cosim.fmu.instance.shutil.rmtree",
                         lambda p, **kw: (removed.append(p), real_rmtree(p, **kw)))
     with pytest.raises(FMUError) as info:
         ModelExchangeInstance(fmus["SaturationLink", 2], ["u"], parameters={"T": -0.1})

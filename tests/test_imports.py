@@ -19,8 +19,9 @@ PACKAGES = {"cosim": ROOT / "cosim", "cosim.training": ROOT / "training",
 def _modules() -> dict[str, Path]:
     out = {}
     for package, folder in PACKAGES.items():
-        for f in sorted(folder.glob("*.py")):
-            out[package if f.stem == "__init__" else f"{package}.{f.stem}"] = f
+        for f in sorted(folder.rglob("*.py")):
+            parts = (package, *f.relative_to(folder).with_suffix("").parts)
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
     return out
 
 

@@ -1,0 +1,215 @@
+"""Model Exchange: an instance held in continuous-time mode to evaluate the right-hand side (the
+linearization in ``cosim.baseline``), and whole runs through FMPy's CVode.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from cosim.errors import FMUError
+from cosim.fmu.description import read_model, require_variables
+from cosim.fmu.instance import STATUS_NAMES, FMULogger, checked_call, release_instance
+
+__all__ = ["ModelExchangeInstance", "simulate_me"]
+
+
+class ModelExchangeInstance:
+    """A Model Exchange instance initialized and held in continuous-time mode, to evaluate the
+    right-hand side at chosen states and inputs (no integration, no events).
+
+    ``inputs`` (n_in names, real) are set by ``derivatives``; ``parameters`` and ``start`` (name ->
+    value) are set before initialization. ``states`` names the n_cont continuous states in the
+    order of the FMU's state vector. Use as a context manager; ``close()`` terminates, frees the
+    instance and removes the extracted files, also after a failure half-way through opening.
+    """
+
+    def __init__(self, path: str | os.PathLike, inputs: Sequence[str],
+                 parameters: Mapping[str, float] | None = None,
+                 start: Mapping[str, float] | None = None, *, instance_name: str = "cosim-me"):
+        self.model = read_model(path)
+        if "me" not in self.model.interfaces:
+            raise FMUError(f"{self.model.path.name} has no Model Exchange interface")
+        self.inputs = tuple(inputs)
+        self.states = self.model.states
+        self._in_vars = require_variables(self.model, self.inputs, "plant.inputs")
+        values = {**(parameters or {}), **(start or {})}
+        require_variables(self.model, list(values), "plant.parameters")
+        self._logger = FMULogger()
+        self._unzipdir: str | None = None
+        self._fmu = None
+        self._instantiated = False
+        self._initialized = False
+        try:
+            self._open(values, instance_name)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, values: Mapping[str, float], instance_name: str) -> None:
+        from fmpy import extract
+
+        model = self.model
+        v3 = model.fmi_version == 3
+        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-fmu-"))
+        if v3:
+            from fmpy.fmi3 import FMU3Model as cls
+        else:
+            from fmpy.fmi2 import FMU2Model as cls
+        self._fmu = fmu = cls(guid=model.guid, unzipDirectory=self._unzipdir,
+                              modelIdentifier=model.model_identifiers["me"],
+                              instanceName=instance_name)
+        prefix = "fmi3" if v3 else "fmi2"
+
+        def call(name, method, *args, **kwargs):
+            return checked_call(model, self._logger, prefix + name, method, *args, **kwargs)
+
+        if v3:
+            def log3(env, status, category, message):
+                self._logger.add(status, category, message)
+
+            call("InstantiateModelExchange", fmu.instantiate, logMessage=log3)
+        else:
+            from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+
+            def log2(env, name, status, category, message):
+                self._logger.add(status, category, message)
+
+            cb = fmi2CallbackFunctions()
+            self._log_callback = fmi2CallbackLoggerTYPE(log2)
+            cb.logger = self._log_callback
+            cb.allocateMemory = defaultCallbacks.allocateMemory
+            cb.freeMemory = defaultCallbacks.freeMemory
+            self._callbacks = cb
+            call("Instantiate", fmu.instantiate, callbacks=cb)
+            call("SetupExperiment", fmu.setupExperiment, startTime=0.0)
+        self._instantiated = True
+        set_real = fmu.setFloat64 if v3 else fmu.setReal
+        for name, value in values.items():
+            call("SetFloat64" if v3 else "SetReal", set_real, [model.variables[name].vr],
+                 [float(value)])
+        if v3:
+            call("EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
+        else:
+            call("EnterInitializationMode", fmu.enterInitializationMode)
+        call("ExitInitializationMode", fmu.exitInitializationMode)
+        self._initialized = True
+        if v3:
+            call("UpdateDiscreteStates", fmu.updateDiscreteStates)
+        else:
+            call("NewDiscreteStates", fmu.newDiscreteStates)
+        call("EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+        n = len(self.states)
+        self._x = (ctypes.c_double * n)()
+        self._dx = (ctypes.c_double * n)()
+        self._set_real, self._call = set_real, call
+        self._suffix = "Float64" if v3 else "Real"
+        self._get_dx = (fmu.getContinuousStateDerivatives if v3 else fmu.getDerivatives,
+                        "GetContinuousStateDerivatives" if v3 else "GetDerivatives")
+        self._u_vr = [v.vr for v in self._in_vars]
+
+    def state_vector(self) -> np.ndarray:
+        """The continuous states (n_cont,) after initialization (or as last set)."""
+        self._call("GetContinuousStates", self._fmu.getContinuousStates, self._x, len(self._x))
+        return np.array(self._x[:])
+
+    def nominals(self) -> np.ndarray:
+        """The nominal value of each continuous state (n_cont,)."""
+        out = (ctypes.c_double * len(self._x))()
+        self._call("GetNominalsOfContinuousStates", self._fmu.getNominalsOfContinuousStates,
+                   out, len(out))
+        return np.array(out[:])
+
+    def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The state derivatives (n_cont,) at states ``x`` (n_cont,) and inputs ``u`` (n_in,), in
+        the FMU's units per second; the modes stay as initialized."""
+        if self._fmu is None:
+            raise FMUError("instance is closed", fmu=self.model.path.name)
+        self._x[:] = [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
+        self._call("SetContinuousStates", self._fmu.setContinuousStates, self._x, len(self._x))
+        self._call(f"Set{self._suffix}", self._set_real, self._u_vr,
+                   [float(v) for v in np.asarray(u, dtype=float).reshape(-1)])
+        method, name = self._get_dx
+        self._call(name, method, self._dx, len(self._dx))
+        return np.array(self._dx[:])
+
+    def close(self) -> None:
+        """Terminate (if initialized), free the instance, unload the library, remove the files."""
+        fmu, self._fmu = self._fmu, None
+        unzipdir, self._unzipdir = self._unzipdir, None
+        instantiated, initialized = self._instantiated, self._initialized
+        self._instantiated = self._initialized = False
+        release_instance(fmu, instantiated, initialized, unzipdir)
+
+    def __enter__(self) -> "ModelExchangeInstance":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def simulate_me(
+    path: str | os.PathLike,
+    inputs: Sequence[str],
+    outputs: Sequence[str],
+    U: np.ndarray,
+    ts: float,
+    start: Mapping[str, float] | None = None,
+    parameters: Mapping[str, float] | None = None,
+    *,
+    relative_tolerance: float = 1e-8,
+) -> np.ndarray:
+    """Model Exchange run through FMPy's CVode with event handling; returns Y (N+1, n_out).
+
+    ``U`` (N, n_in) is held (ZOH) over [k ts, (k+1) ts): each jump is an input event. Y[k] is the
+    output at t = k ts before the input jump there (as a CoSimSession returns it).
+    """
+    from fmpy import simulate_fmu
+
+    model = read_model(path)
+    if "me" not in model.interfaces:
+        raise FMUError(f"{model.path.name} does not support Model Exchange")
+    require_variables(model, list(inputs), "plant.inputs")
+    require_variables(model, list(outputs), "plant.outputs")
+    U = np.asarray(U, dtype=float)
+    if U.ndim == 1:
+        U = U[:, None]
+    n = U.shape[0]
+    t = np.arange(n + 1) * ts
+    table = np.zeros(2 * n, dtype=[("time", np.float64)] + [(name, np.float64) for name in inputs])
+    table["time"][0::2] = t[:-1]
+    table["time"][1::2] = t[1:]
+    for j, name in enumerate(inputs):
+        table[name][0::2] = U[:, j]
+        table[name][1::2] = U[:, j]
+    values = {**(parameters or {}), **(start or {})}
+    logger = FMULogger()
+
+    def log(*args):
+        status, category, message = args[-3], args[-2], args[-1]
+        logger.add(status, category, message)
+
+    try:
+        result = simulate_fmu(
+            str(model.path), validate=False, fmi_type="ModelExchange", start_time=0.0,
+            stop_time=n * ts, solver="CVode", relative_tolerance=relative_tolerance,
+            output_interval=ts, start_values=values, input=table, output=list(outputs),
+            record_events=True, logger=log,
+        )
+    except Exception as exc:
+        function = getattr(exc, "function", None)
+        status = getattr(exc, "status", None)
+        raise FMUError(str(exc), function=function,
+                       status=STATUS_NAMES[status] if isinstance(status, int) and 0 <= status < 6 else None,
+                       log=logger.text(), fmu=model.path.name) from None
+    times = result["time"]
+    # first row at or after each grid time (rows at events come in before/after pairs)
+    rows = np.searchsorted(times, t - 1e-9 * ts)
+    rows = np.minimum(rows, len(times) - 1)
+    if not np.allclose(times[rows], t, atol=1e-9 * ts + 1e-12):
+        raise FMUError(f"{model.path.name}: ME result misses grid times", fmu=model.path.name)
+    return np.column_stack([np.asarray(result[name], dtype=float)[rows] for name in outputs])
