@@ -29,6 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from cosim.errors import BuildError, FMUError
+from cosim.fmu.instance import Closable, extract_fmu, platform_binary
 
 __all__ = [
     "NativeController",
@@ -148,7 +149,7 @@ class NativeRun:
     errors: dict[int, str]
 
 
-class NativePlant:
+class NativePlant(Closable):
     """A Co-Simulation FMU instance driven by the native loop.
 
     ``inputs`` (n_u names) are set each sample, ``read`` (n_read names, any type, as float64)
@@ -158,10 +159,7 @@ class NativePlant:
 
     def __init__(self, path: str | os.PathLike, inputs: Sequence[str], read: Sequence[str],
                  start_names: Sequence[str], *, instance_name: str = "cosim_native"):
-        from fmpy import extract
-
         from cosim.fmu import read_model, require_variables
-        from cosim.packaging import platform_dir, shared_library_suffix
 
         self.model = model = read_model(path)
         if "cs" not in model.interfaces:
@@ -169,12 +167,9 @@ class NativePlant:
         self.inputs, self.read, self.start_names = tuple(inputs), tuple(read), tuple(start_names)
         self._lib = load_loop_library()
         self._handle = None
-        self._dir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-native-"))
+        self._dir = extract_fmu(model, prefix="cosim-native-")
         try:
-            library = Path(self._dir, "binaries", platform_dir(model.fmi_version),
-                           model.model_identifier_cs + shared_library_suffix())
-            if not library.is_file():
-                raise FMUError(f"{model.path.name} has no binary for this platform ({library.name})")
+            library = platform_binary(model, "cs", self._dir)
             resources = Path(self._dir, "resources")
             where = resources.as_uri() if model.fmi_version == 2 else str(resources) + os.sep
             self._handle = self._lib.cl_open(str(library).encode(), model.fmi_version,
@@ -254,15 +249,3 @@ class NativePlant:
         if self._dir:
             shutil.rmtree(self._dir, ignore_errors=True)
             self._dir = None
-
-    def __enter__(self) -> "NativePlant":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass

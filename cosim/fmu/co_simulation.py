@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import ctypes
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from cosim.errors import FMUError, ScenarioError
-from cosim.fmu.description import FMUVariable, read_model, require_variables
-from cosim.fmu.instance import STATUS_NAMES, FMULogger, checked_call, release_instance
+from cosim.fmu.description import FMUVariable, require_variables
+from cosim.fmu.instance import STATUS_NAMES, FMUInstance
 
 __all__ = ["CoSimSession"]
 
@@ -43,8 +42,7 @@ _TYPES_FMI3 = {
 }
 
 
-
-class CoSimSession:
+class CoSimSession(FMUInstance):
     """A Co-Simulation FMU opened once for many runs.
 
     ``inputs`` (n_in names) are set before each step and held over ``ts`` (s); ``outputs`` (n_out
@@ -65,9 +63,7 @@ class CoSimSession:
     ):
         if not ts > 0:
             raise ScenarioError(f"sample period ts = {ts} must be > 0", key="plant.ts")
-        self.model = read_model(path)
-        if "cs" not in self.model.interfaces:
-            raise FMUError(f"{self.model.path.name} does not support Co-Simulation")
+        super().__init__(path, "cs")
         self.inputs = tuple(inputs)
         self.outputs = tuple(outputs)
         self.ts = float(ts)
@@ -75,11 +71,6 @@ class CoSimSession:
         self._in_vars = require_variables(self.model, self.inputs, "plant.inputs")
         self._out_vars = require_variables(self.model, self.outputs, "plant.outputs")
         require_variables(self.model, list(self.parameters), "plant.parameters")
-        self._logger = FMULogger()
-        self._unzipdir: str | None = None
-        self._fmu = None
-        self._initialized = False
-        self._instantiated = False
         self._needs_reset = False
         self._warned = False
         self._k = 0
@@ -88,46 +79,9 @@ class CoSimSession:
     # ---- lifecycle ----------------------------------------------------------------------------
 
     def _open(self, debug_logging: bool, instance_name: str) -> None:
-        from fmpy import extract
-
-        model = self.model
-        v3 = model.fmi_version == 3
-        self._types = _TYPES_FMI3 if v3 else _TYPES_FMI2
-        self._prefix = "fmi3" if v3 else "fmi2"
-        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-fmu-"))
+        self._types = _TYPES_FMI3 if self.model.fmi_version == 3 else _TYPES_FMI2
         try:
-            if v3:
-                from fmpy.fmi3 import FMU3Slave
-
-                self._fmu = FMU3Slave(guid=model.guid, unzipDirectory=self._unzipdir,
-                                      modelIdentifier=model.model_identifier_cs,
-                                      instanceName=instance_name)
-
-                def log3(env, status, category, message):
-                    self._logger.add(status, category, message)
-
-                self._call("fmi3InstantiateCoSimulation", self._fmu.instantiate,
-                           loggingOn=debug_logging, logMessage=log3)
-            else:
-                from fmpy.fmi2 import (FMU2Slave, defaultCallbacks, fmi2CallbackFunctions,
-                                       fmi2CallbackLoggerTYPE)
-
-                self._fmu = FMU2Slave(guid=model.guid, unzipDirectory=self._unzipdir,
-                                      modelIdentifier=model.model_identifier_cs,
-                                      instanceName=instance_name)
-
-                def log2(env, name, status, category, message):
-                    self._logger.add(status, category, message)
-
-                cb = fmi2CallbackFunctions()
-                self._log_callback = fmi2CallbackLoggerTYPE(log2)
-                cb.logger = self._log_callback
-                cb.allocateMemory = defaultCallbacks.allocateMemory
-                cb.freeMemory = defaultCallbacks.freeMemory
-                self._callbacks = cb
-                self._call("fmi2Instantiate", self._fmu.instantiate, callbacks=cb,
-                           loggingOn=debug_logging)
-            self._instantiated = True
+            self._instantiate(instance_name, debug_logging)
             self._prepare_buffers()
         except BaseException:
             self.close()
@@ -186,39 +140,11 @@ class CoSimSession:
             result.append((name, func, args, where, values, view))
         return result
 
-    def _call(self, function: str, method, *args, **kwargs):
-        return checked_call(self.model, self._logger, function, method, *args, **kwargs)
-
     def _fail(self, function: str, status: int, time: float) -> None:
         name = STATUS_NAMES[status] if 0 <= status < 6 else str(status)
         self._initialized = False
         raise FMUError(f"at t = {time:.6g} s", function=function, status=name,
                        log=self._logger.text(), fmu=self.model.path.name)
-
-    def close(self) -> None:
-        """Terminate (if initialized), free the instance, unload the library, remove the files."""
-        fmu, self._fmu = self._fmu, None
-        unzipdir, self._unzipdir = self._unzipdir, None
-        instantiated, initialized = self._instantiated, self._initialized
-        self._instantiated = self._initialized = False
-        release_instance(fmu, instantiated, initialized, unzipdir)
-
-    def __enter__(self) -> "CoSimSession":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
-    @property
-    def log(self) -> str:
-        """The FMU's log messages so far."""
-        return self._logger.text()
 
     # ---- runs ---------------------------------------------------------------------------------
 

@@ -6,19 +6,18 @@ from __future__ import annotations
 
 import ctypes
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from cosim.errors import FMUError
 from cosim.fmu.description import read_model, require_variables
-from cosim.fmu.instance import STATUS_NAMES, FMULogger, checked_call, release_instance
+from cosim.fmu.instance import STATUS_NAMES, FMUInstance, FMULogger
 
 __all__ = ["ModelExchangeInstance", "simulate_me"]
 
 
-class ModelExchangeInstance:
+class ModelExchangeInstance(FMUInstance):
     """A Model Exchange instance initialized and held in continuous-time mode, to evaluate the
     right-hand side at chosen states and inputs (no integration, no events).
 
@@ -31,97 +30,59 @@ class ModelExchangeInstance:
     def __init__(self, path: str | os.PathLike, inputs: Sequence[str],
                  parameters: Mapping[str, float] | None = None,
                  start: Mapping[str, float] | None = None, *, instance_name: str = "cosim-me"):
-        self.model = read_model(path)
-        if "me" not in self.model.interfaces:
-            raise FMUError(f"{self.model.path.name} has no Model Exchange interface")
+        super().__init__(path, "me")
         self.inputs = tuple(inputs)
         self.states = self.model.states
         self._in_vars = require_variables(self.model, self.inputs, "plant.inputs")
         values = {**(parameters or {}), **(start or {})}
         require_variables(self.model, list(values), "plant.parameters")
-        self._logger = FMULogger()
-        self._unzipdir: str | None = None
-        self._fmu = None
-        self._instantiated = False
-        self._initialized = False
         try:
-            self._open(values, instance_name)
+            self._instantiate(instance_name)
+            self._initialize(values)
         except BaseException:
             self.close()
             raise
 
-    def _open(self, values: Mapping[str, float], instance_name: str) -> None:
-        from fmpy import extract
-
-        model = self.model
+    def _initialize(self, values: Mapping[str, float]) -> None:
+        """Set ``values``, initialize, and enter continuous-time mode."""
+        model, fmu, p = self.model, self._fmu, self._prefix
         v3 = model.fmi_version == 3
-        self._unzipdir = extract(str(model.path), unzipdir=tempfile.mkdtemp(prefix="cosim-fmu-"))
-        if v3:
-            from fmpy.fmi3 import FMU3Model as cls
-        else:
-            from fmpy.fmi2 import FMU2Model as cls
-        self._fmu = fmu = cls(guid=model.guid, unzipDirectory=self._unzipdir,
-                              modelIdentifier=model.model_identifiers["me"],
-                              instanceName=instance_name)
-        prefix = "fmi3" if v3 else "fmi2"
-
-        def call(name, method, *args, **kwargs):
-            return checked_call(model, self._logger, prefix + name, method, *args, **kwargs)
-
-        if v3:
-            def log3(env, status, category, message):
-                self._logger.add(status, category, message)
-
-            call("InstantiateModelExchange", fmu.instantiate, logMessage=log3)
-        else:
-            from fmpy.fmi2 import defaultCallbacks, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
-
-            def log2(env, name, status, category, message):
-                self._logger.add(status, category, message)
-
-            cb = fmi2CallbackFunctions()
-            self._log_callback = fmi2CallbackLoggerTYPE(log2)
-            cb.logger = self._log_callback
-            cb.allocateMemory = defaultCallbacks.allocateMemory
-            cb.freeMemory = defaultCallbacks.freeMemory
-            self._callbacks = cb
-            call("Instantiate", fmu.instantiate, callbacks=cb)
-            call("SetupExperiment", fmu.setupExperiment, startTime=0.0)
-        self._instantiated = True
-        set_real = fmu.setFloat64 if v3 else fmu.setReal
+        if not v3:
+            self._call("fmi2SetupExperiment", fmu.setupExperiment, startTime=0.0)
+        self._suffix = "Float64" if v3 else "Real"
+        self._set_real = fmu.setFloat64 if v3 else fmu.setReal
         for name, value in values.items():
-            call("SetFloat64" if v3 else "SetReal", set_real, [model.variables[name].vr],
-                 [float(value)])
+            self._call(f"{p}Set{self._suffix}", self._set_real, [model.variables[name].vr],
+                       [float(value)])
         if v3:
-            call("EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
+            self._call("fmi3EnterInitializationMode", fmu.enterInitializationMode, startTime=0.0)
         else:
-            call("EnterInitializationMode", fmu.enterInitializationMode)
-        call("ExitInitializationMode", fmu.exitInitializationMode)
+            self._call("fmi2EnterInitializationMode", fmu.enterInitializationMode)
+        self._call(f"{p}ExitInitializationMode", fmu.exitInitializationMode)
         self._initialized = True
         if v3:
-            call("UpdateDiscreteStates", fmu.updateDiscreteStates)
+            self._call("fmi3UpdateDiscreteStates", fmu.updateDiscreteStates)
         else:
-            call("NewDiscreteStates", fmu.newDiscreteStates)
-        call("EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
+            self._call("fmi2NewDiscreteStates", fmu.newDiscreteStates)
+        self._call(f"{p}EnterContinuousTimeMode", fmu.enterContinuousTimeMode)
         n = len(self.states)
         self._x = (ctypes.c_double * n)()
         self._dx = (ctypes.c_double * n)()
-        self._set_real, self._call = set_real, call
-        self._suffix = "Float64" if v3 else "Real"
         self._get_dx = (fmu.getContinuousStateDerivatives if v3 else fmu.getDerivatives,
-                        "GetContinuousStateDerivatives" if v3 else "GetDerivatives")
+                        f"{p}GetContinuousStateDerivatives" if v3 else "fmi2GetDerivatives")
         self._u_vr = [v.vr for v in self._in_vars]
 
     def state_vector(self) -> np.ndarray:
         """The continuous states (n_cont,) after initialization (or as last set)."""
-        self._call("GetContinuousStates", self._fmu.getContinuousStates, self._x, len(self._x))
+        self._call(f"{self._prefix}GetContinuousStates", self._fmu.getContinuousStates, self._x,
+                   len(self._x))
         return np.array(self._x[:])
 
     def nominals(self) -> np.ndarray:
         """The nominal value of each continuous state (n_cont,)."""
         out = (ctypes.c_double * len(self._x))()
-        self._call("GetNominalsOfContinuousStates", self._fmu.getNominalsOfContinuousStates,
-                   out, len(out))
+        self._call(f"{self._prefix}GetNominalsOfContinuousStates",
+                   self._fmu.getNominalsOfContinuousStates, out, len(out))
         return np.array(out[:])
 
     def derivatives(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -130,26 +91,13 @@ class ModelExchangeInstance:
         if self._fmu is None:
             raise FMUError("instance is closed", fmu=self.model.path.name)
         self._x[:] = [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
-        self._call("SetContinuousStates", self._fmu.setContinuousStates, self._x, len(self._x))
-        self._call(f"Set{self._suffix}", self._set_real, self._u_vr,
+        self._call(f"{self._prefix}SetContinuousStates", self._fmu.setContinuousStates, self._x,
+                   len(self._x))
+        self._call(f"{self._prefix}Set{self._suffix}", self._set_real, self._u_vr,
                    [float(v) for v in np.asarray(u, dtype=float).reshape(-1)])
         method, name = self._get_dx
         self._call(name, method, self._dx, len(self._dx))
         return np.array(self._dx[:])
-
-    def close(self) -> None:
-        """Terminate (if initialized), free the instance, unload the library, remove the files."""
-        fmu, self._fmu = self._fmu, None
-        unzipdir, self._unzipdir = self._unzipdir, None
-        instantiated, initialized = self._instantiated, self._initialized
-        self._instantiated = self._initialized = False
-        release_instance(fmu, instantiated, initialized, unzipdir)
-
-    def __enter__(self) -> "ModelExchangeInstance":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def simulate_me(
