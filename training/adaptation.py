@@ -194,39 +194,93 @@ def adapt_plant(
     (default ``<run_dir>/adapt/<overrides>``) ``recording.npz``, ``imitator.pt``,
     ``controller.pt``, ``controller.onnx`` and ``adaptation.json``.
     """
-    from cosim.baseline import design_baseline
-    from cosim.closed_loop import LinearController, draw_initial_states
-    from cosim.fmu import read_model, require_variables
-    from cosim.plants import resolve_fmu
-    from cosim.recording import make_pairs, record_excitation
     from cosim.export.network import export_controller
 
     t_start = time.perf_counter()
     overrides = {str(k): float(v) for k, v in overrides.items()}
     if not overrides:
         raise ScenarioError("no parameter overrides: nothing to adapt to", "plant.parameters")
-    run_dir = Path(run_dir) if run_dir is not None else scenario.run_dir
+    s = scenario
+    run_dir = Path(run_dir) if run_dir is not None else s.run_dir
     key = _overrides_key(overrides)
     out = Path(out_dir) if out_dir is not None else run_dir / "adapt" / key
+    sources = _read_sources(run_dir, sources)
+    fmu_path, model_info, plant = _changed_plant(s, overrides)
+    recording, pairs = _record_changed_plant(s, plant, fmu_path, out, client, progress)
+
+    extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
+             "source_sha256": hash_file(sources["imitator"])}
+    tuned_imitator, imitator_metrics = _fine_tune_imitator_step(
+        s, pairs, sources["imitator"], out, extra, imitator_epochs, rate_factor, progress)
+    controller = load_controller(sources["controller"])
+    tuned, controller_metrics = fine_tune_controller(
+        controller, tuned_imitator, plant, dataclasses.replace(
+            s.controller, epochs=int(controller_epochs or max(1, s.controller.epochs // 3)),
+            learning_rate=rate_factor * s.controller.learning_rate),
+        s.validation, out_dir=out, seed=s.seed,
+        meta={**controller.info.get("meta", {}), "adaptation": {**extra, "imitator": imitator_metrics}},
+        progress=progress)
+    low, high = initial_ranges(plant, s.controller, s.validation)
+    onnx_path = export_controller(tuned, out / "controller.onnx", input_ranges=[(low, high)],
+                                  seed=s.seed, adaptation=overrides)
+
+    comparison = _compare_on_changed_plant(s, plant, fmu_path, run_dir, sources, recording,
+                                           controller, tuned, (low, high), n_random)
+    report = {"format": FORMAT, "scenario": s.name, "scenario_hash": s.hash, "seed": s.seed,
+              "overrides": overrides, "nominal": {k: s.plant.parameters.get(
+                  k, model_info.variables[k].start) for k in overrides},
+              "recording": {"runs": len(recording.runs), "pairs_train": int(len(pairs.x_train)),
+                            "pairs_test": int(len(pairs.x_test))},
+              "imitator": imitator_metrics, "controller": controller_metrics, **comparison,
+              "duration": s.validation.duration, "versions": collect_versions(),
+              "sources": {"imitator": str(sources["imitator"]),
+                          "controller": str(sources["controller"])},
+              "wall_s": time.perf_counter() - t_start}
+    json_path = out / "adaptation.json"
+    write_json(json_path, jsonable(report), indent=1, sort_keys=True)
+    return AdaptationResult(overrides=overrides, out_dir=out, imitator_path=out / "imitator.pt",
+                            controller_path=out / "controller.pt", controller_onnx=Path(onnx_path),
+                            json_path=json_path, report=report)
+
+
+def _read_sources(run_dir: Path, sources: Mapping[str, str | os.PathLike] | None) -> dict:
+    """The imitator and controller checkpoints (they must exist) and the LQR file (may not)."""
     if sources is None:
         sources = {"imitator": run_dir / "imitator" / "imitator.pt",
                    "controller": run_dir / "controller" / "controller.pt",
                    "lqr": run_dir / "controller" / "lqr.json"}
-    src_imitator, src_controller = Path(sources["imitator"]), Path(sources["controller"])
-    for p in (src_imitator, src_controller):
+    found = {"imitator": Path(sources["imitator"]), "controller": Path(sources["controller"]),
+             "lqr": Path(sources["lqr"]) if sources.get("lqr") else None}
+    for p in (found["imitator"], found["controller"]):
         if not p.is_file():
             raise TrainingError(f"checkpoint {p} not found: run `cosim train-controller` on the "
                                 "scenario first")
-    fmu_path = resolve_fmu(scenario.plant.fmu, scenario.plant.fmi_version)
+    return found
+
+
+def _changed_plant(s: Scenario, overrides: dict[str, float]):
+    """(FMU path, its ModelInfo, the plant section with ``overrides`` added to its parameters);
+    ScenarioError when an override names no parameter of the FMU."""
+    from cosim.fmu import read_model, require_variables
+    from cosim.plants import resolve_fmu
+
+    fmu_path = resolve_fmu(s.plant.fmu, s.plant.fmi_version)
     model_info = read_model(fmu_path)
     for name in overrides:
         (var,) = require_variables(model_info, [name], f"plant.parameters.{name}")
         if var.causality != "parameter":
             raise ScenarioError(f"{name!r} has causality {var.causality!r}, expected 'parameter'",
                                 f"plant.parameters.{name}")
-    plant = dataclasses.replace(scenario.plant, fmu=str(fmu_path),
-                                parameters={**scenario.plant.parameters, **overrides})
-    s = scenario
+    plant = dataclasses.replace(s.plant, fmu=str(fmu_path),
+                                parameters={**s.plant.parameters, **overrides})
+    return fmu_path, model_info, plant
+
+
+def _record_changed_plant(s: Scenario, plant: PlantConfig, fmu_path: Path, out: Path, client,
+                          progress: bool):
+    """The scenario's excitation on the changed plant (on ``client``'s workers, the FMU shipped
+    to them, or the recorder's process pool) and its training pairs."""
+    from cosim.recording import make_pairs, record_excitation
 
     executor = None
     if client is not None:
@@ -238,65 +292,54 @@ def adapt_plant(
                                   scenario_hash=s.hash, executor=executor, progress=progress)
     pairs = make_pairs(recording, mode=s.imitator.mode, test_fraction=s.excitation.test_fraction,
                        seed=s.seed)
+    return recording, pairs
 
-    extra = {"overrides": overrides, "overrides_key": key, "scenario_hash": s.hash, "seed": s.seed,
-             "source_sha256": hash_file(src_imitator)}
+
+def _fine_tune_imitator_step(s: Scenario, pairs, src_imitator: Path, out: Path, extra: dict,
+                             epochs: int | None, rate_factor: float, progress: bool):
+    """``fine_tune_imitator`` from the checkpoint ``src_imitator``, its structure's n_sat/n_lin
+    and meta kept, for ``epochs`` (default a fifth of the first training's) at ``rate_factor``
+    times its learning rate."""
     imitator = load_imitator(src_imitator)
     source = read_checkpoint(src_imitator, IMITATOR_FORMAT, "imitator")
-    tuned_imitator, imitator_metrics = fine_tune_imitator(
-        imitator, pairs, dataclasses.replace(
-            s.imitator, epochs=int(imitator_epochs or max(1, s.imitator.epochs // 5)),
-            learning_rate=rate_factor * s.imitator.learning_rate),
-        out_dir=out, n_sat=source["n_sat"], n_lin=source["n_lin"], seed=s.seed,
-        meta={**source.get("meta", {}), "adaptation": extra}, progress=progress)
-    imitator_path = out / "imitator.pt"
-    controller = load_controller(src_controller)
-    tuned, controller_metrics = fine_tune_controller(
-        controller, tuned_imitator, plant, dataclasses.replace(
-            s.controller, epochs=int(controller_epochs or max(1, s.controller.epochs // 3)),
-            learning_rate=rate_factor * s.controller.learning_rate),
-        s.validation, out_dir=out, seed=s.seed,
-        meta={**controller.info.get("meta", {}), "adaptation": {**extra, "imitator": imitator_metrics}},
-        progress=progress)
-    controller_path = out / "controller.pt"
-    low, high = initial_ranges(plant, s.controller, s.validation)
-    onnx_path = export_controller(tuned, out / "controller.onnx", input_ranges=[(low, high)],
-                                  seed=s.seed, adaptation=overrides)
+    config = dataclasses.replace(s.imitator, epochs=int(epochs or max(1, s.imitator.epochs // 5)),
+                                 learning_rate=rate_factor * s.imitator.learning_rate)
+    return fine_tune_imitator(imitator, pairs, config, out_dir=out, n_sat=source["n_sat"],
+                              n_lin=source["n_lin"], seed=s.seed,
+                              meta={**source.get("meta", {}), "adaptation": extra},
+                              progress=progress)
 
-    lqr_file = Path(sources["lqr"]) if sources.get("lqr") else None
+
+def _compare_on_changed_plant(s: Scenario, plant: PlantConfig, fmu_path: Path, run_dir: Path,
+                              sources: dict, recording, controller: Controller, tuned: Controller,
+                              ranges, n_random: int | None) -> dict:
+    """The controller before and after, the scenario's LQR and the LQR redesigned for the changed
+    plant, in closed loop with the changed FMU from the test case and ``n_random`` random states:
+    the report's ``quality``, ``x0``, ``lqr_gain`` and ``lqr_gain_redesigned``."""
+    from cosim.baseline import design_baseline
+    from cosim.closed_loop import LinearController, draw_initial_states
+
+    lqr_file = sources["lqr"]
     gain = np.asarray(json.loads(lqr_file.read_text())["K"]) if lqr_file and lqr_file.is_file() else \
-        design_baseline(scenario.plant, s.baseline, s.validation, fmu_path=fmu_path,
+        design_baseline(s.plant, s.baseline, s.validation, fmu_path=fmu_path,
                         recording=run_dir / "record" / "recording.npz").K
     gain_new = design_baseline(plant, s.baseline, s.validation, fmu_path=fmu_path,
                                recording=recording).K
     n_random = s.validation.n_random if n_random is None else int(n_random)
+    low, high = ranges
     lo, hi = s.validation.random_min or low.tolist(), s.validation.random_max or high.tolist()
     x0s = np.vstack([np.asarray(s.validation.initial_state, dtype=float)[None, :],
                      draw_initial_states(lo, hi, n_random, s.seed)])
     u_min, u_max = plant.input_min, plant.input_max
-    # ``plant`` may name the shipped copy of the FMU; the closed loops run here on the original
+    # ``plant`` names the original FMU here: the closed loops run in this process
     quality = evaluate_controllers(
-        fmu_path, dataclasses.replace(plant, fmu=str(fmu_path)),
+        fmu_path, plant,
         {"before": _TorchPolicy(controller), "after": _TorchPolicy(tuned),
          "lqr": LinearController(gain, u_min, u_max),
          "lqr_redesigned": LinearController(gain_new, u_min, u_max)},
         x0s, s.validation.duration, s.validation.bands)
-    report = {"format": FORMAT, "scenario": s.name, "scenario_hash": s.hash, "seed": s.seed,
-              "overrides": overrides, "nominal": {k: scenario.plant.parameters.get(
-                  k, model_info.variables[k].start) for k in overrides},
-              "recording": {"runs": len(recording.runs), "pairs_train": int(len(pairs.x_train)),
-                            "pairs_test": int(len(pairs.x_test))},
-              "imitator": imitator_metrics, "controller": controller_metrics,
-              "quality": quality, "x0": x0s.tolist(), "duration": s.validation.duration,
-              "lqr_gain": np.atleast_2d(gain).tolist(), "lqr_gain_redesigned": gain_new.tolist(),
-              "versions": collect_versions(),
-              "sources": {"imitator": str(src_imitator), "controller": str(src_controller)},
-              "wall_s": time.perf_counter() - t_start}
-    json_path = out / "adaptation.json"
-    write_json(json_path, jsonable(report), indent=1, sort_keys=True)
-    return AdaptationResult(overrides=overrides, out_dir=out, imitator_path=imitator_path,
-                            controller_path=controller_path, controller_onnx=Path(onnx_path),
-                            json_path=json_path, report=report)
+    return {"quality": quality, "x0": x0s.tolist(), "lqr_gain": np.atleast_2d(gain).tolist(),
+            "lqr_gain_redesigned": gain_new.tolist()}
 
 
 def format_adaptation(report: dict) -> str:
