@@ -129,10 +129,14 @@ def _stage_handler(stage: str) -> Callable[[argparse.Namespace], int]:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     from cosim.feasibility import check_scenario
+    from cosim.plants import PLANT_NAMES
 
     scenario = load_scenario_args(args)
-    check_scenario(scenario)
-    print(f"{args.scenario}: ok (scenario '{scenario.name}', plant {scenario.plant.fmu})")
+    model = check_scenario(scenario)
+    given = scenario.plant.fmu
+    built = f", its binary built from its sources: {model.path}" if given not in PLANT_NAMES \
+        and model.path.resolve() != Path(given).resolve() else ""
+    print(f"{args.scenario}: ok (scenario '{scenario.name}', plant {scenario.plant.fmu}{built})")
     return 0
 
 
@@ -168,7 +172,7 @@ def _cmd_fmus_build(args: argparse.Namespace) -> int:
 def _cmd_fmus_info(args: argparse.Namespace) -> int:
     from cosim.plants import describe_fmu, resolve_fmu
 
-    print(describe_fmu(resolve_fmu(args.fmu, fmi_version=args.fmi_version)))
+    print(describe_fmu(resolve_fmu(args.fmu, fmi_version=args.fmi_version, build=False)))
     return 0
 
 

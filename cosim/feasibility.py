@@ -123,8 +123,9 @@ def _check_binary(scenario: Scenario, model: Any) -> None:
             raise ScenarioError(
                 f"{model.path.name} has no binary for this platform ({binary}); it has "
                 + (f"binaries for {', '.join(present)}" if present else "no binaries")
-                + ("; it ships C sources: compile them into the FMU for this platform (e.g. with "
-                   "FMPy's build_platform_binary) and point plant.fmu at it" if sources else ""),
+                + ("; it ships C sources but does not list them (FMI 2.0 <SourceFiles> in the "
+                   "model description, FMI 3.0 sources/buildDescription.xml), so cosim cannot "
+                   "build the binary" if sources else ""),
                 "plant.fmu")
 
 

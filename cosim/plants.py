@@ -106,12 +106,18 @@ def build_plant(name: str, fmi_version: int = 2, out_dir: str | os.PathLike | No
     return build_fmu(name, md, sources, target, fmi_version)
 
 
-def resolve_fmu(fmu: str | os.PathLike, fmi_version: int = 2) -> Path:
-    """An FMU file for ``fmu``: one of our plant names (built on first use) or a path to an FMU."""
+def resolve_fmu(fmu: str | os.PathLike, fmi_version: int = 2, *, build: bool = True) -> Path:
+    """An FMU file for ``fmu``: one of our plant names (built on first use) or a path to an FMU;
+    with ``build``, an FMU without a binary for this platform but with sources is completed from
+    them (``cosim.source_fmu``, cached)."""
     if isinstance(fmu, str) and fmu in PLANT_NAMES:
         return build_plant(fmu, fmi_version)
     path = Path(fmu)
     if path.is_file():
+        if build:
+            from cosim.source_fmu import resolve_source_fmu
+
+            return resolve_source_fmu(path)
         return path
     if isinstance(fmu, str) and os.sep not in fmu and not fmu.endswith(".fmu"):
         _check_name(fmu)

@@ -373,8 +373,12 @@ def _fmu_copy(tmp_path, keep, name="Vendor.fmu", extra=()) -> Path:
 
 # class 1/2: FMUs that cannot work here, and FMU variables that are not there
 FMU_CASES = {
-    "sources only": (lambda n: not n.startswith("binaries/"), (), "no binary for this platform"),
-    "windows only": (lambda n: not n.startswith("binaries/"),
+    # sources with <SourceFiles> are built instead (tests/test_source_fmu.py)
+    "no binary, no sources": (lambda n: not n.startswith(("binaries/", "sources/")), (),
+                              "no binary for this platform"),
+    "sources not listed": (lambda n: not n.startswith("binaries/") and n != "modelDescription.xml",
+                           "unlisted", "does not list them"),
+    "windows only": (lambda n: not n.startswith(("binaries/", "sources/")),
                      (("binaries/win64/SaturationLink.dll", b"MZ"),), "binaries for win64"),
     "not a zip": (None, (), "plant.fmu"),
 }
@@ -387,6 +391,16 @@ def test_an_fmu_without_a_binary_for_this_platform_is_one_line(tmp_path, capfd, 
         fmu = tmp_path / "Vendor.fmu"
         fmu.write_bytes(b"this is not a zip archive")
     else:
+        if extra == "unlisted":
+            import re
+            import zipfile
+
+            from cosim.plants import build_plant
+
+            with zipfile.ZipFile(build_plant("SaturationLink", 2)) as z:
+                md = z.read("modelDescription.xml").decode()
+            extra = (("modelDescription.xml", re.sub(r"\s*<SourceFiles>.*?</SourceFiles>", "", md,
+                                                     flags=re.S)),)
         fmu = _fmu_copy(tmp_path, keep, extra=extra)
     bad = _broken(tmp_path, {"plant.fmu": fmu.name, "output": str(tmp_path / "runs")})
     for command in ("check", "record"):
