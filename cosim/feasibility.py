@@ -131,6 +131,7 @@ def _check_binary(scenario: Scenario, model: Any) -> None:
 
 def _check_output(scenario: Scenario) -> None:
     """The run folder can be made and written: not under a file, not on a read-only place."""
+    import os
     import tempfile
 
     run_dir = scenario.run_dir
@@ -138,6 +139,9 @@ def _check_output(scenario: Scenario) -> None:
         raise ScenarioError(f"the run folder {run_dir} is a file, not a folder", "output")
     existing = run_dir
     while not existing.exists() and existing != existing.parent:
+        if existing.is_symlink():
+            raise ScenarioError(f"cannot make the run folder {run_dir}: {existing} is a link to "
+                                f"{os.readlink(existing)}, which does not exist", "output")
         existing = existing.parent
     if not existing.is_dir():
         raise ScenarioError(f"cannot make the run folder {run_dir}: {existing} is a file",
@@ -180,16 +184,24 @@ def _check_initialization(scenario: Scenario, model: Any) -> None:
     if "cs" not in model.interfaces:
         return
     start = dict(zip(p.states, scenario.validation.initial_state))
-    try:
-        with CoSimSession(model.path, p.inputs, p.outputs, p.ts,
-                          parameters=plant_parameters(p, model)) as session:
-            session.reset(start=start)
-    except FMUError as err:
+
+    def reason(err: FMUError) -> str:
         log = [line for line in err.log.splitlines() if line.strip()]
-        reason = log[-1] if log else str(err).splitlines()[0]
-        key = "plant.parameters" if p.parameters or p.step_size else "validation.initial_state"
-        raise ScenarioError(f"the FMU refuses to initialize with these values: {reason}",
-                            key) from None
+        return log[-1] if log else str(err).splitlines()[0]
+
+    try:
+        session = CoSimSession(model.path, p.inputs, p.outputs, p.ts,
+                               parameters=plant_parameters(p, model))
+    except FMUError as err:
+        # before any value is set: the binary, its GUID or a variable type is what fails
+        raise ScenarioError(f"the FMU cannot be opened here: {reason(err)}", "plant.fmu") from None
+    with session:
+        try:
+            session.reset(start=start)
+        except FMUError as err:
+            key = "plant.parameters" if p.parameters or p.step_size else "validation.initial_state"
+            raise ScenarioError(f"the FMU refuses to initialize with these values: {reason(err)}",
+                                key) from None
 
 
 def check_scenario(scenario: Scenario) -> Any:
@@ -241,13 +253,19 @@ def check_scenario(scenario: Scenario) -> Any:
         singles = [(f"plant.limiters[{i}].activity", lim.activity, "")
                    for i, lim in enumerate(p.limiters) if lim.activity]
         singles += [(f"plant.parameters.{k}", k, "parameter") for k in p.parameters]
-        singles += [(f"sweep.spread_percent.{k}", k, "parameter") for k in scenario.sweep.spread_percent]
+        singles += [(f"sweep.{table}.{k}", k, "parameter")
+                    for table in ("spread_percent", "range_min", "range_max")
+                    for k in getattr(scenario.sweep, table)]
         for key, name, causality in singles:
             try:
                 variables = require_variables(model, [name], key)
             except ScenarioError as err:
                 raise ScenarioError(err.reason, key=key) from None
             _check_causality(variables, causality, [key])
+            if key.endswith(".activity") and variables[0].causality not in ("output", "local"):
+                raise ScenarioError(f"variable {name!r} has causality {variables[0].causality!r}: "
+                                    "a limiter's activity must be an output the FMU computes",
+                                    key)
         check_feasibility(scenario, model)
     except ScenarioError as err:
         if scenario.path and err.path is None:

@@ -463,6 +463,13 @@ def _check_meaning(s: Scenario) -> None:
         raise ScenarioError("no signals: give 'sine' and/or 'meander'", "excitation.signals")
     if not e.frequencies:
         raise ScenarioError("no frequencies to excite", "excitation.frequencies")
+    if not v.bands:
+        raise ScenarioError("no settling bands: give at least one (e.g. [0.02, 0.05])",
+                            "validation.bands")
+    if v.reference.sine_frequency >= nyquist:
+        raise ScenarioError(f"{v.reference.sine_frequency:g} Hz is not below the Nyquist limit "
+                            f"1/(2 ts) = {nyquist:g} Hz of ts = {p.ts:g} s",
+                            "validation.reference.sine_frequency")
     for i, f in enumerate(e.frequencies):
         if f >= nyquist:
             raise ScenarioError(f"{f:g} Hz is not below the Nyquist limit 1/(2 ts) = {nyquist:g} Hz "
@@ -503,6 +510,7 @@ def _check_meaning(s: Scenario) -> None:
     boxes = [("validation.initial_state", v.initial_state), ("controller.initial_min", c.initial_min),
              ("controller.initial_max", c.initial_max), ("validation.random_min", v.random_min),
              ("validation.random_max", v.random_max)]
+    boxes += [(f"excitation.start_states[{k}]", vec) for k, vec in enumerate(e.start_states)]
     for lim in p.limiters:
         if lim.variable not in p.states:
             continue  # a near-miss name: check_scenario reports it at plant.states or the limiter

@@ -336,6 +336,14 @@ MEANING = [
     ({"plant.input_min": [-150.0]}, "plant.input_min[0]"),
     ({"plant.parameters": {"T": -0.1}}, "plant.parameters"),
     ({"plant.parameters": {"D": 0.0}}, "plant.parameters"),
+    # the second stranger round: keys added since the first, and what it still let through
+    ({"validation.bands": []}, "validation.bands"),
+    ({"validation.reference.sine_amplitude": 0.1, "validation.reference.sine_frequency": 1000.0},
+     "validation.reference.sine_frequency"),
+    ({"excitation.start_states": [[5.0]]}, "excitation.start_states[0][0]"),
+    ({"sweep.range_min": {"x": 0.0}, "sweep.range_max": {"x": 1.0}}, "sweep.range_min.x"),
+    ({"plant.limiters": [{"name": "sat", "variable": "x", "lower": -1.0, "upper": 1.0,
+                          "activity": "k"}]}, "plant.limiters[0].activity"),
 ]
 
 
@@ -381,6 +389,12 @@ FMU_CASES = {
     "windows only": (lambda n: not n.startswith(("binaries/", "sources/")),
                      (("binaries/win64/SaturationLink.dll", b"MZ"),), "binaries for win64"),
     "not a zip": (None, (), "plant.fmu"),
+    "binary garbage": (lambda n: n != "binaries/linux64/SaturationLink.so",
+                       (("binaries/linux64/SaturationLink.so", b"\x7fELF garbage"),),
+                       "cannot load its binary"),
+    "binary of another library": (lambda n: n != "binaries/linux64/SaturationLink.so",
+                                  (("binaries/linux64/SaturationLink.so", "libm"),),
+                                  "cannot load its binary"),
 }
 
 
@@ -401,11 +415,19 @@ def test_an_fmu_without_a_binary_for_this_platform_is_one_line(tmp_path, capfd, 
                 md = z.read("modelDescription.xml").decode()
             extra = (("modelDescription.xml", re.sub(r"\s*<SourceFiles>.*?</SourceFiles>", "", md,
                                                      flags=re.S)),)
+        if extra and extra[0][1] == "libm":  # a library, but not an FMU's
+            import ctypes.util
+
+            libm = Path("/lib/x86_64-linux-gnu") / (ctypes.util.find_library("m") or "libm.so.6")
+            extra = ((extra[0][0], libm.read_bytes()),)
         fmu = _fmu_copy(tmp_path, keep, extra=extra)
     bad = _broken(tmp_path, {"plant.fmu": fmu.name, "output": str(tmp_path / "runs")})
+    cwd = Path.cwd()
     for command in ("check", "record"):
         code = main([command, str(bad), "--no-progress"] if command == "record" else [command, str(bad)])
         _one_line_error(capfd, code, f"{bad}: ", "[plant.fmu]", expect)
+        # FMPy changes the working directory to load a library and leaves it there on failure
+        assert Path.cwd() == cwd
     assert not (tmp_path / "runs").exists()
 
 
@@ -448,7 +470,8 @@ def test_a_scenario_file_that_cannot_be_read_is_one_line(tmp_path, capfd, what):
     _one_line_error(capfd, main(["check", str(path)]), str(path))
 
 
-@pytest.mark.parametrize("where", ["a file", "under a file", "read-only place", "run folder a file"])
+@pytest.mark.parametrize("where", ["a file", "under a file", "read-only place", "run folder a file",
+                                   "run folder a link to nowhere"])
 @pytest.mark.parametrize("command", ["check", "run"])
 def test_an_output_folder_that_cannot_be_written_is_one_line(tmp_path, capfd, where, command):
     good = tmp_path / "good.toml"
@@ -456,9 +479,11 @@ def test_an_output_folder_that_cannot_be_written_is_one_line(tmp_path, capfd, wh
     blocker = tmp_path / "blocker"
     blocker.write_text("a file")
     output = {"a file": blocker, "under a file": blocker / "runs",
-              "read-only place": Path("/proc/cosim-runs"), "run folder a file": tmp_path}[where]
+              "read-only place": Path("/proc/cosim-runs")}.get(where, tmp_path)
     if where == "run folder a file":
         (tmp_path / "saturation_link").write_text("a file where the run folder goes")
+    if where == "run folder a link to nowhere":
+        (tmp_path / "saturation_link").symlink_to(tmp_path / "removed")
     argv = [command, str(good), "--output", str(output)] + (["--no-progress"] if command == "run" else [])
     _one_line_error(capfd, main(argv), f"{good}: ", "[output]")
 

@@ -124,6 +124,21 @@ class FMUInstance(Closable):
         self._instantiated = False
         self._initialized = False
 
+    def _load(self, cls, instance_name: str):
+        """FMPy's ``cls`` (it loads the library): a library that does not load is an FMUError,
+        and the working directory, which FMPy changes while loading and does not restore when
+        that fails, is restored."""
+        cwd = os.getcwd()
+        try:
+            return cls(guid=self.model.guid, unzipDirectory=self._unzipdir,
+                       modelIdentifier=self.model.model_identifiers[self.interface],
+                       instanceName=instance_name)
+        except Exception as exc:
+            raise FMUError(f"cannot load its binary for this platform: {exc}",
+                           fmu=self.model.path.name) from None
+        finally:
+            os.chdir(cwd)
+
     def _instantiate(self, instance_name: str, debug_logging: bool = False) -> None:
         model, cs = self.model, self.interface == "cs"
         self._unzipdir = extract_fmu(model)
@@ -131,9 +146,7 @@ class FMUInstance(Closable):
         if model.fmi_version == 3:
             from fmpy.fmi3 import FMU3Model, FMU3Slave
 
-            self._fmu = (FMU3Slave if cs else FMU3Model)(
-                guid=model.guid, unzipDirectory=self._unzipdir,
-                modelIdentifier=model.model_identifiers[self.interface], instanceName=instance_name)
+            self._fmu = self._load(FMU3Slave if cs else FMU3Model, instance_name)
 
             def log3(env, status, category, message):
                 self._logger.add(status, category, message)
@@ -144,9 +157,7 @@ class FMUInstance(Closable):
             from fmpy.fmi2 import (FMU2Model, FMU2Slave, defaultCallbacks, fmi2CallbackFunctions,
                                    fmi2CallbackLoggerTYPE)
 
-            self._fmu = (FMU2Slave if cs else FMU2Model)(
-                guid=model.guid, unzipDirectory=self._unzipdir,
-                modelIdentifier=model.model_identifiers[self.interface], instanceName=instance_name)
+            self._fmu = self._load(FMU2Slave if cs else FMU2Model, instance_name)
 
             def log2(env, name, status, category, message):
                 self._logger.add(status, category, message)
