@@ -143,10 +143,13 @@ def read_manifest(stage_dir: str | Path) -> dict | None:
 
 
 def _read_json(path: Path) -> dict | None:
+    """The JSON object in ``path``; None when it is missing, unreadable or not an object (a
+    damaged manifest or marker means the stage runs again)."""
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    return data if isinstance(data, dict) else None
 
 
 def _list_artifacts(stage_dir: Path) -> dict[str, dict]:

@@ -488,6 +488,22 @@ def test_an_output_folder_that_cannot_be_written_is_one_line(tmp_path, capfd, wh
     _one_line_error(capfd, main(argv), f"{good}: ", "[output]")
 
 
+def test_a_damaged_manifest_makes_its_stage_run_again(tmp_path, capfd):
+    import json
+
+    good = tmp_path / "good.toml"
+    good.write_text(GOOD)
+    argv = ["record", str(good), "--output", str(tmp_path / "runs"), "--no-progress"]
+    assert main(argv) == 0
+    manifest = tmp_path / "runs" / "saturation_link" / "record" / "manifest.json"
+    for damage in ("[]", "{not json"):  # valid JSON of the wrong shape was exit 3
+        manifest.write_text(damage)
+        assert main(argv) == 0
+        out, err = capfd.readouterr()
+        assert "Traceback" not in out + err and "record: done" in err, err
+        assert isinstance(json.loads(manifest.read_text()), dict)
+
+
 def test_errors_raised_inside_a_stage_get_the_file_and_stay_one_line(tmp_path, capfd, monkeypatch):
     import cosim.recording
     from cosim.errors import FMUError, ScenarioError

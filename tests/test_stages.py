@@ -250,3 +250,13 @@ def test_a_resumed_stage_removes_the_temporaries_of_its_killed_run(tmp_path):
     assert seen["files"] == [MARKER, "checkpoint.txt"]
     assert "2 stale temporary files removed" in " ".join(said)
     assert set(read_manifest(run_dir / "b")["artifacts"]) == {"b.txt", "checkpoint.txt"}
+
+
+@pytest.mark.parametrize("damage", ["{not json", "[]", '"a string"', "3"])
+def test_a_damaged_manifest_reruns_its_stage(tmp_path, damage):
+    chain = Chain()
+    run(chain, tmp_path)
+    (tmp_path / "run" / "b" / MANIFEST).write_text(damage)
+    assert read_manifest(tmp_path / "run" / "b") is None
+    run(chain, tmp_path)
+    assert chain.calls == {"a": 1, "b": 2, "c": 1}  # b's outputs are the same bytes: c is kept
