@@ -29,6 +29,8 @@ import zipfile
 from collections import Counter
 from pathlib import Path
 
+from cosim.stages import MARKER
+
 ROOT = Path(__file__).resolve().parents[1]
 GOOD = (ROOT / "scenarios" / "saturation_link.toml").read_text()
 LIMIT_S = 240
@@ -309,6 +311,8 @@ def _damaged_runs():
             if main(["record", str(s), "--no-progress"]) != 0:
                 raise RuntimeError("record failed on the good scenario")
             damage(folder / "runs" / "saturation_link" / "record")
+            if command == ("report-dir",):
+                return ["report", str(folder / "runs" / "saturation_link")]
             return [*command, str(s), "--no-progress"]
         return setup
 
@@ -321,17 +325,43 @@ def _damaged_runs():
         "manifest garbage": after_record(lambda d: (d / "manifest.json").write_text("{not json")),
         "manifest a list": after_record(lambda d: (d / "manifest.json").write_text("[]")),
         "manifest removed, marker left": after_record(
-            lambda d: ((d / "manifest.json").unlink(), (d / ".running").write_text("{}"))),
+            lambda d: ((d / "manifest.json").unlink(), (d / MARKER).write_text("{}"))),
         "stale temporaries": after_record(lambda d: (d / "recording.npz.tmp123").write_bytes(b"x")),
         "recording removed": after_record(lambda d: (d / "recording.npz").unlink()),
         "recording replaced by folder": after_record(
             lambda d: ((d / "recording.npz").unlink(), (d / "recording.npz").mkdir())),
-        "report of a half run folder": after_record(lambda d: None, ("report",)),
-        "export before training": after_record(lambda d: None, ("export-fmu",)),
-        "validate before training": after_record(lambda d: None, ("validate",)),
+        "report of the half run folder": after_record(lambda d: None, ("report-dir",)),
         "sweep before training": after_record(lambda d: None, ("sweep", "--variations", "4")),
         "adapt before training": after_record(lambda d: None, ("adapt", "--set", "k=2.2")),
-        "certify before training": after_record(lambda d: None, ("certify",)),
+    }
+
+
+def _interrupted():
+    """``record`` in a process of its own, stopped by a signal once its stage has started; then
+    the same command again, which must finish (resume or redo) and leave no temporaries."""
+    def stopped(sig: int, after_s: float = 0.0):
+        def setup(folder):
+            import subprocess
+
+            s = scenario(folder)
+            code = f"import sys; from cosim.cli import main; sys.exit(main(['record', {str(s)!r}, '--no-progress']))"
+            proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.PIPE, start_new_session=True)
+            marker = folder / "runs" / "saturation_link" / "record" / MARKER
+            t0 = time.time()
+            while not marker.exists() and proc.poll() is None and time.time() - t0 < 120:
+                time.sleep(0.05)
+            time.sleep(after_s)
+            os.killpg(proc.pid, sig)
+            proc.wait()
+            return ["record", str(s), "--no-progress"]
+        return setup
+
+    return {
+        "SIGKILL at the stage's start": stopped(signal.SIGKILL),
+        "SIGKILL 2 s into the stage": stopped(signal.SIGKILL, 2.0),
+        "SIGINT 2 s into the stage": stopped(signal.SIGINT, 2.0),
+        "SIGTERM 2 s into the stage": stopped(signal.SIGTERM, 2.0),
     }
 
 
@@ -365,7 +395,8 @@ def _options():
 
 
 CLASSES = {"scenario values": _values, "scenario files": _files, "FMUs": _fmus,
-           "output folders": _outputs, "damaged runs": _damaged_runs, "options": _options}
+           "output folders": _outputs, "damaged runs": _damaged_runs, "interrupted": _interrupted,
+           "options": _options}
 
 
 def run_case(argv: list[str]) -> tuple[int | None, str, str, float]:
@@ -420,6 +451,17 @@ def classify(code, out: str, err: str) -> tuple[str, str]:
     return f"EXIT {code}", " / ".join(lines[-3:])
 
 
+def _temporaries(runs: Path) -> list[str]:
+    """Temporaries of killed writers (``cosim.artifacts.is_temporary``) and stage markers left in
+    the run folders after a command that finished."""
+    from cosim.artifacts import is_temporary
+
+    if not runs.is_dir():
+        return []
+    return sorted(str(p.relative_to(runs)) for p in runs.rglob("*")
+                  if is_temporary(p) or p.name == MARKER)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--only", choices=list(CLASSES))
@@ -441,6 +483,9 @@ def main() -> int:
                 continue
             code, out, err, seconds = run_case(argv)
             outcome, line = classify(code, out, err)
+            left = _temporaries(folder / "runs")
+            if left and outcome == "ok":
+                outcome, line = "TEMPORARIES", ", ".join(left)
             counts[cls, outcome] += 1
             bugs += outcome.isupper() and outcome != "ok"
             print(f"{cls:<16} {name:<40} {outcome:<10} {seconds:5.1f}s  {line[:200]}", flush=True)

@@ -248,6 +248,18 @@ def test_train_with_search_keeps_the_chosen_network(recording, pairs, tmp_path):
     assert load_imitator(tmp_path).structure.describe() == "2-4-1"
 
 
+def test_a_searched_imitator_checkpoint_is_the_same_bytes_in_another_folder(recording, pairs,
+                                                                           tmp_path):
+    # the search table carries each structure's run time: the stage manifest gets it, the
+    # checkpoint must not (it differed between two runs of the HydraulicDrive, bench/reproducibility.py)
+    cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False, search=True, search_steps=1)
+    results = [fit_imitator(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / where,
+                            meta=recording.meta, progress=False, recording=recording)
+               for where in ("a", "b/deeper")]
+    assert all("train_time_s" in row for row in results[0].metrics["search"])
+    assert results[0].path.read_bytes() == results[1].path.read_bytes()
+
+
 def test_plot_fidelity_writes_both_figures(recording, pairs, tmp_path):
     model = exact_first_order(-A, B, -D, D)
     paths = plot_fidelity(model, recording, pairs.test_runs, tmp_path)

@@ -217,10 +217,14 @@ def fit_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, 
                              target=config.search_target, recording=recording, seed=seed,
                              meta=meta, progress=progress)
     ckpt = read_checkpoint(found.result.path, FORMAT, "imitator")
-    ckpt["metrics"] = {**ckpt["metrics"], "search": found.table, "search_met": found.met,
+    # The search table's run times stay out of the checkpoint (the same data and seed must give
+    # the same bytes); the returned metrics, which go to the stage manifest, keep them.
+    saved = [{k: v for k, v in row.items() if k != "train_time_s"} for row in found.table]
+    ckpt["metrics"] = {**ckpt["metrics"], "search": saved, "search_met": found.met,
                        "search_criterion": found.criterion}
     final = save_checkpoint(ckpt, Path(out_dir) / FINAL_NAME)
-    return ImitatorResult(load_imitator(final), final, ckpt["metrics"], found.result.history)
+    metrics = {**ckpt["metrics"], "search": found.table}
+    return ImitatorResult(load_imitator(final), final, metrics, found.result.history)
 
 
 def _pick_runs(recording, runs: Sequence[int]) -> list[tuple[str, int]]:
