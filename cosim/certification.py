@@ -284,8 +284,7 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
              ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],
              ["plant error ratio eta (sampled, on the set)", eta],
              ["lam + safety x eta", lam + config.safety * eta],
-             ["plant: certified level c'", c_plant],
-             ["certificate wall time (s)", t_cert]]
+             ["plant: certified level c'", c_plant]]  # its wall time: the manifest's summary
     if checks is not None:
         rows += [[f"FMU runs from V = c' ({checks['n']}): not converged",
                   checks["non_converging"]],
