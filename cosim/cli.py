@@ -237,18 +237,30 @@ def _builtin_commands() -> list[Command]:
     return commands
 
 
+def _count(text: str) -> int:
+    """An argparse type: a whole number >= 1 (a count of workers, variations, epochs), so a bad
+    one is refused before any run is read."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _configure_cluster(parser) -> None:
     parser.add_argument("--scheduler", metavar="ADDRESS", default=None,
                         help="Dask scheduler, e.g. tcp://host:8786 (default: the scenario's "
                              "sweep.scheduler, else a local cluster)")
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
+    parser.add_argument("--workers", type=_count, default=None, metavar="N",
                         help="worker processes of the local cluster (default: sweep.workers)")
 
 
 def _configure_sweep(parser) -> None:
     add_scenario_arguments(parser)
     _configure_cluster(parser)
-    parser.add_argument("--variations", type=int, default=None, metavar="N",
+    parser.add_argument("--variations", type=_count, default=None, metavar="N",
                         help="number of variations (default: sweep.n_variations)")
     parser.add_argument("--controller", metavar="ONNX", default=None,
                         help="controller ONNX file (default: <run_dir>/export/controller.onnx)")
@@ -329,9 +341,9 @@ def _configure_adapt(parser) -> None:
     _configure_cluster(parser)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                         help="a changed plant parameter, SI units (repeatable), e.g. J=1.3")
-    parser.add_argument("--imitator-epochs", type=int, default=None, metavar="N",
+    parser.add_argument("--imitator-epochs", type=_count, default=None, metavar="N",
                         help="fine-tuning epochs of the imitator (default: a fifth of imitator.epochs)")
-    parser.add_argument("--controller-epochs", type=int, default=None, metavar="N",
+    parser.add_argument("--controller-epochs", type=_count, default=None, metavar="N",
                         help="fine-tuning epochs of the controller (default: a third of "
                              "controller.epochs)")
 

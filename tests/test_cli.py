@@ -67,6 +67,17 @@ def test_usage_errors_exit_with_2(capsys):
     assert "scenario" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv", [
+    ["sweep", "s.toml", "--variations", "0"], ["sweep", "s.toml", "--variations", "-3"],
+    ["sweep", "s.toml", "--workers", "0"], ["adapt", "s.toml", "--set", "k=2", "--imitator-epochs", "0"],
+    ["adapt", "s.toml", "--set", "k=2", "--controller-epochs", "many"]])
+def test_a_count_below_one_is_refused_before_any_run_is_read(argv, capsys):
+    # they were answered "stage 'record' has not finished", or reached the sweep
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and argv[-2] in err and ("at least 1" in err or "whole" in err)
+
+
 def test_run_help_names_the_stages(capsys):
     main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
@@ -389,6 +400,7 @@ FMU_CASES = {
     "windows only": (lambda n: not n.startswith(("binaries/", "sources/")),
                      (("binaries/win64/SaturationLink.dll", b"MZ"),), "binaries for win64"),
     "not a zip": (None, (), "plant.fmu"),
+    "FMI 1.0": (lambda n: n != "modelDescription.xml", "fmi1", "FMI 1.0 is not supported"),
     "binary garbage": (lambda n: n != "binaries/linux64/SaturationLink.so",
                        (("binaries/linux64/SaturationLink.so", b"\x7fELF garbage"),),
                        "cannot load its binary"),
@@ -405,7 +417,7 @@ def test_an_fmu_without_a_binary_for_this_platform_is_one_line(tmp_path, capfd, 
         fmu = tmp_path / "Vendor.fmu"
         fmu.write_bytes(b"this is not a zip archive")
     else:
-        if extra == "unlisted":
+        if extra in ("unlisted", "fmi1"):
             import re
             import zipfile
 
@@ -413,8 +425,9 @@ def test_an_fmu_without_a_binary_for_this_platform_is_one_line(tmp_path, capfd, 
 
             with zipfile.ZipFile(build_plant("SaturationLink", 2)) as z:
                 md = z.read("modelDescription.xml").decode()
-            extra = (("modelDescription.xml", re.sub(r"\s*<SourceFiles>.*?</SourceFiles>", "", md,
-                                                     flags=re.S)),)
+            md = re.sub(r"\s*<SourceFiles>.*?</SourceFiles>", "", md, flags=re.S) \
+                if extra == "unlisted" else md.replace('fmiVersion="2.0"', 'fmiVersion="1.0"')
+            extra = (("modelDescription.xml", md),)
         if extra and extra[0][1] == "libm":  # a library, but not an FMU's
             import ctypes.util
 

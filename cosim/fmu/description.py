@@ -102,6 +102,10 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
     try:
         md = read_model_description(path, validate=False)
     except Exception as exc:
+        declared = _declared_version(path)
+        if declared is not None and declared.split(".")[0] not in ("2", "3"):
+            # FMPy fails on an FMI 1.0 description with a message about something else
+            raise FMUError(f"{path}: FMI {declared} is not supported (2.0 and 3.0 are)") from None
         raise FMUError(f"cannot read the model description of {path}: {exc}") from exc
     version = int(md.fmiVersion.split(".")[0])
     if version not in (2, 3):
@@ -153,6 +157,18 @@ def _read_model_cached(path: str, mtime_ns: int, size: int) -> ModelInfo:
         model_identifiers=identifiers,
         raw=md,
     )
+
+
+def _declared_version(path: str) -> str | None:
+    """The ``fmiVersion`` attribute of the FMU's model description, None if unreadable."""
+    import xml.etree.ElementTree as ET
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return ET.fromstring(zf.read("modelDescription.xml")).get("fmiVersion")
+    except (OSError, KeyError, zipfile.BadZipFile, ET.ParseError):
+        return None
 
 
 def read_model(path: str | os.PathLike) -> ModelInfo:
