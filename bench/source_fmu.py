@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import csv
 import hashlib
-import os
 import sys
 import tempfile
 import time
@@ -118,11 +117,11 @@ def main() -> int:
                 digests, seconds = [], 0.0
                 try:
                     for cache in ("a", "b"):
-                        os.environ["COSIM_CACHE"] = str(Path(tmp) / f"cache-{cache}")
                         t0 = time.perf_counter()
                         with warnings.catch_warnings():
                             warnings.simplefilter("ignore")
-                            built = build_from_sources(plan_source_build(fmu))
+                            built = build_from_sources(plan_source_build(fmu),
+                                                       Path(tmp) / f"cache-{cache}")
                         seconds = time.perf_counter() - t0
                         digests.append(hashlib.sha256(built.read_bytes()).hexdigest())
                     worst, points, columns = compare(built, root, model)

@@ -117,7 +117,7 @@ def resolve_fmu(fmu: str | os.PathLike, fmi_version: int = 2, *, build: bool = T
         if build:
             from cosim.source_fmu import resolve_source_fmu
 
-            return resolve_source_fmu(path)
+            return resolve_source_fmu(path, cache_dir())
         return path
     if isinstance(fmu, str) and os.sep not in fmu and not fmu.endswith(".fmu"):
         _check_name(fmu)

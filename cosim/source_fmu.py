@@ -122,23 +122,23 @@ def _source_set(fmu: str, folder: str, source_set, names: set[str]) -> SourceFil
                          include_dirs=tuple(source_set.includeDirectories))
 
 
-def _cache_path(plan: SourceBuild) -> Path:
+def _cache_path(plan: SourceBuild, cache: Path) -> Path:
     """Keyed by the source FMU's bytes, the compiler and this module (a changed build rule
     builds anew)."""
     from cosim.artifacts import hash_file
-    from cosim.plants import cache_dir
 
     h = hashlib.sha256()
     for part in (hash_file(plan.fmu), plan.compiler or "", hash_file(__file__)):
         h.update(part.encode() + b"\0")
-    return cache_dir() / "source-built" / h.hexdigest()[:16] / plan.fmu.name
+    return Path(cache) / "source-built" / h.hexdigest()[:16] / plan.fmu.name
 
 
-def build_from_sources(plan: SourceBuild) -> Path:
-    """The FMU of ``plan`` with its missing binaries compiled in: the cached copy if there is one,
-    else built now (a warning says so on the console). FMUError, one line naming the FMU and the
-    compiler's first error, when there is no compiler or compiling fails."""
-    target = _cache_path(plan)
+def build_from_sources(plan: SourceBuild, cache: str | os.PathLike) -> Path:
+    """The FMU of ``plan`` with its missing binaries compiled in, under the folder ``cache``: the
+    cached copy if there is one, else built now (a warning says so on the console). FMUError, one
+    line naming the FMU and the compiler's first error, when there is no compiler or compiling
+    fails."""
+    target = _cache_path(plan, Path(cache))
     if target.is_file():
         return target
     name = plan.fmu.name
@@ -211,8 +211,8 @@ def _run(plan: SourceBuild, cmd: list[str], cwd: Path) -> None:
                    fmu=plan.fmu.name)
 
 
-def resolve_source_fmu(path: str | os.PathLike) -> Path:
+def resolve_source_fmu(path: str | os.PathLike, cache: str | os.PathLike) -> Path:
     """``path`` itself, or, when it lacks a binary for this platform that its sources can give,
-    the completed FMU built from them (cached)."""
+    the completed FMU built from them (cached under ``cache``)."""
     plan = plan_source_build(path)
-    return Path(path) if plan is None else build_from_sources(plan)
+    return Path(path) if plan is None else build_from_sources(plan, cache)

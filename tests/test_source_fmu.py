@@ -50,8 +50,7 @@ def _scenario(tmp_path: Path, fmu: Path, version: int = 2) -> Path:
 
 
 @pytest.mark.parametrize("version", [2, pytest.param(3, marks=pytest.mark.slow)])
-def test_a_source_fmu_is_built_steps_like_the_original_and_is_cached(tmp_path, monkeypatch,
-                                                                     version):
+def test_a_source_fmu_is_built_steps_like_the_original_and_is_cached(tmp_path, version):
     from cosim.fmu import CoSimSession
     from cosim.plants import build_plant
     from cosim.source_fmu import build_from_sources, plan_source_build
@@ -63,15 +62,14 @@ def test_a_source_fmu_is_built_steps_like_the_original_and_is_cached(tmp_path, m
     assert binary.endswith("/SaturationLink.so") and set(interfaces) == {"cs", "me"}
     digests = []
     for cache in ("a", "b"):
-        monkeypatch.setenv("COSIM_CACHE", str(tmp_path / cache))
         with pytest.warns(UserWarning, match="Vendor.fmu has no binary .* built it from its sources"):
-            built = build_from_sources(plan)
+            built = build_from_sources(plan, tmp_path / cache)
         digests.append(built.read_bytes())
     # the same FMU and compiler in two caches (two build folders): the same bytes
     assert digests[0] == digests[1]
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # cached: no second build, no second message
-        assert build_from_sources(plan) == built
+        assert build_from_sources(plan, tmp_path / "b") == built
     assert plan_source_build(built) is None
     U = np.sin(np.linspace(0.0, 6.0, 200))[:, None] * 8.0  # enters and leaves the saturation
     with CoSimSession(built, ["u"], ["x", "x_limited"], 0.01) as s, \
