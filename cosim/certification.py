@@ -196,6 +196,14 @@ def limiter_level(P: np.ndarray, plant: PlantConfig) -> float:
     return level
 
 
+def _without_wall_times(data):
+    if isinstance(data, dict):
+        return {k: _without_wall_times(v) for k, v in data.items() if k != "wall_s"}
+    if isinstance(data, list):
+        return [_without_wall_times(v) for v in data]
+    return data
+
+
 def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, out_dir, *,
                       seed: int, duration: float, scale=None, held_out=None,
                       meta: dict | None = None, units: dict | None = None) -> dict:
@@ -215,7 +223,9 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
                         c_max_factor=config.c_max_factor)
     t_cert = time.perf_counter() - t0
     names = list(plant.states)
-    doc = {"imitator_loop": cert.to_dict(), "meta": dict(meta or {}),
+    # the MILPs' wall times stay out of the artifact (same scenario and seed, same bytes): the
+    # stage summary (the manifest) keeps the total
+    doc = {"imitator_loop": _without_wall_times(cert.to_dict()), "meta": dict(meta or {}),
            "imitator_offset": None if loop.offset is None else loop.offset.tolist(),
            "state_names": names}
     summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
