@@ -67,6 +67,17 @@ def test_usage_errors_exit_with_2(capsys):
     assert "scenario" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv", [
+    ["sweep", "s.toml", "--variations", "0"], ["sweep", "s.toml", "--variations", "-3"],
+    ["sweep", "s.toml", "--workers", "0"], ["adapt", "s.toml", "--set", "k=2", "--imitator-epochs", "0"],
+    ["adapt", "s.toml", "--set", "k=2", "--controller-epochs", "many"]])
+def test_a_count_below_one_is_refused_before_any_run_is_read(argv, capsys):
+    # they were answered "stage 'record' has not finished", or reached the sweep
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and argv[-2] in err and ("at least 1" in err or "whole" in err)
+
+
 def test_run_help_names_the_stages(capsys):
     main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
@@ -336,6 +347,14 @@ MEANING = [
     ({"plant.input_min": [-150.0]}, "plant.input_min[0]"),
     ({"plant.parameters": {"T": -0.1}}, "plant.parameters"),
     ({"plant.parameters": {"D": 0.0}}, "plant.parameters"),
+    # the second stranger round: keys added since the first, and what it still let through
+    ({"validation.bands": []}, "validation.bands"),
+    ({"validation.reference.sine_amplitude": 0.1, "validation.reference.sine_frequency": 1000.0},
+     "validation.reference.sine_frequency"),
+    ({"excitation.start_states": [[5.0]]}, "excitation.start_states[0][0]"),
+    ({"sweep.range_min": {"x": 0.0}, "sweep.range_max": {"x": 1.0}}, "sweep.range_min.x"),
+    ({"plant.limiters": [{"name": "sat", "variable": "x", "lower": -1.0, "upper": 1.0,
+                          "activity": "k"}]}, "plant.limiters[0].activity"),
 ]
 
 
@@ -373,10 +392,21 @@ def _fmu_copy(tmp_path, keep, name="Vendor.fmu", extra=()) -> Path:
 
 # class 1/2: FMUs that cannot work here, and FMU variables that are not there
 FMU_CASES = {
-    "sources only": (lambda n: not n.startswith("binaries/"), (), "no binary for this platform"),
-    "windows only": (lambda n: not n.startswith("binaries/"),
+    # sources with <SourceFiles> are built instead (tests/test_source_fmu.py)
+    "no binary, no sources": (lambda n: not n.startswith(("binaries/", "sources/")), (),
+                              "no binary for this platform"),
+    "sources not listed": (lambda n: not n.startswith("binaries/") and n != "modelDescription.xml",
+                           "unlisted", "does not list them"),
+    "windows only": (lambda n: not n.startswith(("binaries/", "sources/")),
                      (("binaries/win64/SaturationLink.dll", b"MZ"),), "binaries for win64"),
     "not a zip": (None, (), "plant.fmu"),
+    "FMI 1.0": (lambda n: n != "modelDescription.xml", "fmi1", "FMI 1.0 is not supported"),
+    "binary garbage": (lambda n: n != "binaries/linux64/SaturationLink.so",
+                       (("binaries/linux64/SaturationLink.so", b"\x7fELF garbage"),),
+                       "cannot load its binary"),
+    "binary of another library": (lambda n: n != "binaries/linux64/SaturationLink.so",
+                                  (("binaries/linux64/SaturationLink.so", "libm"),),
+                                  "cannot load its binary"),
 }
 
 
@@ -387,11 +417,30 @@ def test_an_fmu_without_a_binary_for_this_platform_is_one_line(tmp_path, capfd, 
         fmu = tmp_path / "Vendor.fmu"
         fmu.write_bytes(b"this is not a zip archive")
     else:
+        if extra in ("unlisted", "fmi1"):
+            import re
+            import zipfile
+
+            from cosim.plants import build_plant
+
+            with zipfile.ZipFile(build_plant("SaturationLink", 2)) as z:
+                md = z.read("modelDescription.xml").decode()
+            md = re.sub(r"\s*<SourceFiles>.*?</SourceFiles>", "", md, flags=re.S) \
+                if extra == "unlisted" else md.replace('fmiVersion="2.0"', 'fmiVersion="1.0"')
+            extra = (("modelDescription.xml", md),)
+        if extra and extra[0][1] == "libm":  # a library, but not an FMU's
+            import ctypes.util
+
+            libm = Path("/lib/x86_64-linux-gnu") / (ctypes.util.find_library("m") or "libm.so.6")
+            extra = ((extra[0][0], libm.read_bytes()),)
         fmu = _fmu_copy(tmp_path, keep, extra=extra)
     bad = _broken(tmp_path, {"plant.fmu": fmu.name, "output": str(tmp_path / "runs")})
+    cwd = Path.cwd()
     for command in ("check", "record"):
         code = main([command, str(bad), "--no-progress"] if command == "record" else [command, str(bad)])
         _one_line_error(capfd, code, f"{bad}: ", "[plant.fmu]", expect)
+        # FMPy changes the working directory to load a library and leaves it there on failure
+        assert Path.cwd() == cwd
     assert not (tmp_path / "runs").exists()
 
 
@@ -434,7 +483,8 @@ def test_a_scenario_file_that_cannot_be_read_is_one_line(tmp_path, capfd, what):
     _one_line_error(capfd, main(["check", str(path)]), str(path))
 
 
-@pytest.mark.parametrize("where", ["a file", "under a file", "read-only place", "run folder a file"])
+@pytest.mark.parametrize("where", ["a file", "under a file", "read-only place", "run folder a file",
+                                   "run folder a link to nowhere"])
 @pytest.mark.parametrize("command", ["check", "run"])
 def test_an_output_folder_that_cannot_be_written_is_one_line(tmp_path, capfd, where, command):
     good = tmp_path / "good.toml"
@@ -442,11 +492,29 @@ def test_an_output_folder_that_cannot_be_written_is_one_line(tmp_path, capfd, wh
     blocker = tmp_path / "blocker"
     blocker.write_text("a file")
     output = {"a file": blocker, "under a file": blocker / "runs",
-              "read-only place": Path("/proc/cosim-runs"), "run folder a file": tmp_path}[where]
+              "read-only place": Path("/proc/cosim-runs")}.get(where, tmp_path)
     if where == "run folder a file":
         (tmp_path / "saturation_link").write_text("a file where the run folder goes")
+    if where == "run folder a link to nowhere":
+        (tmp_path / "saturation_link").symlink_to(tmp_path / "removed")
     argv = [command, str(good), "--output", str(output)] + (["--no-progress"] if command == "run" else [])
     _one_line_error(capfd, main(argv), f"{good}: ", "[output]")
+
+
+def test_a_damaged_manifest_makes_its_stage_run_again(tmp_path, capfd):
+    import json
+
+    good = tmp_path / "good.toml"
+    good.write_text(GOOD)
+    argv = ["record", str(good), "--output", str(tmp_path / "runs"), "--no-progress"]
+    assert main(argv) == 0
+    manifest = tmp_path / "runs" / "saturation_link" / "record" / "manifest.json"
+    for damage in ("[]", "{not json"):  # valid JSON of the wrong shape was exit 3
+        manifest.write_text(damage)
+        assert main(argv) == 0
+        out, err = capfd.readouterr()
+        assert "Traceback" not in out + err and "record: done" in err, err
+        assert isinstance(json.loads(manifest.read_text()), dict)
 
 
 def test_errors_raised_inside_a_stage_get_the_file_and_stay_one_line(tmp_path, capfd, monkeypatch):
