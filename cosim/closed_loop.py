@@ -8,6 +8,12 @@ one is the reference: one FMU instance per run of a chunk, stepped in lockstep t
 ctypes, so the controller (onnxruntime, or any callable) is called once per sample for the whole
 chunk. Torch is never imported here.
 
+What the controller reads each sample follows its contract's inputs (``ControllerInputs``): the
+plant's states, the reference r[k] (held or one value per sample: regulation and tracking run the
+same loop) and the output-feedback window of the last n measured outputs and inputs. An
+output-feedback controller starts after a pre-roll: u = 0 for the first n - 1 samples (and before
+t = 0), so that its first window holds measured values only; the controller FMU does the same.
+
 Time grid (docs/design.md): ``t[k] = k ts``; ``x`` and ``y`` at t[k], ``u[k]`` held over
 [t[k], t[k+1]).
 """
@@ -24,13 +30,17 @@ from typing import Callable, Sequence
 import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json, write_npz
-from cosim.contract import decode_network_metadata
+from cosim.controllers import (ControllerInputs, LinearController, OnnxController,
+                               controller_inputs, history_window)
 from cosim.errors import ExportError, FMUError, ScenarioError
 from cosim.metrics import band_label, compute_metrics_batch, limiter_active
 from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 
 __all__ = [
+    "ControllerInputs",
+    "controller_inputs",
+    "history_window",
     "LinearController",
     "OnnxController",
     "ClosedLoopResult",
@@ -50,69 +60,11 @@ _MAX_SESSIONS = 16
 _LOCAL = threading.local()
 
 
-class LinearController:
-    """u = clip(-K x, u_min, u_max): ``K`` (n_u, n_x); ``__call__(x (batch, n_x)) -> (batch, n_u)``."""
-
-    def __init__(self, K, u_min, u_max):
-        self.K = np.atleast_2d(np.asarray(K, dtype=float))
-        self.u_min = np.asarray(u_min, dtype=float).reshape(-1)
-        self.u_max = np.asarray(u_max, dtype=float).reshape(-1)
-        if self.u_min.size != self.K.shape[0] or self.u_max.size != self.K.shape[0]:
-            raise ScenarioError(f"{self.K.shape[0]} inputs in K but {self.u_min.size} actuator limits",
-                                "plant.input_min")
-
-    def __call__(self, x: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
-        return np.clip(-np.atleast_2d(x) @ self.K.T, self.u_min, self.u_max)
-
-
-class OnnxController:
-    """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) (and ``reference``
-    (batch, n_y) for a tracking controller), output ``u`` (batch, n_u); float64 in and out whatever
-    the graph's precision. ``contract``: its ``cosim.contract.NetworkContract`` (None for a graph
-    without cosim metadata); a graph whose metadata breaks the contract is an ``ExportError``."""
-
-    def __init__(self, path: str | os.PathLike, *, threads: int = 1):
-        import onnxruntime as ort
-
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise ExportError(f"controller ONNX file not found: {self.path}")
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(self.path), sess_options=opts,
-                                                providers=["CPUExecutionProvider"])
-        except Exception as err:
-            raise ExportError(f"{self.path}: onnxruntime cannot load it ({err})") from None
-        inputs = {i.name: i for i in self.session.get_inputs()}
-        if "state" not in inputs:
-            raise ExportError(f"{self.path}: no input named 'state' (has {', '.join(inputs)})")
-        outputs = [o.name for o in self.session.get_outputs()]
-        if "u" not in outputs:
-            raise ExportError(f"{self.path}: no output named 'u' (has {', '.join(outputs)})")
-        self.tracking = "reference" in inputs
-        self._dtype = np.float32 if inputs["state"].type == "tensor(float)" else np.float64
-        props = self.session.get_modelmeta().custom_metadata_map
-        self.contract = (decode_network_metadata(props, str(self.path))
-                         if any(k.startswith("cosim.") for k in props) else None)
-        if self.contract is not None and self.contract.kind != "controller":
-            raise ExportError(f"{self.path}: a {self.contract.kind} network, not a controller")
-
-    def __call__(self, x: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
-        feed = {"state": np.ascontiguousarray(np.atleast_2d(x), dtype=self._dtype)}
-        if self.tracking:
-            if reference is None:
-                raise ExportError(f"{self.path.name} is a tracking controller: it needs a reference")
-            feed["reference"] = np.ascontiguousarray(np.atleast_2d(reference), dtype=self._dtype)
-        return np.asarray(self.session.run(["u"], feed)[0], dtype=float)
-
-
 @dataclass
 class ClosedLoopResult:
     """Closed-loop runs from ``x0`` (batch, n_x): ``t`` (N+1,) s, ``x`` (batch, N+1, n_x),
     ``y`` (batch, N+1, n_y), ``u`` (batch, N, n_u), ``active`` (batch, N+1, n_lim) bool;
-    ``reference`` (batch, n_y) or None; ``errors`` run -> message of an FMU failure (its rows NaN
+    ``reference`` (batch, n_y) held or (batch, N+1, n_y) per sample, or None; ``errors`` run -> message of an FMU failure (its rows NaN
     from the failure on)."""
 
     t: np.ndarray
@@ -129,7 +81,8 @@ class ClosedLoopResult:
 
     def metrics(self, bands: Sequence[float] = (0.02, 0.05)) -> list[dict]:
         """docs/plants.md metrics of every run (of y - r in tracking mode)."""
-        e = self.y[:, :, 0] - (0.0 if self.reference is None else self.reference[:, :1])
+        r = 0.0 if self.reference is None else self.reference[..., 0]
+        e = self.y[:, :, 0] - (r[:, None] if np.ndim(r) == 1 else r)
         return compute_metrics_batch(self.t, e, self.u, self.active, bands=tuple(bands),
                                      limiter_names=self.limiter_names)
 
@@ -153,6 +106,7 @@ class _Loop:
     read: tuple[str, ...]
     cols_x: tuple[int, ...]
     cols_y: tuple[int, ...]
+    cols_w: tuple[int, ...]
     start_names: tuple[str, ...]
     starts: np.ndarray
     steps: int
@@ -161,7 +115,7 @@ class _Loop:
 
 
 def _prepare(fmu_path, plant: PlantConfig, x0s: np.ndarray, duration: float, parameters,
-             variations) -> _Loop:
+             variations, inputs: ControllerInputs) -> _Loop:
     from cosim.fmu import plant_parameters, read_model, require_variables
 
     batch, n_x = x0s.shape
@@ -174,7 +128,8 @@ def _prepare(fmu_path, plant: PlantConfig, x0s: np.ndarray, duration: float, par
     for i, lim in enumerate(plant.limiters):
         require_variables(model, [lim.activity or lim.variable],
                           f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
-    read = tuple(dict.fromkeys([*plant.states, *plant.outputs,
+    require_variables(model, inputs.outputs, "plant.outputs")
+    read = tuple(dict.fromkeys([*plant.states, *plant.outputs, *inputs.outputs,
                                 *[lim.activity or lim.variable for lim in plant.limiters]]))
     steps = int(round(duration / plant.ts))
     if steps < 1:
@@ -190,6 +145,7 @@ def _prepare(fmu_path, plant: PlantConfig, x0s: np.ndarray, duration: float, par
                         values, x0s])
     return _Loop(read=read, cols_x=tuple(read.index(v) for v in plant.states),
                  cols_y=tuple(read.index(v) for v in plant.outputs),
+                 cols_w=tuple(read.index(v) for v in inputs.outputs),
                  start_names=(*fixed, *names, *state_starts), starts=starts, steps=steps,
                  u_min=np.asarray(plant.input_min, dtype=float),
                  u_max=np.asarray(plant.input_max, dtype=float))
@@ -236,10 +192,31 @@ def _run_native(fmu_path, plant: PlantConfig, loop: _Loop, controller, reference
     return run.raw, run.u, run.errors
 
 
-def _run_python(fmu_path, plant: PlantConfig, loop: _Loop, controller: Callable, reference,
-                max_sessions: int, progress: bool):
+def _controller_step(controller, inputs: ControllerInputs, loop: _Loop, raw, u_all, reference,
+                     rows: list[int], k: int) -> np.ndarray:
+    """u[k] (len(rows), n_u) before clipping: 0 during an output-feedback pre-roll, else the
+    controller on its inputs at sample k (``reference`` (batch, N+1, n_y) or None)."""
+    if k < inputs.preroll:
+        return np.zeros((len(rows), loop.u_min.size))
+    args = []
+    for tensor in inputs.tensors:
+        if tensor == "state":
+            args.append(raw[rows, k][:, list(loop.cols_x)])
+        elif tensor == "reference":
+            if reference is None:
+                raise ExportError("a tracking controller needs a reference")
+            args.append(reference[rows, k])
+        else:
+            args.append(history_window(raw[rows, :k + 1][:, :, list(loop.cols_w)],
+                                       u_all[rows, :k], k, inputs.order))
+    return np.asarray(controller(*args), dtype=float).reshape(len(rows), loop.u_min.size)
+
+
+def _run_python(fmu_path, plant: PlantConfig, loop: _Loop, controller: Callable,
+                inputs: ControllerInputs, reference, max_sessions: int, progress: bool):
     """The lockstep loop: one CoSimSession per run of a chunk, the controller called once per
-    sample for the whole chunk (one onnxruntime call instead of one per run)."""
+    sample for the whole chunk (one onnxruntime call instead of one per run; a failed run's rows
+    are NaN, so a controller with memory, ``start(n)`` called per chunk, keeps its rows)."""
     from cosim.fmu import CoSimSession
 
     batch, n_u = loop.starts.shape[0], loop.u_min.size
@@ -248,38 +225,55 @@ def _run_python(fmu_path, plant: PlantConfig, loop: _Loop, controller: Callable,
     errors: dict[int, str] = {}
     n_sessions = max(1, min(max_sessions, batch))
     key = (str(fmu_path), plant.inputs, loop.read, plant.ts)
+    start = getattr(controller, "start", None)
     bar = progress_bar(total=batch, desc="closed loop", unit="run", progress=progress, leave=False)
     for first in range(0, batch, n_sessions):
         rows = list(range(first, min(batch, first + n_sessions)))
         sessions = dict(zip(rows, _pooled("python", key, len(rows), lambda j: CoSimSession(
             fmu_path, plant.inputs, loop.read, plant.ts, instance_name=f"closed_loop_{j}"))))
-        alive = []
+        alive = set()
         for i in rows:
             try:
                 raw[i, 0] = sessions[i].reset(dict(zip(loop.start_names, map(float, loop.starts[i]))))
-                alive.append(i)
+                alive.add(i)
             except FMUError as err:
                 errors[i] = f"reset: {err}"
                 _drop("python", sessions[i])
+        if callable(start):
+            start(len(rows))
         for k in range(loop.steps):
             if not alive:
                 break
-            x = raw[alive, k][:, list(loop.cols_x)]
-            u = controller(x) if reference is None else controller(x, reference[alive])
-            u = np.clip(np.asarray(u, dtype=float).reshape(len(alive), n_u), loop.u_min, loop.u_max)
-            still = []
-            for i, u_i in zip(alive, u):
+            u = _controller_step(controller, inputs, loop, raw, u_all, reference, rows, k)
+            u = np.clip(u, loop.u_min, loop.u_max)
+            for i, u_i in zip(rows, u):
+                if i not in alive:
+                    continue
                 u_all[i, k] = u_i
                 try:
                     raw[i, k + 1] = sessions[i].step(u_i)
-                    still.append(i)
                 except FMUError as err:
                     errors[i] = f"step {k} (t = {k * plant.ts:g} s): {err}"
                     _drop("python", sessions[i])
-            alive = still
+                    alive.discard(i)
         bar.update(len(rows))
     bar.close()
     return raw, u_all, errors
+
+
+def _reference_rows(reference, batch: int, steps: int, n_y: int) -> np.ndarray | None:
+    """The reference per run and sample (batch, steps+1, n_y) from a held (n_y,) / (batch, n_y)
+    value or a signal (batch, steps+1, n_y)."""
+    if reference is None:
+        return None
+    r = np.asarray(reference, dtype=float)
+    if r.ndim == 3:
+        if r.shape != (batch, steps + 1, n_y):
+            raise ScenarioError(f"a reference signal must be (batch={batch}, N+1={steps + 1}, "
+                                f"{n_y}), got {r.shape}", "validation.reference")
+        return r.copy()
+    held = np.broadcast_to(r, (batch, n_y))
+    return np.repeat(held[:, None, :], steps + 1, axis=1)
 
 
 def run_closed_loop(
@@ -301,41 +295,52 @@ def run_closed_loop(
 
     ``x0s`` (batch, n_x) in the order of ``plant.states``, set as start values; ``duration`` s;
     ``parameters`` (name -> value) override ``plant.parameters`` for every run, ``variations``
-    (names, values (batch, n_p)) per run on top. ``controller(x (b, n_x)[, reference (b, n_y)])
-    -> u (b, n_u)``; the control is clipped to the actuator limits before it reaches the FMU.
+    (names, values (batch, n_p)) per run on top. The controller's inputs follow
+    ``controller_inputs``: ``controller(x (b, n_x)[, r (b, n_y)]) -> u (b, n_u)``, or an
+    output-feedback controller ``controller(window (b, n (n_y + n_u))) -> u`` after its pre-roll.
+    ``reference``: held (n_y,) or (batch, n_y), or a signal (batch, N+1, n_y) with N =
+    duration / ts. The control is clipped to the actuator limits before it reaches the FMU.
 
     ``engine``: ``"native"`` steps FMU and controller in one C loop (``cosim.native_loop``; the
-    controller an ``OnnxController``, a ``LinearController`` or a ``NativeController``),
-    ``"python"`` the lockstep loop through FMPy's ctypes (any callable; chunks of up to
-    ``max_sessions`` runs, one FMU instance each, the controller called once per sample for the
-    chunk), ``"auto"`` native where the controller has a C form. The two agree to rounding (a test
-    holds them to 1e-9 on the states). FMU instances stay open in this thread between calls
-    (``close_sessions``). ``on_error="raise"`` raises the first FMU failure; ``"record"`` keeps
-    it in ``result.errors`` (run -> message; NaN in its rows from the failure on).
+    controller an ``OnnxController``, a ``LinearController`` or a ``NativeController`` on the
+    state and a held reference), ``"python"`` the lockstep loop through FMPy's ctypes (any
+    callable, any inputs; chunks of up to ``max_sessions`` runs, one FMU instance each, the
+    controller called once per sample for the chunk), ``"auto"`` native where it applies, else
+    Python (an output-feedback window or a reference signal runs on Python). The two agree to
+    rounding (a test holds them to 1e-9 on the states). FMU instances stay open in this thread
+    between calls (``close_sessions``). ``on_error="raise"`` raises the first FMU failure;
+    ``"record"`` keeps it in ``result.errors`` (run -> message; NaN in its rows from the
+    failure on).
     """
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+    if x0s.size == 0 and not plant.states:
+        x0s = x0s.reshape(max(1, x0s.shape[0]), 0)
     if engine not in ("auto", "native", "python") or on_error not in ("raise", "record"):
         raise ValueError(f"engine must be auto, native or python and on_error raise or record, got "
                          f"{engine!r}, {on_error!r}")
-    loop = _prepare(fmu_path, plant, x0s, duration, parameters, variations)
+    inputs = controller_inputs(controller, plant, tracking=reference is not None)
+    loop = _prepare(fmu_path, plant, x0s, duration, parameters, variations, inputs)
     batch = x0s.shape[0]
-    ref = None
-    if reference is not None:
-        ref = np.broadcast_to(np.asarray(reference, dtype=float), (batch, len(plant.outputs))).copy()
+    ref = _reference_rows(reference, batch, loop.steps, len(plant.outputs))
+    held = ref is None or bool(np.all(ref == ref[:, :1]))
     native = None
-    if engine != "python":
+    if engine != "python" and inputs.tensors in (("state",), ("state", "reference")) and held:
         try:
             native = native_controller(controller)
         except ExportError:
             # a graph with an operator the C translation lacks runs on onnxruntime
             if engine == "native":
                 raise
-        if native is None and engine == "native":
-            raise ExportError(f"{type(controller).__name__} has no C form for the native loop")
+    if native is None and engine == "native":
+        raise ExportError(f"{type(controller).__name__} on {', '.join(inputs.tensors)}"
+                          f"{'' if held else ' with a reference signal'} has no C form for the "
+                          "native loop (engine='python' runs it)")
     if native is not None:
-        raw, u_all, errors = _run_native(fmu_path, plant, loop, native, ref)
+        raw, u_all, errors = _run_native(fmu_path, plant, loop, native,
+                                         None if ref is None else ref[:, 0])
     else:
-        raw, u_all, errors = _run_python(fmu_path, plant, loop, controller, ref, max_sessions, progress)
+        raw, u_all, errors = _run_python(fmu_path, plant, loop, controller, inputs, ref,
+                                         max_sessions, progress)
     from cosim.fmu import check_start
 
     for i in range(batch):
@@ -349,6 +354,8 @@ def run_closed_loop(
     if errors and on_error == "raise":
         j = min(errors)
         raise FMUError(f"run {j} from {x0s[j].tolist()}: {errors[j]}", fmu=Path(fmu_path).name)
+    if ref is not None and held:
+        ref = ref[:, 0]
     return ClosedLoopResult(
         t=np.arange(loop.steps + 1) * plant.ts, x=raw[..., list(loop.cols_x)],
         y=raw[..., list(loop.cols_y)], u=u_all, active=limiter_activity(plant, raw, loop.read),
@@ -489,7 +496,7 @@ def validate_closed_loop(
     if not callable(network):
         network = OnnxController(network)
     contract = getattr(network, "contract", None)
-    if contract is not None and contract.variables["state"] != tuple(plant.states):
+    if contract is not None and contract.variables.get("state", plant.states) != tuple(plant.states):
         raise ExportError(f"{network.path} reads the states {list(contract.variables['state'])}, "
                           f"the plant has {list(plant.states)}")
     bands = tuple(validation.bands)

@@ -13,8 +13,11 @@ contract: the FMU contract.
 
 A column is a plant variable name, optionally with a sample index: ``phi`` and ``phi[k]`` are phi
 at t[k], ``phi[k-2]`` phi two samples earlier. Delayed columns make a history window (the
-delay-mode imitator today, an output-feedback controller's ``history`` input later); the columns'
-order is the tensor's column order.
+delay-mode imitator's inputs, the output-feedback controller's ``history`` input); the columns'
+order is the tensor's column order. An output-feedback controller's window of order n is
+``history_columns(outputs, inputs, n)``: the last n outputs ``y[k] .. y[k-n+1]``, then the last
+n inputs ``u[k-1] .. u[k-n]``, each sample's variables in their order; ``check_history`` refuses
+any other order or length.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ __all__ = [
     "decode_network_metadata",
     "read_network_metadata",
     "check_graph",
+    "history_columns",
+    "check_history",
     "controller_fmu_variables",
 ]
 
@@ -47,7 +52,8 @@ TENSORS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "imitator": {"state": (("state", "input"), ("next_state",)),
                  "delay": (("state", "input"), ("next_state",))},
     "controller": {"regulation": (("state",), ("u",)),
-                   "tracking": (("state", "reference"), ("u",))},
+                   "tracking": (("state", "reference"), ("u",)),
+                   "output": (("history",), ("u",))},
 }
 
 # keys every network carries (besides cosim.versions and cosim.check, added by the exporter)
@@ -55,6 +61,38 @@ _REQUIRED = ("cosim.contract", "cosim.kind", "cosim.mode", "cosim.variables", "c
              "cosim.ts", "cosim.structure", "cosim.metrics", "cosim.scenario_hash", "cosim.seed")
 _OPTIONAL = ("cosim.versions", "cosim.check", "cosim.adaptation", "cosim.certificate")
 _COLUMN = re.compile(r"^([A-Za-z_][A-Za-z0-9_.]*)(?:\[k(?:-([1-9][0-9]*))?\])?$")
+
+
+def _lag(name: str, delay: int) -> str:
+    return f"{name}[k]" if delay == 0 else f"{name}[k-{delay}]"
+
+
+def history_columns(outputs: Sequence[str], inputs: Sequence[str], order: int) -> tuple[str, ...]:
+    """The columns of an output-feedback window of ``order`` n: ``y[k] .. y[k-n+1]`` of every
+    measured output, then ``u[k-1] .. u[k-n]`` of every plant input (u[k] is what the controller
+    computes), sample by sample, each sample's variables in the order given."""
+    if int(order) < 1:
+        raise ExportError(f"a history window needs an order of at least 1, got {order}")
+    n = int(order)
+    return (tuple(_lag(v, j) for j in range(n) for v in outputs)
+            + tuple(_lag(v, j) for j in range(1, n + 1) for v in inputs))
+
+
+def check_history(columns: Sequence[str], outputs: Sequence[str], inputs: Sequence[str],
+                  order: int, where: str = "history") -> None:
+    """Raise ``ExportError`` unless ``columns`` are exactly ``history_columns(outputs, inputs,
+    order)``: a window of another length or order names the first column that differs."""
+    expected = history_columns(outputs, inputs, order)
+    got = tuple(columns)
+    if got == expected:
+        return
+    if len(got) != len(expected):
+        raise ExportError(f"{where}: a window of order {order} of {list(outputs)} and "
+                          f"{list(inputs)} has {len(expected)} columns {list(expected)}, got "
+                          f"{len(got)}: {list(got)}")
+    i = next(j for j, (a, b) in enumerate(zip(got, expected)) if a != b)
+    raise ExportError(f"{where}: column {i} is {got[i]!r}, the window of order {order} has "
+                      f"{expected[i]!r} there (order: {list(expected)})")
 
 
 def parse_column(column: str) -> tuple[str, int]:
@@ -136,6 +174,8 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
         if len(units[tensor]) != len(cols):
             raise ExportError(f"{where}: cosim.units[{tensor!r}] has {len(units[tensor])} units "
                               f"for {len(cols)} columns")
+    if (kind, mode) == ("controller", "output"):
+        _check_window(values["cosim.structure"], variables, where)
     ts = values["cosim.ts"]
     if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not (math.isfinite(ts) and ts > 0):
         raise ExportError(f"{where}: cosim.ts must be a sample time > 0 s, got {ts!r}")
@@ -161,6 +201,19 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
         scenario_hash=values["cosim.scenario_hash"], seed=seed,
         versions=values.get("cosim.versions") or {}, check=values.get("cosim.check") or {},
         adaptation=adaptation, certificate=certificate)
+
+
+def _check_window(structure, variables, where: str) -> None:
+    """An output-feedback controller: ``cosim.structure`` names its ``order`` n and ``outputs``,
+    and ``history`` is the window of those outputs and of the ``u`` columns (``check_history``)."""
+    order, outputs = structure.get("order"), structure.get("outputs")
+    if isinstance(order, bool) or not isinstance(order, int) or order < 1:
+        raise ExportError(f"{where}: an output-feedback controller's cosim.structure.order must be "
+                          f"an integer >= 1, got {order!r}")
+    if not isinstance(outputs, list) or not outputs or not all(isinstance(v, str) for v in outputs):
+        raise ExportError(f"{where}: cosim.structure.outputs must list the measured outputs")
+    check_history(variables["history"], outputs, variables["u"], order,
+                  f"{where}: cosim.variables['history']")
 
 
 def _check_certificate(cert, states, where: str) -> None:
@@ -286,11 +339,20 @@ def controller_fmu_variables(contract: NetworkContract) -> tuple[list[dict], lis
 
     ``state`` column v -> input ``v`` (the plant variable the controller reads), ``reference``
     column v -> input ``v_ref`` (never shadowing the state v), ``u`` column v -> output ``v``
-    (the plant input it drives). A delayed column (a history window) has no FMU variable of its
-    own: contract 1 has no FMU for it and raises ``ExportError``.
+    (the plant input it drives). An output-feedback controller's ``history`` window becomes one
+    input per measured output (its ``[k]`` columns): the FMU keeps the delayed values in its own
+    delay line (the window's layout is fixed by ``check_history``). Any other delayed column
+    raises ``ExportError``.
     """
     if contract.kind != "controller":
         raise ExportError(f"an FMU is exported from a controller, not from a {contract.kind}")
+    if contract.mode == "output":
+        units = dict(zip(contract.variables["history"], contract.units["history"]))
+        ins = [{"name": v, "unit": units[_lag(v, 0)], "tensor": "history", "column": _lag(v, 0)}
+               for v in contract.structure["outputs"]]
+        outs = [{"name": parse_column(c)[0], "unit": u, "tensor": "u", "column": c}
+                for c, u in zip(contract.variables["u"], contract.units["u"])]
+        return ins, outs
 
     def rows(tensor: str, suffix: str) -> list[dict]:
         out = []
@@ -306,3 +368,4 @@ def controller_fmu_variables(contract: NetworkContract) -> tuple[list[dict], lis
     ins = [r for tensor in contract.inputs for r in rows(tensor, suffixes[tensor])]
     outs = [r for tensor in contract.outputs for r in rows(tensor, "")]
     return ins, outs
+

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from cosim.errors import ScenarioError
-from cosim.schema import SIGNALS, build_table
+from cosim.schema import SIGNALS, build_table, check_measured
 
 __all__ = [
     "Limiter",
@@ -59,20 +59,20 @@ class PlantConfig:
     """The plant FMU and how it is used.
 
     ``fmu`` is the name of one of our plants (``"HydraulicDrive"``) or a path, relative to the
-    scenario file; after loading, a path is absolute. ``states`` are read back as the full state
-    vector (n_x), ``inputs`` are set (n_u), ``outputs`` are the controlled outputs (n_y; the first
-    is the one the metrics speak of). ``input_min``/``input_max`` are the actuator limits (n_u).
+    scenario file; after loading, a path is absolute. ``states``: the full state vector read back
+    (n_x); empty: only ``outputs`` are measured (output feedback, docs/design.md). ``inputs`` are
+    set (n_u), ``outputs`` the controlled outputs (n_y; the metrics speak of the first).
     ``initial_parameters`` maps a state to the parameter that sets its initial value, for an FMU
     whose state variable cannot be set before initialization (``initial="calculated"``).
     """
 
     fmu: str
     inputs: tuple[str, ...]
-    states: tuple[str, ...]
     outputs: tuple[str, ...]
     input_min: tuple[float, ...]
     input_max: tuple[float, ...]
     ts: float
+    states: tuple[str, ...] = ()
     fmi_version: int = 2
     interface: str = "cs"
     step_size: float = 0.0
@@ -112,11 +112,11 @@ class ImitatorConfig:
 
     ``hidden`` empty takes eq. 7: 4 n_sat + 2 n_lin ReLU neurons in one layer. ``linear`` > 0 puts
     a first hidden layer of that many neurons without activation ahead of them (the paper's
-    HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``. With ``search`` the structure
-    grows from eq. 7 for up to ``search_steps`` steps until the worst free-run NRMSE on held-out
-    runs is at most ``search_target``. ``residual`` predicts the increment x[k+1] - x[k].
-    A search that misses its target is a warning (console and report), an error with
-    ``require_target``.
+    HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``; ``order`` the delays n of
+    delay mode (0: the FMU's number of continuous states). With ``search`` the structure grows
+    from eq. 7 for up to ``search_steps`` steps (delay mode without states: the order grows from
+    1) until the worst free-run NRMSE on held-out runs is at most ``search_target``. ``residual``
+    predicts the increment. A missed target is a warning, an error with ``require_target``.
     """
 
     mode: str = "state"
@@ -134,6 +134,7 @@ class ImitatorConfig:
     search_target: float = 0.01
     residual: bool = True
     require_target: bool = False
+    order: int = 0
 
 
 @dataclass(frozen=True)
@@ -341,8 +342,7 @@ def _check(s: Scenario) -> None:
                             "name")
     p = s.plant
     n_x, n_u = len(p.states), len(p.inputs)
-    if n_x == 0:
-        raise ScenarioError("at least one state is needed", "plant.states")
+    check_measured(s)
     if n_u == 0:
         raise ScenarioError("at least one input is needed", "plant.inputs")
     if not p.outputs:
@@ -364,19 +364,19 @@ def _check(s: Scenario) -> None:
                                 f"plant.limiters[{i}].upper")
         # A near miss may be a misspelt state, not a wrong limiter: check_scenario, which knows the
         # FMU's names, says which one (plant.states are checked before the limiters).
-        if lim.variable not in p.states and not nearest_state(lim.variable, p.states):
+        if n_x and lim.variable not in p.states and not nearest_state(lim.variable, p.states):
             raise ScenarioError(f"limited variable '{lim.variable}' is not among plant.states "
                                 f"({', '.join(p.states)})", f"plant.limiters[{i}].variable")
     names = [lim.name for lim in p.limiters]
     if len(set(names)) != len(names):
         raise ScenarioError("limiter names must be unique", "plant.limiters")
     for name in p.initial_parameters:
-        if name not in p.states and not nearest_state(name, p.states):
+        if n_x and name not in p.states and not nearest_state(name, p.states):
             raise ScenarioError(f"{name!r} is not among plant.states ({', '.join(p.states)})",
                                 f"plant.initial_parameters.{name}")
     e = s.excitation
     for i, vec in enumerate(e.start_states):
-        if len(vec) != n_x:
+        if n_x and len(vec) != n_x:
             raise ScenarioError(f"expected {n_x} values (one per state), got {len(vec)}",
                                 f"excitation.start_states[{i}]")
     for i, sig in enumerate(e.signals):
@@ -398,12 +398,12 @@ def _check(s: Scenario) -> None:
                      ("validation.random_max", s.validation.random_max),
                      ("baseline.q", s.baseline.q),
                      ("baseline.state_max", s.baseline.state_max)):
-        if vec and len(vec) != n_x:
+        if vec and n_x and len(vec) != n_x:
             raise ScenarioError(f"expected {n_x} values (one per state), got {len(vec)}", key)
     for key, vec in (("baseline.r", s.baseline.r), ("baseline.input_max", s.baseline.input_max)):
         if vec and len(vec) != n_u:
             raise ScenarioError(f"expected {n_u} values (one per input), got {len(vec)}", key)
-    if s.baseline.linear_model == "given":
+    if s.baseline.linear_model == "given" and n_x:
         b = s.baseline
         if len(b.a) != n_x or any(len(row) != n_x for row in b.a):
             raise ScenarioError(f"expected a {n_x} x {n_x} matrix", "baseline.a")

@@ -17,7 +17,7 @@ from typing import Any
 
 from cosim.errors import ScenarioError
 
-__all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text"]
+__all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text", "check_measured"]
 
 _INTERNAL = {"path", "hash"}
 CHOICES = {
@@ -59,6 +59,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "imitator.target_loss": (0.0, None, True, False),
     "imitator.patience": (1, None, True, False),
     "imitator.search_steps": (0, 100, True, True),
+    "imitator.order": (0, 100, True, True),
     "imitator.search_target": (0.0, 1.0, False, True),
     "controller.hidden[]": (1, 100_000, True, True),
     "controller.certificate_weight": (0.0, None, True, False),
@@ -216,3 +217,17 @@ def build_table(cls: type, table: dict, prefix: str) -> Any:
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"missing required key '{name}'", path)
     return cls(**kwargs)
+
+
+def check_measured(s) -> None:
+    """What a scenario measures: the states, or (``plant.states`` empty) only the outputs, which
+    is output feedback: a delay-mode imitator and a regulation controller on the window of the
+    last n outputs and inputs (docs/design.md, "Output feedback"). ``s`` is a ``Scenario``."""
+    if s.plant.states:
+        return
+    if s.imitator.mode != "delay":
+        raise ScenarioError("without plant.states only the outputs are measured: the imitator "
+                            "needs imitator.mode = 'delay'", "imitator.mode")
+    if s.controller.mode != "regulation":
+        raise ScenarioError("output feedback (no plant.states) trains a regulation controller",
+                            "controller.mode")

@@ -274,6 +274,68 @@ def check_controller_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int
             "input_low": low.tolist(), "input_high": high.tolist()}
 
 
+def _delay_line_fields(contract, n_in: int, n_out: int) -> dict:
+    """Template fields of an output-feedback controller: its window, and the delay line as
+    internal variables after the outputs (the window's delayed columns, then the count of
+    communication points committed)."""
+    columns = contract.variables["history"]
+    order = int(contract.structure["order"])
+    line = list(columns[n_in:])
+    vr_line = 1 + n_in + n_out
+    defines = {"CONTROLLER_ORDER": order, "CONTROLLER_WINDOW": len(columns),
+               "CONTROLLER_VR_LINE": vr_line, "CONTROLLER_N_LINE_Y": (order - 1) * n_in,
+               "CONTROLLER_N_LINE_U": order * n_out, "CONTROLLER_VR_COUNT": vr_line + len(line)}
+    return {"n_variables": vr_line + len(line) + 1,
+            "extra_defines": "".join(f"#define {k} {v}\n" for k, v in defines.items()),
+            "rows": [(c, "KIND_LOCAL") for c in line] + [("delay_count", "KIND_LOCAL")]}
+
+
+def check_delay_line_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int = 10_000,
+                         seed: int = 0) -> dict:
+    """An output-feedback controller FMU against onnxruntime over one sequence of ``n_check``
+    communication points: measured outputs drawn uniformly from ``input_ranges`` ((low, high),
+    each (n_y,); default: around the graph's normalization of the window's y[k] columns), the
+    FMU's u[k] against the network on the window of the same sequence and its own past u
+    (``cosim.controllers.history_window``, u = 0 during the pre-roll). Returns the parity record
+    of ``check_controller_fmu``."""
+    import onnx
+
+    from cosim.controllers import OnnxController, history_window
+    from cosim.fmu import CoSimSession, read_model
+
+    net = OnnxController(onnx_path)
+    contract = net.contract
+    order = int(contract.structure["order"])
+    info = read_model(fmu_path)
+    ordered = sorted((v for v in info.variables.values() if v.causality in ("input", "output")),
+                     key=lambda v: v.vr)
+    ins = [v.name for v in ordered if v.causality == "input"]
+    outs = [v.name for v in ordered if v.causality == "output"]
+    if input_ranges is None:
+        low, high = _affine_box(onnx.load(str(onnx_path)), "history", len(contract.variables["history"]))
+        low, high = low[:len(ins)], high[:len(ins)]
+    else:
+        low, high = (np.asarray(r, dtype=np.float64).reshape(len(ins)) for r in input_ranges)
+    rng = np.random.default_rng(seed)
+    y = low + (high - low) * rng.random((1, n_check, len(ins)))
+    expected = np.zeros((1, n_check, len(outs)))
+    got = np.empty((n_check, len(outs)))
+    with CoSimSession(fmu_path, ins, outs, info.default_step or 1.0) as session:
+        session.reset()
+        for k in range(n_check):
+            if k >= order - 1:
+                expected[:, k] = net(history_window(y[:, :k + 1], expected[:, :k], k, order))
+            got[k] = session.exchange(y[0, k])
+            session.advance()
+    scale = np.maximum(np.abs(expected[0]).max(axis=0), np.finfo(np.float64).tiny)
+    error = float((np.abs(got - expected[0]).max(axis=0) / scale).max())
+    dtype = "float64" if net._dtype == np.float64 else "float32"
+    return {"n": int(n_check), "max_error": error if np.isfinite(error) else float("inf"),
+            "tolerance": TOLERANCE[dtype], "dtype": dtype, "reference": "onnxruntime",
+            "seed": int(seed), "input_low": low.tolist(), "input_high": high.tolist(),
+            "sequence": True}
+
+
 def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
                           input_names: Sequence[str] | None = None,
                           output_names: Sequence[str] | None = None, ts: float | None = None,
@@ -315,6 +377,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         ts = float("nan")
     if not (np.isfinite(ts) and ts > 0):
         raise ExportError(f"no valid sample time: pass ts or store 'cosim.ts' in {onnx_path.name}")
+    window = contract is not None and contract.mode == "output"
     sha = hashlib.sha256(data).hexdigest()
     token = "{" + str(uuid.UUID(sha[:32])) + "}"
     description = (f"Neural controller from {onnx_path.name} (sha256 {sha[:12]}), sample time "
@@ -324,15 +387,20 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
               "n_variables": 1 + len(ins) + len(outs), "n_inputs": len(ins),
               "vr_outputs": 1 + len(ins), "n_outputs": len(outs), "function": network.function,
               "network_file": "controller_network.c",
-              "variable_rows": "\n".join(
-                  f'    {{"{n}", TYPE_REAL, {kind}, 0.0, 1.0}},'
-                  for n, kind in [(n, "KIND_INPUT") for n, _ in ins]
-                  + [(n, "KIND_OUTPUT") for n, _ in outs])}
+              "extra_defines": "", "variable_rows": [(n, "KIND_INPUT") for n, _ in ins]
+              + [(n, "KIND_OUTPUT") for n, _ in outs]}
+    if window:
+        line = _delay_line_fields(contract, len(ins), len(outs))
+        fields.update(n_variables=line["n_variables"], extra_defines=line["extra_defines"])
+        fields["variable_rows"] += line["rows"]
+    fields["variable_rows"] = "\n".join(f'    {{"{n}", TYPE_REAL, {kind}, 0.0, 1.0}},'
+                                         for n, kind in fields["variable_rows"])
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="cosim-controller-") as tmp:
         tmp = Path(tmp)
+        model_c = "controller_delay_model.c" if window else "controller_model.c"
         for template, target in (("controller_config.h", "config.h"),
-                                 ("controller_model.c", "controller_model.c")):
+                                 (model_c, "controller_model.c")):
             text = string.Template((_TEMPLATES / template).read_text()).substitute(fields)
             (tmp / target).write_text(text)
         (tmp / "controller_network.c").write_text(network.source)
@@ -345,8 +413,8 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         with atomic_path(out_path) as staged:
             build_fmu(model_identifier, md, sources, staged, fmi_version,
                       resources=[tmp / "controller.onnx"])
-            check = check_controller_fmu(staged, onnx_path, input_ranges=input_ranges,
-                                         n_check=n_check, seed=seed)
+            check = (check_delay_line_fmu if window else check_controller_fmu)(
+                staged, onnx_path, input_ranges=input_ranges, n_check=n_check, seed=seed)
             if not check["max_error"] <= check["tolerance"]:
                 raise ExportMismatchError(
                     f"controller FMU and {check['reference']} disagree on {onnx_path.name}: "

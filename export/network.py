@@ -226,12 +226,18 @@ def controller_metadata(model, *, units: dict[str, str] | None = None,
     info = getattr(model, "info", {}) or {}
     meta = info.get("meta", {}) or {}
     variables = {"state": info.get("states", []), "u": info.get("inputs", [])}
+    mode, extra = "tracking" if model.n_ref else "regulation", {}
     if model.n_ref:
         variables["reference"] = info.get("outputs", [])[:model.n_ref]
+    if info.get("mode") == "output":
+        # output feedback (training/output_feedback.py): the window replaces the state
+        variables = {"history": info.get("history", []), "u": info.get("inputs", [])}
+        mode, extra = "output", {"order": info.get("order"), "outputs": info.get("outputs")}
     return network_metadata(
-        "controller", "tracking" if model.n_ref else "regulation", variables=variables,
+        "controller", mode, variables=variables,
         units=dict(meta.get("units", {}) if units is None else units), ts=info.get("ts"),
-        structure={**model.spec(), "layers": [model.n_x + model.n_ref, *model.hidden, model.n_u]},
+        structure={**model.spec(), **extra,
+                   "layers": [model.n_x + model.n_ref, *model.hidden, model.n_u]},
         metrics={k: info.get(k) for k in ("best_epoch", "best_holdout_loss", "warm_start_error",
                                           "train_time_s")},
         scenario_hash=meta.get("scenario_hash", ""), seed=info.get("seed"), adaptation=adaptation,
@@ -242,8 +248,8 @@ def export_controller(model, path: str | Path, *, units: dict[str, str] | None =
                       adaptation: dict | None = None, certificate: dict | None = None,
                       **kwargs) -> Path:
     """Export a ``cosim.training.controller.Controller`` under the controller contract: input
-    ``state`` (batch, n_x) (and ``reference`` (batch, n_y) in tracking mode), output ``u``
-    (batch, n_u); metadata ``controller_metadata(model, units=, adaptation=)``. Other keywords go
+    ``state`` (batch, n_x) (and ``reference`` (batch, n_y) in tracking mode; ``history``, the
+    output-feedback window, in output mode), output ``u`` (batch, n_u); metadata ``controller_metadata(model, units=, adaptation=)``. Other keywords go
     to ``export_onnx`` (``input_ranges`` default: the controller's own ``input_ranges()``).
     """
     from cosim.contract import TENSORS

@@ -225,7 +225,7 @@ def _save_atomic(obj: dict, path: Path) -> None:
     save_checkpoint(obj, path)
 
 
-def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
+def _training_key(config, plant, seed, low, high, members, lqr_gain, starts=None) -> str:
     """sha256 of everything that decides the training, so a checkpoint is only resumed by the
     very training that wrote it."""
     import hashlib
@@ -235,6 +235,8 @@ def _training_key(config, plant, seed, low, high, members, lqr_gain) -> str:
                          np.asarray(low).tolist(), np.asarray(high).tolist(),
                          None if lqr_gain is None else np.asarray(lqr_gain).tolist()],
                         sort_keys=True, default=str).encode())
+    for a in starts or ():
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
     for m in members:
         for name, tensor in sorted(m.state_dict().items()):
             h.update(name.encode())
@@ -277,6 +279,7 @@ def train_controller(
     progress: bool = True,
     resume: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    starts: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> ControllerResult:
     """Train a controller by backpropagation through time through the frozen ``imitator``.
 
@@ -299,6 +302,8 @@ def train_controller(
     KeyboardInterrupt or one raised by ``callback``); with ``resume`` a training with the same
     inputs (config, seed, ranges, imitators, initial weights) continues from there and ends where
     an uninterrupted one would. ``callback(epoch, holdout_loss)`` is called after each epoch.
+    ``starts``: (training, held-out) initial states (n, n_x) to use instead of draws from the
+    ranges (an output-feedback controller starts from windows of real runs).
     """
     t_start = time.perf_counter()
     members, dtype = _frozen_members(imitator, plant, config)
@@ -306,10 +311,13 @@ def train_controller(
     low, high = initial_ranges(plant, config, validation)
     controller = _starting_controller(plant, config, initial, low, high, dtype)
     data = _draw_training_states(config, controller, low, high, seed, dtype)
+    if starts is not None:
+        data.x_train, data.x_hold = (torch.as_tensor(np.asarray(a), dtype=dtype) for a in starts)
     out_dir = Path(out_dir)
     ckpt_path = out_dir / CHECKPOINT_NAME
     key = _training_key(config, plant, seed, low, high,
-                        members + ([] if initial is None else [controller]), lqr_gain)
+                        members + ([] if initial is None else [controller]), lqr_gain,
+                        starts)
     ckpt = _load_checkpoint(ckpt_path, key) if resume else None
     if config.warm_start not in ("lqr", "none"):
         raise TrainingError(f"unknown warm_start {config.warm_start!r}; 'lqr' or 'none'")

@@ -19,5 +19,5 @@
 #define CONTROLLER_N_INPUTS $n_inputs
 #define CONTROLLER_VR_OUTPUTS $vr_outputs
 #define CONTROLLER_N_OUTPUTS $n_outputs
-
+$extra_defines
 #endif

@@ -1,0 +1,189 @@
+"""Acceptance of issue 13: output feedback on the HydraulicDrive with phi measured only.
+
+    python bench/output_feedback.py [scenarios/hydraulic_drive_output.toml] [--out DIR]
+                                    [--n-random 200] [--orders 1,2,3,4] [--epochs N] [--seed N]
+
+The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
+excitation recording (phi, u and the limiter activity outputs only), the search of the order n
+(the smallest n whose delay-mode imitator meets imitator.search_target on the free run of the
+held-out runs), the LQR of the linearized FMU with a Kalman observer on the same window (and the
+deadbeat window observer, both printed), the controller trained by BPTT through the delay-mode
+imitator from windows of FMU runs, its ONNX export (history input), and the onnxruntime closed
+loop against the FMU from the paper's test case [0, 0, 50, 1] and from ``--n-random`` random
+start states (uniform in controller.initial_min/max, a stream the training does not use).
+
+Start of every run: the FMU's states set to the start state, then n - 1 samples of u = 0 that
+fill the first window (the pre-roll), then the controller; settling times count from t = 0.
+
+Checks printed: network 2 % settling <= 1.15 s and <= 0.75 x the observer-LQR's; none of the
+random states unsettled; the order found. Files of an earlier run in ``--out`` (recording,
+imitators) are reused when their inputs are the same (the trainers' own resume rules).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def _line(label: str, m: dict) -> str:
+    st = m["settling_time"]
+    return (f"  {label:22s} 2 %: {st['2%']:6.3f} s   5 %: {st['5%']:6.3f} s   overshoot "
+            f"{100 * m['overshoot']:6.1f} %")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" /
+                                                           "hydraulic_drive_output.toml"))
+    parser.add_argument("--out", default=str(ROOT / "runs" / "bench-output-feedback"))
+    parser.add_argument("--n-random", type=int, default=200)
+    parser.add_argument("--orders", default="")
+    parser.add_argument("--epochs", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None)
+    args = parser.parse_args()
+
+    import torch
+
+    from cosim.closed_loop import OnnxController, draw_initial_states, validate_closed_loop
+    from cosim.baseline import design_baseline
+    from cosim.fmu import read_model
+    from cosim.output_feedback import ObserverLQR, draw_windows, start_plant, window_gain
+    from cosim.plants import resolve_fmu
+    from cosim.recording import load_recording, record_excitation
+    from cosim.scenario import load_scenario
+    from cosim.export.network import export_controller
+    from cosim.training.imitator import limit_threads
+    from cosim.training.output_feedback import search_order, train_output_controller
+
+    torch.set_num_threads(1)
+    sc = load_scenario(args.scenario)
+    seed = sc.seed if args.seed is None else args.seed
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fmu = resolve_fmu(sc.plant.fmu, fmi_version=sc.plant.fmi_version)
+    model = read_model(fmu)
+    plant = dataclasses.replace(sc.plant, fmu=str(fmu))
+    outputs = list(plant.outputs)
+    full = start_plant(plant, model)  # the FMU's states: set at the start, recorded, never fed back
+    times = {}
+    print(f"plant {model.path.name}: measured {outputs} (of the FMU's states {list(full.states)}),"
+          f" inputs {list(plant.inputs)}, ts {plant.ts} s")
+
+    t0 = time.perf_counter()
+    rec_path = out / "recording.npz"
+    recording = load_recording(rec_path) if rec_path.is_file() else record_excitation(
+        plant, sc.excitation, rec_path, seed=seed, progress=False)
+    times["record"] = time.perf_counter() - t0
+    print(f"recording: {len(recording.runs)} runs, states recorded {list(recording.state_names)}, "
+          f"outputs {list(recording.output_names)}")
+
+    t0 = time.perf_counter()
+    n_max = sc.imitator.order or len(model.states)
+    orders = [int(o) for o in args.orders.split(",")] if args.orders else list(range(1, n_max + 1))
+    icfg = sc.imitator if not args.epochs else dataclasses.replace(sc.imitator, epochs=args.epochs)
+    with limit_threads(1):
+        found = search_order(recording, icfg, orders=orders, n_sat=len(plant.limiters),
+                             out_dir=out / "imitator", test_fraction=sc.excitation.test_fraction,
+                             target=sc.imitator.search_target, seed=seed,
+                             meta={"ts": plant.ts, "units": {}})
+    times["order search"] = time.perf_counter() - t0
+    order, imitator = found["order"], found["result"].model
+    print(f"\norder search (target: worst free-run NRMSE <= {sc.imitator.search_target:g} on "
+          f"held-out runs):")
+    for row in found["table"]:
+        print(f"  n = {row['order']}: {row['structure']:>12s}  test loss {row['test_loss']:.3e}  "
+              f"worst free-run NRMSE {row['free_run']:.4f}  "
+              f"{'meets' if row['meets'] else 'misses'}  ({row['train_time_s']:.0f} s)")
+    print(f"  order found: n = {order} ({'meets the target' if found['met'] else 'best of those tried, target missed'})")
+
+    lqr = design_baseline(full, sc.baseline, sc.validation, fmu_path=fmu)
+    c = np.zeros((len(outputs), len(full.states)))
+    for i, v in enumerate(outputs):
+        c[i, full.states.index(v)] = 1.0
+    gain = window_gain(lqr.K, lqr.ad, lqr.bd, c, order)
+
+    t0 = time.perf_counter()
+    cfg = sc.controller
+    lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
+    rng = np.random.default_rng([seed, 0x0F])
+    x_train = lo + (hi - lo) * rng.random((cfg.n_train, lo.size))
+    x_hold = lo + (hi - lo) * rng.random((cfg.n_holdout, lo.size))
+    w_train = draw_windows(fmu, full, x_train, outputs, order)
+    w_hold = draw_windows(fmu, full, x_hold, outputs, order)
+    times["windows"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with limit_threads(1):
+        result = train_output_controller(imitator, plant, cfg, sc.validation, outputs=outputs,
+                                         order=order, windows=w_train, holdout=w_hold,
+                                         window_gain=gain, out_dir=out / "controller", seed=seed,
+                                         meta={"ts": plant.ts})
+    times["controller"] = time.perf_counter() - t0
+    print(f"\ncontroller {result.model.n_x}-{'-'.join(map(str, result.model.hidden))}-"
+          f"{result.model.n_u} on the window: best epoch {result.best_epoch}, held-out loss "
+          f"{result.best_holdout_loss:.4g}, warm-start error {result.warm_start_error}, "
+          f"training {result.train_time_s:.0f} s")
+    both = np.vstack([w_train, w_hold])
+    onnx_path = export_controller(result.model, out / "controller.onnx",
+                                  input_ranges=[(both.min(0), both.max(0))], dtype="float64", tolerance=1e-7,
+                                  seed=seed)
+
+    t0 = time.perf_counter()
+    validation = dataclasses.replace(sc.validation, n_random=args.n_random)
+    net = OnnxController(onnx_path)
+    figures = {}
+    for obs in ("kalman", "deadbeat"):
+        base = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
+                           plant.input_max, observer=obs)
+        figures[obs] = validate_closed_loop(
+            fmu, full, validation, net, base, out / f"validate-{obs}", controller_config=cfg,
+            seed=seed, meta={"start": f"FMU states set, pre-roll of {order - 1} samples u = 0"},
+            plot=obs == "kalman")
+    times["validate"] = time.perf_counter() - t0
+    res = figures["kalman"]
+    test = res["test_case"]
+    print(f"\ntest case: FMU states set to {test['x0']}, pre-roll of {order - 1} samples of u = 0 "
+          f"(the first window), settling counted from t = 0:")
+    print(_line("network (onnxruntime)", test["network"]))
+    print(_line("LQR + Kalman observer", test["lqr"]))
+    print(_line("LQR + deadbeat window", figures["deadbeat"]["test_case"]["lqr"]))
+    rnd = res["random"]["summary"]
+    rd = figures["deadbeat"]["random"]["summary"]
+    print(f"\n{args.n_random} random start states (held out):")
+    for band in ("2%", "5%"):
+        b = rnd[band]
+        print(f"  {band}: median settling network {b['median_network']:.3f} s, LQR+Kalman "
+              f"{b['median_lqr']:.3f} s, LQR+deadbeat {rd[band]['median_lqr']:.3f} s; median ratio "
+              f"{b['median_ratio']:.3f}, worst {b['worst_ratio']:.3f}; unsettled network "
+              f"{b['unsettled_network']}, LQR+Kalman {b['unsettled_lqr']}, LQR+deadbeat "
+              f"{rd[band]['unsettled_lqr']}")
+    sn = test["network"]["settling_time"]["2%"]
+    best_lqr = min(test["lqr"]["settling_time"]["2%"],
+                   figures["deadbeat"]["test_case"]["lqr"]["settling_time"]["2%"])
+    checks = [
+        ("network 2 % settling <= 1.15 s", sn <= 1.15, f"{sn:.3f} s"),
+        ("<= 0.75 x the observer-LQR's (the better observer)", sn <= 0.75 * best_lqr,
+         f"ratio {sn / best_lqr:.3f} (LQR {best_lqr:.3f} s)"),
+        (f"{args.n_random} random states, none unsettled (2 %)",
+         rnd["2%"]["unsettled_network"] == 0, f"{rnd['2%']['unsettled_network']} unsettled"),
+        ("order found by the search", found["met"], f"n = {order}"),
+    ]
+    print("\nacceptance:")
+    for label, ok, detail in checks:
+        print(f"  [{'PASS' if ok else 'FAIL'}] {label}: {detail}")
+    print("\nwall time per stage (s; a shared 2-core machine, noisy):")
+    for k, v in times.items():
+        print(f"  {k:14s} {v:7.1f}")
+    return 0 if all(ok for _, ok, _ in checks) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

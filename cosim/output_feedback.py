@@ -1,0 +1,164 @@
+"""Output feedback on the FMU: the windows a run starts from, and the baseline it is judged
+against, the LQR with a state observer on the linear model. No torch here.
+
+Start of a run (docs/design.md, "Output feedback"): the FMU starts from a state it accepts (its
+continuous states set before initialization); the controller's first window is not full, so the
+run begins with a pre-roll of n - 1 samples of u = 0 (u = 0 before t = 0 as well) and the
+controller acts from sample n - 1 on. The controller FMU does the same with its delay line.
+Settling times count from t = 0, the pre-roll included.
+
+Baseline: u = clip(-K x_hat) with K the LQR of the linear model (x[k+1] = Ad x + Bd u, y = C x)
+and x_hat from the same window: ``window_observer`` reconstructs the state from a full window
+exactly for the linear model (the observer with every pole at 0, "deadbeat"); ``ObserverLQR``
+starts from that reconstruction at the end of the pre-roll and then runs a Kalman filter
+(python-control ``dlqe``) or goes on reconstructing (``observer="deadbeat"``).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Sequence
+
+import numpy as np
+
+from cosim.controllers import ControllerInputs, history_window
+from cosim.errors import ScenarioError
+from cosim.scenario import PlantConfig
+
+__all__ = [
+    "start_plant",
+    "draw_windows",
+    "window_observer",
+    "window_gain",
+    "ObserverLQR",
+]
+
+
+def start_plant(plant: PlantConfig, model) -> PlantConfig:
+    """The plant as an output-feedback run sets it up: without measured states, the FMU's
+    continuous states (``model.states``, in its order) are what a start state sets and what the
+    run records (the controller still reads only its window)."""
+    import dataclasses
+
+    if plant.states:
+        return plant
+    if not model.states:
+        raise ScenarioError(f"{model.path.name} declares no continuous states to start from",
+                            "validation.initial_state")
+    return dataclasses.replace(plant, states=tuple(model.states))
+
+
+class _PreRoll:
+    """A controller of order n whose window is never read: the pre-roll alone."""
+
+    def __init__(self, outputs: Sequence[str], order: int):
+        self.inputs = ControllerInputs(("history",), tuple(outputs), int(order))
+
+    def __call__(self, window):  # order 1 has no pre-roll: its first sample is the window
+        return np.zeros((len(window), 1))
+
+
+def draw_windows(fmu_path: str | os.PathLike, plant: PlantConfig, x0s, outputs: Sequence[str],
+                 order: int, *, parameters: dict[str, float] | None = None) -> np.ndarray:
+    """The first full window (b, n (n_y + n_u)) of a run from each start state of ``x0s``
+    (b, len(plant.states)): the FMU from that state through the pre-roll of n - 1 samples."""
+    from cosim.closed_loop import run_closed_loop
+
+    n = int(order)
+    steps = max(n - 1, 1)
+    res = run_closed_loop(fmu_path, plant, _PreRoll(outputs, n), x0s, steps * plant.ts,
+                          parameters=parameters, engine="python")
+    cols = [res.output_names.index(v) if v in res.output_names else None for v in outputs]
+    if None in cols:
+        y = res.x[..., [plant.states.index(v) for v in outputs]]
+    else:
+        y = res.y[..., cols]
+    return history_window(y[:, :n], res.u[:, :n - 1], n - 1, n)
+
+
+def window_observer(ad, bd, c, order: int) -> np.ndarray:
+    """M (n_x, n (n_y + n_u)) with x[k] = M window[k] for every trajectory of the linear model
+    x[k+1] = Ad x[k] + Bd u[k], y = C x (least squares when the window cannot tell the state:
+    an order below the model's or an unobservable mode). Window layout:
+    ``cosim.contract.history_columns``."""
+    ad = np.atleast_2d(np.asarray(ad, dtype=float))
+    n_x = ad.shape[0]
+    bd = np.asarray(bd, dtype=float).reshape(n_x, -1)
+    c = np.atleast_2d(np.asarray(c, dtype=float))
+    n_y, n_u, n = c.shape[0], bd.shape[1], int(order)
+    # y[k-n+1+i] = C Ad^i x0 + sum_{l<i} C Ad^(i-1-l) Bd u[k-n+1+l], x0 = x[k-n+1]
+    powers = [np.linalg.matrix_power(ad, i) for i in range(n)]
+    obs = np.vstack([c @ powers[i] for i in range(n)])
+    width = n * (n_y + n_u)
+
+    def y_col(i):  # window column block of y[k-n+1+i]: delay n-1-i
+        return (n - 1 - i) * n_y
+
+    def u_col(l):  # window column block of u[k-n+1+l]: delay n-1-l (>= 1 for l <= n-2)
+        return n * n_y + (n - 2 - l) * n_u
+
+    lift = np.zeros((n * n_y, width))  # stacked y minus the inputs' share, from the window
+    for i in range(n):
+        lift[i * n_y:(i + 1) * n_y, y_col(i):y_col(i) + n_y] = np.eye(n_y)
+        for l in range(i):
+            lift[i * n_y:(i + 1) * n_y, u_col(l):u_col(l) + n_u] -= c @ powers[i - 1 - l] @ bd
+    x_old = np.linalg.pinv(obs) @ lift
+    m = powers[n - 1] @ x_old
+    for l in range(n - 1):
+        m[:, u_col(l):u_col(l) + n_u] += powers[n - 2 - l] @ bd
+    return m
+
+
+def window_gain(K, ad, bd, c, order: int) -> np.ndarray:
+    """The LQR on the reconstructed state as a gain on the window: u = -(K M) window."""
+    return np.atleast_2d(np.asarray(K, dtype=float)) @ window_observer(ad, bd, c, order)
+
+
+class ObserverLQR:
+    """u = clip(-K x_hat, u_min, u_max) on the output-feedback window of ``order`` n (same
+    inputs as the network: ``inputs``). ``observer="kalman"``: x_hat starts from
+    ``window_observer`` at the first call after ``start`` and is then updated each sample by
+    the current-form Kalman filter of (Ad, Bd, C) with process noise covariance
+    ``diag(process_std)^2`` and measurement noise ``diag(measurement_std)^2``; ``"deadbeat"``:
+    x_hat = M window every sample. ``__call__(window (b, width)) -> (b, n_u)``."""
+
+    def __init__(self, K, ad, bd, c, outputs: Sequence[str], order: int, u_min, u_max, *,
+                 observer: str = "kalman", process_std=None, measurement_std=None):
+        import control
+
+        self.K = np.atleast_2d(np.asarray(K, dtype=float))
+        self.ad = np.atleast_2d(np.asarray(ad, dtype=float))
+        self.bd = np.asarray(bd, dtype=float).reshape(self.ad.shape[0], -1)
+        self.c = np.atleast_2d(np.asarray(c, dtype=float))
+        self.u_min = np.asarray(u_min, dtype=float).reshape(-1)
+        self.u_max = np.asarray(u_max, dtype=float).reshape(-1)
+        if observer not in ("kalman", "deadbeat"):
+            raise ValueError(f"observer must be kalman or deadbeat, got {observer!r}")
+        self.observer, self.order = observer, int(order)
+        self.inputs = ControllerInputs(("history",), tuple(outputs), self.order)
+        self.m = window_observer(self.ad, self.bd, self.c, self.order)
+        n_x, n_y = self.ad.shape[0], self.c.shape[0]
+        qn = np.diag(np.square(np.broadcast_to(1e-2 if process_std is None else process_std, n_x)))
+        rn = np.diag(np.square(np.broadcast_to(1e-4 if measurement_std is None
+                                               else measurement_std, n_y)))
+        _, p, _ = control.dlqe(self.ad, np.eye(n_x), self.c, qn, rn)
+        p = np.asarray(p)
+        self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + rn)  # current form
+        self.x_hat = None
+
+    def start(self, n: int) -> None:
+        """A new chunk of ``n`` runs: forget the estimates."""
+        self.x_hat = None
+
+    def __call__(self, window: np.ndarray) -> np.ndarray:
+        w = np.atleast_2d(window)
+        n_y, n_u = self.c.shape[0], self.bd.shape[1]
+        if self.observer == "deadbeat" or self.x_hat is None or len(self.x_hat) != len(w):
+            x_hat = w @ self.m.T
+        else:
+            y = w[:, :n_y]
+            u_prev = w[:, self.order * n_y:self.order * n_y + n_u]
+            pred = self.x_hat @ self.ad.T + u_prev @ self.bd.T
+            x_hat = pred + (y - pred @ self.c.T) @ self.gain.T
+        self.x_hat = x_hat
+        return np.clip(-x_hat @ self.K.T, self.u_min, self.u_max)

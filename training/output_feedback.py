@@ -1,0 +1,142 @@
+"""Output feedback (paper section 3: "delays introduced in the feedback on the controlled
+variable"): a controller on the window of the last n measured outputs and inputs, trained by
+backpropagation through time through the frozen delay-mode imitator, and the search of the order n.
+
+The window at sample k is ``cosim.contract.history_columns(outputs, inputs, n)``:
+``[y[k] .. y[k-n+1], u[k-1] .. u[k-n]]``. The delay-mode imitator maps
+``(y[k] .. y[k-n+1], u[k] .. u[k-n+1]) -> y[k+1]`` (``cosim.recording.make_pairs``), so one step
+of the window is ``WindowStep``: the controller's u[k] joins the inputs, the prediction y[k+1]
+the outputs, the oldest of each drops out. The controller is the ``Controller`` of
+``training/controller.py`` with the window as its "state", trained by ``train_controller`` on
+windows that start real runs of the plant (``cosim.output_feedback.draw_windows``: the FMU from a
+start state through the pre-roll), never on windows drawn from a box.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from cosim.contract import history_columns
+from cosim.errors import TrainingError
+from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
+from cosim.training.checkpoint import read_checkpoint, save_checkpoint
+
+__all__ = [
+    "WindowStep",
+    "window_plant",
+    "train_output_controller",
+    "search_order",
+]
+
+
+class WindowStep(nn.Module):
+    """One step of the output-feedback window through a delay-mode imitator of order ``order``:
+    ``forward(window (b, n (n_y + n_u)), u (b, n_u)) -> next window``, physical units."""
+
+    def __init__(self, imitator: nn.Module, order: int, n_y: int, n_u: int):
+        super().__init__()
+        s = getattr(imitator, "structure", None)
+        if s is None or s.mode != "delay":
+            raise TrainingError("the output-feedback controller trains through a delay-mode "
+                                "imitator (imitator.mode = 'delay')")
+        if (s.n_state, s.n_input, s.n_output) != (order * n_y, order * n_u, n_y):
+            raise TrainingError(f"the imitator ({s.describe()}) is not of order {order} for "
+                                f"{n_y} output(s) and {n_u} input(s)")
+        self.imitator, self.order, self.n_y, self.n_u = imitator, int(order), int(n_y), int(n_u)
+
+    def forward(self, window: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        n_y, n_u = self.order * self.n_y, self.n_u
+        ys, us = window[:, :n_y], window[:, n_y:]
+        past = torch.cat([u, us[:, :us.shape[1] - n_u]], dim=1)  # u[k] .. u[k-n+1]
+        y_next = self.imitator(ys, past)
+        return torch.cat([y_next, ys[:, :n_y - self.n_y], u, us[:, :us.shape[1] - n_u]], dim=1)
+
+
+def window_plant(plant: PlantConfig, outputs: Sequence[str], order: int) -> PlantConfig:
+    """The plant as the controller's training sees it: its "states" the window's columns, its
+    controlled output the newest sample of the first measured output, no limiter inside the
+    window (the imitator has learnt them)."""
+    columns = history_columns(outputs, plant.inputs, order)
+    return dataclasses.replace(plant, states=columns, outputs=(columns[0],), limiters=(),
+                               initial_parameters={})
+
+
+def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: ControllerConfig,
+                            validation: ValidationConfig, *, outputs: Sequence[str], order: int,
+                            windows: np.ndarray, holdout: np.ndarray, window_gain=None,
+                            out_dir: str | Path, seed: int = 0, meta: dict | None = None,
+                            progress: bool = False):
+    """Train an output-feedback controller by BPTT through the frozen delay-mode ``imitator``.
+
+    ``windows`` (n_train, width) / ``holdout`` (n_holdout, width): windows that start plant runs
+    (``cosim.output_feedback.draw_windows``); ``window_gain`` (n_u, width): the warm start's
+    linear control on the window (the LQR with its window observer,
+    ``cosim.output_feedback.window_gain``) when ``config.warm_start = "lqr"``. Everything else
+    as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). The checkpoint's
+    info names the mode ``"output"``, the window columns, the measured outputs and the order,
+    which the export writes into the controller contract. Returns the ``ControllerResult``.
+    """
+    from cosim.training.controller import train_controller
+
+    windows, holdout = np.asarray(windows, dtype=float), np.asarray(holdout, dtype=float)
+    wplant = window_plant(plant, outputs, order)
+    width = len(wplant.states)
+    if windows.ndim != 2 or windows.shape[1] != width or holdout.shape[1:] != (width,):
+        raise TrainingError(f"the windows must be (n, {width}) for the window "
+                            f"{list(wplant.states)}, got {windows.shape} and {holdout.shape}")
+    if config.mode != "regulation":
+        raise TrainingError("output feedback trains a regulation controller (controller.mode)")
+    both = np.vstack([windows, holdout])
+    box = dataclasses.replace(config, initial_min=tuple(both.min(axis=0)),
+                              initial_max=tuple(both.max(axis=0)), n_train=len(windows),
+                              n_holdout=len(holdout), certificate_weight=0.0)
+    step = WindowStep(imitator, order, len(outputs), len(plant.inputs))
+    result = train_controller(step, wplant, box, validation, lqr_gain=window_gain,
+                              out_dir=out_dir, seed=seed, meta=meta, progress=progress,
+                              starts=(windows, holdout))
+    info = {**result.model.info, "mode": "output", "history": list(wplant.states),
+            "states": [], "outputs": list(outputs), "order": int(order)}
+    result.model.info = info
+    ckpt = read_checkpoint(result.path, "cosim.controller/1", "controller")
+    ckpt["info"] = info
+    save_checkpoint(ckpt, result.path)
+    return result
+
+
+def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_dir: str | Path,
+                 test_fraction: float, target: float, seed: int = 0, meta: dict | None = None,
+                 progress: bool = False) -> dict:
+    """The smallest order n in ``orders`` whose delay-mode imitator meets ``target`` (worst
+    free-run NRMSE on the held-out runs; paper: the order of the object sets the number of
+    delays). Each order trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat`` limited and
+    ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``. Returns ``{"order", "met",
+    "table": [{"order", "structure", "test_loss", "free_run", "meets", "train_time_s"}],
+    "result"}`` (the chosen ``ImitatorResult``; the best one when none meets the target)."""
+    from cosim.recording import make_pairs
+    from cosim.training.fidelity import evaluate_imitator
+    from cosim.training.imitator import train_imitator
+
+    table, best = [], None
+    for n in orders:
+        pairs = make_pairs(recording, mode="delay", n_delay=int(n), test_fraction=test_fraction,
+                           seed=seed)
+        cfg = dataclasses.replace(config, mode="delay", search=False)
+        res = train_imitator(pairs, cfg, n_sat=min(n_sat, n), n_lin=max(int(n) - n_sat, 0) or 1,
+                             out_dir=Path(out_dir) / f"order-{n}", seed=seed, meta=meta,
+                             progress=progress)
+        error = evaluate_imitator(res.model, recording, pairs.test_runs)["worst_free_run"]
+        row = {"order": int(n), "structure": res.metrics["structure"],
+               "test_loss": res.metrics["test_loss"], "free_run": error,
+               "meets": bool(error <= target), "train_time_s": res.metrics["train_time_s"]}
+        table.append(row)
+        if best is None or error < best[0]:
+            best = (error, int(n), res)
+        if row["meets"]:
+            return {"order": int(n), "met": True, "table": table, "result": res}
+    return {"order": best[1], "met": False, "table": table, "result": best[2]}
