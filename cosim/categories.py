@@ -240,21 +240,24 @@ def format_balance(report: dict) -> str:
 
 
 def plot_coverage(recording: Recording, path: str | Path) -> Path:
-    """PNG of each state's range visited per category, with the limiter bounds; written atomically."""
+    """PNG of each state's range visited per category, with the limiter bounds (of each measured
+    output's when the recording has no states: output feedback); written atomically."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     path = Path(path)
     counts = category_counts(recording)
     cats = [c for c, v in counts.items() if v["runs"]]
-    n_x = len(recording.state_names)
+    names = recording.state_names or recording.output_names
+    field = "x" if recording.state_names else "y"
+    n_x = len(names)
     fig = Figure(figsize=(8, 0.6 + (0.4 * len(cats) + 0.8) * n_x), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(n_x, 1, squeeze=False)[:, 0]
     limiters = recording.meta.get("limiters", [])
-    for j, (ax, name) in enumerate(zip(axes, recording.state_names)):
+    for j, (ax, name) in enumerate(zip(axes, names)):
         for row, c in enumerate(cats):
-            xs = np.concatenate([r.x[:, j] for r in recording.runs if r.category == c])
+            xs = np.concatenate([getattr(r, field)[:, j] for r in recording.runs if r.category == c])
             ax.barh(row, xs.max() - xs.min(), left=xs.min(), height=0.6, color=f"C{row}")
         bounded = [lim for lim in limiters if lim["variable"] == name]
         for lim in bounded:

@@ -7,6 +7,8 @@ naming the key that decides it.
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import Any
 
 from cosim.errors import ScenarioError
@@ -224,6 +226,10 @@ def check_scenario(scenario: Scenario) -> Any:
             if interface and interface not in model.interfaces:
                 raise ScenarioError(f"the FMU has no {interface!r} interface (it has "
                                     f"{', '.join(model.interfaces)})", key)
+        if not p.states:
+            # output feedback: the start states, limiters and LQR are the FMU's own states
+            p = dataclasses.replace(p, states=tuple(model.states))
+            scenario = dataclasses.replace(scenario, plant=p)
         groups = [("plant.inputs", p.inputs, "input"), ("plant.states", p.states, ""),
                   ("plant.outputs", p.outputs, "")]
         for key, names, causality in groups:

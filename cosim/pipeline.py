@@ -442,8 +442,7 @@ def _validate_run(ctx: RunContext, d: Path) -> dict:
 def _tracking_validate_run(ctx: RunContext, d: Path, lqr: dict) -> dict:
     """Network against the tracking LQR on the FMU: the scenario's profile, per step, and the
     random step sequences; the summary is the report's tracking section."""
-    from cosim.metrics import band_label
-    from cosim.tracking import TrackingLinearController, validate_tracking
+    from cosim.tracking import TrackingLinearController, tracking_summary, validate_tracking
 
     s = ctx.scenario
     baseline = TrackingLinearController(lqr["K"], lqr["x_gain"], lqr["u_gain"], s.plant.input_min,
@@ -451,62 +450,7 @@ def _tracking_validate_run(ctx: RunContext, d: Path, lqr: dict) -> dict:
     result = validate_tracking(ctx.model.path, s.plant, s.validation, s.controller,
                                ctx.artifact("export", "controller.onnx"), baseline, d,
                                seed=s.seed, meta=_meta(ctx))
-    bands = [band_label(b) for b in s.validation.bands]
-    y_name = s.plant.outputs[0]
-    rows = []
-    for label, key in (("network", "network"), ("LQR", "lqr")):
-        for st in result["profile"][key]:
-            rows.append([label, st["t_step"], st["size"], *[st["settling_time"][b] for b in bands],
-                         st["rise_time"], 100 * st["overshoot"], 100 * st["steady_state_error"],
-                         st["iae"], *st["limiter_time"].values()])
-    limiters = [lim.name for lim in s.plant.limiters]
-    tables = [{"title": f"Tracking: each step of the reference profile ({y_name}) on the FMU",
-               "columns": ["controller", "t (s)", "step", *[f"settling {b} (s)" for b in bands],
-                           "rise 10-90 % (s)", "overshoot (% of step)",
-                           "steady-state error (% of step)", "IAE",
-                           *[f"at {n} (s)" for n in limiters]],
-               "rows": rows}]
-    summary_p = result["profile"]["summary"]
-    ratio_rows = [[b, summary_p[b]["median_ratio"], summary_p[b]["worst_ratio"]] for b in bands]
-    sine = [(label, result["profile"].get(f"sine_{key}")) for label, key in
-            (("network", "network"), ("LQR", "lqr"))]
-    if all(v for _, v in sine):
-        tables.append({"title": "Tracking: the sine segment of the profile",
-                       "columns": ["controller", "RMS error", "max |error|"],
-                       "rows": [[label, v["rms_error"], v["max_error"]] for label, v in sine]})
-    seq = result.get("sequences", {}).get("summary")
-    if seq:
-        tables.append({
-            "title": f"Tracking: {result['sequences']['n']} random step sequences "
-                     f"({seq['n_steps']} steps, held out from training)",
-            "columns": ["band", "median settling network (s)", "median settling LQR (s)",
-                        "median ratio network/LQR", "worst ratio", "unsettled network",
-                        "unsettled LQR"],
-            "rows": [[b, seq[b]["median_network"], seq[b]["median_lqr"], seq[b]["median_ratio"],
-                      seq[b]["worst_ratio"], seq[b]["unsettled_network"],
-                      seq[b]["unsettled_lqr"]] for b in bands]})
-    # the headline table (what `cosim run` prints): the profile's largest step
-    big = max(range(len(result["profile"]["network"])), default=None,
-              key=lambda i: abs(result["profile"]["network"][i]["size"]))
-    comparison = {} if big is None else {"network": result["profile"]["network"][big],
-                                         "LQR": result["profile"]["lqr"][big]}
-    step = result["profile"]["network"][big] if big is not None else {}
-    return {
-        "comparison_title": f"Largest step of the profile ({step.get('size', 0):+g} at "
-                            f"{step.get('t_step', 0):g} s): network vs tracking LQR on the FMU",
-        "comparison": comparison,
-        "section_title": "Tracking on the FMU: network vs tracking LQR",
-        "mode": "tracking",
-        "settling_ratio": {b: r for b, r, _ in ratio_rows},
-        "profile_summary": summary_p, "sequences_summary": seq or {},
-        "tables": tables,
-        "figures": [{"file": "closed_loop.png",
-                     "caption": "Reference profile on the FMU: reference and output, tracking "
-                                "error, u and limiter activity, network vs tracking LQR"}],
-        "artifacts": {"validation metrics": "validation.json",
-                      "closed-loop trajectories": "validation.npz",
-                      "closed-loop plot": "closed_loop.png"},
-    }
+    return tracking_summary(result, s.plant, s.validation.bands)
 
 
 # report ------------------------------------------------------------------------------------------
@@ -523,15 +467,30 @@ def _report_run(ctx: RunContext, d: Path) -> dict:
     return {"artifacts": {"report": path.name}}
 
 
+def _measured(run: Callable, name: str) -> Callable:
+    """The stage's run, or output feedback's (``cosim.output_stages``) for a scenario that
+    measures no states."""
+    def dispatch(ctx: RunContext, d: Path) -> dict:
+        if ctx.scenario.plant.states:
+            return run(ctx, d)
+        from cosim import output_stages
+
+        return getattr(output_stages, f"run_{name}")(ctx, d, {**_meta(ctx), "units": _units(ctx)})
+    return dispatch
+
+
 def default_stages() -> tuple[Stage, ...]:
     """The chain, in order (names as in ``STAGE_NAMES``)."""
     return (
         Stage("record", _record_inputs, _record_run, ("recording.npz", "coverage.png")),
-        Stage("imitator", _imitator_inputs, _imitator_run, ("imitator.pt",)),
-        Stage("controller", _controller_inputs, _controller_run, ("controller.pt", "lqr.json")),
-        Stage("certify", _certify_inputs, _certify_run, ("certificate.json",)),
-        Stage("export", _export_inputs, _export_run, ("imitator.onnx", "controller.onnx")),
-        Stage("validate", _validate_inputs, _validate_run, ("validation.json", "closed_loop.png")),
+        Stage("imitator", _imitator_inputs, _measured(_imitator_run, "imitator"), ("imitator.pt",)),
+        Stage("controller", _controller_inputs, _measured(_controller_run, "controller"),
+              ("controller.pt", "lqr.json")),
+        Stage("certify", _certify_inputs, _measured(_certify_run, "certify"), ("certificate.json",)),
+        Stage("export", _export_inputs, _measured(_export_run, "export"),
+              ("imitator.onnx", "controller.onnx")),
+        Stage("validate", _validate_inputs, _measured(_validate_run, "validate"),
+              ("validation.json", "closed_loop.png")),
         Stage("report", _report_inputs, _report_run, ("report.html",)),
     )
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, jsonable, write_json
 from cosim.errors import ScenarioError
-from cosim.metrics import band_label, limiter_active, settling_time
+from cosim.metrics import band_label, settling_time
 from cosim.scenario import ControllerConfig, PlantConfig, ReferenceConfig, ValidationConfig
 
 __all__ = [
@@ -34,10 +34,11 @@ __all__ = [
     "ReferenceSignal",
     "make_reference",
     "draw_step_sequences",
-    "run_tracking_loop",
+    "run_reference_loop",
     "step_metrics",
     "summarize_steps",
     "validate_tracking",
+    "tracking_summary",
     "plot_tracking",
 ]
 
@@ -185,66 +186,19 @@ def draw_step_sequences(config: ReferenceConfig, r_min: float, r_max: float, ts:
     return out
 
 
-def run_tracking_loop(fmu_path: str | os.PathLike, plant: PlantConfig, controller: Callable,
-                      x0s, references, *, parameters: dict[str, float] | None = None,
-                      max_sessions: int = 16):
-    """Run ``controller(x (b, n_x), r (b, n_y)) -> u (b, n_u)`` on the FMU in Co-Simulation at
-    ``plant.ts`` from each row of ``x0s`` (batch, n_x) along ``references`` (batch, N+1, n_y),
-    chunks of up to ``max_sessions`` FMU instances stepped in lockstep. Returns a
-    ``cosim.closed_loop.ClosedLoopResult`` whose ``reference`` is (batch, N+1, n_y)."""
-    from cosim.closed_loop import ClosedLoopResult
-    from cosim.fmu import (CoSimSession, check_start, plant_parameters, read_model,
-                           require_variables, start_values)
+def run_reference_loop(fmu_path: str | os.PathLike, plant: PlantConfig, controller: Callable,
+                       x0s, references, *, parameters: dict[str, float] | None = None):
+    """The closed loop along ``references`` (batch, N+1, n_y) from each row of ``x0s``: the one
+    loop ``cosim.closed_loop.run_closed_loop`` with the reference signal; its result's
+    ``reference`` is (batch, N+1, n_y) (a held one (batch, n_y))."""
+    from cosim.closed_loop import run_closed_loop
 
-    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
     refs = np.asarray(references, dtype=float)
-    batch = x0s.shape[0]
-    if refs.ndim != 3 or refs.shape[0] != batch or refs.shape[2] != len(plant.outputs):
-        raise ScenarioError(f"references must be (batch={batch}, N+1, {len(plant.outputs)}), got "
+    if refs.ndim != 3:
+        raise ScenarioError(f"references must be (batch, N+1, {len(plant.outputs)}), got "
                             f"{refs.shape}", "validation.reference")
-    model = read_model(fmu_path)
-    require_variables(model, plant.states, "plant.states")
-    require_variables(model, plant.outputs, "plant.outputs")
-    read = list(dict.fromkeys([*plant.states, *plant.outputs,
-                               *[lim.activity or lim.variable for lim in plant.limiters]]))
-    cols_x = [read.index(v) for v in plant.states]
-    cols_y = [read.index(v) for v in plant.outputs]
-    params = {**plant_parameters(plant, model), **(parameters or {})}
-    steps = refs.shape[1] - 1
-    u_min = np.asarray(plant.input_min, dtype=float)
-    u_max = np.asarray(plant.input_max, dtype=float)
-    raw = np.empty((batch, steps + 1, len(read)))
-    u_all = np.empty((batch, steps, u_min.size))
-    n_sessions = max(1, min(max_sessions, batch))
-    sessions = []
-    try:
-        for j in range(n_sessions):
-            sessions.append(CoSimSession(fmu_path, plant.inputs, read, plant.ts, parameters=params,
-                                         instance_name=f"tracking_{j}"))
-        for start in range(0, batch, n_sessions):
-            chunk = range(start, min(batch, start + n_sessions))
-            active = sessions[:len(chunk)]
-            for s, i in zip(active, chunk):
-                raw[i, 0] = s.reset(start_values(plant, x0s[i]))
-                check_start(plant, x0s[i], raw[i, 0, cols_x], fmu=model.path.name)
-            for k in range(steps):
-                x_k = raw[chunk.start:chunk.stop, k][:, cols_x]
-                u = controller(x_k, refs[chunk.start:chunk.stop, k])
-                u = np.clip(np.asarray(u, dtype=float).reshape(len(chunk), -1), u_min, u_max)
-                u_all[chunk.start:chunk.stop, k] = u
-                for s, i, u_i in zip(active, chunk, u):
-                    raw[i, k + 1] = s.step(u_i)
-    finally:
-        for s in sessions:
-            s.close()
-    act = np.zeros((batch, steps + 1, len(plant.limiters)), dtype=bool)
-    for j, lim in enumerate(plant.limiters):
-        act[..., j] = limiter_active(raw[..., read.index(lim.activity or lim.variable)],
-                                     lim.lower, lim.upper, activity_output=bool(lim.activity))
-    return ClosedLoopResult(
-        t=np.arange(steps + 1) * plant.ts, x=raw[..., cols_x], y=raw[..., cols_y], u=u_all,
-        active=act, x0=x0s, state_names=tuple(plant.states), output_names=tuple(plant.outputs),
-        limiter_names=tuple(lim.name for lim in plant.limiters), reference=refs)
+    return run_closed_loop(fmu_path, plant, controller, x0s, (refs.shape[1] - 1) * plant.ts,
+                           parameters=parameters, reference=refs)
 
 
 def step_metrics(t: np.ndarray, y: np.ndarray, active: np.ndarray, signal: ReferenceSignal, *,
@@ -385,7 +339,7 @@ def validate_tracking(fmu_path: str | os.PathLike, plant: PlantConfig,
                     "profile": {}, "sequences": {}}
     runs = {}
     for label, ctl in (("network", network), ("lqr", lqr)):
-        runs[label] = run_tracking_loop(fmu_path, plant, ctl, x0[None], profile.r[None],
+        runs[label] = run_reference_loop(fmu_path, plant, ctl, x0[None], profile.r[None],
                                         parameters=parameters)
         result["profile"][label] = step_metrics(runs[label].t, runs[label].y[0, :, 0],
                                                 runs[label].active[0], profile, bands=bands,
@@ -399,7 +353,7 @@ def validate_tracking(fmu_path: str | os.PathLike, plant: PlantConfig,
         refs = np.stack([s.r for s in sequences])
         x0s = np.zeros((len(sequences), len(plant.states)))
         for label, ctl in (("network", network), ("lqr", lqr)):
-            seq_runs[label] = run_tracking_loop(fmu_path, plant, ctl, x0s, refs,
+            seq_runs[label] = run_reference_loop(fmu_path, plant, ctl, x0s, refs,
                                                 parameters=parameters)
             metrics = []
             for i, s in enumerate(sequences):
@@ -427,3 +381,65 @@ def validate_tracking(fmu_path: str | os.PathLike, plant: PlantConfig,
         plot_tracking(profile.t, profile.r, runs, out_dir / "closed_loop.png",
                       title="reference profile on the FMU: network vs tracking LQR")
     return result
+
+
+def tracking_summary(result: dict, plant: PlantConfig, bands: Sequence[float]) -> dict:
+    """The validate stage's summary of ``validate_tracking``'s ``result``: the profile's steps,
+    the sine and the random sequences as report tables, the largest step as the headline
+    comparison (what ``cosim run`` prints), the figure and the files."""
+    bands = [band_label(b) for b in bands]
+    y_name = plant.outputs[0]
+    rows = []
+    for label, key in (("network", "network"), ("LQR", "lqr")):
+        for st in result["profile"][key]:
+            rows.append([label, st["t_step"], st["size"], *[st["settling_time"][b] for b in bands],
+                         st["rise_time"], 100 * st["overshoot"], 100 * st["steady_state_error"],
+                         st["iae"], *st["limiter_time"].values()])
+    limiters = [lim.name for lim in plant.limiters]
+    tables = [{"title": f"Tracking: each step of the reference profile ({y_name}) on the FMU",
+               "columns": ["controller", "t (s)", "step", *[f"settling {b} (s)" for b in bands],
+                           "rise 10-90 % (s)", "overshoot (% of step)",
+                           "steady-state error (% of step)", "IAE",
+                           *[f"at {n} (s)" for n in limiters]],
+               "rows": rows}]
+    summary_p = result["profile"]["summary"]
+    ratio_rows = [[b, summary_p[b]["median_ratio"], summary_p[b]["worst_ratio"]] for b in bands]
+    sine = [(label, result["profile"].get(f"sine_{key}")) for label, key in
+            (("network", "network"), ("LQR", "lqr"))]
+    if all(v for _, v in sine):
+        tables.append({"title": "Tracking: the sine segment of the profile",
+                       "columns": ["controller", "RMS error", "max |error|"],
+                       "rows": [[label, v["rms_error"], v["max_error"]] for label, v in sine]})
+    seq = result.get("sequences", {}).get("summary")
+    if seq:
+        tables.append({
+            "title": f"Tracking: {result['sequences']['n']} random step sequences "
+                     f"({seq['n_steps']} steps, held out from training)",
+            "columns": ["band", "median settling network (s)", "median settling LQR (s)",
+                        "median ratio network/LQR", "worst ratio", "unsettled network",
+                        "unsettled LQR"],
+            "rows": [[b, seq[b]["median_network"], seq[b]["median_lqr"], seq[b]["median_ratio"],
+                      seq[b]["worst_ratio"], seq[b]["unsettled_network"],
+                      seq[b]["unsettled_lqr"]] for b in bands]})
+    # the headline table (what `cosim run` prints): the profile's largest step
+    big = max(range(len(result["profile"]["network"])), default=None,
+              key=lambda i: abs(result["profile"]["network"][i]["size"]))
+    comparison = {} if big is None else {"network": result["profile"]["network"][big],
+                                         "LQR": result["profile"]["lqr"][big]}
+    step = result["profile"]["network"][big] if big is not None else {}
+    return {
+        "comparison_title": f"Largest step of the profile ({step.get('size', 0):+g} at "
+                            f"{step.get('t_step', 0):g} s): network vs tracking LQR on the FMU",
+        "comparison": comparison,
+        "section_title": "Tracking on the FMU: network vs tracking LQR",
+        "mode": "tracking",
+        "settling_ratio": {b: r for b, r, _ in ratio_rows},
+        "profile_summary": summary_p, "sequences_summary": seq or {},
+        "tables": tables,
+        "figures": [{"file": "closed_loop.png",
+                     "caption": "Reference profile on the FMU: reference and output, tracking "
+                                "error, u and limiter activity, network vs tracking LQR"}],
+        "artifacts": {"validation metrics": "validation.json",
+                      "closed-loop trajectories": "validation.npz",
+                      "closed-loop plot": "closed_loop.png"},
+    }

@@ -14,7 +14,8 @@ from cosim.scenario import ControllerConfig, Limiter, PlantConfig, ValidationCon
 from cosim.training.checkpoint import read_training_state, save_checkpoint
 from cosim.training.controller import (CHECKPOINT_NAME, Controller, load_controller,
                                        train_controller)
-from cosim.training.imitator import exact_first_order, load_imitator
+from cosim.training.exact import exact_first_order
+from cosim.training.imitator import load_imitator
 
 torch.set_num_threads(1)
 

@@ -26,7 +26,7 @@ from cosim.contract import (  # noqa: E402
 from cosim.errors import ExportError  # noqa: E402
 from cosim.export.network import export_controller, export_imitator  # noqa: E402
 from cosim.training.controller import Controller  # noqa: E402
-from cosim.training.imitator import exact_first_order  # noqa: E402
+from cosim.training.exact import exact_first_order  # noqa: E402
 
 torch.set_num_threads(1)
 DESIGN = Path(__file__).resolve().parents[1] / "docs" / "design.md"

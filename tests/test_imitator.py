@@ -25,10 +25,10 @@ from cosim.training.fidelity import (
     search_structure,
     simulate_imitator,
 )
+from cosim.training.exact import exact_first_order
 from cosim.training.imitator import (
     CHECKPOINT_NAME,
     Imitator,
-    exact_first_order,
     load_imitator,
     train_imitator,
 )

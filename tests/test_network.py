@@ -20,7 +20,7 @@ from torch import nn
 from cosim.errors import ExportError, ExportMismatchError
 from cosim.contract import read_network_metadata
 from cosim.export.network import export_imitator, export_onnx
-from cosim.training.imitator import exact_first_order
+from cosim.training.exact import exact_first_order
 
 A = math.exp(-0.1)
 

@@ -15,7 +15,7 @@ import torch
 from scipy import signal
 
 from cosim.scenario import ImitatorConfig
-from cosim.training.imitator import exact_first_order, exact_network, exact_second_order
+from cosim.training.exact import exact_first_order, exact_network, exact_second_order
 from cosim.training.structure import (
     Structure,
     exact_weights,

@@ -207,13 +207,13 @@ def test_constant_reference_is_held_on_the_fmu(saturation_tracking):
     """Held from rest at r = 0.5 on the FMU: the steady-state error bound 1e-4 (0.02 % of the
     step) covers the float32 graph and the linearized steady input (exact to ~1e-9 here)."""
     from cosim.closed_loop import OnnxController
-    from cosim.tracking import run_tracking_loop
+    from cosim.tracking import run_reference_loop
 
     s, _, run_dir = saturation_tracking
     net = OnnxController(run_dir / "export" / "controller.onnx")
     refs = np.full((3, 301, 1), 0.0)
     refs[:, :, 0] = np.array([0.5, -0.7, 0.2])[:, None]
-    res = run_tracking_loop(_plant_fmu(s), s.plant, net, np.zeros((3, 1)), refs)
+    res = run_reference_loop(_plant_fmu(s), s.plant, net, np.zeros((3, 1)), refs)
     err = np.abs(res.y[:, -50:, 0] - refs[:, -50:, 0]).max(axis=1)
     assert np.all(err <= 1e-4 * np.ones(3)), err
 
@@ -258,14 +258,14 @@ def test_two_fmu_cosimulation_follows_a_reference_signal(saturation_tracking):
     """The plant FMU and the controller FMU driven by r(t) give the onnxruntime loop's run."""
     from cosim.closed_loop import OnnxController
     from cosim.cosimulation import cosimulate
-    from cosim.tracking import make_reference, run_tracking_loop
+    from cosim.tracking import make_reference, run_reference_loop
 
     s, _, run_dir = saturation_tracking
     sig = make_reference(s.validation.reference, s.plant.ts, s.validation.duration)
     fmu = run_dir / "export" / "NeuralController.fmu"
     co = cosimulate(_plant_fmu(s), fmu, x0={"x": 0.0}, duration=s.validation.duration,
                     external={"x_ref": sig.r[:, 0]}, record=["x"])
-    ref = run_tracking_loop(_plant_fmu(s), s.plant,
+    ref = run_reference_loop(_plant_fmu(s), s.plant,
                             OnnxController(run_dir / "export" / "controller.onnx"),
                             np.zeros((1, 1)), sig.r[None])
     # the FMU runs the network in double, onnxruntime in float32: 1e-5 of the range of x
@@ -276,14 +276,14 @@ def test_tracking_lqr_steps_on_the_fmu_match_plants_md():
     """plants.md: steps from rest, u = clip(-K (x - [0, 0, 0, r])), 2 % settling 0.55 / 0.58 /
     0.63 s for r = 1 / 3 / 6 (on the 0.01 s grid: within one sample)."""
     from cosim.plants import resolve_fmu
-    from cosim.tracking import ReferenceSignal, TrackingLinearController, run_tracking_loop, step_metrics
+    from cosim.tracking import ReferenceSignal, TrackingLinearController, run_reference_loop, step_metrics
 
     s = load_scenario(ROOT / "scenarios" / "hydraulic_drive_tracking.toml")
     lqr = TrackingLinearController([[55.74, 0.4566, 0.8879, 6.524]], [[0], [0], [0], [1]], [[0]],
                                    [-10.0], [10.0])
     refs = np.zeros((3, 201, 1))
     refs[:, :, 0] = np.array([1.0, 3.0, 6.0])[:, None]
-    res = run_tracking_loop(resolve_fmu("HydraulicDrive", fmi_version=2), s.plant, lqr,
+    res = run_reference_loop(resolve_fmu("HydraulicDrive", fmi_version=2), s.plant, lqr,
                             np.zeros((3, 4)), refs)
     got = []
     for i in range(3):

@@ -19,7 +19,7 @@ which is exactly eq. 7's count. The second-order link of Fig. 5 is the limited d
 y[k+1] = clip(-a1 y[k] - a2 y[k-1] + b1 u[k] + b2 u[k-1], lb, ub) in observer canonical form, the
 limit acting on the output: 3 inputs, 6 hidden neurons, 2 outputs. A physical hard stop whose
 velocity is reset on impact is not of this form (the reset is discontinuous in the state); see
-fmus/HardStopLink/readme.md. The networks built from these weights: ``cosim.training.imitator``
+fmus/HardStopLink/readme.md. The networks built from these weights: ``cosim.training.exact``
 (``exact_first_order``, ``exact_second_order``).
 """
 

@@ -106,10 +106,6 @@ class TrackingController(Controller):
         span = factor * self.state_scale.numpy() + reach
         return [(-span, span), (-rs, rs)]
 
-    def onnx_signature(self) -> dict:
-        return {"input_names": ("state", "reference"), "output_names": ("u",),
-                "input_dims": (self.n_x, self.n_ref)}
-
 
 @dataclass
 class TrackingResult:
@@ -388,140 +384,195 @@ def train_tracking_controller(
     clipped, the epoch of lowest held-out loss kept and saved to ``out_dir/controller.pt``
     (format ``FORMAT``). The trainer does not resume from a partial run (it starts over)."""
     t_start = time.perf_counter()
-    if config.mode != "tracking":
-        raise TrainingError(f"train_tracking_controller needs controller.mode = 'tracking', got "
-                            f"{config.mode!r}")
-    if not config.reference_min < config.reference_max:
-        raise TrainingError("tracking needs controller.reference_min < reference_max")
-    if plant.outputs[0] not in plant.states:
-        raise TrainingError(f"the controlled output {plant.outputs[0]!r} must be one of the states")
-    members = list(imitator) if isinstance(imitator, (list, tuple)) else [imitator]
-    dtype = torch.float64
-    for m in members:
-        m.eval()
-        m.requires_grad_(False)
-    out_dir = Path(out_dir)
+    members = _tracking_members(imitator, plant, config)
     torch.manual_seed(seed)
     low, high = initial_ranges(plant, config, validation)
-    n_x, n_u, n_ref = len(plant.states), len(plant.inputs), len(plant.outputs)
-    out_idx = plant.states.index(plant.outputs[0])
-    r_abs = max(abs(config.reference_min), abs(config.reference_max))
-    controller = TrackingController(
-        n_x, n_u, x_gain=x_gain, u_gain=u_gain, n_ref=n_ref, u_min=plant.input_min,
-        u_max=plant.input_max, state_scale=_state_scale(plant, low, high),
-        reference_scale=[r_abs] * n_ref, hidden=config.hidden, activation=config.activation,
-        dtype=dtype)
-    span = config.reference_max - config.reference_min
-    ref_cfg = validation.reference
-    step_max = ref_cfg.step_max or span
-    step_min = min(ref_cfg.step_min or 0.1 * span, step_max)
+    controller = _new_tracking_controller(plant, config, low, high, x_gain, u_gain)
+    step_min, step_max = _step_range(config, validation)
     steps = max(1, int(round(config.horizon / plant.ts)))
     g_train = torch.Generator().manual_seed(seed)
     g_hold = torch.Generator().manual_seed(seed + 7_919)
-    train_set = _training_set(config.n_train, steps, plant, config, controller, low, high,
-                              step_min, step_max, g_train, dtype)
-    hold_set = _training_set(config.n_holdout, steps, plant, config, controller, low, high,
-                             step_min, step_max, g_hold, dtype)
-    warm_err = None
-    if config.warm_start == "lqr":
-        # deviations as large as the steps: the fit must cover the start of each step
-        dev_lo, dev_hi = np.array(low, dtype=float), np.array(high, dtype=float)
-        dev_lo[out_idx] = min(dev_lo[out_idx], -step_max)
-        dev_hi[out_idx] = max(dev_hi[out_idx], step_max)
-        warm_err = _fit_tracking_lqr(controller, lqr_gain, dev_lo, dev_hi, config.reference_min,
-                                     config.reference_max, g_train)
-    y_scale = float(max(r_abs, controller.state_scale[out_idx]))
-    loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
-                   u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
-                   ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
-                   terminal_weight=config.terminal_weight, soft_band=config.soft_band,
-                   step_floor=step_min)
-    lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
-    hinge_refs = torch.linspace(config.reference_min, config.reference_max, 3,
-                                dtype=dtype)[:, None].expand(3, n_ref)
-
-    def penalty() -> torch.Tensor:
-        if config.local_radius <= 0:
-            return torch.zeros((), dtype=dtype)
-        rho = torch.stack([_equilibrium_radius(controller, m, r[None]) for m in members
-                           for r in hinge_refs]).max()
-        return torch.relu(rho - config.local_radius)
-
-    def batch_loss(profiles, x0, member) -> torch.Tensor:
-        xs, us = rollout_tracking(controller, member, x0, profiles, lower=lower, upper=upper)
-        x_ref = profiles @ controller.x_gain.T
-        return tracking_loss(xs, us, profiles, x_ref, **loss_kw)
-
-    def holdout_loss() -> float:
-        with torch.no_grad():
-            losses = [float(batch_loss(*hold_set, m)) for m in members]
-        return sum(losses) / len(losses) + float(penalty().detach())
-
-    batch = max(1, min(config.batch_size, config.n_train))
-    n_batches = max(1, config.n_train // batch)
-    total = max(1, config.epochs * n_batches)
-    opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
-    best_loss = holdout_loss()
-    best_state = {k: v.clone() for k, v in controller.state_dict().items()}
-    best_epoch = -1
-    history = [{"epoch": -1, "train_loss": math.nan, "holdout_loss": best_loss,
-                "lr": config.learning_rate, "time_s": time.perf_counter() - t_start}]
-    from tqdm import tqdm
-
-    for epoch in tqdm(range(config.epochs), desc="tracking controller", disable=not progress,
-                      leave=False):
-        perm = torch.randperm(config.n_train, generator=g_train)
-        running = 0.0
-        for b in range(n_batches):
-            idx = perm[b * batch:(b + 1) * batch]
-            member = members[(epoch * n_batches + b) % len(members)]
-            loss = batch_loss(train_set[0][idx], train_set[1][idx], member) + penalty()
-            if not torch.isfinite(loss):
-                raise TrainingError(f"tracking loss diverged at epoch {epoch} ({loss.item()}); "
-                                    "lower controller.learning_rate or shorten the horizon")
-            opt.zero_grad()
-            loss.backward()
-            if config.grad_clip > 0:
-                nn.utils.clip_grad_norm_(controller.parameters(), config.grad_clip)
-            opt.step()
-            sched.step()
-            running += loss.item()
-        h_loss = holdout_loss()
-        history.append({"epoch": epoch, "train_loss": running / n_batches, "holdout_loss": h_loss,
-                        "lr": opt.param_groups[0]["lr"], "time_s": time.perf_counter() - t_start})
-        if h_loss < best_loss:
-            best_loss, best_epoch = h_loss, epoch
-            best_state = {k: v.clone() for k, v in controller.state_dict().items()}
-        if callback is not None:
-            callback(epoch, h_loss)
-    controller.load_state_dict(best_state)
-    levels = np.linspace(config.reference_min, config.reference_max, 5)
-    x_lin = levels[:, None] * np.asarray(x_gain, dtype=float).reshape(n_x, n_ref)[:, 0]
-    u_lin = levels[:, None] * np.asarray(u_gain, dtype=float).reshape(n_u, n_ref)[:, 0]
-    equilibria = imitator_equilibria(members[0], n_x, n_u, out_idx, levels, x_guess=x_lin,
-                                     u_guess=u_lin)
-    equilibria["u_linear"] = u_lin.tolist()
-    radii = [float(_equilibrium_radius(controller, m, r[None]).detach())
-             for m in members for r in hinge_refs]
+    sets = [_training_set(n, steps, plant, config, controller, low, high, step_min, step_max, g,
+                          torch.float64)
+            for n, g in ((config.n_train, g_train), (config.n_holdout, g_hold))]
+    warm_err = _warm_start(controller, plant, config, lqr_gain, low, high, step_max, g_train)
+    run = _TrackingRun(controller, members, plant, config, step_min, *sets, g_train)
+    run.train(progress, callback, t_start)
+    equilibria, radii = _equilibria(run, x_gain, u_gain)
     train_time = time.perf_counter() - t_start
     controller.info = json.loads(json.dumps({
         "states": list(plant.states), "inputs": list(plant.inputs), "outputs": list(plant.outputs),
         "ts": plant.ts, "mode": "tracking", "config": dataclasses.asdict(config),
         "initial_min": list(map(float, low)), "initial_max": list(map(float, high)),
-        "seed": seed, "best_epoch": best_epoch, "best_holdout_loss": best_loss,
+        "seed": seed, "best_epoch": run.best_epoch, "best_holdout_loss": run.best_loss,
         "warm_start_error": warm_err, "train_time_s": train_time, "n_imitators": len(members),
         "local_radius": radii, "step_min": step_min, "step_max": step_max,
         "equilibria": equilibria, "versions": collect_versions(), "meta": dict(meta or {}),
     }, default=str))
-    path = out_dir / FINAL_NAME
-    out_dir.mkdir(parents=True, exist_ok=True)
+    path = Path(out_dir) / FINAL_NAME
+    path.parent.mkdir(parents=True, exist_ok=True)
     _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
-                  "info": controller.info, "history": history}, path)
-    return TrackingResult(model=controller, path=path, history=history, best_epoch=best_epoch,
-                          best_holdout_loss=best_loss, warm_start_error=warm_err,
-                          train_time_s=train_time, equilibria=equilibria)
+                  "info": controller.info, "history": run.history}, path)
+    return TrackingResult(model=controller, path=path, history=run.history,
+                          best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,
+                          warm_start_error=warm_err, train_time_s=train_time,
+                          equilibria=equilibria)
+
+
+def _tracking_members(imitator, plant: PlantConfig, config: ControllerConfig) -> list[nn.Module]:
+    """The imitators, checked against the tracking setup, frozen."""
+    if config.mode != "tracking":
+        raise TrainingError(f"train_tracking_controller needs controller.mode = 'tracking', got "
+                            f"{config.mode!r}")
+    if not config.reference_min < config.reference_max or plant.outputs[0] not in plant.states:
+        raise TrainingError("tracking needs controller.reference_min < reference_max and the "
+                            f"controlled output {plant.outputs[0]!r} among the states")
+    members = list(imitator) if isinstance(imitator, (list, tuple)) else [imitator]
+    for m in members:
+        m.eval()
+        m.requires_grad_(False)
+    return members
+
+
+def _new_tracking_controller(plant: PlantConfig, config: ControllerConfig, low, high, x_gain,
+                             u_gain) -> TrackingController:
+    n_ref = len(plant.outputs)
+    r_abs = max(abs(config.reference_min), abs(config.reference_max))
+    return TrackingController(
+        len(plant.states), len(plant.inputs), x_gain=x_gain, u_gain=u_gain, n_ref=n_ref,
+        u_min=plant.input_min, u_max=plant.input_max, state_scale=_state_scale(plant, low, high),
+        reference_scale=[r_abs] * n_ref, hidden=config.hidden, activation=config.activation,
+        dtype=torch.float64)
+
+
+def _step_range(config: ControllerConfig, validation: ValidationConfig) -> tuple[float, float]:
+    """(step_min, step_max) of the training profiles: the validation's, else a tenth of the
+    reference span to the whole span."""
+    span = config.reference_max - config.reference_min
+    step_max = validation.reference.step_max or span
+    return min(validation.reference.step_min or 0.1 * span, step_max), step_max
+
+
+def _warm_start(controller: TrackingController, plant: PlantConfig, config: ControllerConfig,
+                lqr_gain, low, high, step_max: float, g: torch.Generator) -> float | None:
+    """The fit to the tracking LQR (``warm_start = "lqr"``), on deviations as large as the steps:
+    the fit must cover the start of each step. Its error, or None without a warm start."""
+    if config.warm_start != "lqr":
+        return None
+    out_idx = plant.states.index(plant.outputs[0])
+    dev_lo, dev_hi = np.array(low, dtype=float), np.array(high, dtype=float)
+    dev_lo[out_idx] = min(dev_lo[out_idx], -step_max)
+    dev_hi[out_idx] = max(dev_hi[out_idx], step_max)
+    return _fit_tracking_lqr(controller, lqr_gain, dev_lo, dev_hi, config.reference_min,
+                             config.reference_max, g)
+
+
+class _TrackingRun:
+    """One tracking training: the loss and its equilibrium-radius hinge, Adam with its schedule,
+    the epochs, the running best and the history."""
+
+    def __init__(self, controller: TrackingController, members, plant: PlantConfig,
+                 config: ControllerConfig, step_min: float, train_set, hold_set,
+                 generator: torch.Generator):
+        self.controller, self.members, self.config = controller, members, config
+        self.train_set, self.hold_set, self.generator = train_set, hold_set, generator
+        self.out_idx = plant.states.index(plant.outputs[0])
+        r_abs = max(abs(config.reference_min), abs(config.reference_max))
+        self.loss_kw = dict(output_index=self.out_idx,
+                            y_scale=float(max(r_abs, controller.state_scale[self.out_idx])),
+                            state_scale=controller.state_scale,
+                            u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
+                            ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
+                            terminal_weight=config.terminal_weight, soft_band=config.soft_band,
+                            step_floor=step_min)
+        self.lower, self.upper = limiter_bounds(plant) if config.clamp_limiters else (None, None)
+        self.hinge_refs = torch.linspace(config.reference_min, config.reference_max, 3,
+                                         dtype=torch.float64)[:, None].expand(3, controller.n_ref)
+        self.batch = max(1, min(config.batch_size, config.n_train))
+        self.n_batches = max(1, config.n_train // self.batch)
+        total = max(1, config.epochs * self.n_batches)
+        self.opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+        self.best_loss, self.best_epoch, self.best_state = math.inf, -1, None
+        self.history: list[dict] = []
+
+    def penalty(self) -> torch.Tensor:
+        if self.config.local_radius <= 0:
+            return torch.zeros((), dtype=torch.float64)
+        rho = torch.stack([_equilibrium_radius(self.controller, m, r[None]) for m in self.members
+                           for r in self.hinge_refs]).max()
+        return torch.relu(rho - self.config.local_radius)
+
+    def batch_loss(self, profiles, x0, member) -> torch.Tensor:
+        xs, us = rollout_tracking(self.controller, member, x0, profiles, lower=self.lower,
+                                  upper=self.upper)
+        return tracking_loss(xs, us, profiles, profiles @ self.controller.x_gain.T, **self.loss_kw)
+
+    def holdout_loss(self) -> float:
+        with torch.no_grad():
+            losses = [float(self.batch_loss(*self.hold_set, m)) for m in self.members]
+        return sum(losses) / len(losses) + float(self.penalty().detach())
+
+    def train_epoch(self, epoch: int) -> float:
+        """One pass over the training profiles in batches; the mean batch loss."""
+        cfg, c = self.config, self.controller
+        perm = torch.randperm(cfg.n_train, generator=self.generator)
+        running = 0.0
+        for b in range(self.n_batches):
+            idx = perm[b * self.batch:(b + 1) * self.batch]
+            member = self.members[(epoch * self.n_batches + b) % len(self.members)]
+            loss = self.batch_loss(self.train_set[0][idx], self.train_set[1][idx], member) \
+                + self.penalty()
+            if not torch.isfinite(loss):
+                raise TrainingError(f"tracking loss diverged at epoch {epoch} ({loss.item()}); "
+                                    "lower controller.learning_rate or shorten the horizon")
+            self.opt.zero_grad()
+            loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(c.parameters(), cfg.grad_clip)
+            self.opt.step()
+            self.sched.step()
+            running += loss.item()
+        return running / self.n_batches
+
+    def record(self, epoch: int, train_loss: float, lr: float, t_start: float) -> float:
+        h_loss = self.holdout_loss()
+        self.history.append({"epoch": epoch, "train_loss": train_loss, "holdout_loss": h_loss,
+                             "lr": lr, "time_s": time.perf_counter() - t_start})
+        if h_loss < self.best_loss:
+            self.best_loss, self.best_epoch = h_loss, epoch
+            self.best_state = {k: v.clone() for k, v in self.controller.state_dict().items()}
+        return h_loss
+
+    def train(self, progress: bool, callback, t_start: float) -> None:
+        """The start (epoch -1), then every epoch; ends with the best epoch's weights."""
+        from tqdm import tqdm
+
+        self.record(-1, math.nan, self.config.learning_rate, t_start)
+        for epoch in tqdm(range(self.config.epochs), desc="tracking controller",
+                          disable=not progress, leave=False):
+            train_loss = self.train_epoch(epoch)
+            h_loss = self.record(epoch, train_loss, self.opt.param_groups[0]["lr"], t_start)
+            if callback is not None:
+                callback(epoch, h_loss)
+        self.controller.load_state_dict(self.best_state)
+
+
+def _equilibria(run: _TrackingRun, x_gain, u_gain) -> tuple[dict, list[float]]:
+    """The imitator's fixed points at five reference levels next to the linear model's, and the
+    spectral radius of the trained loop at the hinge's equilibria."""
+    cfg, c = run.config, run.controller
+    n_x, n_u, n_ref = c.n_x, c.n_u, c.n_ref
+    levels = np.linspace(cfg.reference_min, cfg.reference_max, 5)
+    x_lin = levels[:, None] * np.asarray(x_gain, dtype=float).reshape(n_x, n_ref)[:, 0]
+    u_lin = levels[:, None] * np.asarray(u_gain, dtype=float).reshape(n_u, n_ref)[:, 0]
+    equilibria = imitator_equilibria(run.members[0], n_x, n_u, run.out_idx, levels, x_guess=x_lin,
+                                     u_guess=u_lin)
+    equilibria["u_linear"] = u_lin.tolist()
+    radii = [float(_equilibrium_radius(c, m, r[None]).detach())
+             for m in run.members for r in run.hinge_refs]
+    return equilibria, radii
 
 
 def load_tracking_controller(path: str | Path) -> TrackingController:

@@ -1,0 +1,191 @@
+"""The pipeline's stages for a scenario that measures only its outputs (``plant.states`` empty,
+output feedback: docs/design.md, "Output feedback"). ``cosim.pipeline`` runs these in place of
+the stages of the same name; their inputs, files and manifests are the same stages'. Each takes
+the run context, the stage folder and the stage's ``meta`` (provenance and units).
+
+imitator: the delay-mode imitator of order ``imitator.order`` (0: the FMU's number of continuous
+states), or with ``imitator.search`` the smallest order up to it that meets the target;
+controller: the LQR of the linearized FMU, windows of FMU runs from the controller's start
+states, the window controller; certify: not covered (written as uncertified); export: imitator
+and controller ONNX (history input) and the controller FMU with its delay line; validate: the
+network against the LQR with its Kalman observer, both from the same start and pre-roll.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from cosim.artifacts import write_json
+from cosim.output_feedback import ObserverLQR, draw_windows, start_plant, window_gain
+
+__all__ = ["window_order", "run_imitator", "run_controller", "run_certify", "run_export",
+           "run_validate"]
+
+
+def window_order(ctx) -> int:
+    """The order n of the run's windows: the imitator's when it exists, else the scenario's
+    ``imitator.order``, else the FMU's number of continuous states."""
+    path = ctx.run_dir / "imitator" / "imitator.pt"
+    if "imitator" in ctx.manifests and path.is_file():
+        from cosim.training.imitator import load_imitator
+
+        s = load_imitator(path).structure
+        return s.n_state // s.n_output
+    return ctx.scenario.imitator.order or len(ctx.model.states)
+
+
+def _plants(ctx):
+    """(the plant with its FMU file, the same with the FMU's states to start and record)."""
+    plant = dataclasses.replace(ctx.scenario.plant, fmu=str(ctx.model.path))
+    return plant, start_plant(plant, ctx.model)
+
+
+def run_imitator(ctx, d: Path, meta: dict) -> dict:
+    from cosim.recording import load_recording, make_pairs
+    from cosim.training.fidelity import evaluate_imitator
+    from cosim.training.imitator import train_imitator
+    from cosim.training.output_feedback import search_order
+
+    s = ctx.scenario
+    recording = load_recording(ctx.artifact("record", "recording.npz"))
+    n_max = s.imitator.order or len(ctx.model.states)
+    tables = []
+    if s.imitator.search:
+        found = search_order(recording, s.imitator, orders=range(1, n_max + 1),
+                             n_sat=len(s.plant.limiters), out_dir=d,
+                             test_fraction=s.excitation.test_fraction,
+                             target=s.imitator.search_target, seed=s.seed, meta=meta,
+                             progress=ctx.progress)
+        shutil.copyfile(found["result"].path, d / "imitator.pt")
+        result, order = found["result"], found["order"]
+        tables.append({"title": "Order search: the smallest n whose delay-mode imitator meets "
+                                f"{s.imitator.search_target:g} (worst free-run NRMSE, held-out runs)",
+                       "columns": ["n", "structure", "test loss", "worst free-run NRMSE", "meets"],
+                       "rows": [[r["order"], r["structure"], r["test_loss"], r["free_run"],
+                                 "yes" if r["meets"] else "no"] for r in found["table"]]})
+        metrics = {**result.metrics, "order": order, "order_search": found["table"],
+                   "search_met": found["met"]}
+    else:
+        order = n_max
+        pairs = make_pairs(recording, mode="delay", n_delay=order,
+                           test_fraction=s.excitation.test_fraction, seed=s.seed)
+        result = train_imitator(pairs, s.imitator, n_sat=len(s.plant.limiters),
+                                n_lin=max(order - len(s.plant.limiters), 1), out_dir=d,
+                                seed=s.seed, meta=meta, progress=ctx.progress)
+        metrics = {**result.metrics, "order": order}
+    pairs = make_pairs(recording, mode="delay", n_delay=order,
+                       test_fraction=s.excitation.test_fraction, seed=s.seed)
+    fidelity = evaluate_imitator(result.model, recording, pairs.test_runs)
+    names = list(s.plant.outputs)
+    tables.insert(0, {"title": f"Delay-mode imitator of order {order} on held-out runs (NRMSE)",
+                      "columns": ["category", "runs", *[f"one-step {n}" for n in names],
+                                  *[f"free run {n}" for n in names]],
+                      "rows": [[c, e["runs"], *[e["one_step"][n] for n in names],
+                                *[e["free_run"][n] for n in names]]
+                               for c, e in fidelity["categories"].items()]})
+    # no Figs. 6-7: plot_fidelity draws state-mode imitators; the table holds the figures
+    return {"metrics": metrics, "fidelity": fidelity, "tables": tables,
+            "artifacts": {"imitator checkpoint": "imitator.pt"}}
+
+
+def _start_states(cfg, n: int, seed: int, stream: int) -> np.ndarray:
+    lo, hi = np.asarray(cfg.initial_min, dtype=float), np.asarray(cfg.initial_max, dtype=float)
+    return lo + (hi - lo) * np.random.default_rng([seed, stream]).random((n, lo.size))
+
+
+def run_controller(ctx, d: Path, meta: dict) -> dict:
+    from cosim.baseline import design_baseline
+    from cosim.training.imitator import limit_threads, load_imitator
+    from cosim.training.output_feedback import train_output_controller
+
+    s = ctx.scenario
+    plant, full = _plants(ctx)
+    outputs = list(plant.outputs)
+    order = window_order(ctx)
+    lqr = design_baseline(full, s.baseline, s.validation, fmu_path=ctx.model.path)
+    c = np.eye(len(full.states))[[full.states.index(v) for v in outputs]]
+    write_json(d / "lqr.json", {**lqr.to_dict(), "c": c.tolist(), "outputs": outputs,
+                                "order": order, "states": list(full.states)})
+    cfg = s.controller
+    windows = [draw_windows(ctx.model.path, full, _start_states(cfg, n, s.seed, stream), outputs,
+                            order) for n, stream in ((cfg.n_train, 0x0F), (cfg.n_holdout, 0xF0))]
+    with limit_threads(1):
+        result = train_output_controller(
+            load_imitator(ctx.artifact("imitator", "imitator.pt")), plant, cfg, s.validation,
+            outputs=outputs, order=order, windows=windows[0], holdout=windows[1],
+            window_gain=window_gain(lqr.K, lqr.ad, lqr.bd, c, order), out_dir=d, seed=s.seed,
+            meta=meta, progress=ctx.progress)
+    both = np.vstack(windows)
+    write_json(d / "windows.json", {"low": both.min(0).tolist(), "high": both.max(0).tolist()})
+    return {"lqr_gain": lqr.K.tolist(), "order": order, "best_epoch": result.best_epoch,
+            "best_holdout_loss": result.best_holdout_loss,
+            "warm_start_error": result.warm_start_error, "train_time_s": result.train_time_s,
+            "tables": [{"title": f"LQR of the FMU's states {list(full.states)} (with a Kalman "
+                                 f"observer on the window of order {order} in validation)",
+                        "columns": ["", *full.states],
+                        "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}],
+            "artifacts": {"controller checkpoint": "controller.pt", "LQR design": "lqr.json"}}
+
+
+def run_certify(ctx, d: Path, meta: dict) -> dict:
+    from cosim.certification import uncertified
+
+    return uncertified(d, "output feedback: the certificate covers loops on the full state",
+                       {"meta": meta})
+
+
+def run_export(ctx, d: Path, meta: dict) -> dict:
+    from cosim.export.controller_fmu import export_controller_fmu
+    from cosim.export.network import export_controller, export_imitator
+    from cosim.training.controller import load_controller
+    from cosim.training.imitator import load_imitator
+
+    s = ctx.scenario
+    units = meta.get("units", {})
+    export_imitator(load_imitator(ctx.artifact("imitator", "imitator.pt")), d / "imitator.onnx",
+                    units=units, seed=s.seed)
+    box = json.loads(ctx.artifact("controller", "windows.json").read_text())
+    low, high = np.asarray(box["low"]), np.asarray(box["high"])
+    export_controller(load_controller(ctx.artifact("controller", "controller.pt")),
+                      d / "controller.onnx", units=units, input_ranges=[(low, high)],
+                      seed=s.seed, dtype="float64", tolerance=1e-7)
+    n_y = len(s.plant.outputs)
+    export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
+                          fmi_version=s.export.fmi_version, input_ranges=(low[:n_y], high[:n_y]),
+                          seed=s.seed, n_check=2000)
+    return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",
+                          "controller FMU": "NeuralController.fmu"}}
+
+
+def run_validate(ctx, d: Path, meta: dict) -> dict:
+    from cosim.closed_loop import validate_closed_loop
+
+    s = ctx.scenario
+    _, full = _plants(ctx)
+    lqr = json.loads(ctx.artifact("controller", "lqr.json").read_text())
+    order = lqr["order"]
+    baseline = ObserverLQR(lqr["K"], lqr["ad"], lqr["bd"], lqr["c"], lqr["outputs"], order,
+                           s.plant.input_min, s.plant.input_max)
+    start = (f"the FMU's states {list(full.states)} set, then a pre-roll of {order - 1} samples "
+             "of u = 0 (the first window); settling counted from t = 0")
+    result = validate_closed_loop(ctx.model.path, full, s.validation,
+                                  ctx.artifact("export", "controller.onnx"), baseline, d,
+                                  controller_config=s.controller, seed=s.seed,
+                                  meta={**meta, "start": start}, progress=ctx.progress)
+    test = result["test_case"]
+    return {"comparison_title": f"Test case from {test['x0']} ({start}): output-feedback network "
+                                "vs LQR with a Kalman observer on the FMU",
+            "comparison": {"network": test["network"], "LQR + observer": test["lqr"]},
+            "settling_ratio": test["settling_ratio"], "start": start,
+            "random_summary": result["random"].get("summary") or {},
+            "figures": [{"file": "closed_loop.png",
+                         "caption": "Closed loop on the FMU from the test case: output-feedback "
+                                    "network vs LQR with a Kalman observer"}],
+            "artifacts": {"validation metrics": "validation.json",
+                          "closed-loop trajectories": "validation.npz",
+                          "closed-loop plot": "closed_loop.png"}}

@@ -1,0 +1,249 @@
+"""Output feedback (cosim/output_feedback.py, training/output_feedback.py, the contract's output
+mode, the controller FMU's delay line): the window's layout and its refusals, the window observer
+against the linear model, the FMU's delay line against the onnxruntime loop, and the delay-mode
+chain on the SaturationLink and the HardStopLink with only the output measured."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from cosim.closed_loop import OnnxController, run_closed_loop  # noqa: E402
+from cosim.contract import check_history, history_columns, network_metadata  # noqa: E402
+from cosim.controllers import ControllerInputs, history_window  # noqa: E402
+from cosim.errors import ExportError, ScenarioError  # noqa: E402
+from cosim.output_feedback import ObserverLQR, draw_windows, window_observer  # noqa: E402
+from cosim.plants import resolve_fmu  # noqa: E402
+from cosim.scenario import Limiter, PlantConfig, load_scenario  # noqa: E402
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+SAT = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",),
+                  input_min=(-1.0,), input_max=(1.0,), ts=0.01,
+                  limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
+
+
+def test_window_columns_and_values_follow_one_layout():
+    assert history_columns(["phi"], ["u"], 3) == ("phi[k]", "phi[k-1]", "phi[k-2]", "u[k-1]",
+                                                  "u[k-2]", "u[k-3]")
+    assert history_columns(["a", "b"], ["u"], 2) == ("a[k]", "b[k]", "a[k-1]", "b[k-1]",
+                                                     "u[k-1]", "u[k-2]")
+    y = np.arange(10.0).reshape(1, 5, 2)        # y[k] = (2k, 2k+1)
+    u = 100.0 + np.arange(4.0).reshape(1, 4, 1)  # u[k] = 100 + k
+    w = history_window(y, u, 4, 2)
+    # a[4], b[4], a[3], b[3], u[3], u[2]
+    np.testing.assert_array_equal(w, [[8.0, 9.0, 6.0, 7.0, 103.0, 102.0]])
+    # u before t = 0 is 0
+    np.testing.assert_array_equal(history_window(y, u, 1, 2), [[2.0, 3.0, 0.0, 1.0, 100.0, 0.0]])
+    with pytest.raises(ValueError, match="full from sample 1"):
+        history_window(y, u, 0, 2)
+
+
+def _output_props(history, order=2, outputs=("x",)):
+    return network_metadata("controller", "output", variables={"history": history, "u": ["u"]},
+                            units={}, ts=0.01, structure={"layers": [len(history), 4, 1],
+                                                          "order": order, "outputs": list(outputs)})
+
+
+def test_a_window_in_wrong_order_or_length_is_a_clear_error():
+    good = list(history_columns(["x"], ["u"], 2))
+    assert _output_props(good)["cosim.mode"] == "output"
+    with pytest.raises(ExportError, match=r"column 0 is 'x\[k-1\]'.*'x\[k\]' there"):
+        _output_props([good[1], good[0], *good[2:]])
+    with pytest.raises(ExportError, match="has 4 columns"):
+        _output_props(good[:3])
+    with pytest.raises(ExportError, match="order must be an integer >= 1"):
+        _output_props(good, order=0)
+    with pytest.raises(ExportError, match=r"column 2 is 'u\[k-2\]'"):
+        check_history(["x[k]", "x[k-1]", "u[k-2]", "u[k-1]"], ["x"], ["u"], 2)
+
+
+def _window_controller(order: int, tmp_path: Path, seed: int = 0):
+    from cosim.export.network import export_controller
+    from cosim.training.controller import Controller
+
+    torch.manual_seed(seed)
+    cols = history_columns(["x"], ["u"], order)
+    ctl = Controller(len(cols), 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0] * len(cols),
+                     hidden=(8,))
+    ctl.info = {"mode": "output", "history": list(cols), "states": [], "inputs": ["u"],
+                "outputs": ["x"], "order": order, "ts": 0.01}
+    box = (-np.ones(len(cols)), np.ones(len(cols)))
+    return export_controller(ctl, tmp_path / "controller.onnx", input_ranges=[box],
+                             dtype="float64", tolerance=1e-7)
+
+
+def test_onnx_controller_refuses_a_window_of_another_width(tmp_path):
+    net = OnnxController(_window_controller(2, tmp_path))
+    assert net.contract.mode == "output" and net.contract.structure["order"] == 2
+    with pytest.raises(ExportError, match="'history' has 4 columns, got 3"):
+        net(np.zeros((1, 3)))
+    # a plant whose input is named otherwise does not fit the window's u columns
+    other = dataclasses.replace(SAT, inputs=("v",))
+    with pytest.raises(ExportError, match="history"):
+        run_closed_loop(resolve_fmu("SaturationLink"), other, net, [[0.5]], 0.1)
+
+
+def test_window_observer_reconstructs_the_linear_model_state():
+    """x[k] = M window[k] exactly on trajectories of an observable linear model (third order,
+    one output), independent integration of the difference equation."""
+    rng = np.random.default_rng(1)
+    ad = np.array([[0.9, 0.1, 0.0], [0.0, 0.95, 0.2], [0.05, 0.0, 0.8]])
+    bd = np.array([[0.0], [0.1], [0.3]])
+    c = np.array([[1.0, 0.0, 0.0]])
+    n = 3
+    x = rng.normal(size=(3,))
+    xs, us = [x], rng.normal(size=(12, 1))
+    for k in range(12):
+        xs.append(ad @ xs[-1] + bd @ us[k])
+    xs = np.array(xs)
+    y = (xs @ c.T)[None]
+    m = window_observer(ad, bd, c, n)
+    for k in range(n - 1, 12):
+        # rtol 1e-9: the observability matrix of this model has condition ~1e3
+        np.testing.assert_allclose(m @ history_window(y, us[None], k, n)[0], xs[k], rtol=1e-9,
+                                   atol=1e-9)
+
+
+def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
+    """The controller FMU fed only the measured x (its delay line inside) in the two-FMU
+    co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU."""
+    from cosim.cosimulation import cosimulate
+    from cosim.export.controller_fmu import export_controller_fmu, read_controller_fmu_info
+    from cosim.fmu import read_model
+
+    onnx_path = _window_controller(3, tmp_path)
+    fmu = export_controller_fmu(onnx_path, tmp_path / "c.fmu", n_check=500)
+    info = read_controller_fmu_info(fmu)
+    assert [v["name"] for v in info["inputs"]] == ["x"] and info["mode"] == "output"
+    assert info["parity"]["sequence"] and info["parity"]["max_error"] <= 1e-12
+    model = read_model(fmu)
+    assert sorted(v.name for v in model.variables.values() if v.causality == "input") == ["x"]
+    plant = resolve_fmu("SaturationLink")
+    ref = run_closed_loop(plant, SAT, OnnxController(onnx_path), [[0.7]], 2.0)
+    got = cosimulate(plant, fmu, x0={"x": 0.7}, duration=2.0)
+    # float64 graph and double C: the two differ by summation order only
+    np.testing.assert_allclose(got["x"], ref.x[0, :, 0], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(got["u"], ref.u[0, :, 0], rtol=0, atol=1e-5)
+    assert np.all(ref.u[0, :2, 0] == 0.0) and np.any(ref.u[0, 2:, 0] != 0.0)  # the pre-roll
+
+
+def _small(scenario: str, tmp_path: Path):
+    s = load_scenario(ROOT / "scenarios" / scenario)
+    plant = dataclasses.replace(s.plant, fmu=str(resolve_fmu(s.plant.fmu)), states=())
+    return s, plant
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["saturation_link.toml", "hard_stop_link.toml"])
+def test_delay_mode_chain_with_only_the_output_measured(scenario, tmp_path):
+    """Record (the output only), delay-mode imitator, windows from FMU pre-rolls, a controller
+    trained through the imitator from the observer LQR's window gain, its ONNX, the loop on the
+    FMU after the pre-roll: the observer LQR brings the output to a fifth of its start, the
+    network (three epochs) at least closer to 0 than it started."""
+    from cosim.baseline import design_baseline
+    from cosim.fmu import read_model
+    from cosim.output_feedback import start_plant, window_gain
+    from cosim.recording import make_pairs, record_excitation
+    from cosim.export.network import export_controller
+    from cosim.training.imitator import train_imitator
+    from cosim.training.output_feedback import train_output_controller
+
+    s, plant = _small(scenario, tmp_path)
+    order = len(s.plant.states)
+    exc = dataclasses.replace(s.excitation, runs_per_category=3, workers=1)
+    rec = record_excitation(plant, exc, tmp_path / "rec.npz", seed=0, progress=False)
+    assert rec.state_names == () and rec.runs[0].x.shape[1] == 0
+    pairs = make_pairs(rec, mode="delay", n_delay=order, seed=0)
+    icfg = dataclasses.replace(s.imitator, mode="delay", epochs=60, search=False, hidden=(16,))
+    imitator = train_imitator(pairs, icfg, n_sat=1, n_lin=1, out_dir=tmp_path / "imi",
+                              progress=False).model
+    full = start_plant(plant, read_model(plant.fmu))
+    lqr = design_baseline(full, s.baseline, s.validation, fmu_path=plant.fmu)
+    c = np.eye(len(full.states))[[full.states.index(plant.outputs[0])]]
+    rng = np.random.default_rng(0)
+    lo, hi = np.asarray(s.controller.initial_min), np.asarray(s.controller.initial_max)
+    starts = lo + (hi - lo) * rng.random((48, lo.size))
+    windows = draw_windows(plant.fmu, full, starts, plant.outputs, order)
+    cfg = dataclasses.replace(s.controller, epochs=3, batch_size=16, local_radius=0.0)
+    result = train_output_controller(
+        imitator, plant, cfg, s.validation, outputs=plant.outputs, order=order,
+        windows=windows[:32], holdout=windows[32:],
+        window_gain=window_gain(lqr.K, lqr.ad, lqr.bd, c, order), out_dir=tmp_path / "ctl")
+    assert result.model.info["mode"] == "output" and result.model.n_x == 2 * order
+    onnx_path = export_controller(result.model, tmp_path / "c.onnx", dtype="float64",
+                                  tolerance=1e-7, input_ranges=[(windows.min(0), windows.max(0))])
+    net = OnnxController(onnx_path)
+    assert net.contract.variables["history"] == history_columns(plant.outputs, plant.inputs, order)
+    base = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, plant.outputs, order, plant.input_min,
+                       plant.input_max)
+    x0 = np.asarray(s.validation.initial_state)[None]
+    runs = {label: run_closed_loop(plant.fmu, full, ctl, x0, s.validation.duration)
+            for label, ctl in (("network", net), ("lqr", base))}
+    i = full.states.index(plant.outputs[0])
+    for label, r in runs.items():
+        assert np.all(r.u[0, :order - 1] == 0.0)  # the pre-roll
+        assert abs(r.x[0, -1, i]) < (0.2 if label == "lqr" else 1.0) * abs(x0[0, i]), label
+
+
+def test_output_feedback_scenario_measures_phi_only():
+    s = load_scenario(ROOT / "scenarios" / "hydraulic_drive_output.toml")
+    assert s.plant.states == () and s.plant.outputs == ("phi",)
+    assert s.imitator.mode == "delay" and s.controller.mode == "regulation"
+
+
+def test_without_states_the_imitator_must_be_in_delay_mode(tmp_path):
+    text = (ROOT / "scenarios" / "hydraulic_drive_output.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace('mode = "delay"', 'mode = "state"'))
+    with pytest.raises(ScenarioError, match="imitator.mode"):
+        load_scenario(path)
+
+
+def test_observer_lqr_reads_the_same_window_as_the_network():
+    ad, bd, c = np.array([[1.0, 0.01], [0.0, 1.0]]), np.array([[0.0], [0.01]]), np.array([[1.0, 0.0]])
+    base = ObserverLQR([[1.0, 0.5]], ad, bd, c, ["x"], 2, [-1.0], [1.0])
+    assert base.inputs == ControllerInputs(("history",), ("x",), 2)
+    w = np.array([[0.2, 0.1, 0.0, 0.0]])  # x moving at 10 / s, no input yet
+    base.start(1)
+    np.testing.assert_allclose(base(w), [[-np.clip(0.2 + 0.5 * 10.0, -1, 1)]])
+
+
+@pytest.mark.slow
+def test_pipeline_runs_a_scenario_without_states(tmp_path):
+    """`cosim run` on the SaturationLink measuring x only: delay-mode imitator found by the order
+    search, window controller, output-mode ONNX and controller FMU, validation against the
+    observer LQR from the same start and pre-roll, report."""
+    from cosim.contract import read_network_metadata
+    from cosim.export.controller_fmu import read_controller_fmu_info
+    from cosim.pipeline import run_pipeline
+
+    text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    text = text.replace('states = ["x"]', "").replace("[imitator]\n", '[imitator]\nmode = "delay"\n'
+                                                      "order = 2\nsearch = true\n"
+                                                      "search_target = 0.05\n")
+    text = text.replace("epochs = 40", "epochs = 4").replace("n_random = 10", "n_random = 3")
+    text = text.replace('output = "runs"', f'output = "{tmp_path}"')
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    s = load_scenario(path)
+    result = run_pipeline(s, progress=False)
+    run = s.run_dir
+    imitator = result.stages["imitator"].manifest["summary"]["metrics"]
+    assert imitator["order"] in (1, 2) and imitator["order_search"][0]["order"] == 1
+    contract = read_network_metadata(run / "export" / "controller.onnx", kind="controller")
+    n = imitator["order"]
+    assert contract.mode == "output" and contract.variables["history"] == history_columns(
+        ["x"], ["u"], n)
+    assert read_controller_fmu_info(run / "export" / "NeuralController.fmu")["inputs"] == [
+        {"name": "x", "unit": contract.units["history"][0]}]
+    validate = result.stages["validate"].manifest["summary"]
+    assert "pre-roll" in validate["start"] and set(validate["comparison"]) == {
+        "network", "LQR + observer"}
+    assert (run / "report" / "report.html").is_file()
