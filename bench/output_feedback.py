@@ -103,7 +103,8 @@ def main() -> int:
         print(f"  n = {row['order']}: {row['structure']:>12s}  test loss {row['test_loss']:.3e}  "
               f"worst free-run NRMSE {row['free_run']:.4f}  "
               f"{'meets' if row['meets'] else 'misses'}  ({row['train_time_s']:.0f} s)")
-    print(f"  order found: n = {order} ({'meets the target' if found['met'] else 'best of those tried, target missed'})")
+    verdict = "meets the target" if found["met"] else "best of those tried, target missed"
+    print(f"  order found: n = {order} ({verdict})")
 
     lqr = design_baseline(full, sc.baseline, sc.validation, fmu_path=fmu)
     c = np.zeros((len(outputs), len(full.states)))
@@ -133,7 +134,8 @@ def main() -> int:
           f"training {result.train_time_s:.0f} s")
     both = np.vstack([w_train, w_hold])
     onnx_path = export_controller(result.model, out / "controller.onnx",
-                                  input_ranges=[(both.min(0), both.max(0))], dtype="float64", tolerance=1e-7,
+                                  input_ranges=[(both.min(0), both.max(0))], dtype="float64",
+                                  tolerance=1e-7,
                                   seed=seed)
 
     t0 = time.perf_counter()

@@ -496,7 +496,8 @@ def validate_closed_loop(
     if not callable(network):
         network = OnnxController(network)
     contract = getattr(network, "contract", None)
-    if contract is not None and contract.variables.get("state", plant.states) != tuple(plant.states):
+    states = None if contract is None else contract.variables.get("state", plant.states)
+    if states is not None and states != tuple(plant.states):
         raise ExportError(f"{network.path} reads the states {list(contract.variables['state'])}, "
                           f"the plant has {list(plant.states)}")
     bands = tuple(validation.bands)

@@ -64,7 +64,8 @@ def run_imitator(ctx, d: Path, meta: dict) -> dict:
         shutil.copyfile(found["result"].path, d / "imitator.pt")
         result, order = found["result"], found["order"]
         tables.append({"title": "Order search: the smallest n whose delay-mode imitator meets "
-                                f"{s.imitator.search_target:g} (worst free-run NRMSE, held-out runs)",
+                                f"{s.imitator.search_target:g} (worst free-run NRMSE, held-out "
+                                "runs)",
                        "columns": ["n", "structure", "test loss", "worst free-run NRMSE", "meets"],
                        "rows": [[r["order"], r["structure"], r["test_loss"], r["free_run"],
                                  "yes" if r["meets"] else "no"] for r in found["table"]]})

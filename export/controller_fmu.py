@@ -312,7 +312,8 @@ def check_delay_line_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int
     ins = [v.name for v in ordered if v.causality == "input"]
     outs = [v.name for v in ordered if v.causality == "output"]
     if input_ranges is None:
-        low, high = _affine_box(onnx.load(str(onnx_path)), "history", len(contract.variables["history"]))
+        width = len(contract.variables["history"])
+        low, high = _affine_box(onnx.load(str(onnx_path)), "history", width)
         low, high = low[:len(ins)], high[:len(ins)]
     else:
         low, high = (np.asarray(r, dtype=np.float64).reshape(len(ins)) for r in input_ranges)

@@ -207,7 +207,8 @@ def test_without_states_the_imitator_must_be_in_delay_mode(tmp_path):
 
 
 def test_observer_lqr_reads_the_same_window_as_the_network():
-    ad, bd, c = np.array([[1.0, 0.01], [0.0, 1.0]]), np.array([[0.0], [0.01]]), np.array([[1.0, 0.0]])
+    ad, bd = np.array([[1.0, 0.01], [0.0, 1.0]]), np.array([[0.0], [0.01]])
+    c = np.array([[1.0, 0.0]])
     base = ObserverLQR([[1.0, 0.5]], ad, bd, c, ["x"], 2, [-1.0], [1.0])
     assert base.inputs == ControllerInputs(("history",), ("x",), 2)
     w = np.array([[0.2, 0.1, 0.0, 0.0]])  # x moving at 10 / s, no input yet

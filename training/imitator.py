@@ -33,12 +33,10 @@ from cosim.errors import DatasetError, TrainingError
 from cosim.progress import progress_bar
 from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
                                        save_checkpoint)
-from cosim.training.initial_weights import (
-    build_structured_start,
-    draw_default_weights,
-    find_limited_states,
-    revive_dead_relus,
-)
+from cosim.training.initial_weights import build_structured_start, draw_default_weights
+from cosim.training.initial_weights import find_limited_states, revive_dead_relus
+from cosim.training.initial_weights import normalized_mse as _mse
+from cosim.training.initial_weights import polish_lbfgs as _polish_lbfgs
 from cosim.training.structure import Structure, resolve_structure
 
 __all__ = [
@@ -251,51 +249,10 @@ def _lr_at(config, epoch: int) -> float:
     return config.learning_rate * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * epoch / max(1, config.epochs))))
 
 
-def _mse(model: Imitator, z, t, chunk: int = 65536) -> float:
-    """Mean squared error of the network on normalized inputs ``z`` against targets ``t``."""
-    with torch.no_grad():
-        total = 0.0
-        for i in range(0, len(z), chunk):
-            total += float(((model.net(z[i:i + chunk]) - t[i:i + chunk]) ** 2).sum())
-        return total / (len(z) * t.shape[1])
-
-
 def _one_step_nrmse(model: Imitator, s, u, y, ranges: np.ndarray) -> np.ndarray:
     with torch.no_grad():
         pred = model(s, u).cpu().numpy()
     return np.sqrt(((pred - y.cpu().numpy()) ** 2).mean(axis=0)) / ranges
-
-
-def _polish_lbfgs(model: Imitator, z, t, z_te, t_te, rounds: int = 8,
-                  max_iter: int = 40) -> tuple[float, int]:
-    """Full-batch L-BFGS from the Adam result on the normalized pairs; keeps the best state on the
-    test part. Returns (test loss, rounds that improved it)."""
-    best = _mse(model, z_te, t_te)
-    best_state = {k: v.clone() for k, v in model.state_dict().items()}
-    opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=max_iter, history_size=50,
-                            tolerance_grad=1e-14, tolerance_change=1e-16, line_search_fn="strong_wolfe")
-
-    def closure():
-        opt.zero_grad()
-        loss = ((model.net(z) - t) ** 2).mean()
-        loss.backward()
-        return loss
-
-    improved, worse = 0, 0
-    for _ in range(rounds):
-        loss = opt.step(closure)
-        if not torch.isfinite(loss):
-            break
-        test = _mse(model, z_te, t_te)
-        if test < best:
-            best, improved, worse = test, improved + 1, 0
-            best_state = {k: v.clone() for k, v in model.state_dict().items()}
-        else:
-            worse += 1
-            if worse >= 2:  # two rounds without a better test loss: it is fitting the training part
-                break
-    model.load_state_dict(best_state)
-    return best, improved
 
 
 def train_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, seed: int = 0,

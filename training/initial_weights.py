@@ -10,7 +10,9 @@ at a one-step error of 1.3-1.7 % of the range at the limit, where an exact answe
 - ``build_structured_start``: the exact construction of ``cosim.training.structure`` for the linear law
   fitted by least squares off the limits, clipped at the limiter bounds: for a limited linear
   plant the answer itself, for others a start in the right basin;
-- ``revive_dead_relus``: re-aim a ReLU that is off on every training pair.
+- ``revive_dead_relus``: re-aim a ReLU that is off on every training pair;
+- ``polish_lbfgs``: the full-batch L-BFGS polish after Adam, judged by ``normalized_mse`` on
+  the test part.
 
 ``model`` is a ``cosim.training.imitator.Imitator`` (its ``structure``, normalization buffers,
 ``features`` and ``layers``).
@@ -25,7 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["draw_default_weights", "find_limited_states", "build_structured_start", "revive_dead_relus"]
+__all__ = ["draw_default_weights", "find_limited_states", "build_structured_start",
+           "revive_dead_relus", "normalized_mse", "polish_lbfgs"]
 
 
 def _aim_kinks(layer: nn.Linear, h: torch.Tensor, rows: torch.Tensor, g: torch.Generator) -> None:
@@ -195,3 +198,44 @@ def revive_dead_relus(model, opt: torch.optim.Adam, s: torch.Tensor, u: torch.Te
             h = torch.relu(layer(h))
             i += 2
     return revived
+
+
+def normalized_mse(model, z, t, chunk: int = 65536) -> float:
+    """Mean squared error of the network on normalized inputs ``z`` against targets ``t``."""
+    with torch.no_grad():
+        total = 0.0
+        for i in range(0, len(z), chunk):
+            total += float(((model.net(z[i:i + chunk]) - t[i:i + chunk]) ** 2).sum())
+        return total / (len(z) * t.shape[1])
+
+
+def polish_lbfgs(model, z, t, z_te, t_te, rounds: int = 8,
+                  max_iter: int = 40) -> tuple[float, int]:
+    """Full-batch L-BFGS from the Adam result on the normalized pairs; keeps the best state on the
+    test part. Returns (test loss, rounds that improved it)."""
+    best = normalized_mse(model, z_te, t_te)
+    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+    opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=max_iter, history_size=50,
+                            tolerance_grad=1e-14, tolerance_change=1e-16, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        loss = ((model.net(z) - t) ** 2).mean()
+        loss.backward()
+        return loss
+
+    improved, worse = 0, 0
+    for _ in range(rounds):
+        loss = opt.step(closure)
+        if not torch.isfinite(loss):
+            break
+        test = normalized_mse(model, z_te, t_te)
+        if test < best:
+            best, improved, worse = test, improved + 1, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            worse += 1
+            if worse >= 2:  # two rounds without a better test loss: it is fitting the training part
+                break
+    model.load_state_dict(best_state)
+    return best, improved

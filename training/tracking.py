@@ -411,8 +411,8 @@ def train_tracking_controller(
     }, default=str))
     path = Path(out_dir) / FINAL_NAME
     path.parent.mkdir(parents=True, exist_ok=True)
-    _save_atomic({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
-                  "info": controller.info, "history": run.history}, path)
+    _save_atomic({"format": FORMAT, "spec": controller.spec(), "info": controller.info,
+                  "state_dict": controller.state_dict(), "history": run.history}, path)
     return TrackingResult(model=controller, path=path, history=run.history,
                           best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,
                           warm_start_error=warm_err, train_time_s=train_time,
