@@ -182,7 +182,40 @@ def test_the_writer_refuses_a_controller_without_names(tmp_path):
     assert not (tmp_path / "c.onnx").exists()
 
 
-def test_a_history_window_has_no_controller_fmu_in_version_1():
+def _output_controller() -> Controller:
+    """An output-feedback controller of order 2 on phi (training/output_feedback.py's info)."""
+    torch.manual_seed(0)
+    cols = ["phi[k]", "phi[k-1]", "u[k-1]", "u[k-2]"]
+    c = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[1.0, 1.0, 10.0, 10.0],
+                   hidden=(8,))
+    c.info = {"mode": "output", "history": cols, "states": [], "inputs": ["u"],
+              "outputs": ["phi"], "order": 2, "ts": 0.01, "seed": 5,
+              "meta": {"units": {"phi": "rad", "u": "V"}}}
+    return c
+
+
+def test_an_exported_output_controller_keeps_the_contract(tmp_path):
+    path = export_controller(_output_controller(), tmp_path / "controller.onnx", n_check=500)
+    props = raw_props(path)
+    check_against_spec(props, "controller", "output")
+    assert (props["cosim.structure"]["order"], props["cosim.structure"]["outputs"]) == (2, ["phi"])
+    contract = read_network_metadata(path, kind="controller")
+    assert contract.inputs == ("history",)
+    assert contract.variables["history"] == ("phi[k]", "phi[k-1]", "u[k-1]", "u[k-2]")
+    assert contract.units["history"] == ("rad", "rad", "V", "V")
+    ins, outs = controller_fmu_variables(contract)
+    # the FMU reads the measured phi only; its delay line holds the rest of the window
+    assert [(r["name"], r["unit"]) for r in ins] == [("phi", "rad")]
+    assert [(r["name"], r["unit"]) for r in outs] == [("u", "V")]
+    # the reader refuses a window whose order does not match its columns
+    bad = {e.key: e.value for e in onnx.load(str(path)).metadata_props}
+    structure = json.loads(bad["cosim.structure"])
+    bad["cosim.structure"] = json.dumps({**structure, "order": 3})
+    with pytest.raises(ExportError, match="window of order 3"):
+        decode_network_metadata(bad)
+
+
+def test_a_delayed_state_column_has_no_controller_fmu():
     props = network_metadata("controller", "regulation",
                              variables={"state": ["phi[k]", "phi[k-1]"], "u": ["u"]}, units={},
                              ts=0.01, structure={"layers": [2, 1]})
