@@ -2,6 +2,7 @@
 
     python bench/output_feedback.py [scenarios/hydraulic_drive_output.toml] [--out DIR]
                                     [--n-random 200] [--orders 1,2,3,4] [--epochs N] [--seed N]
+                                    [--controller-epochs N]
 
 The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
 excitation recording (phi, u and the limiter activity outputs only), the search of the order n
@@ -47,7 +48,9 @@ def main() -> int:
     parser.add_argument("--out", default=str(ROOT / "runs" / "bench-output-feedback"))
     parser.add_argument("--n-random", type=int, default=200)
     parser.add_argument("--orders", default="")
-    parser.add_argument("--epochs", type=int, default=0)
+    parser.add_argument("--epochs", type=int, default=0, help="imitator epochs (0: the scenario's)")
+    parser.add_argument("--controller-epochs", type=int, default=0,
+                        help="controller epochs (0: the scenario's)")
     parser.add_argument("--seed", type=int, default=None)
     args = parser.parse_args()
 
@@ -114,6 +117,8 @@ def main() -> int:
 
     t0 = time.perf_counter()
     cfg = sc.controller
+    if args.controller_epochs:
+        cfg = dataclasses.replace(cfg, epochs=args.controller_epochs)
     lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
     rng = np.random.default_rng([seed, 0x0F])
     x_train = lo + (hi - lo) * rng.random((cfg.n_train, lo.size))

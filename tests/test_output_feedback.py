@@ -84,6 +84,9 @@ def test_onnx_controller_refuses_a_window_of_another_width(tmp_path):
     assert net.contract.mode == "output" and net.contract.structure["order"] == 2
     with pytest.raises(ExportError, match="'history' has 4 columns, got 3"):
         net(np.zeros((1, 3)))
+    # the compiled loop runs state controllers; a window runs on the Python engine
+    with pytest.raises(ExportError, match="history has no C form for the native loop"):
+        run_closed_loop(resolve_fmu("SaturationLink"), SAT, net, [[0.5]], 0.1, engine="native")
     # a plant whose input is named otherwise does not fit the window's u columns
     other = dataclasses.replace(SAT, inputs=("v",))
     with pytest.raises(ExportError, match="history"):
