@@ -50,9 +50,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cosim.pwa import (CertificateError, ClosedLoop, PwaNetwork, _encode_clip, _encode_network,
-                       _geometric_grid, _grid, _interval_affine, _lin, _Milp, _sos2,
-                       _tanh_chord_error, loop_from_models)
+from cosim.pwa import (CertificateError, ClosedLoop, PwaNetwork, _Ellipsoid, _encode_control,
+                       _encode_level, _encode_next_level, _encode_outside, _encode_successor,
+                       _Milp, loop_from_models)
 
 __all__ = [
     "CertificateError",
@@ -323,129 +323,9 @@ class LevelCheck:
     message: str = ""
 
 
-def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
-                exclude: tuple[np.ndarray, np.ndarray] | None = None, grid: int = 24,
-                time_limit: float = 60.0) -> LevelCheck:
-    """Is V(F(x)) <= lam2 V(x) on {x' P x <= c}, outside the polytope ``exclude`` = (a, b)
-    (R0, certified in closed form)? One MILP (module docstring); ``grid`` sets the chord and
-    tangent grids: geometric with ratio 1 + 2/grid for the squares, 8 grid uniform segments for
-    tanh."""
-    t0 = time.perf_counter()
-    n_x, n_u = loop.n_x, loop.n_u
-    L = np.linalg.cholesky(P)          # P = L L', V = |L' x|^2
-    Pinv = np.linalg.inv(P)
-    half = np.sqrt(c * np.diag(Pinv))
-    m = _Milp()
-    x = m.vars(-half, half)
-    # controller
-    # an affine function a' x + b ranges over exactly b +- sqrt(c a' P^-1 a) on the ellipsoid:
-    # much tighter than over its bounding box when P is far from diagonal
-    def reach(W):
-        return np.sqrt(c * np.einsum("ij,jk,ik->i", W, Pinv, W))
-
-    first = None
-    if len(loop.controller.weights) > 1:
-        W1, b1 = loop.controller.weights[0], loop.controller.biases[0]
-        first = (b1 - reach(W1), b1 + reach(W1))
-    s, s_lo, s_hi, _ = _encode_network(m, loop.controller, x, -half, half, first)
-    if len(loop.controller.weights) == 1:
-        W1, b1 = loop.controller.weights[0], loop.controller.biases[0]
-        s_lo, s_hi = np.maximum(s_lo, b1 - reach(W1)), np.minimum(s_hi, b1 + reach(W1))
-        for j in range(n_u):
-            m.lb[s[j]], m.ub[s[j]] = float(s_lo[j]), float(s_hi[j])
-    u, u_lo, u_hi = [], [], []
-    for j in range(n_u):
-        if loop.output == "clip":
-            y, a, b = _encode_clip(m, s[j], s_lo[j], s_hi[j], loop.u_min[j], loop.u_max[j])
-        else:
-            g = _grid(s_lo[j], s_hi[j], 8 * grid)
-            hi_j, lo_j = float(loop.u_max[j]), float(-loop.u_min[j])
-            phi = lambda v, hi_j=hi_j, lo_j=lo_j: (hi_j if v >= 0 else lo_j) * math.tanh(v)  # noqa: E731
-            err = max(_tanh_chord_error(g[i], g[i + 1]) * (hi_j if g[i] >= 0 else lo_j)
-                      for i in range(len(g) - 1))
-            interp = _sos2(m, s[j], g, phi)
-            a, b = phi(s_lo[j]) - err, phi(s_hi[j]) + err
-            y = m.var(a, b)
-            m.row({y: 1.0, interp: -1.0}, -err, err)
-        u.append(y)
-        u_lo.append(a)
-        u_hi.append(b)
-    v_lo = np.concatenate([-half, u_lo])
-    v_hi = np.concatenate([half, u_hi])
-    first = None
-    if len(loop.imitator.weights) > 1:
-        W1, b1 = loop.imitator.weights[0], loop.imitator.biases[0]
-        u_part = _interval_affine(W1[:, n_x:], np.zeros(len(b1)), np.array(u_lo), np.array(u_hi))
-        r1 = reach(W1[:, :n_x])
-        first = (b1 - r1 + u_part[0], b1 + r1 + u_part[1])
-    o, o_lo, o_hi, (_, a_lo, a_hi) = _encode_network(m, loop.imitator, x + u, v_lo, v_hi, first)
-    lo, hi = loop.bounds()
-    xp, xp_lo, xp_hi = [], [], []
-    for i in range(n_x):
-        if math.isfinite(lo[i]) or math.isfinite(hi[i]):
-            y, a, b = _encode_clip(m, o[i], o_lo[i], o_hi[i], lo[i], hi[i])
-        else:
-            y, a, b = o[i], o_lo[i], o_hi[i]
-        xp.append(y)
-        xp_lo.append(a)
-        xp_hi.append(b)
-    xp_lo, xp_hi = np.array(xp_lo), np.array(xp_hi)
-    # the grids: spacing ratio 1 + 2 / grid (each square off by at most 1/grid^2 of its value)
-    # down to p_min, where the absolute error is negligible next to the smallest level examined
-    ratio = 1.0 + 2.0 / grid
-    c_in = c
-    if exclude is not None and len(exclude[1]):
-        c_in = min(c, closed_form_level(exclude[0], exclude[1], P)[0])
-    p_min = math.sqrt(max(c_in, 1e-300)) / grid
-    # V(x) >= sum_i t_i, t_i >= tangents of z_i^2; sum t_i <= c contains the ellipsoid
-    rc = math.sqrt(c)
-    z = m.vars(-rc * np.ones(n_x), rc * np.ones(n_x))
-    t = m.vars(np.zeros(n_x), c * np.ones(n_x))
-    Lt = L.T
-    for i in range(n_x):
-        m.eq({z[i]: -1.0, **_lin(Lt[i], x)}, 0.0)
-        for p in _geometric_grid(-rc, rc, p_min, ratio):
-            m.row({t[i]: 1.0, z[i]: -2.0 * p}, lo=-p * p)
-    m.row({k: 1.0 for k in t}, hi=c)
-    # V(x+) <= sum_i chord interpolant of w_i^2
-    w_lo, w_hi = _interval_affine(Lt, np.zeros(n_x), xp_lo, xp_hi)
-    clamp_idle = all(lo[i] <= o_lo[i] and o_hi[i] <= hi[i] for i in range(n_x))
-    im = loop.imitator
-    if clamp_idle and im.skip is not None and len(im.weights) > 1:
-        # x+ = S [x; u] + W a + b: the L' S x part is bounded on the ellipsoid exactly
-        S = im.skip
-        Wl, bl = Lt @ im.weights[-1], Lt @ im.biases[-1]
-        n_lo, n_hi = _interval_affine(Wl, bl, a_lo, a_hi)
-        su_lo, su_hi = _interval_affine(Lt @ S[:, n_x:], np.zeros(n_x), np.array(u_lo),
-                                        np.array(u_hi))
-        r = reach(Lt @ S[:, :n_x])
-        w_lo, w_hi = np.maximum(w_lo, n_lo + su_lo - r), np.minimum(w_hi, n_hi + su_hi + r)
-    what = []
-    for i in range(n_x):
-        w = m.var(w_lo[i], w_hi[i])
-        m.eq({w: -1.0, **_lin(Lt[i], xp)}, 0.0)
-        g = _geometric_grid(w_lo[i], w_hi[i], p_min, ratio)
-        what.append(_sos2(m, w, g, lambda v: v * v))
-    # outside R0: at least one of its facets crossed (only those that reach into the ellipsoid)
-    if exclude is not None:
-        a, b = exclude
-        denom = np.einsum("ij,jk,ik->i", a, Pinv, a)
-        reach = b**2 < c * denom * (1 + 1e-12)
-        nus = []
-        for aj, bj in zip(a[reach], b[reach]):
-            low = float(-np.abs(aj) @ half)
-            nu = m.var(0, 1, integer=True)
-            m.row({**_lin(aj, x), nu: -(bj - low)}, lo=low)     # a x >= b when nu
-            nus.append(nu)
-        if not nus:
-            return LevelCheck(c, "certified", -math.inf, message="the ellipsoid lies in R0",
-                              wall_s=time.perf_counter() - t0)
-        m.row({k: 1.0 for k in nus}, lo=1.0)
-    for k in what:
-        m.cost[k] = m.cost.get(k, 0.0) - 1.0
-    for k in t:
-        m.cost[k] = m.cost.get(k, 0.0) + lam2
-    res = m.solve(time_limit)
+def _judge_level(m: _Milp, res, loop: ClosedLoop, x: list, P, c, lam2, t0) -> LevelCheck:
+    """The MILP's outcome: certified (bound below -tol c, also from a time-limited solve), a
+    counterexample (its maximizer fails on the exact loop) or inconclusive."""
     n_bin = int(sum(m.integer))
     wall = time.perf_counter() - t0
     if res.status == 2:
@@ -460,11 +340,45 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
     xs = np.asarray(res.x)[x]
     V = lambda y: float(y @ P @ y)  # noqa: E731
     delta = V(loop.step(xs)[0]) - lam2 * V(xs)
-    # a time-limited solve still has a valid bound
     if bound < -_BOUND_TOL * c and res.status in (0, 1):
         return LevelCheck(c, "certified", bound, xs, delta, V(xs), n_bin, wall)
     status = "counterexample" if delta >= 0 else "inconclusive"
     return LevelCheck(c, status, bound, xs, delta, V(xs), n_bin, wall, res.message)
+
+
+def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
+                exclude: tuple[np.ndarray, np.ndarray] | None = None, grid: int = 24,
+                time_limit: float = 60.0) -> LevelCheck:
+    """Is V(F(x)) <= lam2 V(x) on {x' P x <= c}, outside the polytope ``exclude`` = (a, b)
+    (R0, certified in closed form)? One MILP (module docstring) that maximizes an upper bound of
+    V(x+) - lam2 V(x), built step by step (``cosim.pwa``): the control, the successor state, an
+    under-estimate of V(x), an over-estimate of V(x+), outside R0. ``grid`` sets the chord and
+    tangent grids: geometric with ratio 1 + 2/grid for the squares, 8 grid uniform segments for
+    tanh."""
+    t0 = time.perf_counter()
+    ell = _Ellipsoid.of(P, c)
+    m = _Milp()
+    x = m.vars(-ell.half, ell.half)
+    u, u_lo, u_hi = _encode_control(m, loop, x, ell, grid)
+    xp, xp_lo, xp_hi, out_bounds, hidden_bounds = _encode_successor(m, loop, x, u, u_lo, u_hi, ell)
+    # the grids: spacing ratio 1 + 2 / grid (each square off by at most 1/grid^2 of its value)
+    # down to p_min, where the absolute error is negligible next to the smallest level examined
+    ratio = 1.0 + 2.0 / grid
+    c_in = c
+    if exclude is not None and len(exclude[1]):
+        c_in = min(c, closed_form_level(exclude[0], exclude[1], P)[0])
+    p_min = math.sqrt(max(c_in, 1e-300)) / grid
+    t = _encode_level(m, x, ell, p_min, ratio)
+    squares = _encode_next_level(m, loop, xp, xp_lo, xp_hi, out_bounds, hidden_bounds, u_lo, u_hi,
+                                 ell, p_min, ratio)
+    if exclude is not None and _encode_outside(m, x, exclude, ell) == 0:
+        return LevelCheck(c, "certified", -math.inf, message="the ellipsoid lies in R0",
+                          wall_s=time.perf_counter() - t0)
+    for k in squares:
+        m.cost[k] = m.cost.get(k, 0.0) - 1.0
+    for k in t:
+        m.cost[k] = m.cost.get(k, 0.0) + lam2
+    return _judge_level(m, m.solve(time_limit), loop, x, P, c, lam2, t0)
 
 
 # the whole certificate ---------------------------------------------------------------------------

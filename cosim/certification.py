@@ -33,6 +33,8 @@ from cosim.scenario import PlantConfig
 
 __all__ = [
     "certify_and_check",
+    "LoopController",
+    "loop_controller_c",
     "limiter_level",
     "uncertified",
     "sample_ellipsoid",
@@ -56,10 +58,72 @@ def sample_ellipsoid(P: np.ndarray, c: float, n: int, seed: int, *, surface: boo
     return math.sqrt(c) * np.linalg.solve(L.T, (d * r).T).T
 
 
+def _c_array(name: str, a: np.ndarray) -> str:
+    values = ", ".join(repr(float(v)) for v in np.asarray(a, dtype=float).ravel()) or "0.0"
+    return f"static const double {name}[] = {{{values}}};"
+
+
+def _c_affine(out: str, W: str, b: str, inp: str, n_out: int, n_in: int) -> str:
+    return (f"    for (i = 0; i < {n_out}; ++i) {{ double h = 0.0; for (j = 0; j < {n_in}; ++j) "
+            f"h += {W}[i * {n_in} + j] * {inp}[j]; {out}[i] = h + {b}[i]; }}")
+
+
+def loop_controller_c(loop: ClosedLoop, function: str = "cosim_certified_controller") -> str:
+    """C source of ``loop.control``: ``void function(const double *in, double *out)``, in the
+    n_x states, out the n_u inputs; the controller network's weights as static doubles (printed
+    to round trip exactly), its leaky ReLUs, then the tanh or clip output."""
+    net = loop.controller
+    lines, body = ["#include <math.h>"], []
+    prev, width = "in", net.n_in
+    for li, (W, b) in enumerate(zip(net.weights, net.biases)):
+        lines += [_c_array(f"W{li}", W), _c_array(f"b{li}", b)]
+        body.append(f"    double a{li}[{W.shape[0]}];")
+        body.append(_c_affine(f"a{li}", f"W{li}", f"b{li}", prev, W.shape[0], width))
+        if li < len(net.weights) - 1:
+            body.append(f"    for (i = 0; i < {W.shape[0]}; ++i) {{ double h = a{li}[i], g = "
+                        f"{net.slope!r} * h; a{li}[i] = h > g ? h : g; }}")
+        prev, width = f"a{li}", W.shape[0]
+    if net.skip is not None:
+        lines.append(_c_array("S", net.skip))
+        body.append(f"    for (i = 0; i < {net.n_out}; ++i) for (j = 0; j < {net.n_in}; ++j) "
+                    f"{prev}[i] += S[i * {net.n_in} + j] * in[j];")
+    lines += [_c_array("u_min", loop.u_min), _c_array("u_max", loop.u_max)]
+    if loop.output == "tanh":
+        body.append(f"    for (i = 0; i < {net.n_out}; ++i) out[i] = ({prev}[i] >= 0.0 ? u_max[i] "
+                    f": -u_min[i]) * tanh({prev}[i]);")
+    else:
+        body.append(f"    for (i = 0; i < {net.n_out}; ++i) out[i] = {prev}[i] < u_min[i] ? "
+                    f"u_min[i] : {prev}[i] > u_max[i] ? u_max[i] : {prev}[i];")
+    return "\n".join([*lines, f"void {function}(const double *in, double *out) {{",
+                       "    int i, j;", *body, "}", ""])
+
+
+class LoopController:
+    """``loop.control`` as a controller of the closed loop (``cosim.closed_loop``): callable on
+    (batch, n_x), and with a C form (``native()``) so that the FMU runs from the certified set go
+    through the compiled loop."""
+
+    def __init__(self, loop: ClosedLoop):
+        self.loop = loop
+        self._native = None
+
+    def __call__(self, x: np.ndarray, reference=None) -> np.ndarray:
+        return self.loop.control(x)
+
+    def native(self):
+        if self._native is None:
+            from cosim.native_loop import compile_c_controller
+
+            self._native = compile_c_controller(loop_controller_c(self.loop),
+                                                "cosim_certified_controller", self.loop.n_x,
+                                                self.loop.n_u)
+        return self._native
+
+
 def _one_step(fmu_path, plant: PlantConfig, loop: ClosedLoop, x: np.ndarray) -> np.ndarray:
     from cosim.closed_loop import run_closed_loop
 
-    return run_closed_loop(fmu_path, plant, loop.control, x, plant.ts).x[:, 1]
+    return run_closed_loop(fmu_path, plant, LoopController(loop), x, plant.ts).x[:, 1]
 
 
 def measure_plant_error(fmu_path, plant: PlantConfig, loop: ClosedLoop, P: np.ndarray, c: float,
@@ -121,7 +185,7 @@ def simulate_from_boundary(fmu_path, plant: PlantConfig, loop: ClosedLoop, P: np
     from cosim.closed_loop import run_closed_loop
 
     x0 = sample_ellipsoid(P, c, n, seed, surface=True) if x0 is None else np.atleast_2d(x0)
-    runs = run_closed_loop(fmu_path, plant, loop.control, x0, duration)
+    runs = run_closed_loop(fmu_path, plant, LoopController(loop), x0, duration)
     V = np.einsum("bkj,jl,bkl->bk", runs.x, P, runs.x)
     converged = V[:, -1] <= tol**2 * c
     above = V[:, :-1] > floor * c

@@ -35,6 +35,7 @@ __all__ = [
     "NativeRun",
     "NativePlant",
     "compile_onnx_controller",
+    "compile_c_controller",
     "load_loop_library",
 ]
 
@@ -136,6 +137,16 @@ def compile_onnx_controller(path: Path) -> NativeController:
     address = ctypes.cast(getattr(lib, network.function), ctypes.c_void_p).value
     return NativeController(n_x=sizes["state"], n_u=network.n_out, n_ref=sizes.get("reference", 0),
                             function=address, keep=lib)
+
+
+def compile_c_controller(source: str, function: str, n_x: int, n_u: int, n_ref: int = 0
+                         ) -> NativeController:
+    """The C form of a controller given as C ``source`` defining ``void function(const double
+    *in, double *out)`` (in: n_x states, then n_ref references; out: n_u): compiled, cached by the
+    source's hash."""
+    lib = _load(_compile_cached(source, function))
+    address = ctypes.cast(getattr(lib, function), ctypes.c_void_p).value
+    return NativeController(n_x=n_x, n_u=n_u, n_ref=n_ref, function=address, keep=lib)
 
 
 @dataclass

@@ -423,3 +423,143 @@ def _geometric_grid(lo: float, hi: float, p_min: float, ratio: float) -> np.ndar
             pts.add(-p)
         p *= ratio
     return np.array(sorted(pts))
+
+
+# one level's MILP, step by step (cosim.certificate.check_level) ---------------------------------
+
+
+@dataclass(frozen=True)
+class _Ellipsoid:
+    """{x' P x <= c}: ``L`` with P = L L' (V = |L' x|^2), ``half`` its half-widths (n_x,)."""
+
+    P: np.ndarray
+    c: float
+    L: np.ndarray
+    Pinv: np.ndarray
+    half: np.ndarray
+
+    @classmethod
+    def of(cls, P: np.ndarray, c: float) -> "_Ellipsoid":
+        Pinv = np.linalg.inv(P)
+        return cls(P, c, np.linalg.cholesky(P), Pinv, np.sqrt(c * np.diag(Pinv)))
+
+    def reach(self, W: np.ndarray) -> np.ndarray:
+        """How far each row's affine function W x moves on the ellipsoid: exactly
+        +-sqrt(c w' P^-1 w), much tighter than over its bounding box when P is far from diagonal."""
+        return np.sqrt(self.c * np.einsum("ij,jk,ik->i", W, self.Pinv, W))
+
+
+def _encode_control(m: _Milp, loop: ClosedLoop, x: list, ell: _Ellipsoid, grid: int):
+    """u = phi(s(x)): the controller network exactly, then the clip exactly or tanh between its
+    chord interpolant (8 grid segments) +- the largest chord error. Returns (u, u_lo, u_hi)."""
+    net = loop.controller
+    W1, b1 = net.weights[0], net.biases[0]
+    first = (b1 - ell.reach(W1), b1 + ell.reach(W1)) if len(net.weights) > 1 else None
+    s, s_lo, s_hi, _ = _encode_network(m, net, x, -ell.half, ell.half, first)
+    if len(net.weights) == 1:
+        s_lo, s_hi = np.maximum(s_lo, b1 - ell.reach(W1)), np.minimum(s_hi, b1 + ell.reach(W1))
+        for j in range(loop.n_u):
+            m.lb[s[j]], m.ub[s[j]] = float(s_lo[j]), float(s_hi[j])
+    u, u_lo, u_hi = [], [], []
+    for j in range(loop.n_u):
+        if loop.output == "clip":
+            y, a, b = _encode_clip(m, s[j], s_lo[j], s_hi[j], loop.u_min[j], loop.u_max[j])
+        else:
+            g = _grid(s_lo[j], s_hi[j], 8 * grid)
+            hi_j, lo_j = float(loop.u_max[j]), float(-loop.u_min[j])
+            phi = lambda v, hi_j=hi_j, lo_j=lo_j: (hi_j if v >= 0 else lo_j) * math.tanh(v)  # noqa: E731
+            err = max(_tanh_chord_error(g[i], g[i + 1]) * (hi_j if g[i] >= 0 else lo_j)
+                      for i in range(len(g) - 1))
+            interp = _sos2(m, s[j], g, phi)
+            a, b = phi(s_lo[j]) - err, phi(s_hi[j]) + err
+            y = m.var(a, b)
+            m.row({y: 1.0, interp: -1.0}, -err, err)
+        u.append(y)
+        u_lo.append(a)
+        u_hi.append(b)
+    return u, np.array(u_lo), np.array(u_hi)
+
+
+def _encode_successor(m: _Milp, loop: ClosedLoop, x: list, u: list, u_lo, u_hi,
+                      ell: _Ellipsoid):
+    """x+ = clip(f(x, u), lower, upper): the imitator exactly, its first layer bounded on the
+    ellipsoid, the clamp exactly. Returns (x+, its bounds, the imitator output's bounds, the last
+    hidden layer's bounds)."""
+    n_x, im = loop.n_x, loop.imitator
+    first = None
+    if len(im.weights) > 1:
+        W1, b1 = im.weights[0], im.biases[0]
+        u_part = _interval_affine(W1[:, n_x:], np.zeros(len(b1)), u_lo, u_hi)
+        r1 = ell.reach(W1[:, :n_x])
+        first = (b1 - r1 + u_part[0], b1 + r1 + u_part[1])
+    v_lo, v_hi = np.concatenate([-ell.half, u_lo]), np.concatenate([ell.half, u_hi])
+    o, o_lo, o_hi, (_, a_lo, a_hi) = _encode_network(m, im, x + u, v_lo, v_hi, first)
+    lo, hi = loop.bounds()
+    xp, xp_lo, xp_hi = [], [], []
+    for i in range(n_x):
+        if math.isfinite(lo[i]) or math.isfinite(hi[i]):
+            y, a, b = _encode_clip(m, o[i], o_lo[i], o_hi[i], lo[i], hi[i])
+        else:
+            y, a, b = o[i], o_lo[i], o_hi[i]
+        xp.append(y)
+        xp_lo.append(a)
+        xp_hi.append(b)
+    return xp, np.array(xp_lo), np.array(xp_hi), (o_lo, o_hi), (a_lo, a_hi)
+
+
+def _encode_level(m: _Milp, x: list, ell: _Ellipsoid, p_min: float, ratio: float) -> list:
+    """V(x) >= sum_i t_i with t_i above the tangents of z_i^2, z = L' x, and sum_i t_i <= c (a
+    set containing the ellipsoid). Returns the t variables."""
+    n_x, c = len(x), ell.c
+    rc = math.sqrt(c)
+    z = m.vars(-rc * np.ones(n_x), rc * np.ones(n_x))
+    t = m.vars(np.zeros(n_x), c * np.ones(n_x))
+    Lt = ell.L.T
+    for i in range(n_x):
+        m.eq({z[i]: -1.0, **_lin(Lt[i], x)}, 0.0)
+        for p in _geometric_grid(-rc, rc, p_min, ratio):
+            m.row({t[i]: 1.0, z[i]: -2.0 * p}, lo=-p * p)
+    m.row({k: 1.0 for k in t}, hi=c)
+    return t
+
+
+def _encode_next_level(m: _Milp, loop: ClosedLoop, xp: list, xp_lo, xp_hi, out_bounds,
+                       hidden_bounds, u_lo, u_hi, ell: _Ellipsoid, p_min: float,
+                       ratio: float) -> list:
+    """V(x+) <= sum_i of the chord interpolants of w_i^2, w = L' x+ (SOS2). Returns them."""
+    n_x, im = loop.n_x, loop.imitator
+    Lt = ell.L.T
+    w_lo, w_hi = _interval_affine(Lt, np.zeros(n_x), xp_lo, xp_hi)
+    lo, hi = loop.bounds()
+    (o_lo, o_hi), (a_lo, a_hi) = out_bounds, hidden_bounds
+    clamp_idle = all(lo[i] <= o_lo[i] and o_hi[i] <= hi[i] for i in range(n_x))
+    if clamp_idle and im.skip is not None and len(im.weights) > 1:
+        # x+ = S [x; u] + W a + b: the L' S x part is bounded on the ellipsoid exactly
+        S = im.skip
+        n_lo, n_hi = _interval_affine(Lt @ im.weights[-1], Lt @ im.biases[-1], a_lo, a_hi)
+        su_lo, su_hi = _interval_affine(Lt @ S[:, n_x:], np.zeros(n_x), u_lo, u_hi)
+        r = ell.reach(Lt @ S[:, :n_x])
+        w_lo, w_hi = np.maximum(w_lo, n_lo + su_lo - r), np.minimum(w_hi, n_hi + su_hi + r)
+    squares = []
+    for i in range(n_x):
+        w = m.var(w_lo[i], w_hi[i])
+        m.eq({w: -1.0, **_lin(Lt[i], xp)}, 0.0)
+        squares.append(_sos2(m, w, _geometric_grid(w_lo[i], w_hi[i], p_min, ratio),
+                             lambda v: v * v))
+    return squares
+
+
+def _encode_outside(m: _Milp, x: list, exclude, ell: _Ellipsoid) -> int:
+    """x outside R0 = {a x <= b}: at least one of its facets that reach into the ellipsoid
+    crossed (one binary each). Returns their number (0: the ellipsoid lies in R0)."""
+    a, b = exclude
+    crosses = b**2 < ell.c * np.einsum("ij,jk,ik->i", a, ell.Pinv, a) * (1 + 1e-12)
+    nus = []
+    for aj, bj in zip(a[crosses], b[crosses]):
+        low = float(-np.abs(aj) @ ell.half)
+        nu = m.var(0, 1, integer=True)
+        m.row({**_lin(aj, x), nu: -(bj - low)}, lo=low)     # a x >= b when nu
+        nus.append(nu)
+    if nus:
+        m.row({k: 1.0 for k in nus}, lo=1.0)
+    return len(nus)
