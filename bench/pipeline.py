@@ -10,9 +10,11 @@ Per seed: one line per stage (wall s), the total, and the figures the main job m
 (issue 15: test-case 2 % settling <= 1.00 s, median random-state settling ratio network / LQR
 <= 0.66, none unsettled), PASS/FAIL each. With ``--baseline-root`` the same seeds run first in
 that checkout (its own interpreter, ``--baseline-python``, default its ``.venv``), and the stage
-table shows both and their ratio. Wall and CPU seconds per stage (CPU of the pipeline's own
-process: the recorder's worker processes are not in it); on a shared machine the CPU seconds are
-the steadier figure. The load average is printed.
+table shows both and their ratio. Wall and CPU seconds per stage (CPU of the pipeline's process
+and of its worker processes once they ended, ``RUSAGE_CHILDREN``); on a shared machine the CPU
+seconds are the steadier figure, and ``quiet 2-core`` estimates each stage's wall time on two free
+cores as max(CPU / 2, CPU / threads used, wall x (2 / load) capped by the wall): here simply
+CPU / parallelism measured, see ``_quiet``. The load average is printed.
 Target for hydraulic_drive on a quiet 2-core machine: at most 60 s per seed.
 """
 
@@ -33,7 +35,7 @@ LIMITS = {"settling_2pct_s": 1.00, "median_ratio_2pct": 0.66, "unsettled": 0}
 
 # What runs in either checkout: the pipeline into a temporary folder, one JSON line out.
 _RUN = textwrap.dedent("""
-    import dataclasses, json, sys, tempfile, time
+    import dataclasses, json, resource, sys, tempfile, time
     from pathlib import Path
     from cosim.pipeline import run_pipeline
     from cosim.feasibility import check_scenario
@@ -50,13 +52,20 @@ _RUN = textwrap.dedent("""
         s = dataclasses.replace(s, output=out)
         cpu, started = {}, {}
 
+        main_cpu = {}
+
+        def cpu_now():
+            # this process, and its worker processes that ended (RUSAGE_CHILDREN)
+            c = resource.getrusage(resource.RUSAGE_CHILDREN)
+            return time.process_time(), c.ru_utime + c.ru_stime
+
         def notify(message):
-            # CPU seconds of this process per stage (the recorder's worker processes not counted)
             name, _, event = message.partition(": ")
             if event.startswith("running"):
-                started[name] = time.process_time()
+                started[name] = cpu_now()
             elif event.startswith("done") and name in started:
-                cpu[name] = time.process_time() - started[name]
+                (m0, c0), (m1, c1) = started[name], cpu_now()
+                main_cpu[name], cpu[name] = m1 - m0, (m1 - m0) + (c1 - c0)
 
         t0 = time.perf_counter()
         result = run_pipeline(s, progress=False, notify=notify)
@@ -65,7 +74,7 @@ _RUN = textwrap.dedent("""
         band = v["random"]["summary"]["2%"]
         print("RESULT " + json.dumps({
             "stages": {"check+build": t_check, **{k: st.wall_s for k, st in result.stages.items()}},
-            "cpu": cpu,
+            "cpu": cpu, "main_cpu": main_cpu,
             "pipeline": total,
             "settling_2pct_s": v["test_case"]["network"]["settling_time"]["2%"],
             "median_ratio_2pct": band["median_ratio"],

@@ -381,6 +381,108 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
     return _judge_level(m, m.solve(time_limit), loop, x, P, c, lam2, t0)
 
 
+# the search over levels --------------------------------------------------------------------------
+
+
+def _next_level(state, c_top: float, bisections: int) -> float | None:
+    """The level the search examines next from ``state`` = (c_ok, c_bad, bisections done): grow
+    by factors of 4 from c0 (small ellipsoids make small MILPs) until a level fails, then bisect on
+    log c between the last certified and the first failed one. None: the search is over."""
+    c_ok, c_bad, done = state
+    if c_bad is None:
+        return min(4.0 * c_ok, c_top) if c_ok < c_top else None
+    if done >= bisections or c_bad <= c_ok * (1 + 1e-3):
+        return None
+    return math.sqrt(c_ok * c_bad)
+
+
+def _after(state, level: float, status: str, found: float):
+    """The search's state once ``level`` came out ``status`` (a counterexample at V = ``found``)."""
+    c_ok, c_bad, done = state
+    done += c_bad is not None
+    if status == "certified":
+        return level, c_bad, done
+    return c_ok, min(level, found) if status == "counterexample" else level, done
+
+
+def _check_in_process(connection, args, level: float) -> None:
+    loop, P, lam2, exclude, grid, time_limit = args
+    connection.send(check_level(loop, P, level, lam2, exclude=exclude, grid=grid,
+                                time_limit=time_limit))
+    connection.close()
+
+
+class _Checks:
+    """``check_level`` of the search's levels, here (``workers`` 1) or one process per level, so
+    that a speculative level the search turned away from is stopped at once."""
+
+    def __init__(self, args, workers: int):
+        self.args, self.workers, self.running = args, int(workers), {}
+        if self.workers > 1:
+            import multiprocessing
+            import os
+
+            self.context = multiprocessing.get_context("forkserver" if os.name == "posix"
+                                                       else "spawn")
+
+    def start(self, level: float) -> None:
+        if self.workers < 2 or level in self.running or len(self.running) >= self.workers:
+            return
+        receive, send = self.context.Pipe(duplex=False)
+        process = self.context.Process(target=_check_in_process, args=(send, self.args, level),
+                                       daemon=True)
+        process.start()
+        send.close()
+        self.running[level] = (process, receive)
+
+    def result(self, level: float) -> LevelCheck:
+        if self.workers < 2:
+            loop, P, lam2, exclude, grid, time_limit = self.args
+            return check_level(loop, P, level, lam2, exclude=exclude, grid=grid,
+                               time_limit=time_limit)
+        self.start(level)
+        process, receive = self.running.pop(level)
+        try:
+            check = receive.recv()
+        except EOFError:
+            raise CertificateError(f"the MILP process of level {level:.6g} ended without a "
+                                   f"result (exit code {process.exitcode})") from None
+        process.join()
+        return check
+
+    def stop(self, keep=()) -> None:
+        for level in [lv for lv in self.running if lv not in keep]:
+            process, receive = self.running.pop(level)
+            process.terminate()
+            process.join()
+            receive.close()
+
+
+def _search_levels(args, c0: float, c_top: float, bisections: int, workers: int
+                   ) -> tuple[float, list[LevelCheck]]:
+    """The largest certified level of the growth-then-bisection search (``_next_level``) and the
+    checks it made, in order. With 2 workers, the next level runs beside the level the search
+    would need after a failure of it (failures are the common outcome of the larger levels): the
+    same levels are examined as one after the other, each with its own time limit."""
+    checks, pool = [], _Checks(args, workers)
+    state = (c0, None, 0)
+    try:
+        level = _next_level(state, c_top, bisections)
+        while level is not None:
+            pool.start(level)
+            guess = _next_level(_after(state, level, "inconclusive", math.inf), c_top, bisections)
+            if guess is not None:
+                pool.start(guess)
+            ch = pool.result(level)
+            checks.append(ch)
+            state = _after(state, level, ch.status, ch.level)
+            level = _next_level(state, c_top, bisections)
+            pool.stop(keep=(level,))
+    finally:
+        pool.stop()
+    return state[0], checks
+
+
 # the whole certificate ---------------------------------------------------------------------------
 
 
@@ -430,14 +532,16 @@ class Certificate:
 def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
                  extend: bool = True, c_max: float | None = None, c_max_factor: float = 1e4,
                  grid: int = 24,
-                 bisections: int = 8, time_limit: float = 60.0, optimize_iterations: int = 300
-                 ) -> Certificate:
+                 bisections: int = 8, time_limit: float = 60.0, optimize_iterations: int = 300,
+                 workers: int = 1) -> Certificate:
     """Certify ``loop`` (module docstring). ``q``: the diagonal of Q (n_x,) to use as given (no
     optimization of P); ``scale`` (n_x,): the state scales of Q's parametrization (default 1).
     ``margin`` in (0, 1): lam^2 = 1 - margin (1 - rho^2) is the decrease required. ``extend``: run the
     MILP extension beyond c0, up to ``c_max`` (default ``c_max_factor`` c0), with ``bisections`` steps on
     log c after growing by factors of 4, each MILP within ``time_limit`` s and ``grid`` chord
-    segments."""
+    segments. ``workers`` > 1: the MILPs run in that many processes, the level the search needs
+    next beside the one it needs if that fails (``_search_levels``: the same levels and results as
+    one after the other, in less wall time)."""
     t0 = time.perf_counter()
     if not 0 < margin < 1:
         raise CertificateError(f"margin must be in (0, 1), got {margin}")
@@ -471,32 +575,8 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
         return cert
     exclude = (cf["a"], cf["b"])
     c_top = c_max if c_max is not None else c_max_factor * cf["c0"]
-
-    def check(level):
-        ch = check_level(loop, P, level, cf["lam2"], exclude=exclude, grid=grid,
-                         time_limit=time_limit)
-        cert.checks.append(ch)
-        return ch
-
-    # grow by factors of 4 from c0 (small ellipsoids make small MILPs) until a level fails,
-    # then bisect on log c between the last certified and the first failed one
-    c_ok, c_bad = cf["c0"], None
-    while c_bad is None and c_ok < c_top:
-        level = min(4.0 * c_ok, c_top)
-        ch = check(level)
-        if ch.status == "certified":
-            c_ok = level
-        else:
-            c_bad = min(level, ch.level) if ch.status == "counterexample" else level
-    for _ in range(bisections if c_bad is not None else 0):
-        if c_bad <= c_ok * (1 + 1e-3):
-            break
-        mid = math.sqrt(c_ok * c_bad)
-        ch = check(mid)
-        if ch.status == "certified":
-            c_ok = mid
-        else:
-            c_bad = min(mid, ch.level) if ch.status == "counterexample" else mid
+    args = (loop, P, cf["lam2"], exclude, grid, time_limit)
+    c_ok, cert.checks = _search_levels(args, cf["c0"], c_top, bisections, workers)
     cert.c = c_ok
     refuted = [ch for ch in cert.checks if ch.status == "counterexample"]
     if refuted:

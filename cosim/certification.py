@@ -262,11 +262,13 @@ def limiter_level(P: np.ndarray, plant: PlantConfig) -> float:
 
 def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, out_dir, *,
                       seed: int, duration: float, scale=None, held_out=None,
-                      meta: dict | None = None, units: dict | None = None) -> dict:
+                      meta: dict | None = None, units: dict | None = None,
+                      workers: int | None = None) -> dict:
     """The certify stage's work: certificate of ``loop`` (``config`` a ``CertificateConfig``),
     the plant's error bound and level c', FMU runs from the boundary of S_c', the (phi, omega)
     slice (the output and the last other state), ``certificate.json``. Returns the stage summary
-    (tables, figures, artifacts) with the figures the report and the ONNX metadata take."""
+    (tables, figures, artifacts) with the figures the report and the ONNX metadata take.
+    ``workers``: processes for the MILPs of the level search (default: 2, or 1 on one core)."""
     import time
 
     from cosim.artifacts import jsonable, write_json
@@ -276,7 +278,8 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     t0 = time.perf_counter()
     cert = certify_loop(loop, scale=scale, margin=config.margin, grid=config.grid,
                         bisections=config.bisections, time_limit=config.time_limit,
-                        c_max_factor=config.c_max_factor)
+                        c_max_factor=config.c_max_factor,
+                        workers=min(2, os.cpu_count() or 1) if workers is None else workers)
     t_cert = time.perf_counter() - t0
     names = list(plant.states)
     doc = {"imitator_loop": cert.to_dict(), "meta": dict(meta or {}),

@@ -95,6 +95,16 @@ def test_extension_converges_to_the_known_level_from_below():
     assert cert.counterexample["level"] >= c_true * (1 - 1e-9)
 
 
+@pytest.mark.slow
+def test_parallel_search_examines_the_same_levels_as_the_serial_one():
+    loop, _, c_true, _ = _planted()
+    serial = certify_loop(loop, q=[1.0], margin=0.5, bisections=3)
+    parallel = certify_loop(loop, q=[1.0], margin=0.5, bisections=3, workers=2)
+    assert [ch.c for ch in parallel.checks] == [ch.c for ch in serial.checks]
+    assert [ch.status for ch in parallel.checks] == [ch.status for ch in serial.checks]
+    assert parallel.c == serial.c and 0.9 * c_true <= parallel.c <= c_true
+
+
 def test_tanh_output_closed_form_decreases_on_its_ellipsoid():
     # a plant with a tanh-bounded controller: the sector bound makes c0 finite; samples of the
     # exact loop in the ellipsoid must all decrease at the required rate
