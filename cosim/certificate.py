@@ -530,14 +530,17 @@ class Certificate:
 
 
 def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
-                 extend: bool = True, c_max: float | None = None, c_max_factor: float = 1e4,
+                 extend: bool = True, c_max=math.inf, c_max_factor: float = 1e4,
                  grid: int = 24,
                  bisections: int = 8, time_limit: float = 60.0, optimize_iterations: int = 300,
                  workers: int = 1) -> Certificate:
     """Certify ``loop`` (module docstring). ``q``: the diagonal of Q (n_x,) to use as given (no
     optimization of P); ``scale`` (n_x,): the state scales of Q's parametrization (default 1).
-    ``margin`` in (0, 1): lam^2 = 1 - margin (1 - rho^2) is the decrease required. ``extend``: run the
-    MILP extension beyond c0, up to ``c_max`` (default ``c_max_factor`` c0), with ``bisections`` steps on
+    ``margin`` in (0, 1): lam^2 = 1 - margin (1 - rho^2) is the decrease required. ``extend``
+    (a bool, or a function of the closed-form certificate saying whether to go on): run the
+    MILP extension beyond c0, up to the smaller of ``c_max_factor`` c0 and ``c_max`` (a level, or
+    a function of P giving one, beyond which a certificate is of no use: the limiters' level of
+    the plant), with ``bisections`` steps on
     log c after growing by factors of 4, each MILP within ``time_limit`` s and ``grid`` chord
     segments. ``workers`` > 1: the MILPs run in that many processes, the level the search needs
     next beside the one it needs if that fails (``_search_levels``: the same levels and results as
@@ -570,11 +573,12 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
                        "the origin lies on an activation boundary (R0 is empty around it)",
                        lin.rho, lin.A0, P, Q, cf["c0"], cf["c0"], cf["lam2"], margin, cf["s_bar"],
                        cf["theta"], cf["binding"], settings=settings, state_names=loop.state_names)
-    if not extend or cf["c0"] <= 0:
+    if cf["c0"] <= 0 or not (extend(cert) if callable(extend) else extend):
         cert.wall_s = time.perf_counter() - t0
         return cert
     exclude = (cf["a"], cf["b"])
-    c_top = c_max if c_max is not None else c_max_factor * cf["c0"]
+    c_top = min(c_max_factor * cf["c0"], c_max(P) if callable(c_max) else c_max)
+    cert.settings["c_top"] = c_top
     args = (loop, P, cf["lam2"], exclude, grid, time_limit)
     c_ok, cert.checks = _search_levels(args, cf["c0"], c_top, bisections, workers)
     cert.c = c_ok

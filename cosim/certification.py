@@ -276,9 +276,26 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
 
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
+    held = None if held_out is None else (held_out[0], held_out[1])
+    first: dict = {}
+
+    def worth_extending(closed_form) -> bool:
+        # The plant's set is cut to fit between the limiters and to where its sampled error
+        # allows the decrease (below). When that already stops it inside the closed-form set, no
+        # larger level of the imitator loop can enlarge it: the MILPs are not run.
+        c_fit = min(closed_form.c0, limiter_level(closed_form.P, plant))
+        error = measure_plant_error(fmu_path, plant, loop, closed_form.P, c_fit,
+                                    n=config.n_error, seed=seed, held_out=held)
+        first.update(c_fit=c_fit, error=error)
+        c_plant, _ = plant_level(error, c_fit, math.sqrt(closed_form.lam2), config.safety)
+        first["extended"] = c_plant >= c_fit and c_fit >= closed_form.c0
+        return first["extended"]
+
     cert = certify_loop(loop, scale=scale, margin=config.margin, grid=config.grid,
                         bisections=config.bisections, time_limit=config.time_limit,
-                        c_max_factor=config.c_max_factor,
+                        c_max_factor=config.c_max_factor, extend=worth_extending,
+                        # the MILPs need not look beyond the limiters' level either
+                        c_max=lambda P: limiter_level(P, plant),
                         workers=min(2, os.cpu_count() or 1) if workers is None else workers)
     t_cert = time.perf_counter() - t0
     names = list(plant.states)
@@ -287,19 +304,20 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
            "state_names": names}
     summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
                      "c_closed_form": cert.c0, "certify_wall_s": t_cert,
-                     "reached_c_max": bool(cert.certified and cert.c >= config.c_max_factor
-                                           * cert.c0 * (1 - 1e-12))}
+                     "reached_c_max": bool(cert.certified and cert.c >= min(
+                         config.c_max_factor * cert.c0, limiter_level(cert.P, plant)) * (1 - 1e-12))}
     rows = [["spectral radius at the origin", cert.rho]]
     if not cert.certified:
         return uncertified(out_dir, cert.reason, doc, summary, rows)
     lam = math.sqrt(cert.lam2)
-    held = None if held_out is None else (held_out[0], held_out[1])
     # A sublevel set of V inside the certified one is certified too; the plant can only be
     # inside its limiters, so the set the FMU is run from is cut to fit between them.
     c_fit = min(cert.c, limiter_level(cert.P, plant))
     doc["c_limiters"] = c_fit
-    error = measure_plant_error(fmu_path, plant, loop, cert.P, c_fit, n=config.n_error,
-                                seed=seed, held_out=held)
+    doc["milp_extension"] = ("run" if first.get("extended") else "not run: the plant's sampled "
+                             "error or the limiters bound its set inside the closed-form level")
+    error = first["error"] if first.get("c_fit") == c_fit else measure_plant_error(
+        fmu_path, plant, loop, cert.P, c_fit, n=config.n_error, seed=seed, held_out=held)
     c_plant, eta = plant_level(error, c_fit, lam, config.safety)
     checks = None
     if c_plant > 0:
@@ -345,9 +363,11 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     units = dict(units or {})
     rows += [["certified (imitator loop)", True],
              ["imitator loop: level c (MILP-verified)", cert.c],
-             ["largest level tried reached (c_max_factor x c0)", summary["reached_c_max"]],
+             ["largest level tried reached (c_max_factor x c0, or the limiters' level)",
+              summary["reached_c_max"]],
              ["imitator loop: closed-form level c0 (origin's region)", cert.c0],
              ["closed form bound by", cert.binding],
+             ["MILP extension beyond c0", doc["milp_extension"]],
              ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],
              ["plant error ratio eta (sampled, on the set)", eta],
              ["lam + safety x eta", lam + config.safety * eta],
