@@ -12,7 +12,8 @@ Python loop it replaced, and 10 000 variations on a local cluster of 2 worker pr
 2. ``--variations`` variations, +-``--spread`` % on J, b, L and E, initial states drawn from the
    scenario's ranges, on a local Dask cluster of 2 workers, ``--chunk`` variations per task: the
    wall time of the runs (submission to the last result, metrics included; target <= 15 s on 2
-   cores for 10 000), of the whole call (files written too), and the cluster's start; then the
+   cores for 10 000), of the whole call (files written too), and the cluster's start; the CPU
+   seconds of each worker over the runs (what 2 free cores would take: the busier worker's); then the
    outcome (share where the network settles faster than the LQR, distributions).
 
 The controller is ``--controller``, else the pipeline's ``<run_dir>/export/controller.onnx``,
@@ -40,6 +41,11 @@ SPREAD = ("J", "b", "L", "E")
 
 def _load() -> str:
     return "load average %.1f %.1f %.1f" % os.getloadavg()
+
+
+def _cpu_seconds() -> float:
+    """CPU seconds of the calling process (run on each Dask worker)."""
+    return time.process_time()
 
 
 def main() -> None:
@@ -107,14 +113,25 @@ def main() -> None:
             start = time.perf_counter() - t0
             run_sweep(scenario, onnx, gain, n_variations=2 * args.chunk, client=client,
                       out_dir=out / "warm", plot=False)  # imports, builds, instances per worker
-            t1 = time.perf_counter()
+            cpu0 = client.run(_cpu_seconds)
+            c0, t1 = time.process_time(), time.perf_counter()
             res = run_sweep(scenario, onnx, gain, n_variations=n, client=client,
                             out_dir=out / "big", plot=False)
-            call = time.perf_counter() - t1
+            call, client_cpu = time.perf_counter() - t1, time.process_time() - c0
+            cpu1 = client.run(_cpu_seconds)
+        worker_cpu = [cpu1[w] - cpu0[w] for w in cpu1 if w in cpu0]
+        # on 2 free cores each worker has its own: the runs take the busier worker's CPU
+        # seconds (the client only waits and gathers, on the same cores)
+        quiet = max(worker_cpu)
         print(f"\n{n} variations ({2 * n} runs of {args.duration:g} s) on 2 workers: runs "
               f"{res.wall_s:.1f} s, whole call {call:.1f} s (sweep.json and .npz written), "
               f"cluster start {start:.1f} s; {res.runs_per_s:.0f} runs/s; {_load()}")
-        print(f"target <= 15 s for the runs: {'PASS' if res.wall_s <= 15 else 'FAIL'}")
+        print(f"CPU seconds: workers {' + '.join(f'{c:.1f}' for c in worker_cpu)} = "
+              f"{sum(worker_cpu):.1f} ({1e3 * sum(worker_cpu) / (2 * n):.3f} ms per run), client "
+              f"{client_cpu:.1f} (whole call); on 2 free cores the runs would take about "
+              f"{quiet:.1f} s (the busier worker's CPU)")
+        print(f"target <= 15 s for the runs: wall {'PASS' if res.wall_s <= 15 else 'FAIL'} "
+              f"(loaded machine), 2 free cores {'PASS' if quiet <= 15 else 'FAIL'}")
         print(format_sweep(res.summary))
         for f in res.failures:
             print(f"failed task {f['chunk']}: {f['error']}")
