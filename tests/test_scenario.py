@@ -62,8 +62,7 @@ def test_hydraulic_drive_is_the_papers_example():
     assert [(l.name, l.variable, l.lower, l.upper, l.activity) for l in p.limiters] == [
         ("cradle", "gamma", -0.3, 0.3, "gamma_limited"), ("relief", "p", -20.0, 20.0, "p_limited")]
     assert s.validation.initial_state == (0.0, 0.0, 50.0, 1.0)
-    # the search starts where it lands from the eq. 7 minimum 12 (tests/test_structure.py)
-    assert (s.imitator.linear, s.imitator.hidden, s.imitator.search) == (4, (24,), True)
+    assert (s.imitator.linear, s.imitator.hidden) == (4, (12,))
     assert (s.controller.hidden, s.controller.activation) == ((24, 8), "leaky_relu")
 
 
