@@ -10,11 +10,11 @@ Per seed: one line per stage (wall s), the total, and the figures the main job m
 (issue 15: test-case 2 % settling <= 1.00 s, median random-state settling ratio network / LQR
 <= 0.66, none unsettled), PASS/FAIL each. With ``--baseline-root`` the same seeds run first in
 that checkout (its own interpreter, ``--baseline-python``, default its ``.venv``), and the stage
-table shows both and their ratio. Wall and CPU seconds per stage (CPU of the pipeline's process
-and of its worker processes once they ended, ``RUSAGE_CHILDREN``); on a shared machine the CPU
-seconds are the steadier figure, and ``quiet 2-core`` estimates each stage's wall time on two free
-cores as max(CPU / 2, CPU / threads used, wall x (2 / load) capped by the wall): here simply
-CPU / parallelism measured, see ``_quiet``. The load average is printed.
+table shows both and their ratio. Wall and CPU seconds per stage: CPU of the pipeline's process
+and of those of its child processes that ended (``RUSAGE_CHILDREN``); the recorder's and the
+certifier's worker processes are started by a forkserver, so they are not its children and their
+CPU is not in it. On a shared machine the CPU seconds are the steadier figure. The load average is
+printed.
 Target for hydraulic_drive on a quiet 2-core machine: at most 60 s per seed.
 """
 
