@@ -33,6 +33,8 @@ from cosim.scenario import PlantConfig
 
 __all__ = [
     "certify_and_check",
+    "LoopController",
+    "loop_controller_c",
     "limiter_level",
     "uncertified",
     "sample_ellipsoid",
@@ -56,10 +58,72 @@ def sample_ellipsoid(P: np.ndarray, c: float, n: int, seed: int, *, surface: boo
     return math.sqrt(c) * np.linalg.solve(L.T, (d * r).T).T
 
 
+def _c_array(name: str, a: np.ndarray) -> str:
+    values = ", ".join(repr(float(v)) for v in np.asarray(a, dtype=float).ravel()) or "0.0"
+    return f"static const double {name}[] = {{{values}}};"
+
+
+def _c_affine(out: str, W: str, b: str, inp: str, n_out: int, n_in: int) -> str:
+    return (f"    for (i = 0; i < {n_out}; ++i) {{ double h = 0.0; for (j = 0; j < {n_in}; ++j) "
+            f"h += {W}[i * {n_in} + j] * {inp}[j]; {out}[i] = h + {b}[i]; }}")
+
+
+def loop_controller_c(loop: ClosedLoop, function: str = "cosim_certified_controller") -> str:
+    """C source of ``loop.control``: ``void function(const double *in, double *out)``, in the
+    n_x states, out the n_u inputs; the controller network's weights as static doubles (printed
+    to round trip exactly), its leaky ReLUs, then the tanh or clip output."""
+    net = loop.controller
+    lines, body = ["#include <math.h>"], []
+    prev, width = "in", net.n_in
+    for li, (W, b) in enumerate(zip(net.weights, net.biases)):
+        lines += [_c_array(f"W{li}", W), _c_array(f"b{li}", b)]
+        body.append(f"    double a{li}[{W.shape[0]}];")
+        body.append(_c_affine(f"a{li}", f"W{li}", f"b{li}", prev, W.shape[0], width))
+        if li < len(net.weights) - 1:
+            body.append(f"    for (i = 0; i < {W.shape[0]}; ++i) {{ double h = a{li}[i], g = "
+                        f"{net.slope!r} * h; a{li}[i] = h > g ? h : g; }}")
+        prev, width = f"a{li}", W.shape[0]
+    if net.skip is not None:
+        lines.append(_c_array("S", net.skip))
+        body.append(f"    for (i = 0; i < {net.n_out}; ++i) for (j = 0; j < {net.n_in}; ++j) "
+                    f"{prev}[i] += S[i * {net.n_in} + j] * in[j];")
+    lines += [_c_array("u_min", loop.u_min), _c_array("u_max", loop.u_max)]
+    if loop.output == "tanh":
+        body.append(f"    for (i = 0; i < {net.n_out}; ++i) out[i] = ({prev}[i] >= 0.0 ? u_max[i] "
+                    f": -u_min[i]) * tanh({prev}[i]);")
+    else:
+        body.append(f"    for (i = 0; i < {net.n_out}; ++i) out[i] = {prev}[i] < u_min[i] ? "
+                    f"u_min[i] : {prev}[i] > u_max[i] ? u_max[i] : {prev}[i];")
+    return "\n".join([*lines, f"void {function}(const double *in, double *out) {{",
+                       "    int i, j;", *body, "}", ""])
+
+
+class LoopController:
+    """``loop.control`` as a controller of the closed loop (``cosim.closed_loop``): callable on
+    (batch, n_x), and with a C form (``native()``) so that the FMU runs from the certified set go
+    through the compiled loop."""
+
+    def __init__(self, loop: ClosedLoop):
+        self.loop = loop
+        self._native = None
+
+    def __call__(self, x: np.ndarray, reference=None) -> np.ndarray:
+        return self.loop.control(x)
+
+    def native(self):
+        if self._native is None:
+            from cosim.native_loop import compile_c_controller
+
+            self._native = compile_c_controller(loop_controller_c(self.loop),
+                                                "cosim_certified_controller", self.loop.n_x,
+                                                self.loop.n_u)
+        return self._native
+
+
 def _one_step(fmu_path, plant: PlantConfig, loop: ClosedLoop, x: np.ndarray) -> np.ndarray:
     from cosim.closed_loop import run_closed_loop
 
-    return run_closed_loop(fmu_path, plant, loop.control, x, plant.ts).x[:, 1]
+    return run_closed_loop(fmu_path, plant, LoopController(loop), x, plant.ts).x[:, 1]
 
 
 def measure_plant_error(fmu_path, plant: PlantConfig, loop: ClosedLoop, P: np.ndarray, c: float,
@@ -121,7 +185,7 @@ def simulate_from_boundary(fmu_path, plant: PlantConfig, loop: ClosedLoop, P: np
     from cosim.closed_loop import run_closed_loop
 
     x0 = sample_ellipsoid(P, c, n, seed, surface=True) if x0 is None else np.atleast_2d(x0)
-    runs = run_closed_loop(fmu_path, plant, loop.control, x0, duration)
+    runs = run_closed_loop(fmu_path, plant, LoopController(loop), x0, duration)
     V = np.einsum("bkj,jl,bkl->bk", runs.x, P, runs.x)
     converged = V[:, -1] <= tol**2 * c
     above = V[:, :-1] > floor * c
@@ -206,11 +270,13 @@ def _without_wall_times(data):
 
 def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, out_dir, *,
                       seed: int, duration: float, scale=None, held_out=None,
-                      meta: dict | None = None, units: dict | None = None) -> dict:
+                      meta: dict | None = None, units: dict | None = None,
+                      workers: int | None = None) -> dict:
     """The certify stage's work: certificate of ``loop`` (``config`` a ``CertificateConfig``),
     the plant's error bound and level c', FMU runs from the boundary of S_c', the (phi, omega)
     slice (the output and the last other state), ``certificate.json``. Returns the stage summary
-    (tables, figures, artifacts) with the figures the report and the ONNX metadata take."""
+    (tables, figures, artifacts) with the figures the report and the ONNX metadata take.
+    ``workers``: processes for the MILPs of the level search (default: 2, or 1 on one core)."""
     import time
 
     from cosim.artifacts import jsonable, write_json
@@ -218,9 +284,27 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
 
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
+    held = None if held_out is None else (held_out[0], held_out[1])
+    first: dict = {}
+
+    def worth_extending(closed_form) -> bool:
+        # The plant's set is cut to fit between the limiters and to where its sampled error
+        # allows the decrease (below). When that already stops it inside the closed-form set, no
+        # larger level of the imitator loop can enlarge it: the MILPs are not run.
+        c_fit = min(closed_form.c0, limiter_level(closed_form.P, plant))
+        error = measure_plant_error(fmu_path, plant, loop, closed_form.P, c_fit,
+                                    n=config.n_error, seed=seed, held_out=held)
+        first.update(c_fit=c_fit, error=error)
+        c_plant, _ = plant_level(error, c_fit, math.sqrt(closed_form.lam2), config.safety)
+        first["extended"] = c_plant >= c_fit and c_fit >= closed_form.c0
+        return first["extended"]
+
     cert = certify_loop(loop, scale=scale, margin=config.margin, grid=config.grid,
                         bisections=config.bisections, time_limit=config.time_limit,
-                        c_max_factor=config.c_max_factor)
+                        c_max_factor=config.c_max_factor, extend=worth_extending,
+                        # the MILPs need not look beyond the limiters' level either
+                        c_max=lambda P: limiter_level(P, plant),
+                        workers=min(2, os.cpu_count() or 1) if workers is None else workers)
     t_cert = time.perf_counter() - t0
     names = list(plant.states)
     # the MILPs' wall times stay out of the artifact (same scenario and seed, same bytes): the
@@ -230,19 +314,20 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
            "state_names": names}
     summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
                      "c_closed_form": cert.c0, "certify_wall_s": t_cert,
-                     "reached_c_max": bool(cert.certified and cert.c >= config.c_max_factor
-                                           * cert.c0 * (1 - 1e-12))}
+                     "reached_c_max": bool(cert.certified and cert.c >= min(
+                         config.c_max_factor * cert.c0, limiter_level(cert.P, plant)) * (1 - 1e-12))}
     rows = [["spectral radius at the origin", cert.rho]]
     if not cert.certified:
         return uncertified(out_dir, cert.reason, doc, summary, rows)
     lam = math.sqrt(cert.lam2)
-    held = None if held_out is None else (held_out[0], held_out[1])
     # A sublevel set of V inside the certified one is certified too; the plant can only be
     # inside its limiters, so the set the FMU is run from is cut to fit between them.
     c_fit = min(cert.c, limiter_level(cert.P, plant))
     doc["c_limiters"] = c_fit
-    error = measure_plant_error(fmu_path, plant, loop, cert.P, c_fit, n=config.n_error,
-                                seed=seed, held_out=held)
+    doc["milp_extension"] = ("run" if first.get("extended") else "not run: the plant's sampled "
+                             "error or the limiters bound its set inside the closed-form level")
+    error = first["error"] if first.get("c_fit") == c_fit else measure_plant_error(
+        fmu_path, plant, loop, cert.P, c_fit, n=config.n_error, seed=seed, held_out=held)
     c_plant, eta = plant_level(error, c_fit, lam, config.safety)
     checks = None
     if c_plant > 0:
@@ -288,9 +373,11 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     units = dict(units or {})
     rows += [["certified (imitator loop)", True],
              ["imitator loop: level c (MILP-verified)", cert.c],
-             ["largest level tried reached (c_max_factor x c0)", summary["reached_c_max"]],
+             ["largest level tried reached (c_max_factor x c0, or the limiters' level)",
+              summary["reached_c_max"]],
              ["imitator loop: closed-form level c0 (origin's region)", cert.c0],
              ["closed form bound by", cert.binding],
+             ["MILP extension beyond c0", doc["milp_extension"]],
              ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],
              ["plant error ratio eta (sampled, on the set)", eta],
              ["lam + safety x eta", lam + config.safety * eta],
