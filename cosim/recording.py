@@ -23,19 +23,20 @@ import warnings
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from cosim.artifacts import collect_versions, write_npz
 from cosim.categories import (THRESHOLD_RTOL, BalanceWarning, balance_report, category_counts,
-                              find_thresholds, format_balance, name_category, plan_amplitudes,
+                              format_balance, name_category, plan_amplitudes,
                               plot_coverage)
-from cosim.errors import DatasetError, FMUError, ScenarioError
-from cosim.metrics import limiter_active
+from cosim.errors import DatasetError, ScenarioError
+from cosim.excitation_runs import (Job, detect_activity, gather, probe_group, raise_failure,
+                                   record_chunk)
 from cosim.progress import progress_bar
 from cosim.scenario import ExcitationConfig, PlantConfig
-from cosim.signals import ZERO_MEAN_KINDS, SignalSpec, count_samples, make_ladder
+from cosim.signals import ZERO_MEAN_KINDS, SignalSpec, make_ladder
 
 __all__ = [
     "Run",
@@ -43,6 +44,7 @@ __all__ = [
     "Pairs",
     "BalanceWarning",
     "record_excitation",
+    "record_closed_loop",
     "save_recording",
     "load_recording",
     "split_runs",
@@ -114,154 +116,6 @@ class Pairs:
 
 
 # ---------------------------------------------------------------------------------------------
-# Simulation in worker processes (top-level and picklable, for any concurrent.futures executor)
-
-
-@dataclass(frozen=True)
-class _Job:
-    """What a worker needs to simulate runs; the FMU travels as a file path."""
-
-    path: str
-    interface: str
-    inputs: tuple[str, ...]
-    read: tuple[str, ...]
-    ts: float
-    duration: float
-    parameters: tuple[tuple[str, float], ...]
-    rest: tuple[float, ...]
-    # (column of the variable in ``read``, lower, upper, column of the activity output or -1)
-    limiters: tuple[tuple[int, float, float, int], ...]
-    # states and initial_parameters: how a run's start state is set and read back
-    plant: PlantConfig | None = None
-
-
-def _input_matrix(job: _Job, spec: SignalSpec) -> np.ndarray:
-    n = count_samples(job.duration, job.ts)
-    u = np.tile(np.asarray(job.rest, dtype=float), (n, 1))
-    u[:, spec.input] = spec.sample(job.duration, job.ts)
-    return u
-
-
-def _detect_activity(job: _Job, y: np.ndarray) -> np.ndarray:
-    """(N+1, n_lim) bool: limiter j active at t[k], from its activity output or its bounds."""
-    cols = []
-    for col, lower, upper, act in job.limiters:
-        cols.append(limiter_active(y[:, act if act >= 0 else col], lower, upper,
-                                   activity_output=act >= 0))
-    return np.stack(cols, axis=1) if cols else np.zeros((len(y), 0), dtype=bool)
-
-
-class _Simulator:
-    """Runs of one job on one FMU instance (Co-Simulation, reset between runs) or Model Exchange."""
-
-    def __init__(self, job: _Job):
-        self.job = job
-        self.session = None
-
-    def __enter__(self) -> _Simulator:
-        if self.job.interface == "cs":
-            from cosim.fmu import CoSimSession
-
-            self.session = CoSimSession(self.job.path, list(self.job.inputs), list(self.job.read),
-                                        self.job.ts, parameters=dict(self.job.parameters) or None)
-            self.session.__enter__()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.session is not None:
-            self.session.__exit__(*exc)
-
-    def run(self, spec: SignalSpec) -> tuple[np.ndarray, np.ndarray]:
-        """(U (N, n_u), Y (N+1, n_read)) of one run from ``spec.start`` (else the FMU's start
-        values); FMUError when the FMU did not take the start state."""
-        from cosim.fmu import check_start, simulate_me, start_values
-
-        u = _input_matrix(self.job, spec)
-        plant = self.job.plant
-        start = start_values(plant, spec.start) if spec.start else None
-        if self.session is not None:
-            y = self.session.simulate(u, start=start)
-        else:
-            y = simulate_me(self.job.path, list(self.job.inputs), list(self.job.read), u, self.job.ts,
-                            start=start, parameters=dict(self.job.parameters) or None)
-        y = np.asarray(y, dtype=float)
-        if spec.start:
-            check_start(plant, spec.start, y[0, [self.job.read.index(n) for n in plant.states]],
-                        fmu=Path(self.job.path).name)
-        return u, y
-
-
-def _error_info(err: FMUError, index: int | None, spec: SignalSpec) -> dict:
-    text = str(err.args[0]) if err.args else ""
-    return {"index": index, "signal": spec.to_dict(), "message": text.split("\nFMU log:\n")[0],
-            "function": err.function, "status": err.status, "log": err.log, "fmu": err.fmu}
-
-
-def _raise_failure(failure: dict, what: str) -> None:
-    """Raise the worker's FMU failure again, in this process, prefixed by ``what``."""
-    err = FMUError(f"{what} failed: {failure['message']}", log=failure["log"] or "")
-    err.function, err.status, err.fmu = failure["function"], failure["status"], failure["fmu"]
-    raise err
-
-
-def _record_chunk(job: _Job, items: list[tuple[int, dict]]) -> tuple[list, dict | None]:
-    """Simulate the runs ``items`` ((index, signal dict) pairs); stop at the first FMU failure.
-
-    Returns the runs done as (index, U, Y) and the failure (or None).
-    """
-    done = []
-    try:
-        with _Simulator(job) as sim:
-            for index, table in items:
-                done.append((index, *sim.run(SignalSpec.from_dict(table))))
-    except FMUError as err:
-        index, table = items[len(done)] if len(done) < len(items) else (None, items[-1][1])
-        return done, _error_info(err, index, SignalSpec.from_dict(table))
-    return done, None
-
-
-def _probe_group(job: _Job, table: dict, a_max: float, rtol: float) -> tuple[list, int, dict | None]:
-    """Thresholds of one group (see ``find_thresholds``), simulated on one FMU instance."""
-    base = SignalSpec.from_dict(table)
-    spec = base
-    try:
-        with _Simulator(job) as sim:
-            def reach(a: float) -> np.ndarray:
-                nonlocal spec
-                spec = dataclasses.replace(base, amplitude=a)
-                return _detect_activity(job, sim.run(spec)[1]).any(axis=0)
-
-            thresholds, n = find_thresholds(reach, a_max, len(job.limiters), rtol=rtol)
-    except FMUError as err:
-        return [], 0, _error_info(err, None, spec)
-    return thresholds, n, None
-
-
-def _gather(executor: cf.Executor, fn: Callable, tasks: list[tuple], weights: list[int], bar) -> tuple[list, dict | None]:
-    """Run ``fn(*task)`` for every task; results in task order. On the first reported failure the
-    pending tasks are cancelled and those already running are waited for (their runs are kept)."""
-    futures = {executor.submit(fn, *task): i for i, task in enumerate(tasks)}
-    results: list = [None] * len(tasks)
-    failure = None
-    try:
-        for fut in cf.as_completed(futures):
-            if fut.cancelled():
-                continue
-            res = fut.result()
-            results[futures[fut]] = res
-            bar.update(weights[futures[fut]])
-            if res[-1] is not None and failure is None:
-                failure = res[-1]
-                for other in futures:
-                    other.cancel()
-    except BaseException:
-        for other in futures:
-            other.cancel()
-        raise
-    return results, failure
-
-
-# ---------------------------------------------------------------------------------------------
 # Recording
 
 
@@ -329,14 +183,14 @@ def _kinds(excitation: ExcitationConfig, always: bool) -> list[str]:
     return extra if excitation.zero_mean == "auto" else []
 
 
-def _probe(executor, job: _Job, bases: list, progress: bool, what: str) -> list[dict]:
+def _probe(executor, job: Job, bases: list, progress: bool, what: str) -> list[dict]:
     """Groups (spec, a_max, thresholds) of ``bases`` and the probe runs they took."""
     with progress_bar(total=len(bases), desc=what, unit="group", progress=progress) as bar:
-        results, failure = _gather(executor, _probe_group,
+        results, failure = gather(executor, probe_group,
                                    [(job, b.to_dict(), a, THRESHOLD_RTOL) for b, a in bases],
                                    [1] * len(bases), bar)
     if failure is not None:
-        _raise_failure(failure, f"probing {_describe(failure['signal'])}")
+        raise_failure(failure, f"probing {_describe(failure['signal'])}")
     return [{"spec": b, "a_max": a, "thresholds": r[0], "probes": r[1]}
             for (b, a), r in zip(bases, results)]
 
@@ -344,6 +198,114 @@ def _probe(executor, job: _Job, bases: list, progress: bool, what: str) -> list[
 def _describe(spec: dict) -> str:
     return (f"{spec['kind']} amplitude {spec['amplitude']:.6g} frequency {spec['frequency']:g} Hz "
             f"offset {spec['offset']:g} on input {spec['input']}")
+
+
+def _check_names(model, plant: PlantConfig, excitation: ExcitationConfig) -> None:
+    """Every name the recording reads or sets exists in the FMU; one value per input."""
+    for key, names in (("plant.inputs", plant.inputs), ("plant.states", plant.states),
+                       ("plant.outputs", plant.outputs)):
+        _require(model, names, key)
+    for i, lim in enumerate(plant.limiters):
+        _require(model, [lim.activity] if lim.activity else [lim.variable],
+                 f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
+    for key, vec in (("plant.input_min", plant.input_min), ("plant.input_max", plant.input_max)):
+        if len(vec) != len(plant.inputs):
+            raise ScenarioError(f"expected {len(plant.inputs)} values (one per input), got {len(vec)}", key)
+    if not excitation.amplitudes and excitation.runs_per_category < 1:
+        raise ScenarioError("must be at least 1 to choose amplitudes", "excitation.runs_per_category")
+
+
+def _make_job(path: str, model, plant: PlantConfig, excitation: ExcitationConfig,
+              interface: str) -> Job:
+    """The worker's job: the variables read each sample (states, outputs, limiter variables or
+    activity outputs), the parameters, the rest input and where each limiter is read."""
+    from cosim.fmu import plant_parameters
+
+    read = list(dict.fromkeys([*plant.states, *plant.outputs,
+                               *[lim.variable for lim in plant.limiters if not lim.activity],
+                               *[lim.activity for lim in plant.limiters if lim.activity]]))
+    # solver_step is the Co-Simulation internal step: Model Exchange runs take CVode's own.
+    parameters = plant_parameters(plant, model) if interface == "cs" else dict(plant.parameters)
+    limiters = tuple((read.index(lim.variable) if not lim.activity else -1, lim.lower, lim.upper,
+                      read.index(lim.activity) if lim.activity else -1) for lim in plant.limiters)
+    rest = tuple(float(np.clip(0.0, lo, hi)) for lo, hi in zip(plant.input_min, plant.input_max))
+    return Job(path=path, interface=interface, inputs=tuple(plant.inputs), read=tuple(read),
+                ts=plant.ts, duration=excitation.duration,
+                parameters=tuple(sorted(parameters.items())), rest=rest, limiters=limiters,
+                plant=plant)
+
+
+def _plan_specs(executor, job: Job, plant: PlantConfig, excitation: ExcitationConfig,
+                names: tuple[str, ...], seed: int, progress: bool) -> tuple[list, list, dict]:
+    """The runs to record (specs), the category each is meant for and the selection report:
+    the fixed ladder, or amplitudes chosen per category from probed thresholds (zero-mean
+    designs probed too when a category stays empty and ``zero_mean`` is ``"auto"``)."""
+    if excitation.amplitudes:
+        specs = _fixed_specs(plant, excitation, seed)
+        return specs, [None] * len(specs), {}
+    groups = _probe(executor, job, _group_bases(plant, excitation, _kinds(excitation, True)),
+                    progress, "choosing amplitudes")
+    specs, planned, selection = plan_amplitudes(groups, names, excitation.runs_per_category, seed)
+    extra = _kinds(excitation, always=False)
+    if selection["unreachable"] and extra:
+        # A category the ladder leaves empty may still be reachable by a design that keeps an
+        # integrating plant about its start: probe those too and plan over all groups.
+        empty = sorted(selection["unreachable"])
+        groups += _probe(executor, job, _group_bases(plant, excitation, extra), progress,
+                         "zero-mean designs")
+        specs, planned, selection = plan_amplitudes(groups, names, excitation.runs_per_category, seed)
+        selection["zero_mean_added"] = {
+            "kinds": extra, "for": empty,
+            "filled": [c for c in empty if c not in selection["unreachable"]]}
+        for c in selection["unreachable"]:
+            selection["unreachable"][c] += f" (the zero-mean designs {', '.join(extra)} too)"
+    selection["probe_runs"] = int(sum(g["probes"] for g in groups))
+    order = np.random.default_rng(seed).permutation(len(specs))
+    return [specs[i] for i in order], [planned[i] for i in order], selection
+
+
+def _simulate_specs(executor, job: Job, specs: list, workers: int, progress: bool
+                    ) -> tuple[dict, dict | None]:
+    """Run index -> (U, Y) of every run done, in chunks of one FMU instance each, and the first
+    failure (or None)."""
+    n_chunks = min(len(specs), _CHUNKS_PER_WORKER * workers)
+    chunks = [[(i, specs[i].to_dict()) for i in range(c, len(specs), n_chunks)]
+              for c in range(n_chunks)]
+    with progress_bar(total=len(specs), desc="recording", unit="run", progress=progress) as bar:
+        results, failure = gather(executor, record_chunk, [(job, ch) for ch in chunks],
+                                   [len(ch) for ch in chunks], bar)
+    done = {index: (u, y) for res in results if res is not None for index, u, y in res[0]}
+    return done, failure
+
+
+def _labelled_run(job: Job, plant: PlantConfig, u: np.ndarray, y: np.ndarray,
+                  signal: dict) -> Run:
+    """A ``Run`` of the raw read variables ``y`` (N+1, n_read): states, outputs, the limiters'
+    activity by the one rule and the category of the limiters it reached."""
+    read = list(job.read)
+    active = detect_activity(job, y)
+    names = tuple(lim.name for lim in plant.limiters)
+    return Run(t=np.arange(len(y)) * plant.ts, u=u, x=y[:, [read.index(v) for v in plant.states]],
+               y=y[:, [read.index(v) for v in plant.outputs]], active=active,
+               category=name_category(active.any(axis=0), names), signal=signal)
+
+
+def _recording_of(runs: list[Run], plant: PlantConfig, meta: dict) -> Recording:
+    return Recording(runs=tuple(runs), input_names=tuple(plant.inputs),
+                     state_names=tuple(plant.states), output_names=tuple(plant.outputs),
+                     limiter_names=tuple(lim.name for lim in plant.limiters), ts=plant.ts,
+                     meta=meta)
+
+
+def _keep_partial(recording: Recording, failure: dict, out_path: Path) -> None:
+    """Write the runs done before ``failure`` to ``<name>.partial.npz`` and raise the failure."""
+    partial = out_path.with_name(out_path.name.removesuffix(".npz") + ".partial.npz")
+    recording.meta["partial"] = True
+    save_recording(recording, partial)
+    index = failure["index"]
+    what = f"run {index} ({_describe(failure['signal'])})" if index is not None else "closing the FMU"
+    failure["message"] += f"; the {len(recording.runs)} runs done are kept in {partial}"
+    raise_failure(failure, what)
 
 
 def record_excitation(
@@ -362,34 +324,25 @@ def record_excitation(
     Every run starts from the FMU's start values (zero state), or from each of
     ``excitation.start_states`` (set through ``plant.initial_parameters`` where named, read back
     and checked), and lasts ``excitation.duration`` s at ``plant.ts``. When a category stays empty
-    and ``excitation.zero_mean`` is ``"auto"``, the zero-mean designs are probed too. Amplitudes are ``excitation.amplitudes`` or, when empty, chosen per category
-    (see the module docstring); they never take the input beyond ``plant.input_min/input_max``.
-    Runs go to ``executor`` (default: a process pool of ``excitation.workers``) in chunks, each
-    chunk on one FMU instance. With ``reuse``, an existing file recorded from the same FMU content,
-    plant and excitation configuration and seed is loaded instead of recording again.
+    and ``excitation.zero_mean`` is ``"auto"``, the zero-mean designs are probed too. Amplitudes
+    are ``excitation.amplitudes`` or, when empty, chosen per category (see the module docstring);
+    they never take the input beyond ``plant.input_min/input_max``. Runs go to ``executor``
+    (default: a process pool of ``excitation.workers``) in chunks, each chunk on one FMU instance.
+    With ``reuse``, an existing file recorded from the same FMU content, plant and excitation
+    configuration and seed is loaded instead of recording again.
 
     Warns ``BalanceWarning`` naming each category that is empty or off by more than 20 %.
     Raises ``ScenarioError`` (key path and the FMU's variables) for a name the FMU lacks, and
     ``FMUError`` (run index, signal, FMU log) when a run fails; the runs done by then are written
     to ``<name>.partial.npz`` next to ``out_path``.
     """
-    from cosim.fmu import plant_parameters, read_model
+    from cosim.fmu import read_model
     from cosim.plants import resolve_fmu
 
     out_path = Path(out_path)
     path = str(resolve_fmu(plant.fmu, plant.fmi_version))
     model = read_model(path)
-    for key, names in (("plant.inputs", plant.inputs), ("plant.states", plant.states),
-                       ("plant.outputs", plant.outputs)):
-        _require(model, names, key)
-    for i, lim in enumerate(plant.limiters):
-        _require(model, [lim.activity] if lim.activity else [lim.variable],
-                 f"plant.limiters[{i}].{'activity' if lim.activity else 'variable'}")
-    for key, vec in (("plant.input_min", plant.input_min), ("plant.input_max", plant.input_max)):
-        if len(vec) != len(plant.inputs):
-            raise ScenarioError(f"expected {len(plant.inputs)} values (one per input), got {len(vec)}", key)
-    if not excitation.amplitudes and excitation.runs_per_category < 1:
-        raise ScenarioError("must be at least 1 to choose amplitudes", "excitation.runs_per_category")
+    _check_names(model, plant, excitation)
     interface = excitation.interface or plant.interface
     key = _reuse_key(model.sha256, plant, excitation, interface, seed)
     if reuse and out_path.is_file():
@@ -399,98 +352,100 @@ def record_excitation(
             old = None
         if old is not None and old.meta.get("reuse_key") == key:
             return old
-
-    read = list(dict.fromkeys([*plant.states, *plant.outputs,
-                               *[lim.variable for lim in plant.limiters if not lim.activity],
-                               *[lim.activity for lim in plant.limiters if lim.activity]]))
-    # solver_step is the Co-Simulation internal step: Model Exchange runs take CVode's own.
-    parameters = plant_parameters(plant, model) if interface == "cs" else dict(plant.parameters)
-    job = _Job(path=path, interface=interface, inputs=tuple(plant.inputs), read=tuple(read), ts=plant.ts,
-               duration=excitation.duration, parameters=tuple(sorted(parameters.items())),
-               rest=tuple(float(np.clip(0.0, lo, hi)) for lo, hi in zip(plant.input_min, plant.input_max)),
-               limiters=tuple((read.index(lim.variable) if not lim.activity else -1, lim.lower, lim.upper,
-                               read.index(lim.activity) if lim.activity else -1) for lim in plant.limiters),
-               plant=plant)
+    job = _make_job(path, model, plant, excitation, interface)
     names = tuple(lim.name for lim in plant.limiters)
-
     own_executor = executor is None
     if own_executor:
         context = multiprocessing.get_context("forkserver" if os.name == "posix" else "spawn")
         executor = cf.ProcessPoolExecutor(max_workers=excitation.workers, mp_context=context)
     try:
-        selection: dict = {}
-        planned: list[str | None]
-        if excitation.amplitudes:
-            specs = _fixed_specs(plant, excitation, seed)
-            planned = [None] * len(specs)
-        else:
-            groups = _probe(executor, job, _group_bases(plant, excitation, _kinds(excitation, True)),
-                            progress, "choosing amplitudes")
-            specs, planned, selection = plan_amplitudes(groups, names, excitation.runs_per_category, seed)
-            extra = _kinds(excitation, always=False)
-            if selection["unreachable"] and extra:
-                # A category the ladder leaves empty may still be reachable by a design that keeps
-                # an integrating plant about its start: probe those too and plan over all groups.
-                empty = sorted(selection["unreachable"])
-                groups += _probe(executor, job, _group_bases(plant, excitation, extra), progress,
-                                 "zero-mean designs")
-                specs, planned, selection = plan_amplitudes(groups, names,
-                                                            excitation.runs_per_category, seed)
-                selection["zero_mean_added"] = {
-                    "kinds": extra, "for": empty,
-                    "filled": [c for c in empty if c not in selection["unreachable"]]}
-                for c in selection["unreachable"]:
-                    selection["unreachable"][c] += f" (the zero-mean designs {', '.join(extra)} too)"
-            selection["probe_runs"] = int(sum(g["probes"] for g in groups))
-            order = np.random.default_rng(seed).permutation(len(specs))
-            specs, planned = [specs[i] for i in order], [planned[i] for i in order]
-
+        specs, planned, selection = _plan_specs(executor, job, plant, excitation, names, seed,
+                                                progress)
         if not specs:
             raise ScenarioError("no runs to record: give signals and frequencies", "excitation")
-        n_chunks = min(len(specs), _CHUNKS_PER_WORKER * excitation.workers)
-        chunks = [[(i, specs[i].to_dict()) for i in range(c, len(specs), n_chunks)] for c in range(n_chunks)]
-        with progress_bar(total=len(specs), desc="recording", unit="run", progress=progress) as bar:
-            results, failure = _gather(executor, _record_chunk, [(job, ch) for ch in chunks],
-                                       [len(ch) for ch in chunks], bar)
+        done, failure = _simulate_specs(executor, job, specs, excitation.workers, progress)
     finally:
         if own_executor:
             executor.shutdown(wait=True, cancel_futures=True)
-
-    done = {index: (u, y) for res in results if res is not None for index, u, y in res[0]}
     kept = sorted(done)
     meta = {
         # the FMU by name and content only: no absolute path goes into the dataset
         "format": FORMAT, "reuse_key": key, "fmu": Path(path).name, "fmu_sha256": model.sha256,
         "fmi_version": model.fmi_version, "interface": interface, "ts": plant.ts,
         "duration": excitation.duration, "seed": seed, "scenario_hash": scenario_hash,
-        "versions": collect_versions(), "plant": {**dataclasses.asdict(plant), "fmu": Path(plant.fmu).name}, "excitation": dataclasses.asdict(excitation),
+        "versions": collect_versions(),
+        "plant": {**dataclasses.asdict(plant), "fmu": Path(plant.fmu).name},
+        "excitation": dataclasses.asdict(excitation),
         "limiters": [dataclasses.asdict(lim) for lim in plant.limiters], "selection": selection,
         "target_runs_per_category": None if excitation.amplitudes else excitation.runs_per_category,
         "planned_categories": [planned[i] for i in kept],
     }
-    runs = []
-    for i in kept:
-        u, y = done[i]
-        active = _detect_activity(job, y)
-        runs.append(Run(t=np.arange(len(y)) * plant.ts, u=u, x=y[:, [read.index(v) for v in plant.states]],
-                        y=y[:, [read.index(v) for v in plant.outputs]], active=active,
-                        category=name_category(active.any(axis=0), names), signal=specs[i].to_dict()))
-    recording = Recording(runs=tuple(runs), input_names=tuple(plant.inputs), state_names=tuple(plant.states),
-                          output_names=tuple(plant.outputs), limiter_names=names, ts=plant.ts, meta=meta)
+    recording = _recording_of([_labelled_run(job, plant, *done[i], specs[i].to_dict())
+                               for i in kept], plant, meta)
     if failure is not None:
-        partial = out_path.with_name(out_path.name.removesuffix(".npz") + ".partial.npz")
-        meta["partial"] = True
-        save_recording(recording, partial)
-        index = failure["index"]
-        what = f"run {index} ({_describe(failure['signal'])})" if index is not None else "closing the FMU"
-        failure["message"] += f"; the {len(runs)} runs done are kept in {partial}"
-        _raise_failure(failure, what)
+        _keep_partial(recording, failure, out_path)
     report = balance_report(recording)
     meta["balance"] = report
     for category, message in report["problems"].items():
         warnings.warn(f"category '{category}': {message}", BalanceWarning, stacklevel=2)
     save_recording(recording, out_path)
     return recording
+
+
+def _dither_levels(n_runs: int, steps: int, plant: PlantConfig, dither: float, hold: float,
+                   seed) -> np.ndarray:
+    """(n_runs, steps, n_u): per run a random level, uniform in +-``dither`` times each input's
+    half range, held ``hold`` s (at least one sample)."""
+    n_hold = max(1, int(round(hold / plant.ts)))
+    half = 0.5 * (np.asarray(plant.input_max, float) - np.asarray(plant.input_min, float))
+    rng = np.random.default_rng(seed)
+    levels = rng.uniform(-1.0, 1.0, (n_runs, -(-steps // n_hold), len(plant.inputs)))
+    return dither * half * np.repeat(levels, n_hold, axis=1)[:, :steps]
+
+
+class _Dithered:
+    """``controller(x) + d[:, k]`` at the k-th call: the lockstep loop of ``run_closed_loop``
+    (engine ``"python"``) calls its controller once per sample with every run of its chunk."""
+
+    def __init__(self, controller, d: np.ndarray):
+        self.controller, self.d, self.k = controller, d, 0
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if len(x) != len(self.d):
+            raise DatasetError(f"a closed-loop run of {len(self.d)} stopped early ({len(x)} left)")
+        u = np.asarray(self.controller(x), dtype=float).reshape(self.d[:, self.k].shape)
+        self.k += 1
+        return u + self.d[:, self.k - 1]
+
+
+def record_closed_loop(fmu_path, plant: PlantConfig, controller, x0s, duration: float, *,
+                       dither: float = 0.0, dither_hold: float = 0.05, seed=0,
+                       chunk: int = 16) -> list[Run]:
+    """Closed-loop runs of ``controller`` (numpy (b, n_x) -> (b, n_u)) on the FMU from each row of
+    ``x0s`` (n, n_x), ``duration`` s, with a random dither (``_dither_levels`` of ``dither``,
+    ``dither_hold`` and ``seed``) added to u before the actuator clip; ``u`` of a run is the
+    input the FMU got. Each run is labelled by the category rule of the excitation runs (the
+    limiters it reached, the activity rule of ``cosim.metrics.limiter_active``); ``signal`` says
+    ``kind = "closed_loop"``, the initial state and the dither. Runs in lockstep chunks of
+    ``chunk`` FMU instances (``cosim.closed_loop.run_closed_loop``, engine ``"python"``); an FMU
+    failure raises ``FMUError``."""
+    from cosim.closed_loop import run_closed_loop
+
+    x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
+    steps = int(round(duration / plant.ts))
+    d = _dither_levels(len(x0s), steps, plant, dither, dither_hold, seed)
+    names = tuple(lim.name for lim in plant.limiters)
+    runs = []
+    for first in range(0, len(x0s), chunk):
+        rows = slice(first, min(len(x0s), first + chunk))
+        r = run_closed_loop(fmu_path, plant, _Dithered(controller, d[rows]), x0s[rows], duration,
+                            engine="python", max_sessions=chunk)
+        for i in range(len(r.x)):
+            runs.append(Run(t=r.t, u=r.u[i], x=r.x[i], y=r.y[i], active=r.active[i],
+                            category=name_category(r.active[i].any(axis=0), names),
+                            signal={"kind": "closed_loop", "x0": r.x0[i].tolist(),
+                                    "dither": float(dither), "dither_hold": float(dither_hold)}))
+    return runs
 
 
 # ---------------------------------------------------------------------------------------------
@@ -586,8 +541,10 @@ def _cut(run: Run, mode: str, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def make_pairs(recording: Recording, mode: str = "state", n_delay: int | None = None,
-               test_fraction: float = 0.1, seed: int = 0) -> Pairs:
-    """Cut training pairs from every run and split them by run (see ``split_runs``).
+               test_fraction: float = 0.1, seed: int = 0,
+               split: tuple[Sequence[int], Sequence[int]] | None = None) -> Pairs:
+    """Cut training pairs from every run and split them by run (see ``split_runs``; ``split``:
+    the (train, test) run indices instead).
 
     State mode: ``[x[k], u[k]] -> x[k+1]``, k = 0..N-1. Delay mode: ``[u[k..k-n+1], y[k..k-n+1]]
     -> y[k+1]`` for k = n-1..N-1, n = ``n_delay`` (default n_x). Pairs never straddle two runs.
@@ -607,7 +564,10 @@ def make_pairs(recording: Recording, mode: str = "state", n_delay: int | None = 
         in_names = tuple(lag(v, j) for names in (recording.input_names, recording.output_names)
                          for j in range(n) for v in names)
         out_names = tuple(recording.output_names)
-    train_runs, test_runs = split_runs([r.category for r in recording.runs], test_fraction, seed)
+    if split is None:
+        train_runs, test_runs = split_runs([r.category for r in recording.runs], test_fraction, seed)
+    else:
+        train_runs, test_runs = (tuple(int(i) for i in part) for part in split)
 
     def stack(indices):
         parts = [(*_cut(recording.runs[i], mode, n), recording.runs[i].category) for i in indices]

@@ -292,16 +292,16 @@ def test_fmu_failure_names_the_run_and_carries_the_log(tmp_path):
 
 def test_runs_done_before_a_failure_are_kept(tmp_path, monkeypatch):
     # A failure in the middle of a recording: the runs before it must survive in the partial file.
-    from cosim import recording
+    from cosim import excitation_runs
 
-    real_run = recording._Simulator.run
+    real_run = excitation_runs.Simulator.run
 
     def failing_run(self, spec):
         if spec.amplitude == 2.0:
             raise FMUError("at t = 0.2 s", function="fmi2DoStep", status="Error", log="[Error] boom")
         return real_run(self, spec)
 
-    monkeypatch.setattr(recording._Simulator, "run", failing_run)
+    monkeypatch.setattr(excitation_runs.Simulator, "run", failing_run)
     excitation = ExcitationConfig(signals=("sine",), frequencies=(1.0,), amplitudes=(1.0, 2.0, 3.0, 4.0),
                                   duration=0.2, workers=1)
     with cf.ThreadPoolExecutor(1) as pool, pytest.raises(FMUError) as info:
@@ -354,3 +354,40 @@ def test_nothing_to_record_is_a_scenario_error(tmp_path):
         record_excitation(SATURATION, ExcitationConfig(runs_per_category=0, duration=0.1), tmp_path / "x.npz",
                           executor=_RefusingExecutor(), progress=False)
     assert info.value.key == "excitation.runs_per_category"
+
+
+def test_pairs_take_an_explicit_split():
+    rec = _hand_recording()
+    pairs = make_pairs(rec, mode="state", split=([0, 2, 3], [1]))
+    assert pairs.train_runs == (0, 2, 3) and pairs.test_runs == (1,)
+    n = len(rec.runs[0].u)
+    np.testing.assert_array_equal(pairs.x_test[:, :2], rec.runs[1].x[:-1])
+    assert len(pairs.x_train) == 3 * n
+
+
+def test_closed_loop_runs_carry_the_dither_and_the_category_rule(tmp_path):
+    from cosim.plants import resolve_fmu
+    from cosim.recording import record_closed_loop
+
+    fmu = resolve_fmu("SaturationLink", 2)
+    gain = 0.5
+
+    def controller(x):
+        return -gain * x
+
+    x0s = np.array([[0.9], [-0.5], [0.0]])
+    runs = record_closed_loop(fmu, SATURATION, controller, x0s, 0.5, dither=0.3, dither_hold=0.05,
+                              seed=3, chunk=2)
+    plain = record_closed_loop(fmu, SATURATION, controller, x0s, 0.5, chunk=2)
+    assert [r.signal["kind"] for r in runs] == ["closed_loop"] * 3
+    for run, ref, x0 in zip(runs, plain, x0s):
+        np.testing.assert_array_equal(run.x[0], x0)
+        # the input the FMU got minus the controller's own value at the state it read: the dither,
+        # within +-0.3 of the half range 1, one level per 5 samples
+        d = run.u[:, 0] + gain * run.x[:-1, 0]
+        assert np.all(np.abs(d) <= 0.3) and np.ptp(d) > 0.05
+        np.testing.assert_allclose(d.reshape(-1, 5), d.reshape(-1, 5)[:, :1].repeat(5, axis=1),
+                                   atol=1e-12)  # the clip is never reached here: |u| <= 0.75
+        np.testing.assert_allclose(ref.u[:, 0], -gain * ref.x[:-1, 0], rtol=0, atol=0)
+        # the category rule: the FMU's limiter output never fired (|x| < 1 throughout)
+        assert run.category == ("sat" if np.any(np.abs(run.x) >= 1.0) else "none")
