@@ -20,25 +20,17 @@ from pathlib import Path
 from typing import Callable
 
 from cosim import __version__
+from cosim import aggregation
+from cosim.aggregation import aggregated_inputs, final_network
 from cosim.artifacts import collect_versions, write_json
 from cosim.errors import ScenarioError, TrainingError
 from cosim.feasibility import check_scenario
 from cosim.scenario import Scenario, load_scenario, section_hash
 from cosim.stages import RunContext, RunResult, Stage, StageResult, read_finished, run_stages
 
-__all__ = [
-    "STAGE_NAMES",
-    "default_stages",
-    "run_pipeline",
-    "read_run",
-    "run_record",
-    "run_imitator",
-    "run_controller",
-    "run_certify",
-    "run_export",
-    "run_validate",
-    "run_report",
-]
+__all__ = ["STAGE_NAMES", "default_stages", "run_pipeline", "read_run", "run_record",
+           "run_imitator", "run_controller", "run_certify", "run_export", "run_validate",
+           "run_report"]
 
 
 STAGE_NAMES = ("record", "imitator", "controller", "certify", "export", "validate", "report")
@@ -304,7 +296,7 @@ def _certify_inputs(ctx: RunContext) -> dict:
     return {**_plant_inputs(ctx), "certificate": _section(ctx, "certificate"),
             "validation_duration": s.validation.duration, "seed": s.seed,
             "record": ctx.outputs_hash("record"), "imitator": ctx.outputs_hash("imitator"),
-            "controller": ctx.outputs_hash("controller")}
+            "controller": ctx.outputs_hash("controller"), **aggregated_inputs(ctx)}
 
 
 def _certify_run(ctx: RunContext, d: Path) -> dict:
@@ -315,8 +307,8 @@ def _certify_run(ctx: RunContext, d: Path) -> dict:
     from cosim.training.rollout import limiter_bounds
 
     s = ctx.scenario
-    controller = load_any_controller(ctx.artifact("controller", "controller.pt"))
-    imitator = load_imitator(ctx.artifact("imitator", "imitator.pt"))
+    controller = load_any_controller(final_network(ctx, "controller.pt"))
+    imitator = load_imitator(final_network(ctx, "imitator.pt"))
     # the loop the controller was trained in: the predicted states clamped as in its rollouts
     lower = upper = None
     if s.controller.clamp_limiters:
@@ -343,7 +335,7 @@ def _export_inputs(ctx: RunContext) -> dict:
 
     inputs = {**_plant_inputs(ctx), "imitator": ctx.outputs_hash("imitator"),
               "controller": ctx.outputs_hash("controller"), "export": _section(ctx, "export"),
-              "contract": CONTRACT_VERSION}
+              "contract": CONTRACT_VERSION, **aggregated_inputs(ctx)}
     if "certify" in ctx.manifests:
         inputs["certify"] = ctx.outputs_hash("certify")
     return inputs
@@ -372,9 +364,9 @@ def _export_run(ctx: RunContext, d: Path) -> dict:
 
     s = ctx.scenario
     units = _units(ctx)
-    export_imitator(load_imitator(ctx.artifact("imitator", "imitator.pt")), d / "imitator.onnx",
+    export_imitator(load_imitator(final_network(ctx, "imitator.pt")), d / "imitator.onnx",
                     units=units, seed=s.seed)
-    controller = load_any_controller(ctx.artifact("controller", "controller.pt"))
+    controller = load_any_controller(final_network(ctx, "controller.pt"))
     low, high = initial_ranges(s.plant, s.controller, s.validation)
     ranges = [(low, high)]
     if s.controller.mode == "tracking":
@@ -399,7 +391,7 @@ def _validate_inputs(ctx: RunContext) -> dict:
     return {**_plant_inputs(ctx), "validation": _section(ctx, "validation"),
             "controller_ranges": [s.controller.initial_min, s.controller.initial_max],
             "seed": s.seed, "controller": ctx.outputs_hash("controller"),
-            "export": ctx.outputs_hash("export")}
+            "export": ctx.outputs_hash("export"), **aggregated_inputs(ctx)}
 
 
 def _validate_run(ctx: RunContext, d: Path) -> dict:
@@ -513,7 +505,7 @@ def _tracking_validate_run(ctx: RunContext, d: Path, lqr: dict) -> dict:
 
 
 def _report_inputs(ctx: RunContext) -> dict:
-    return {name: ctx.outputs_hash(name) for name in STAGE_NAMES[:-1]}
+    return {name: ctx.outputs_hash(name) for name in STAGE_NAMES[:-1]} | aggregated_inputs(ctx)
 
 
 def _report_run(ctx: RunContext, d: Path) -> dict:
@@ -523,12 +515,17 @@ def _report_run(ctx: RunContext, d: Path) -> dict:
     return {"artifacts": {"report": path.name}}
 
 
-def default_stages() -> tuple[Stage, ...]:
-    """The chain, in order (names as in ``STAGE_NAMES``)."""
+def default_stages(scenario: Scenario | None = None) -> tuple[Stage, ...]:
+    """The chain, in order (names as in ``STAGE_NAMES``; with ``scenario.aggregation.enabled``
+    the aggregate stage after the controller, ``cosim.aggregation``)."""
+    aggregate = (Stage(aggregation.STAGE, lambda ctx: {**_plant_inputs(ctx), **aggregation.aggregate_inputs(ctx)},
+                       lambda ctx, d: aggregation.run_aggregate(ctx, d, plant=_resolved_plant(ctx), meta=_meta(ctx)),
+                       aggregation.ARTIFACTS),) if aggregation.enabled(scenario) else ()
     return (
         Stage("record", _record_inputs, _record_run, ("recording.npz", "coverage.png")),
         Stage("imitator", _imitator_inputs, _imitator_run, ("imitator.pt",)),
         Stage("controller", _controller_inputs, _controller_run, ("controller.pt", "lqr.json")),
+        *aggregate,
         Stage("certify", _certify_inputs, _certify_run, ("certificate.json",)),
         Stage("export", _export_inputs, _export_run, ("imitator.onnx", "controller.onnx")),
         Stage("validate", _validate_inputs, _validate_run, ("validation.json", "closed_loop.png")),
@@ -550,8 +547,9 @@ def run_pipeline(scenario, from_stage: str | None = None, progress: bool = True,
     model = check_scenario(scenario)
     ctx = RunContext(run_dir=scenario.run_dir, scenario=scenario, model=model, progress=progress,
                      notify=notify)
+    aggregation.remove_stale(ctx)
     try:
-        return run_stages(stages or default_stages(), ctx, from_stage=from_stage, until=until)
+        return run_stages(stages or default_stages(scenario), ctx, from_stage=from_stage, until=until)
     except ScenarioError as err:
         # raised deep in a stage (or in a worker): the file it is about is this scenario's
         if err.path is None and scenario.path:
@@ -570,7 +568,7 @@ def read_run(scenario, until: str, *, run_dir=None) -> RunContext:
     model = check_scenario(scenario)
     ctx = RunContext(run_dir=Path(run_dir) if run_dir is not None else scenario.run_dir,
                      scenario=scenario, model=model, progress=False)
-    return read_finished(default_stages(), ctx, until)
+    return read_finished(default_stages(scenario), ctx, until)
 
 
 def _stage_function(name: str) -> Callable[..., StageResult]:

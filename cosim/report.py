@@ -30,6 +30,7 @@ __all__ = ["write_report", "format_comparison", "comparison_rows"]
 # runs this module's report as its last stage: the pipeline imports the report, not the reverse).
 _TITLES = {"record": "Excitation recording (dataset)", "imitator": "Imitator of the plant",
            "controller": "Controller and LQR baseline",
+           "aggregate": "Closed-loop data aggregation (imitator and controller refitted)",
            "certify": "Stability certificate (Lyapunov function V = x' P x)", "export": "Export",
            "validate": "Closed-loop validation on the FMU", "report": "Report"}
 

@@ -8,35 +8,17 @@ scenario. Units: seconds, hertz and the plant's own units (those of its model de
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import hashlib
-import json
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from cosim.errors import ScenarioError
-from cosim.schema import SIGNALS, build_table
+from cosim.schema import SIGNALS, build_table, nearest_state, section_hash
 
-__all__ = [
-    "Limiter",
-    "PlantConfig",
-    "ExcitationConfig",
-    "ImitatorConfig",
-    "ControllerConfig",
-    "BaselineConfig",
-    "ReferenceConfig",
-    "ValidationConfig",
-    "CertificateConfig",
-    "SweepConfig",
-    "ExportConfig",
-    "Scenario",
-    "load_scenario",
-    "parse_scenario",
-    "nearest_state",
-    "section_hash",
-]
+__all__ = ["Limiter", "PlantConfig", "ExcitationConfig", "ImitatorConfig", "ControllerConfig",
+           "BaselineConfig", "ReferenceConfig", "ValidationConfig", "CertificateConfig",
+           "SweepConfig", "ExportConfig", "AggregationConfig", "Scenario", "load_scenario",
+           "parse_scenario", "nearest_state", "section_hash"]
 
 
 @dataclass(frozen=True)
@@ -310,6 +292,29 @@ class ExportConfig:
 
 
 @dataclass(frozen=True)
+class AggregationConfig:
+    """Closed-loop data aggregation (the aggregate stage, training/aggregation.py; off by default).
+    A round: ``runs`` FMU closed-loop runs of the controller from random states with ``dither``
+    (fraction of the actuator half range, a random level held ``dither_hold`` s) added to u join
+    the dataset by category; imitator and controller are fine-tuned (``imitator_epochs``,
+    ``controller_epochs``; 0: a fifth, a third of their epochs). Rounds stop after ``rounds`` or
+    when neither the imitator's free-run NRMSE along ``eval_runs`` undithered runs nor the
+    FMU-vs-imitator settling gap beats its best by ``tolerance`` (relative); ``duration`` s per
+    run (0: validation.duration). docs/design.md, "Closed-loop data aggregation"."""
+
+    enabled: bool = False
+    rounds: int = 3
+    runs: int = 32
+    eval_runs: int = 32
+    dither: float = 0.1
+    dither_hold: float = 0.05
+    duration: float = 0.0
+    tolerance: float = 0.02
+    imitator_epochs: int = 0
+    controller_epochs: int = 0
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole scenario. ``path`` is the file it came from, ``hash`` the sha256 of its content."""
 
@@ -325,6 +330,7 @@ class Scenario:
     certificate: CertificateConfig = field(default_factory=CertificateConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
+    aggregation: AggregationConfig = field(default_factory=AggregationConfig)
     path: str = ""
     hash: str = ""
 
@@ -472,9 +478,14 @@ def _check_meaning(s: Scenario) -> None:
                        ("controller.horizon", c.horizon)):
         if value < 2 * p.ts:
             raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s", key)
-    if 0 < w.duration < 2 * p.ts:
-        raise ScenarioError(f"{w.duration:g} s is shorter than two samples of ts = {p.ts:g} s "
-                            "(0 takes validation.duration)", "sweep.duration")
+    for key, value in (("sweep.duration", w.duration), ("aggregation.duration", s.aggregation.duration)):
+        if 0 < value < 2 * p.ts:
+            raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s "
+                                "(0 takes validation.duration)", key)
+    if s.aggregation.enabled and c.mode != "regulation":
+        raise ScenarioError("aggregation fine-tunes regulation controllers only", "aggregation.enabled")
+    if s.aggregation.dither_hold < p.ts:
+        raise ScenarioError(f"shorter than one sample (ts = {p.ts:g} s)", "aggregation.dither_hold")
     if not e.offsets:
         raise ScenarioError("at least one offset is needed (0 for none)", "excitation.offsets")
     for j, name in enumerate(p.inputs):
@@ -524,20 +535,6 @@ def _check_meaning(s: Scenario) -> None:
         from cosim.cluster import parse_scheduler_address  # stdlib only
 
         parse_scheduler_address(w.scheduler, "sweep.scheduler")
-
-
-def nearest_state(name: str, names) -> list[str]:
-    """The names close to ``name``, ignoring case (nearest first)."""
-    lower = {n.lower(): n for n in names}
-    return [lower[n] for n in difflib.get_close_matches(name.lower(), list(lower), n=3)]
-
-
-def section_hash(obj: Any) -> str:
-    """sha256 of a dataclass (or plain value) in canonical JSON: stable across runs and comments."""
-    if dataclasses.is_dataclass(obj):
-        obj = dataclasses.asdict(obj)
-    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def parse_scenario(table: dict, path: str | Path = "", base_dir: str | Path | None = None) -> Scenario:

@@ -3,13 +3,17 @@ the conversion of a TOML table into the frozen dataclasses of ``cosim.scenario``
 
 The dataclasses (fields, types, defaults, docs) are in ``cosim.scenario``; this module knows the
 rules that the annotations alone cannot state, keyed by the dotted key path (``plant.ts``,
-``baseline.q[]`` for each item of a list, ``sweep.spread_percent.*`` for each value of a table).
+``baseline.q[]`` for each item of a list, ``sweep.spread_percent.*`` for each value of a table),
+and the two helpers both use: ``section_hash`` (a section's canonical hash, re-exported by
+``cosim.scenario``) and ``nearest_state``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
+import json
 import math
 import types
 import typing
@@ -17,7 +21,8 @@ from typing import Any
 
 from cosim.errors import ScenarioError
 
-__all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text"]
+__all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text", "nearest_state",
+           "section_hash"]
 
 _INTERNAL = {"path", "hash"}
 CHOICES = {
@@ -107,6 +112,15 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "sweep.workers": (1, 1024, True, True),
     "sweep.chunk_size": (1, 1_000_000, True, True),
     "sweep.retries": (0, 100, True, True),
+    "aggregation.rounds": (1, 100, True, True),
+    "aggregation.runs": (1, 100_000, True, True),
+    "aggregation.eval_runs": (1, 100_000, True, True),
+    "aggregation.dither": (0.0, 1.0, True, True),
+    "aggregation.dither_hold": (0.0, 1e6, False, True),
+    "aggregation.duration": (0.0, 1e6, True, True),
+    "aggregation.tolerance": (0.0, 1.0, True, False),
+    "aggregation.imitator_epochs": (0, 10_000_000, True, True),
+    "aggregation.controller_epochs": (0, 10_000_000, True, True),
 }
 def range_text(bounds: tuple) -> str:
     low, high, low_in, high_in = bounds
@@ -216,3 +230,17 @@ def build_table(cls: type, table: dict, prefix: str) -> Any:
         elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
             raise ScenarioError(f"missing required key '{name}'", path)
     return cls(**kwargs)
+
+
+def nearest_state(name: str, names) -> list[str]:
+    """The names close to ``name``, ignoring case (nearest first)."""
+    lower = {n.lower(): n for n in names}
+    return [lower[n] for n in difflib.get_close_matches(name.lower(), list(lower), n=3)]
+
+
+def section_hash(obj: Any) -> str:
+    """sha256 of a dataclass (or plain value) in canonical JSON: stable across runs and comments."""
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    text = json.dumps(obj, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
