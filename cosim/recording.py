@@ -420,15 +420,16 @@ class _Dithered:
 
 def record_closed_loop(fmu_path, plant: PlantConfig, controller, x0s, duration: float, *,
                        dither: float = 0.0, dither_hold: float = 0.05, seed=0,
-                       chunk: int = 16) -> list[Run]:
+                       chunk: int = 16, on_error: str = "raise") -> list[Run]:
     """Closed-loop runs of ``controller`` (numpy (b, n_x) -> (b, n_u)) on the FMU from each row of
     ``x0s`` (n, n_x), ``duration`` s, with a random dither (``_dither_levels`` of ``dither``,
     ``dither_hold`` and ``seed``) added to u before the actuator clip; ``u`` of a run is the
     input the FMU got. Each run is labelled by the category rule of the excitation runs (the
     limiters it reached, the activity rule of ``cosim.metrics.limiter_active``); ``signal`` says
     ``kind = "closed_loop"``, the initial state and the dither. Runs in lockstep chunks of
-    ``chunk`` FMU instances (``cosim.closed_loop.run_closed_loop``, engine ``"python"``); an FMU
-    failure raises ``FMUError``."""
+    ``chunk`` FMU instances (``cosim.closed_loop.run_closed_loop``, engine ``"python"``). An FMU
+    failure, or a start state the FMU did not take (a hard stop that zeroes an outward velocity at
+    initialization), raises ``FMUError``; with ``on_error="record"`` that run is left out."""
     from cosim.closed_loop import run_closed_loop
 
     x0s = np.atleast_2d(np.asarray(x0s, dtype=float))
@@ -439,8 +440,8 @@ def record_closed_loop(fmu_path, plant: PlantConfig, controller, x0s, duration: 
     for first in range(0, len(x0s), chunk):
         rows = slice(first, min(len(x0s), first + chunk))
         r = run_closed_loop(fmu_path, plant, _Dithered(controller, d[rows]), x0s[rows], duration,
-                            engine="python", max_sessions=chunk)
-        for i in range(len(r.x)):
+                            engine="python", max_sessions=chunk, on_error=on_error)
+        for i in (i for i in range(len(r.x)) if i not in r.errors):
             runs.append(Run(t=r.t, u=r.u[i], x=r.x[i], y=r.y[i], active=r.active[i],
                             category=name_category(r.active[i].any(axis=0), names),
                             signal={"kind": "closed_loop", "x0": r.x0[i].tolist(),

@@ -11,8 +11,9 @@ from its weights through the refitted imitator.
 Mixing (the dataset's categories are kept): the initial states of a round are stratified over
 the categories of the excitation recording, in turn: a run meant for a category starts with that
 category's limited states on a bound (a random side) and the other states uniform in the
-controller's training ranges (``none``: all uniform). Each run is labelled by the excitation
-runs' rule (the limiters it actually reached), and each category admits at most
+controller's training ranges (``none``: all uniform); a start the FMU refuses (a hard stop that
+zeroes an outward velocity) is left out and counted (``refused``). Each run is labelled by the
+excitation runs' rule (the limiters it actually reached), and each category admits at most
 ``ceil(runs / n_categories)`` runs per round (in drawing order; the others are counted as
 dropped), so every category grows by about the same number of samples and none by more than its
 share of a round. A category the loop still misses (the SaturationLink's limiter under a good
@@ -280,7 +281,7 @@ def aggregate_closed_loop(fmu_path, plant: PlantConfig, config: AggregationConfi
         x_data = draw_by_category(low, high, config.runs, plant, kinds, seed, r)
         new = record_closed_loop(fmu_path, plant, _Policy(pair[1]), x_data, duration,
                                  dither=config.dither, dither_hold=config.dither_hold,
-                                 seed=[int(seed), _DATA_STREAM, r, 1])
+                                 seed=[int(seed), _DATA_STREAM, r, 1], on_error="record")
         kept, dropped = select_by_category([run.category for run in new], kinds, config.runs)
         data, split = _extend(data, split, new, kept, test_fraction, seed + r)
         result.added.append([new[i] for i in kept])
@@ -311,6 +312,7 @@ def aggregate_closed_loop(fmu_path, plant: PlantConfig, config: AggregationConfi
         records.append({
             "round": r, **measure, "error_before": records[-1]["error"], "error_refit": error_refit,
             "improved": bool(improved), "fidelity_free_run": fidelity, "recorded": len(new),
+            "refused": config.runs - len(new),
             "admitted": counts, "dropped": dropped, "dataset_runs": len(data.runs),
             "balance_problems": balance_report(data)["problems"],
             "training_pairs": {str(c): int(n) for c, n in zip(*np.unique(pairs.category_train,
