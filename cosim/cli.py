@@ -337,11 +337,15 @@ def _cmd_adapt(args) -> int:
 
     from cosim.cluster import make_executor
 
+    from cosim import aggregation
+
     overrides = _parse_overrides(args.overrides)
-    run = _read_run(args, "controller", "train-controller")
+    # with aggregation on, the networks it ends with are the run's (cosim.aggregation)
+    until = aggregation.STAGE if aggregation.enabled(load_scenario_args(args)) else "controller"
+    run = _read_run(args, until, "run" if until == aggregation.STAGE else "train-controller")
     scenario = run.scenario
-    sources = {"imitator": run.artifact("imitator", "imitator.pt"),
-               "controller": run.artifact("controller", "controller.pt"),
+    sources = {"imitator": aggregation.final_network(run, "imitator.pt"),
+               "controller": aggregation.final_network(run, "controller.pt"),
                "lqr": run.artifact("controller", "lqr.json")}
     from cosim.training.adaptation import adapt_plant, format_adaptation
 

@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from cosim.categories import balance_report, expected_categories
+from cosim.errors import TrainingError
 from cosim.metrics import band_label, compute_metrics_batch, limiter_active
 from cosim.recording import Recording, make_pairs, record_closed_loop, split_runs
 from cosim.scenario import (AggregationConfig, ControllerConfig, ImitatorConfig, PlantConfig,
@@ -248,6 +249,9 @@ def aggregate_closed_loop(fmu_path, plant: PlantConfig, config: AggregationConfi
     the excitation test runs (``fidelity_free_run``), the dataset's balance problems, the
     fine-tuning figures, ``improved`` and ``time_s`` per step."""
     out_dir = Path(out_dir)
+    if len(validation.initial_state) != len(plant.states):
+        raise TrainingError("aggregation judges each round from the test case: give "
+                            "validation.initial_state")
     low, high = initial_ranges(plant, controller_config, validation)
     duration = config.duration or validation.duration
     x_eval = np.vstack([np.asarray(validation.initial_state, float)[None],
