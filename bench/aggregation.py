@@ -1,7 +1,8 @@
 """Closed-loop data aggregation on the HydraulicDrive main scenario (issue 18 item 2).
 
 Runs the main scenario's chain (scenarios/hydraulic_drive.toml) with ``[aggregation]`` enabled
-into a folder of its own, through the validate stage, and prints per round: the imitator's
+into a folder of its own, through the validate stage (without the certify stage, which this bench
+does not measure), and prints per round: the imitator's
 free-run NRMSE along the closed-loop FMU runs before and after its refit, the pair's, the
 held-out fidelity on the excitation runs, the FMU settling of the test case (2 %, 5 %) and the
 median over the evaluation states, the FMU-vs-imitator settling gap, and the time of each step.
@@ -10,7 +11,7 @@ the validate stage then gives the final controller's test case and random-state 
 the LQR (main without aggregation, README: 0.99 s at 2 %, median ratio 0.654).
 
     python bench/aggregation.py [--rounds 3] [--runs 32] [--eval-runs 32] [--dither 0.1]
-                                [--out DIR]
+                                [--rate-factor F] [--out DIR]
 
 Timings are wall seconds on whatever machine runs it (noisy on a shared machine). Rerunning with
 the same arguments skips the stages that are up to date.
@@ -42,24 +43,30 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=32)
     parser.add_argument("--eval-runs", type=int, default=32)
     parser.add_argument("--dither", type=float, default=0.1)
+    parser.add_argument("--rate-factor", type=float, default=None,
+                        help="fine-tuning learning rates (default: the scenario's)")
     parser.add_argument("--out", default=str(ROOT / ".cache" / "bench-aggregation"))
     args = parser.parse_args(argv)
 
-    from cosim.pipeline import run_pipeline
+    from cosim.pipeline import default_stages, run_pipeline
     from cosim.scenario import load_scenario
 
     base = load_scenario(ROOT / "scenarios" / "hydraulic_drive.toml")
     scenario = dataclasses.replace(base, output=args.out, aggregation=dataclasses.replace(
         base.aggregation, enabled=True, rounds=args.rounds, runs=args.runs,
-        eval_runs=args.eval_runs, dither=args.dither))
+        eval_runs=args.eval_runs, dither=args.dither,
+        rate_factor=args.rate_factor or base.aggregation.rate_factor))
+    # the certificate is not what this bench measures: export and validate go without it
+    stages = tuple(st for st in default_stages(scenario) if st.name != "certify")
     t0 = time.perf_counter()
-    result = run_pipeline(scenario, until="validate", progress=False,
+    result = run_pipeline(scenario, until="validate", progress=False, stages=stages,
                           notify=lambda m: print(f"[{time.perf_counter() - t0:7.1f} s] {m}",
                                                  file=sys.stderr, flush=True))
     stages = {name: r.wall_s for name, r in result.stages.items()}
     agg = result.summary("aggregate")
     print(f"HydraulicDrive, aggregation: rounds <= {args.rounds}, {args.runs} dithered runs per "
-          f"round (dither {args.dither} of the half range), judged on the test case + "
+          f"round (dither {args.dither} of the half range, fine-tuning at "
+          f"{scenario.aggregation.rate_factor} x the learning rates), judged on the test case + "
           f"{args.eval_runs} undithered FMU runs")
     print("stage wall times (s, 0 = up to date): "
           + ", ".join(f"{k} {v:.1f}" for k, v in stages.items()))

@@ -297,7 +297,8 @@ class AggregationConfig:
     A round: ``runs`` FMU closed-loop runs of the controller from random states with ``dither``
     (fraction of the actuator half range, a random level held ``dither_hold`` s) added to u join
     the dataset by category; imitator and controller are fine-tuned (``imitator_epochs``,
-    ``controller_epochs``; 0: a fifth, a third of their epochs). Rounds stop after ``rounds`` or
+    ``controller_epochs``; 0: a fifth, a third of their epochs) at ``rate_factor`` times their
+    learning rates. Rounds stop after ``rounds`` or
     when neither the imitator's free-run NRMSE along ``eval_runs`` undithered runs nor the
     FMU-vs-imitator settling gap beats its best by ``tolerance`` (relative); ``duration`` s per
     run (0: validation.duration). docs/design.md, "Closed-loop data aggregation"."""
@@ -312,6 +313,7 @@ class AggregationConfig:
     tolerance: float = 0.02
     imitator_epochs: int = 0
     controller_epochs: int = 0
+    rate_factor: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "aggregation.tolerance": (0.0, 1.0, True, False),
     "aggregation.imitator_epochs": (0, 10_000_000, True, True),
     "aggregation.controller_epochs": (0, 10_000_000, True, True),
+    "aggregation.rate_factor": (0.0, 10.0, False, True),
 }
 def range_text(bounds: tuple) -> str:
     low, high, low_in, high_in = bounds

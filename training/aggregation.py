@@ -263,8 +263,10 @@ def aggregate_closed_loop(fmu_path, plant: PlantConfig, config: AggregationConfi
     kinds = [c for c in expected_categories(recording.limiter_names)
              if any(r.category == c for r in recording.runs)]
     im_epochs, ctl_epochs = _epochs(config, imitator_config, controller_config)
-    im_cfg = dataclasses.replace(imitator_config, epochs=im_epochs, search=False)
-    ctl_cfg = dataclasses.replace(controller_config, epochs=ctl_epochs)
+    im_cfg = dataclasses.replace(imitator_config, epochs=im_epochs, search=False,
+                                 learning_rate=config.rate_factor * imitator_config.learning_rate)
+    ctl_cfg = dataclasses.replace(controller_config, epochs=ctl_epochs,
+                                  learning_rate=config.rate_factor * controller_config.learning_rate)
     n_sat = len(plant.limiters)
     n_lin = max(len(plant.states) - n_sat, 0)
     judge = dict(fmu_path=fmu_path, plant=plant, x0s=x_eval, duration=duration, ranges=ranges,
