@@ -104,7 +104,15 @@ def test_report_of_an_empty_folder_is_an_error(tmp_path):
 def test_report_sections_follow_the_pipeline_stages():
     """The report orders the sections by its own titles (it never imports the pipeline, which runs
     it); they must be the pipeline's stages, in order."""
-    from cosim import report
-    from cosim.pipeline import STAGE_NAMES
+    import dataclasses
 
-    assert tuple(report._TITLES) == STAGE_NAMES
+    from cosim import report
+    from cosim.pipeline import STAGE_NAMES, default_stages
+    from cosim.scenario import load_scenario
+
+    scenario = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "saturation_link.toml")
+    on = dataclasses.replace(scenario, aggregation=dataclasses.replace(scenario.aggregation,
+                                                                       enabled=True))
+    # every stage there can be (the aggregate stage when enabled), in chain order
+    assert tuple(report._TITLES) == tuple(st.name for st in default_stages(on))
+    assert tuple(st.name for st in default_stages(scenario)) == STAGE_NAMES
