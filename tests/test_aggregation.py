@@ -200,11 +200,11 @@ def test_the_aggregate_stage_hands_its_networks_to_the_later_stages(tmp_path):
     with torch.no_grad():
         np.testing.assert_allclose(onnx_u, final(torch.as_tensor(x)).numpy(), rtol=0, atol=1e-9)
     assert run_pipeline(load_scenario(path), progress=False, until="export").ran == []
-    # same scenario and seed in another folder: the same bytes
+    # same scenario and seed in another folder (as `--output` moves it: the scenario's hash, which
+    # the artifacts carry, stays): the same bytes
     other = tmp_path / "other"
-    path2 = tmp_path / "sat2.toml"
-    path2.write_text(path.read_text().replace(f'output = "{tmp_path}"', f'output = "{other}"'))
-    run_pipeline(load_scenario(path2), progress=False, until="aggregate")
+    run_pipeline(dataclasses.replace(load_scenario(path), output=str(other)), progress=False,
+                 until="aggregate")
     again = read_manifest(other / "saturation_link" / "aggregate")
     assert again["artifacts"] == agg["artifacts"] and again["outputs_hash"] == agg["outputs_hash"]
     path.write_text(text)
