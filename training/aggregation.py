@@ -233,6 +233,104 @@ def _epochs(config: AggregationConfig, imitator: ImitatorConfig, controller: Con
             config.controller_epochs or max(1, controller.epochs // 3))
 
 
+@dataclass(frozen=True)
+class _Setup:
+    """What every round shares: the plant and its FMU, the settings, the ranges the initial
+    states are drawn from, the categories, the fine-tuning configs and the judging arguments."""
+
+    fmu_path: object
+    plant: PlantConfig
+    config: AggregationConfig
+    validation: ValidationConfig
+    recording: Recording
+    test_excitation: list
+    test_fraction: float
+    low: np.ndarray
+    high: np.ndarray
+    duration: float
+    kinds: list
+    im_cfg: ImitatorConfig
+    ctl_cfg: ControllerConfig
+    judge: dict
+    out_dir: Path
+    seed: int
+    meta: dict
+    progress: bool
+
+
+def _setup(fmu_path, plant, config, imitator_config, controller_config, validation, recording,
+           test_fraction, out_dir, seed, meta, progress) -> _Setup:
+    if len(validation.initial_state) != len(plant.states):
+        raise TrainingError("aggregation judges each round from the test case: give "
+                            "validation.initial_state")
+    low, high = initial_ranges(plant, controller_config, validation)
+    duration = config.duration or validation.duration
+    x_eval = np.vstack([np.asarray(validation.initial_state, float)[None],
+                        _draw(low, high, config.eval_runs, seed, _EVAL_STREAM)])
+    ranges = np.ptp(np.concatenate([r.x for r in recording.runs]), axis=0)
+    split = split_runs([r.category for r in recording.runs], test_fraction, seed)
+    kinds = [c for c in expected_categories(recording.limiter_names)
+             if any(r.category == c for r in recording.runs)]
+    im_epochs, ctl_epochs = _epochs(config, imitator_config, controller_config)
+    im_cfg = dataclasses.replace(imitator_config, epochs=im_epochs, search=False,
+                                 learning_rate=config.rate_factor * imitator_config.learning_rate)
+    ctl_cfg = dataclasses.replace(controller_config, epochs=ctl_epochs,
+                                  learning_rate=config.rate_factor * controller_config.learning_rate)
+    judge = dict(fmu_path=fmu_path, plant=plant, x0s=x_eval, duration=duration,
+                 ranges=np.where(ranges > 0, ranges, 1.0), bands=validation.bands,
+                 clamp=controller_config.clamp_limiters)
+    return _Setup(fmu_path, plant, config, validation, recording, list(split[1]), test_fraction,
+                  low, high, duration, kinds, im_cfg, ctl_cfg, judge, Path(out_dir), int(seed),
+                  dict(meta or {}), progress)
+
+
+def _round(st: _Setup, r: int, pair, data: Recording, split, runs: dict) -> tuple:
+    """Round ``r`` from ``pair`` (imitator, controller), the dataset so far and the FMU runs the
+    pair was judged on. Returns (record without ``improved``, new pair, data, split, the new
+    pair's FMU runs, the runs admitted)."""
+    times = {}
+    t0 = time.perf_counter()
+    x_data = draw_by_category(st.low, st.high, st.config.runs, st.plant, st.kinds, st.seed, r)
+    new = record_closed_loop(st.fmu_path, st.plant, _Policy(pair[1]), x_data, st.duration,
+                             dither=st.config.dither, dither_hold=st.config.dither_hold,
+                             seed=[st.seed, _DATA_STREAM, r, 1], on_error="record")
+    kept, dropped = select_by_category([run.category for run in new], st.kinds, st.config.runs)
+    data, split = _extend(data, split, new, kept, st.test_fraction, st.seed + r)
+    times["record"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pairs = balance_pairs(make_pairs(data, mode="state", split=split), [st.seed, r])
+    round_dir, meta = st.out_dir / f"round-{r}", {**st.meta, "aggregation_round": r}
+    n_sat = len(st.plant.limiters)
+    imitator, im_metrics = fine_tune_imitator(
+        pair[0], pairs, st.im_cfg, out_dir=round_dir / "imitator", n_sat=n_sat,
+        n_lin=max(len(st.plant.states) - n_sat, 0), seed=st.seed, meta=meta, progress=st.progress)
+    times["imitator"] = time.perf_counter() - t0
+    error_refit = float(_free_run_error(imitator, runs, st.judge["ranges"]).max())
+    t0 = time.perf_counter()
+    with limit_threads(1):
+        controller, ctl_metrics = fine_tune_controller(
+            pair[1], imitator, st.plant, st.ctl_cfg, st.validation,
+            out_dir=round_dir / "controller", seed=st.seed, meta=meta, progress=st.progress)
+    times["controller"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    measure, next_runs = measure_pair(imitator=imitator, controller=controller, **st.judge)
+    fidelity = evaluate_imitator(imitator, st.recording, st.test_excitation)["worst_free_run"]
+    times["judge"] = time.perf_counter() - t0
+    counts = {c: 0 for c in st.kinds}
+    for i in kept:
+        counts[new[i].category] = counts.get(new[i].category, 0) + 1
+    record = {
+        "round": r, **measure, "error_refit": error_refit, "fidelity_free_run": fidelity,
+        "recorded": len(new), "refused": st.config.runs - len(new), "admitted": counts,
+        "dropped": dropped, "dataset_runs": len(data.runs),
+        "balance_problems": balance_report(data)["problems"],
+        "training_pairs": {str(c): int(n) for c, n in zip(*np.unique(pairs.category_train,
+                                                                      return_counts=True))},
+        "imitator": {k: v for k, v in im_metrics.items() if k != "time_s"},
+        "controller": {k: v for k, v in ctl_metrics.items() if k != "time_s"}, "time_s": times}
+    return record, (imitator, controller), data, split, next_runs, [new[i] for i in kept]
+
+
 def aggregate_closed_loop(fmu_path, plant: PlantConfig, config: AggregationConfig,
                           imitator_config: ImitatorConfig, controller_config: ControllerConfig,
                           validation: ValidationConfig, *, recording: Recording, test_fraction: float,
@@ -248,89 +346,28 @@ def aggregate_closed_loop(fmu_path, plant: PlantConfig, config: AggregationConfi
     controller's runs) and ``error_refit`` (this imitator along them), the held-out fidelity on
     the excitation test runs (``fidelity_free_run``), the dataset's balance problems, the
     fine-tuning figures, ``improved`` and ``time_s`` per step."""
-    out_dir = Path(out_dir)
-    if len(validation.initial_state) != len(plant.states):
-        raise TrainingError("aggregation judges each round from the test case: give "
-                            "validation.initial_state")
-    low, high = initial_ranges(plant, controller_config, validation)
-    duration = config.duration or validation.duration
-    x_eval = np.vstack([np.asarray(validation.initial_state, float)[None],
-                        _draw(low, high, config.eval_runs, seed, _EVAL_STREAM)])
-    ranges = np.ptp(np.concatenate([r.x for r in recording.runs]), axis=0)
-    ranges = np.where(ranges > 0, ranges, 1.0)
-    split = split_runs([r.category for r in recording.runs], test_fraction, seed)
-    test_excitation = list(split[1])
-    kinds = [c for c in expected_categories(recording.limiter_names)
-             if any(r.category == c for r in recording.runs)]
-    im_epochs, ctl_epochs = _epochs(config, imitator_config, controller_config)
-    im_cfg = dataclasses.replace(imitator_config, epochs=im_epochs, search=False,
-                                 learning_rate=config.rate_factor * imitator_config.learning_rate)
-    ctl_cfg = dataclasses.replace(controller_config, epochs=ctl_epochs,
-                                  learning_rate=config.rate_factor * controller_config.learning_rate)
-    n_sat = len(plant.limiters)
-    n_lin = max(len(plant.states) - n_sat, 0)
-    judge = dict(fmu_path=fmu_path, plant=plant, x0s=x_eval, duration=duration, ranges=ranges,
-                 bands=validation.bands, clamp=controller_config.clamp_limiters)
-
+    st = _setup(fmu_path, plant, config, imitator_config, controller_config, validation, recording,
+                test_fraction, out_dir, seed, meta, progress)
     t0 = time.perf_counter()
-    measure, runs = measure_pair(imitator=imitator, controller=controller, **judge)
-    first = {"round": 0, **measure, "improved": True,
-             "fidelity_free_run": evaluate_imitator(imitator, recording, test_excitation)["worst_free_run"],
-             "time_s": {"judge": time.perf_counter() - t0}}
-    records = [first]
-    result = AggregationResult(imitator, controller, recording, split, records)
+    measure, runs = measure_pair(imitator=imitator, controller=controller, **st.judge)
+    fidelity = evaluate_imitator(imitator, recording, st.test_excitation)["worst_free_run"]
+    split = split_runs([r.category for r in recording.runs], test_fraction, seed)
+    result = AggregationResult(imitator, controller, recording, split, [
+        {"round": 0, **measure, "improved": True, "fidelity_free_run": fidelity,
+         "time_s": {"judge": time.perf_counter() - t0}}])
     best_error, best_gap = measure["error"], measure["gap"]
     data, pair = recording, (imitator, controller)
     for r in range(1, config.rounds + 1):
-        times = {}
-        t0 = time.perf_counter()
-        x_data = draw_by_category(low, high, config.runs, plant, kinds, seed, r)
-        new = record_closed_loop(fmu_path, plant, _Policy(pair[1]), x_data, duration,
-                                 dither=config.dither, dither_hold=config.dither_hold,
-                                 seed=[int(seed), _DATA_STREAM, r, 1], on_error="record")
-        kept, dropped = select_by_category([run.category for run in new], kinds, config.runs)
-        data, split = _extend(data, split, new, kept, test_fraction, seed + r)
-        result.added.append([new[i] for i in kept])
-        times["record"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        pairs = balance_pairs(make_pairs(data, mode="state", split=split), [int(seed), r])
-        round_dir = out_dir / f"round-{r}"
-        new_imitator, im_metrics = fine_tune_imitator(
-            pair[0], pairs, im_cfg, out_dir=round_dir / "imitator", n_sat=n_sat, n_lin=n_lin,
-            seed=seed, meta={**(meta or {}), "aggregation_round": r}, progress=progress)
-        times["imitator"] = time.perf_counter() - t0
-        error_refit = float(_free_run_error(new_imitator, runs, ranges).max())
-        t0 = time.perf_counter()
-        with limit_threads(1):
-            new_controller, ctl_metrics = fine_tune_controller(
-                pair[1], new_imitator, plant, ctl_cfg, validation, out_dir=round_dir / "controller",
-                seed=seed, meta={**(meta or {}), "aggregation_round": r}, progress=progress)
-        times["controller"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        measure, next_runs = measure_pair(imitator=new_imitator, controller=new_controller, **judge)
-        fidelity = evaluate_imitator(new_imitator, recording, test_excitation)["worst_free_run"]
-        times["judge"] = time.perf_counter() - t0
-        improved = (measure["error"] < best_error * (1 - config.tolerance)
-                    or measure["gap"] < best_gap * (1 - config.tolerance))
-        counts = {c: 0 for c in kinds}
-        for i in kept:
-            counts[new[i].category] = counts.get(new[i].category, 0) + 1
-        records.append({
-            "round": r, **measure, "error_before": records[-1]["error"], "error_refit": error_refit,
-            "improved": bool(improved), "fidelity_free_run": fidelity, "recorded": len(new),
-            "refused": config.runs - len(new),
-            "admitted": counts, "dropped": dropped, "dataset_runs": len(data.runs),
-            "balance_problems": balance_report(data)["problems"],
-            "training_pairs": {str(c): int(n) for c, n in zip(*np.unique(pairs.category_train,
-                                                                          return_counts=True))},
-            "imitator": {k: v for k, v in im_metrics.items() if k != "time_s"},
-            "controller": {k: v for k, v in ctl_metrics.items() if k != "time_s"},
-            "time_s": times})
-        pair, runs = (new_imitator, new_controller), next_runs
+        record, pair, data, split, runs, added = _round(st, r, pair, data, split, runs)
+        improved = (record["error"] < best_error * (1 - config.tolerance)
+                    or record["gap"] < best_gap * (1 - config.tolerance))
+        result.rounds.append({**record, "error_before": result.rounds[-1]["error"],
+                              "improved": bool(improved)})
+        result.added.append(added)
         if not improved:
             result.stop_reason = "no_improvement"
             break
-        best_error, best_gap = min(best_error, measure["error"]), min(best_gap, measure["gap"])
-        result.imitator, result.controller, result.final_round = new_imitator, new_controller, r
+        best_error, best_gap = min(best_error, record["error"]), min(best_gap, record["gap"])
+        result.imitator, result.controller, result.final_round = pair[0], pair[1], r
         result.recording, result.split = data, split
     return result
