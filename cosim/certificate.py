@@ -68,7 +68,6 @@ __all__ = [
     "check_level",
     "certify_loop",
     "inscribed_box",
-    "bound_plant_error",
 ]
 
 # HiGHS's own tolerances (scipy does not expose them): primal feasibility 1e-7, integrality 1e-6;
@@ -598,19 +597,3 @@ def inscribed_box(P: np.ndarray, c: float) -> np.ndarray:
     worst = max(float((h * e) @ P @ (h * e)) for e in itertools.product((-1.0, 1.0),
                                                                         repeat=len(h)))
     return h * math.sqrt(c / worst)
-
-
-def bound_plant_error(P: np.ndarray, x: np.ndarray, error: np.ndarray) -> dict:
-    """The plant's one-step error against the certified loop in the P norm, by level.
-
-    ``x`` (m, n_x) states, ``error`` (m, n_x) = plant's x+ minus the loop's F(x) there. Returns
-    ``levels`` (sorted V(x)), ``ratio`` the running maximum of |e|_P / |x|_P up to each level
-    (the relative bound eta(c')) and ``absolute`` the running maximum of |e|_P."""
-    x = np.atleast_2d(x)
-    e = np.atleast_2d(error)
-    v = np.einsum("ij,jk,ik->i", x, P, x)
-    ne = np.sqrt(np.einsum("ij,jk,ik->i", e, P, e))
-    order = np.argsort(v)
-    ratio = ne[order] / np.sqrt(np.maximum(v[order], np.finfo(float).tiny))
-    return {"levels": v[order], "ratio": np.maximum.accumulate(ratio),
-            "absolute": np.maximum.accumulate(ne[order])}

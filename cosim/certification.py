@@ -28,10 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from cosim.artifacts import atomic_path
-from cosim.certificate import ClosedLoop, bound_plant_error
+from cosim.certificate import ClosedLoop
 from cosim.scenario import PlantConfig
 
 __all__ = [
+    "bound_plant_error",
     "certify_and_check",
     "LoopController",
     "loop_controller_c",
@@ -405,3 +406,19 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
                       **({"slice plot": "certificate_slice.png"} if figures else {})},
     })
     return summary
+
+
+def bound_plant_error(P: np.ndarray, x: np.ndarray, error: np.ndarray) -> dict:
+    """The plant's one-step error against the certified loop in the P norm, by level.
+
+    ``x`` (m, n_x) states, ``error`` (m, n_x) = plant's x+ minus the loop's F(x) there. Returns
+    ``levels`` (sorted V(x)), ``ratio`` the running maximum of |e|_P / |x|_P up to each level
+    (the relative bound eta(c')) and ``absolute`` the running maximum of |e|_P."""
+    x = np.atleast_2d(x)
+    e = np.atleast_2d(error)
+    v = np.einsum("ij,jk,ik->i", x, P, x)
+    ne = np.sqrt(np.einsum("ij,jk,ik->i", e, P, e))
+    order = np.argsort(v)
+    ratio = ne[order] / np.sqrt(np.maximum(v[order], np.finfo(float).tiny))
+    return {"levels": v[order], "ratio": np.maximum.accumulate(ratio),
+            "absolute": np.maximum.accumulate(ne[order])}

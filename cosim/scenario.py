@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cosim.errors import ScenarioError
-from cosim.schema import SIGNALS, build_table, check_measured, nearest_state, section_hash
+from cosim.schema import (SIGNALS, build_table, check_measured, check_reference, nearest_state,
+                          section_hash)
 
 __all__ = ["Limiter", "PlantConfig", "ExcitationConfig", "ImitatorConfig", "ControllerConfig",
            "BaselineConfig", "ReferenceConfig", "ValidationConfig", "CertificateConfig",
@@ -419,46 +420,7 @@ def _check(s: Scenario) -> None:
         if len(b.b) != n_x or any(len(row) != n_u for row in b.b):
             raise ScenarioError(f"expected a {n_x} x {n_u} matrix", "baseline.b")
     _check_meaning(s)
-    _check_reference(s)
-
-
-def _check_reference(s: Scenario) -> None:
-    """The tracking keys: a reference range, and a ``[validation.reference]`` that fits it."""
-    ref, c = s.validation.reference, s.controller
-    if c.robust and (c.mode != "regulation" or not (s.sweep.spread_percent or s.sweep.range_min)):
-        raise ScenarioError("a robust controller is a regulation controller over the [sweep] "
-                            "spread: give sweep.spread_percent or ranges", "controller.robust")
-    if c.mode == "tracking" and not c.reference_min < c.reference_max:
-        raise ScenarioError("tracking needs reference_min < reference_max",
-                            "controller.reference_max")
-    if len(ref.times) != len(ref.values):
-        raise ScenarioError(f"{len(ref.times)} times for {len(ref.values)} values",
-                            "validation.reference.values")
-    if any(b <= a for a, b in zip(ref.times, ref.times[1:])) or any(t < 0 for t in ref.times):
-        raise ScenarioError("times must be >= 0 and increasing", "validation.reference.times")
-    if ref.csv and ref.times:
-        raise ScenarioError("give steps (times, values) or a csv, not both", "validation.reference.csv")
-    for key in ("sine_amplitude", "sine_frequency", "sine_start", "duration", "step_min",
-                "step_max"):
-        if getattr(ref, key) < 0:
-            raise ScenarioError("must be >= 0", f"validation.reference.{key}")
-    if ref.sine_amplitude > 0 and ref.sine_frequency <= 0:
-        raise ScenarioError("a sine needs a positive frequency", "validation.reference.sine_frequency")
-    if ref.n_sequences < 0 or ref.sequence_steps < 1:
-        raise ScenarioError("n_sequences must be >= 0 and sequence_steps >= 1",
-                            "validation.reference.sequence_steps")
-    if ref.step_interval <= 0:
-        raise ScenarioError("must be positive", "validation.reference.step_interval")
-    if ref.step_max and ref.step_max < ref.step_min:
-        raise ScenarioError("step_max must be 0 (the reference span) or >= step_min",
-                            "validation.reference.step_max")
-    if c.mode == "tracking":
-        levels = [v for v in ref.values]
-        for i, v in enumerate(levels):
-            if not c.reference_min <= v <= c.reference_max:
-                raise ScenarioError(f"{v} lies outside controller.reference_min/max "
-                                    f"[{c.reference_min}, {c.reference_max}]",
-                                    f"validation.reference.values[{i}]")
+    check_reference(s)
 
 
 def _check_meaning(s: Scenario) -> None:

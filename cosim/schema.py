@@ -22,6 +22,7 @@ from typing import Any
 from cosim.errors import ScenarioError
 
 __all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text", "check_measured",
+           "check_reference",
            "nearest_state", "section_hash"]
 
 _INTERNAL = {"path", "hash"}
@@ -250,6 +251,46 @@ def check_measured(s) -> None:
     if s.controller.mode != "regulation":
         raise ScenarioError("output feedback (no plant.states) trains a regulation controller",
                             "controller.mode")
+
+
+def check_reference(s) -> None:
+    """The tracking keys: a reference range, and a ``[validation.reference]`` that fits it (``s`` a
+    ``Scenario``)."""
+    ref, c = s.validation.reference, s.controller
+    if c.robust and (c.mode != "regulation" or not (s.sweep.spread_percent or s.sweep.range_min)):
+        raise ScenarioError("a robust controller is a regulation controller over the [sweep] "
+                            "spread: give sweep.spread_percent or ranges", "controller.robust")
+    if c.mode == "tracking" and not c.reference_min < c.reference_max:
+        raise ScenarioError("tracking needs reference_min < reference_max",
+                            "controller.reference_max")
+    if len(ref.times) != len(ref.values):
+        raise ScenarioError(f"{len(ref.times)} times for {len(ref.values)} values",
+                            "validation.reference.values")
+    if any(b <= a for a, b in zip(ref.times, ref.times[1:])) or any(t < 0 for t in ref.times):
+        raise ScenarioError("times must be >= 0 and increasing", "validation.reference.times")
+    if ref.csv and ref.times:
+        raise ScenarioError("give steps (times, values) or a csv, not both", "validation.reference.csv")
+    for key in ("sine_amplitude", "sine_frequency", "sine_start", "duration", "step_min",
+                "step_max"):
+        if getattr(ref, key) < 0:
+            raise ScenarioError("must be >= 0", f"validation.reference.{key}")
+    if ref.sine_amplitude > 0 and ref.sine_frequency <= 0:
+        raise ScenarioError("a sine needs a positive frequency", "validation.reference.sine_frequency")
+    if ref.n_sequences < 0 or ref.sequence_steps < 1:
+        raise ScenarioError("n_sequences must be >= 0 and sequence_steps >= 1",
+                            "validation.reference.sequence_steps")
+    if ref.step_interval <= 0:
+        raise ScenarioError("must be positive", "validation.reference.step_interval")
+    if ref.step_max and ref.step_max < ref.step_min:
+        raise ScenarioError("step_max must be 0 (the reference span) or >= step_min",
+                            "validation.reference.step_max")
+    if c.mode == "tracking":
+        levels = [v for v in ref.values]
+        for i, v in enumerate(levels):
+            if not c.reference_min <= v <= c.reference_max:
+                raise ScenarioError(f"{v} lies outside controller.reference_min/max "
+                                    f"[{c.reference_min}, {c.reference_max}]",
+                                    f"validation.reference.values[{i}]")
 
 
 def nearest_state(name: str, names) -> list[str]:

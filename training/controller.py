@@ -35,16 +35,8 @@ from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, l
                                    linearize_imitator, local_spectral_radius, rollout, rollout_loss,
                                    spread_loss, stack_imitators)
 
-__all__ = [
-    "Controller",
-    "ControllerResult",
-    "build_controller",
-    "initial_ranges",
-    "sample_initial_states",
-    "fit_linear_gain",
-    "train_controller",
-    "load_controller",
-]
+__all__ = ["Controller", "ControllerResult", "build_controller", "initial_ranges",
+           "sample_initial_states", "fit_linear_gain", "train_controller", "load_controller"]
 
 FORMAT = "cosim.controller/1"
 FINAL_NAME = "controller.pt"
@@ -220,9 +212,6 @@ def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 150
         opt.step()
         err = math.sqrt(loss.item())
     return err
-
-
-_save_atomic = save_checkpoint  # the tracking trainer's name for it
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain, starts=None) -> str:

@@ -35,7 +35,8 @@ from torch import nn
 from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
-from cosim.training.controller import Controller, _save_atomic, _state_scale, initial_ranges
+from cosim.training.checkpoint import save_checkpoint
+from cosim.training.controller import Controller, _state_scale, initial_ranges
 from cosim.training.rollout import limiter_bounds
 
 __all__ = [
@@ -411,7 +412,7 @@ def train_tracking_controller(
     }, default=str))
     path = Path(out_dir) / FINAL_NAME
     path.parent.mkdir(parents=True, exist_ok=True)
-    _save_atomic({"format": FORMAT, "spec": controller.spec(), "info": controller.info,
+    save_checkpoint({"format": FORMAT, "spec": controller.spec(), "info": controller.info,
                   "state_dict": controller.state_dict(), "history": run.history}, path)
     return TrackingResult(model=controller, path=path, history=run.history,
                           best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,
