@@ -22,8 +22,7 @@ from typing import Any
 from cosim.errors import ScenarioError
 
 __all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text", "check_measured",
-           "check_reference",
-           "nearest_state", "section_hash"]
+           "check_reference", "nearest_state", "section_hash"]
 
 _INTERNAL = {"path", "hash"}
 CHOICES = {
