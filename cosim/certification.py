@@ -281,11 +281,60 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     import time
 
     from cosim.artifacts import jsonable, write_json
-    from cosim.certificate import certify_loop, inscribed_box
 
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
     held = None if held_out is None else (held_out[0], held_out[1])
+    cert, first = _certify_imitator_loop(loop, plant, config, fmu_path, seed=seed, scale=scale,
+                                         held=held, workers=workers)
+    t_cert = time.perf_counter() - t0
+    names = list(plant.states)
+    # the MILPs' wall times stay out of the artifact (same scenario and seed, same bytes): the
+    # stage summary (the manifest) keeps the total
+    doc = {"imitator_loop": _without_wall_times(cert.to_dict()), "meta": dict(meta or {}),
+           "imitator_offset": None if loop.offset is None else loop.offset.tolist(),
+           "state_names": names}
+    summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
+                     "c_closed_form": cert.c0, "certify_wall_s": t_cert,
+                     "reached_c_max": bool(cert.certified and cert.c >= min(
+                         config.c_max_factor * cert.c0, limiter_level(cert.P, plant)) * (1 - 1e-12))}
+    rows = [["spectral radius at the origin", cert.rho]]
+    if not cert.certified:
+        return uncertified(out_dir, cert.reason, doc, summary, rows)
+    doc["milp_extension"] = ("run" if first.get("extended") else "not run: the plant's sampled "
+                             "error or the limiters bound its set inside the closed-form level")
+    plant_doc, error, checks = _certify_plant(cert, loop, plant, config, fmu_path, first, doc,
+                                              seed=seed, duration=duration, held=held)
+    write_json(out_dir / "certificate.json", jsonable(doc), indent=1, sort_keys=True)
+    c_plant, eta = plant_doc["c"], plant_doc["eta"]
+    figures = _slice_figure(cert, loop, plant, config, fmu_path, c_plant, out_dir, seed=seed,
+                            duration=duration)
+    rows += _certificate_rows(cert, config, doc, summary, plant_doc, checks, error)
+    units = dict(units or {})
+    box, half = plant_doc["inscribed_box"], plant_doc["half_widths"]
+    box_rows = [[n, units.get(n, ""), float(b), float(h)] for n, b, h in zip(names, box, half)]
+    summary.update({
+        "c_plant": c_plant, "eta": eta, "inscribed_box": box, "half_widths": half,
+        "boundary_runs": plant_doc.get("boundary_runs"),
+        "tables": [{"title": "Stability certificate (V = x' P x)", "columns": ["", "value"],
+                    "rows": rows},
+                   {"title": "Extent of the plant's certified set V(x) <= c' per state",
+                    "columns": ["state", "unit", "inscribed box (+-)", "ellipsoid half-width"],
+                    "rows": box_rows}],
+        "figures": figures,
+        "artifacts": {"certificate": "certificate.json",
+                      **({"slice plot": "certificate_slice.png"} if figures else {})},
+    })
+    return summary
+
+
+def _certify_imitator_loop(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, *, seed: int,
+                           scale, held, workers: int | None):
+    """``certify_loop`` of the controller-imitator loop, the MILP extension beyond c0 only where
+    it can enlarge the plant's set. Returns (the Certificate, what the closed-form step measured:
+    ``c_fit``, ``error``, ``extended``)."""
+    from cosim.certificate import certify_loop
+
     first: dict = {}
 
     def worth_extending(closed_form) -> bool:
@@ -306,27 +355,22 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
                         # the MILPs need not look beyond the limiters' level either
                         c_max=lambda P: limiter_level(P, plant),
                         workers=min(2, os.cpu_count() or 1) if workers is None else workers)
-    t_cert = time.perf_counter() - t0
-    names = list(plant.states)
-    # the MILPs' wall times stay out of the artifact (same scenario and seed, same bytes): the
-    # stage summary (the manifest) keeps the total
-    doc = {"imitator_loop": _without_wall_times(cert.to_dict()), "meta": dict(meta or {}),
-           "imitator_offset": None if loop.offset is None else loop.offset.tolist(),
-           "state_names": names}
-    summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
-                     "c_closed_form": cert.c0, "certify_wall_s": t_cert,
-                     "reached_c_max": bool(cert.certified and cert.c >= min(
-                         config.c_max_factor * cert.c0, limiter_level(cert.P, plant)) * (1 - 1e-12))}
-    rows = [["spectral radius at the origin", cert.rho]]
-    if not cert.certified:
-        return uncertified(out_dir, cert.reason, doc, summary, rows)
+    return cert, first
+
+
+def _certify_plant(cert, loop: ClosedLoop, plant: PlantConfig, config, fmu_path, first: dict,
+                   doc: dict, *, seed: int, duration: float, held):
+    """The plant's level c' inside the certified one (cut to the limiters, bounded by its
+    sampled error) and the FMU runs from its boundary; fills ``doc`` (``c_limiters``, ``plant``,
+    ``P``, ``c``). Returns (the plant's part of the certificate, the error samples, the boundary
+    runs' summary or None)."""
+    from cosim.certificate import inscribed_box
+
     lam = math.sqrt(cert.lam2)
     # A sublevel set of V inside the certified one is certified too; the plant can only be
     # inside its limiters, so the set the FMU is run from is cut to fit between them.
     c_fit = min(cert.c, limiter_level(cert.P, plant))
     doc["c_limiters"] = c_fit
-    doc["milp_extension"] = ("run" if first.get("extended") else "not run: the plant's sampled "
-                             "error or the limiters bound its set inside the closed-form level")
     error = first["error"] if first.get("c_fit") == c_fit else measure_plant_error(
         fmu_path, plant, loop, cert.P, c_fit, n=config.n_error, seed=seed, held_out=held)
     c_plant, eta = plant_level(error, c_fit, lam, config.safety)
@@ -335,7 +379,7 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
         checks = simulate_from_boundary(fmu_path, plant, loop, cert.P, c_plant,
                                         n=config.n_boundary, duration=duration, seed=seed,
                                         tol=config.tolerance)
-    box = inscribed_box(cert.P, c_plant) if c_plant > 0 else np.zeros(len(names))
+    box = inscribed_box(cert.P, c_plant) if c_plant > 0 else np.zeros(len(plant.states))
     half = np.sqrt(c_plant * np.diag(np.linalg.inv(cert.P)))
     plant_doc = {"c": c_plant, "eta": eta, "safety": config.safety, "decrease_factor": lam,
                  "contraction": lam + config.safety * eta, "inscribed_box": box.tolist(),
@@ -347,42 +391,53 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     doc["plant"] = plant_doc
     doc["P"] = cert.P.tolist()
     doc["c"] = c_plant
-    write_json(out_dir / "certificate.json", jsonable(doc), indent=1, sort_keys=True)
+    return plant_doc, error, checks
 
+
+def _slice_figure(cert, loop: ClosedLoop, plant: PlantConfig, config, fmu_path, c_plant: float,
+                  out_dir: Path, *, seed: int, duration: float) -> list[dict]:
+    """The (output, last other state) slice of the plant's certified set with FMU runs from 24
+    points on its boundary, the other states 0: ``certificate_slice.png`` and its figure entry
+    (none when c' is 0 or the plant has one state)."""
+    names = list(plant.states)
     out_name = plant.outputs[0]
     others = [n for n in names if n != out_name]
     pair = (out_name, others[-1]) if others else (out_name, out_name)
-    figures = []
-    if c_plant > 0 and pair[0] != pair[1]:
-        # FMU runs from 24 points on the slice's own boundary (the other states 0)
-        i, j = names.index(pair[0]), names.index(pair[1])
-        S = cert.P[np.ix_([i, j], [i, j])]
-        ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
-        edge = math.sqrt(c_plant) * np.linalg.solve(np.linalg.cholesky(S).T,
-                                                    np.vstack([np.cos(ang), np.sin(ang)]))
-        x0 = np.zeros((len(ang), len(names)))
-        x0[:, i], x0[:, j] = edge[0], edge[1]
-        sl = simulate_from_boundary(fmu_path, plant, loop, cert.P, c_plant, n=len(ang),
-                                    duration=duration, seed=seed, x0=x0, tol=config.tolerance)
-        plot_slice(cert.P, c_plant, names, pair, out_dir / "certificate_slice.png",
-                   runs=sl["runs"], c_closed_form=min(cert.c0, c_plant),
-                   title=f"slice {pair[0]}-{pair[1]} (other states 0), FMU runs from its boundary")
-        figures.append({"file": "certificate_slice.png",
-                        "caption": f"Certified set V(x) <= c' sliced in the ({pair[0]}, {pair[1]}) "
-                                   "plane, the closed-form level inside it, and FMU closed-loop "
-                                   "trajectories from the slice's boundary"})
-    units = dict(units or {})
-    rows += [["certified (imitator loop)", True],
-             ["imitator loop: level c (MILP-verified)", cert.c],
-             ["largest level tried reached (c_max_factor x c0, or the limiters' level)",
-              summary["reached_c_max"]],
-             ["imitator loop: closed-form level c0 (origin's region)", cert.c0],
-             ["closed form bound by", cert.binding],
-             ["MILP extension beyond c0", doc["milp_extension"]],
-             ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],
-             ["plant error ratio eta (sampled, on the set)", eta],
-             ["lam + safety x eta", lam + config.safety * eta],
-             ["plant: certified level c'", c_plant]]  # its wall time: the manifest's summary
+    if not (c_plant > 0 and pair[0] != pair[1]):
+        return []
+    i, j = names.index(pair[0]), names.index(pair[1])
+    S = cert.P[np.ix_([i, j], [i, j])]
+    ang = np.linspace(0, 2 * math.pi, 24, endpoint=False)
+    edge = math.sqrt(c_plant) * np.linalg.solve(np.linalg.cholesky(S).T,
+                                                np.vstack([np.cos(ang), np.sin(ang)]))
+    x0 = np.zeros((len(ang), len(names)))
+    x0[:, i], x0[:, j] = edge[0], edge[1]
+    sl = simulate_from_boundary(fmu_path, plant, loop, cert.P, c_plant, n=len(ang),
+                                duration=duration, seed=seed, x0=x0, tol=config.tolerance)
+    plot_slice(cert.P, c_plant, names, pair, out_dir / "certificate_slice.png",
+               runs=sl["runs"], c_closed_form=min(cert.c0, c_plant),
+               title=f"slice {pair[0]}-{pair[1]} (other states 0), FMU runs from its boundary")
+    return [{"file": "certificate_slice.png",
+             "caption": f"Certified set V(x) <= c' sliced in the ({pair[0]}, {pair[1]}) "
+                        "plane, the closed-form level inside it, and FMU closed-loop "
+                        "trajectories from the slice's boundary"}]
+
+
+def _certificate_rows(cert, config, doc: dict, summary: dict, plant_doc: dict, checks,
+                      error: dict) -> list[list]:
+    """The report table's rows after the spectral radius (the wall time: the manifest's)."""
+    lam, eta, c_plant = math.sqrt(cert.lam2), plant_doc["eta"], plant_doc["c"]
+    rows = [["certified (imitator loop)", True],
+            ["imitator loop: level c (MILP-verified)", cert.c],
+            ["largest level tried reached (c_max_factor x c0, or the limiters' level)",
+             summary["reached_c_max"]],
+            ["imitator loop: closed-form level c0 (origin's region)", cert.c0],
+            ["closed form bound by", cert.binding],
+            ["MILP extension beyond c0", doc["milp_extension"]],
+            ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],
+            ["plant error ratio eta (sampled, on the set)", eta],
+            ["lam + safety x eta", lam + config.safety * eta],
+            ["plant: certified level c'", c_plant]]
     if checks is not None:
         rows += [[f"FMU runs from V = c' ({checks['n']}): not converged",
                   checks["non_converging"]],
@@ -391,21 +446,7 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     if "held_out_abs" in error:
         rows.append([f"held-out pairs in the set ({error['n_held_out']}): max |e|_P",
                      error["held_out_abs"]])
-    box_rows = [[n, units.get(n, ""), float(b), float(h)] for n, b, h in zip(names, box, half)]
-    summary.update({
-        "c_plant": c_plant, "eta": eta, "inscribed_box": box.tolist(),
-        "half_widths": half.tolist(),
-        "boundary_runs": plant_doc.get("boundary_runs"),
-        "tables": [{"title": "Stability certificate (V = x' P x)", "columns": ["", "value"],
-                    "rows": rows},
-                   {"title": "Extent of the plant's certified set V(x) <= c' per state",
-                    "columns": ["state", "unit", "inscribed box (+-)", "ellipsoid half-width"],
-                    "rows": box_rows}],
-        "figures": figures,
-        "artifacts": {"certificate": "certificate.json",
-                      **({"slice plot": "certificate_slice.png"} if figures else {})},
-    })
-    return summary
+    return rows
 
 
 def bound_plant_error(P: np.ndarray, x: np.ndarray, error: np.ndarray) -> dict:
