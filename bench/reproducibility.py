@@ -29,6 +29,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # Fields of a stage manifest that say when and how long, never what (cosim/stages.py).
 _TIMING_FIELDS = ("started", "finished", "wall_s", "seconds", "timing")
+# ... and the stage summaries' own durations (the imitator's and controller's ``train_time_s``,
+# the certify stage's ``certify_wall_s``): the manifest is where timings belong, never an artifact.
+_TIMING_SUFFIXES = ("wall_s", "time_s")
+
+
+def _is_timing(key: str) -> bool:
+    return key in _TIMING_FIELDS or key.endswith(_TIMING_SUFFIXES)
 
 
 def _run(scenario: Path, folder: Path) -> float:
@@ -48,7 +55,7 @@ def _run(scenario: Path, folder: Path) -> float:
 
 def _without_timing(data):
     if isinstance(data, dict):
-        return {k: _without_timing(v) for k, v in data.items() if k not in _TIMING_FIELDS}
+        return {k: _without_timing(v) for k, v in data.items() if not _is_timing(k)}
     if isinstance(data, list):
         return [_without_timing(v) for v in data]
     return data
