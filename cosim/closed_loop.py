@@ -207,8 +207,11 @@ def _controller_step(controller, inputs: ControllerInputs, loop: _Loop, raw, u_a
                 raise ExportError("a tracking controller needs a reference")
             args.append(reference[rows, k])
         else:
-            args.append(history_window(raw[rows, :k + 1][:, :, list(loop.cols_w)],
-                                       u_all[rows, :k], k, inputs.order))
+            # only the samples the window reads are copied (not the whole run so far): from
+            # ``base`` on, sample k is ``k - base`` of the slice
+            base = max(0, k - inputs.order)
+            args.append(history_window(raw[rows, base:k + 1][:, :, list(loop.cols_w)],
+                                       u_all[rows, base:k], k - base, inputs.order))
     return np.asarray(controller(*args), dtype=float).reshape(len(rows), loop.u_min.size)
 
 

@@ -388,6 +388,22 @@ def _draw_training_states(config: ControllerConfig, controller: Controller, low,
     return _States(x_train, x_hold, r_train, r_hold, g_train)
 
 
+def _optimizer_step(run, loss: torch.Tensor, epoch: int, what: str) -> float:
+    """One step of ``run``'s optimizer and schedule on ``loss`` (gradient clipped at
+    ``run.config.grad_clip`` when > 0); a non-finite loss is a TrainingError. Returns the loss.
+    The regulation and the tracking trainers share it."""
+    if not torch.isfinite(loss):
+        raise TrainingError(f"{what} loss diverged at epoch {epoch} ({loss.item()}); "
+                            "lower controller.learning_rate or shorten the horizon")
+    run.opt.zero_grad()
+    loss.backward()
+    if run.config.grad_clip > 0:
+        nn.utils.clip_grad_norm_(run.controller.parameters(), run.config.grad_clip)
+    run.opt.step()
+    run.sched.step()
+    return loss.item()
+
+
 class _Training:
     """One controller training: the loss, the rollouts (fused where the imitator allows), Adam
     with its schedule, the running best and the history."""
@@ -491,16 +507,7 @@ class _Training:
                 loss = loss + self.stability_penalty()
             if self.region:
                 loss = loss + self.region_penalty()
-            if not torch.isfinite(loss):
-                raise TrainingError(f"controller loss diverged at epoch {epoch} ({loss.item()}); "
-                                    "lower controller.learning_rate or shorten the horizon")
-            self.opt.zero_grad()
-            loss.backward()
-            if cfg.grad_clip > 0:
-                nn.utils.clip_grad_norm_(c.parameters(), cfg.grad_clip)
-            self.opt.step()
-            self.sched.step()
-            running += loss.item()
+            running += _optimizer_step(self, loss, epoch, "controller")
         return running / self.n_batches
 
     def record(self, epoch: int, train_loss: float, holdout: float, elapsed: float) -> None:

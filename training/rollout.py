@@ -26,6 +26,7 @@ __all__ = [
     "limiter_bounds",
     "draw_spread",
     "rollout_loss",
+    "error_total",
     "linearize_imitator",
     "local_spectral_radius",
 ]
@@ -237,6 +238,26 @@ def draw_spread(n: int, n_x: int, spread: float, generator: torch.Generator,
     return 1.0 + spread * (2.0 * torch.rand(n, n_x, generator=generator, dtype=dtype) - 1.0)
 
 
+def error_total(e: torch.Tensor, a: torch.Tensor, us: torch.Tensor, *, loss: str,
+                itae_weight: torch.Tensor | None, effort_weight: float,
+                u_scale: torch.Tensor) -> torch.Tensor:
+    """Per-trajectory loss (batch,) of the scaled error ``e`` (batch, steps) and its (softened)
+    magnitude ``a``: ``itae`` sum(a w) / sum(w) with ``itae_weight`` w (steps,) or (batch,
+    steps), ``iae`` mean a, ``mse`` mean e^2; plus ``effort_weight`` times the mean
+    (u / u_scale)^2 of ``us`` (batch, steps, n_u). The regulation and the tracking loss share it."""
+    if loss == "itae":
+        total = (a * itae_weight).sum(1) / itae_weight.sum(-1)
+    elif loss == "iae":
+        total = a.mean(1)
+    elif loss == "mse":
+        total = (e**2).mean(1)
+    else:
+        raise TrainingError(f"unknown loss {loss!r}; one of itae, iae, mse")
+    if effort_weight:
+        total = total + effort_weight * ((us / u_scale) ** 2).mean((1, 2))
+    return total
+
+
 def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_scale: float,
                  state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
                  effort_weight: float = 0.0, terminal_weight: float = 0.0,
@@ -260,17 +281,9 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
         # drowns the small errors that decide the settling time
         band = soft_band / y_scale
         a = band * torch.log1p(a / band)
-    if loss == "itae":
-        w = torch.arange(1, n + 1, dtype=e.dtype) * ts
-        total = (a * w).sum(1) / w.sum()
-    elif loss == "iae":
-        total = a.mean(1)
-    elif loss == "mse":
-        total = (e**2).mean(1)
-    else:
-        raise TrainingError(f"unknown loss {loss!r}; one of itae, iae, mse")
-    if effort_weight:
-        total = total + effort_weight * ((us / u_scale) ** 2).mean((1, 2))
+    itae_weight = torch.arange(1, n + 1, dtype=e.dtype) * ts if loss == "itae" else None
+    total = error_total(e, a, us, loss=loss, itae_weight=itae_weight,
+                        effort_weight=effort_weight, u_scale=u_scale)
     if terminal_weight:
         tail = max(1, n // 10)
         total = total + terminal_weight * (xs[:, -tail:, :].abs() / state_scale).mean((1, 2))

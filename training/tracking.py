@@ -36,8 +36,8 @@ from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import save_checkpoint
-from cosim.training.controller import Controller, _state_scale, initial_ranges
-from cosim.training.rollout import limiter_bounds
+from cosim.training.controller import Controller, _optimizer_step, _state_scale, initial_ranges
+from cosim.training.rollout import error_total, limiter_bounds
 
 __all__ = [
     "FORMAT",
@@ -249,17 +249,9 @@ def tracking_loss(xs: torch.Tensor, us: torch.Tensor, profile: torch.Tensor, x_r
     if soft_band > 0:
         band = soft_band / y_scale
         a = band * torch.log1p(a / band)
-    if loss == "itae":
-        w = _time_since_jump(profile, ts)
-        total = (a * w).sum(1) / w.sum(1)
-    elif loss == "iae":
-        total = a.mean(1)
-    elif loss == "mse":
-        total = (e**2).mean(1)
-    else:
-        raise TrainingError(f"unknown loss {loss!r}; one of itae, iae, mse")
-    if effort_weight:
-        total = total + effort_weight * ((us / u_scale) ** 2).mean((1, 2))
+    total = error_total(e, a, us, loss=loss,
+                        itae_weight=_time_since_jump(profile, ts) if loss == "itae" else None,
+                        effort_weight=effort_weight, u_scale=u_scale)
     if terminal_weight:
         tail = max(1, e.shape[1] // 10)
         dev = (xs[:, -tail:] - x_ref[:, -tail:]).abs() / state_scale
@@ -517,7 +509,7 @@ class _TrackingRun:
 
     def train_epoch(self, epoch: int) -> float:
         """One pass over the training profiles in batches; the mean batch loss."""
-        cfg, c = self.config, self.controller
+        cfg = self.config
         perm = torch.randperm(cfg.n_train, generator=self.generator)
         running = 0.0
         for b in range(self.n_batches):
@@ -525,16 +517,7 @@ class _TrackingRun:
             member = self.members[(epoch * self.n_batches + b) % len(self.members)]
             loss = self.batch_loss(self.train_set[0][idx], self.train_set[1][idx], member) \
                 + self.penalty()
-            if not torch.isfinite(loss):
-                raise TrainingError(f"tracking loss diverged at epoch {epoch} ({loss.item()}); "
-                                    "lower controller.learning_rate or shorten the horizon")
-            self.opt.zero_grad()
-            loss.backward()
-            if cfg.grad_clip > 0:
-                nn.utils.clip_grad_norm_(c.parameters(), cfg.grad_clip)
-            self.opt.step()
-            self.sched.step()
-            running += loss.item()
+            running += _optimizer_step(self, loss, epoch, "tracking")
         return running / self.n_batches
 
     def record(self, epoch: int, train_loss: float, lr: float, t_start: float) -> float:
