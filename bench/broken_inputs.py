@@ -128,6 +128,7 @@ def _values():
         "certificate.grid = 1": {"certificate.grid": 1},
         "certificate.bisections = -1": {"certificate.bisections": -1},
         "certificate.time_limit = 0": {"certificate.time_limit": 0.0},
+        "certificate.node_limit = 0": {"certificate.node_limit": 0},
         "certificate.c_max_factor = 0.5": {"certificate.c_max_factor": 0.5},
         "certificate.n_error = 1": {"certificate.n_error": 1},
         "certificate.safety = 0.5": {"certificate.safety": 0.5},

@@ -74,7 +74,8 @@ def main() -> int:
         scale = res.model.state_scale.numpy()
         t0 = time.perf_counter()
         cert = certify_loop(loop, scale=scale, margin=s.certificate.margin, grid=s.certificate.grid,
-                            bisections=s.certificate.bisections, time_limit=s.certificate.time_limit,
+                            bisections=s.certificate.bisections, node_limit=s.certificate.node_limit,
+                            time_limit=s.certificate.time_limit,
                             c_max_factor=s.certificate.c_max_factor)
         t_cert = time.perf_counter() - t0
         radius = math.nan

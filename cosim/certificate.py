@@ -320,34 +320,46 @@ class LevelCheck:
     binaries: int = 0
     wall_s: float = 0.0
     message: str = ""
+    nodes: int = 0
+    stopped: str = ""
+
+
+def _stopped(res) -> str:
+    """Which limit ended the branch and bound: "" (solved), "node limit" (the work limit: the same
+    on every machine) or "time limit" (the safety: the outcome then depends on the machine's
+    speed and load, so the certificate is no longer reproducible byte for byte)."""
+    if res.status == 1:
+        return "time limit"
+    if res.status == 4 and "Solution limit" in (res.message or ""):
+        return "node limit"
+    return ""
 
 
 def _judge_level(m: _Milp, res, loop: ClosedLoop, x: list, P, c, lam2, t0) -> LevelCheck:
-    """The MILP's outcome: certified (bound below -tol c, also from a time-limited solve), a
-    counterexample (its maximizer fails on the exact loop) or inconclusive."""
-    n_bin = int(sum(m.integer))
-    wall = time.perf_counter() - t0
+    """The MILP's outcome: certified (bound below -tol c, also from a solve the node or time limit
+    stopped: its dual bound holds), a counterexample (its maximizer fails on the exact loop) or
+    inconclusive."""
+    extra = {"binaries": int(sum(m.integer)), "wall_s": time.perf_counter() - t0,
+             "nodes": int(getattr(res, "mip_node_count", 0) or 0), "stopped": _stopped(res)}
     if res.status == 2:
         # infeasible: no point of the ellipsoid outside R0 (or none inside the clamp bounds)
-        return LevelCheck(c, "certified", -math.inf, binaries=n_bin, wall_s=wall,
-                          message="no point outside R0")
+        return LevelCheck(c, "certified", -math.inf, message="no point outside R0", **extra)
     bound = -float(res.mip_dual_bound) if getattr(res, "mip_dual_bound", None) is not None \
         else math.inf
     if res.x is None:
-        return LevelCheck(c, "inconclusive", bound, binaries=n_bin, wall_s=wall,
-                          message=res.message)
+        return LevelCheck(c, "inconclusive", bound, message=res.message, **extra)
     xs = np.asarray(res.x)[x]
     V = lambda y: float(y @ P @ y)  # noqa: E731
     delta = V(loop.step(xs)[0]) - lam2 * V(xs)
-    if bound < -_BOUND_TOL * c and res.status in (0, 1):
-        return LevelCheck(c, "certified", bound, xs, delta, V(xs), n_bin, wall)
+    if bound < -_BOUND_TOL * c and res.status in (0, 1, 4):
+        return LevelCheck(c, "certified", bound, xs, delta, V(xs), **extra)
     status = "counterexample" if delta >= 0 else "inconclusive"
-    return LevelCheck(c, status, bound, xs, delta, V(xs), n_bin, wall, res.message)
+    return LevelCheck(c, status, bound, xs, delta, V(xs), message=res.message, **extra)
 
 
 def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
                 exclude: tuple[np.ndarray, np.ndarray] | None = None, grid: int = 24,
-                time_limit: float = 60.0) -> LevelCheck:
+                node_limit: int = 1000, time_limit: float = 300.0) -> LevelCheck:
     """Is V(F(x)) <= lam2 V(x) on {x' P x <= c}, outside the polytope ``exclude`` = (a, b)
     (R0, certified in closed form)? One MILP (module docstring) that maximizes an upper bound of
     V(x+) - lam2 V(x), built step by step (``cosim.pwa``): the control, the successor state, an
@@ -377,7 +389,7 @@ def check_level(loop: ClosedLoop, P: np.ndarray, c: float, lam2: float, *,
         m.cost[k] = m.cost.get(k, 0.0) - 1.0
     for k in t:
         m.cost[k] = m.cost.get(k, 0.0) + lam2
-    return _judge_level(m, m.solve(time_limit), loop, x, P, c, lam2, t0)
+    return _judge_level(m, m.solve(node_limit, time_limit), loop, x, P, c, lam2, t0)
 
 
 # the search over levels --------------------------------------------------------------------------
@@ -405,9 +417,9 @@ def _after(state, level: float, status: str, found: float):
 
 
 def _check_in_process(connection, args, level: float) -> None:
-    loop, P, lam2, exclude, grid, time_limit = args
+    loop, P, lam2, exclude, grid, node_limit, time_limit = args
     connection.send(check_level(loop, P, level, lam2, exclude=exclude, grid=grid,
-                                time_limit=time_limit))
+                                node_limit=node_limit, time_limit=time_limit))
     connection.close()
 
 
@@ -436,9 +448,9 @@ class _Checks:
 
     def result(self, level: float) -> LevelCheck:
         if self.workers < 2:
-            loop, P, lam2, exclude, grid, time_limit = self.args
+            loop, P, lam2, exclude, grid, node_limit, time_limit = self.args
             return check_level(loop, P, level, lam2, exclude=exclude, grid=grid,
-                               time_limit=time_limit)
+                               node_limit=node_limit, time_limit=time_limit)
         self.start(level)
         process, receive = self.running.pop(level)
         try:
@@ -518,7 +530,8 @@ class Certificate:
             "c_closed_form": self.c0, "decrease_factor": self.lam2, "margin": self.margin,
             "sector_s_bar": self.s_bar, "sector_slope": self.theta, "binding_facet": self.binding,
             "checks": [{"c": ch.c, "status": ch.status, "bound": ch.bound, "level": ch.level,
-                        "delta": ch.delta, "binaries": ch.binaries, "wall_s": ch.wall_s}
+                        "delta": ch.delta, "binaries": ch.binaries, "nodes": ch.nodes,
+                        "stopped": ch.stopped, "wall_s": ch.wall_s}
                        for ch in self.checks],
             "counterexample": self.counterexample, "wall_s": self.wall_s,
             "settings": self.settings, "state_names": list(self.state_names),
@@ -531,7 +544,8 @@ class Certificate:
 def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
                  extend: bool = True, c_max=math.inf, c_max_factor: float = 1e4,
                  grid: int = 24,
-                 bisections: int = 8, time_limit: float = 60.0, optimize_iterations: int = 300,
+                 bisections: int = 8, node_limit: int = 1000, time_limit: float = 300.0,
+                 optimize_iterations: int = 300,
                  workers: int = 1) -> Certificate:
     """Certify ``loop`` (module docstring). ``q``: the diagonal of Q (n_x,) to use as given (no
     optimization of P); ``scale`` (n_x,): the state scales of Q's parametrization (default 1).
@@ -540,8 +554,9 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
     MILP extension beyond c0, up to the smaller of ``c_max_factor`` c0 and ``c_max`` (a level, or
     a function of P giving one, beyond which a certificate is of no use: the limiters' level of
     the plant), with ``bisections`` steps on
-    log c after growing by factors of 4, each MILP within ``time_limit`` s and ``grid`` chord
-    segments. ``workers`` > 1: the MILPs run in that many processes, the level the search needs
+    log c after growing by factors of 4, each MILP within ``node_limit`` branch-and-bound nodes
+    (the outcome is then the same at any load; ``time_limit`` s is only a safety, and a check it
+    stopped says so in ``stopped``) and ``grid`` chord segments. ``workers`` > 1: the MILPs run in that many processes, the level the search needs
     next beside the one it needs if that fails (``_search_levels``: the same levels and results as
     one after the other, in less wall time)."""
     t0 = time.perf_counter()
@@ -549,7 +564,8 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
         raise CertificateError(f"margin must be in (0, 1), got {margin}")
     lin = linearize_loop(loop)
     settings = {"margin": margin, "grid": grid, "bisections": bisections,
-                "time_limit_s": time_limit, "bound_tol_relative": _BOUND_TOL,
+                "node_limit": node_limit, "time_limit_s": time_limit,
+                "bound_tol_relative": _BOUND_TOL,
                 "sector_bisection_tol": 1e-12, "milp": "scipy milp (HiGHS), mip_rel_gap 1e-6; "
                 "HiGHS primal feasibility 1e-7, integrality 1e-6",
                 "lyapunov": "(A0/lam)' P (A0/lam) - P = -Q",
@@ -578,7 +594,7 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
     exclude = (cf["a"], cf["b"])
     c_top = min(c_max_factor * cf["c0"], c_max(P) if callable(c_max) else c_max)
     cert.settings["c_top"] = c_top
-    args = (loop, P, cf["lam2"], exclude, grid, time_limit)
+    args = (loop, P, cf["lam2"], exclude, grid, node_limit, time_limit)
     c_ok, cert.checks = _search_levels(args, cf["c0"], c_top, bisections, workers)
     cert.c = c_ok
     refuted = [ch for ch in cert.checks if ch.status == "counterexample"]

@@ -293,7 +293,9 @@ def certify_and_check(loop: ClosedLoop, plant: PlantConfig, config, fmu_path, ou
     # stage summary (the manifest) keeps the total
     doc = {"imitator_loop": _without_wall_times(cert.to_dict()), "meta": dict(meta or {}),
            "imitator_offset": None if loop.offset is None else loop.offset.tolist(),
-           "state_names": names}
+           "state_names": names,
+           # the safety limit makes an outcome depend on the machine's speed: say where it bound
+           "milp_stopped_by_time_limit": sum(ch.stopped == "time limit" for ch in cert.checks)}
     summary: dict = {"certified": cert.certified, "spectral_radius": cert.rho, "c": cert.c,
                      "c_closed_form": cert.c0, "certify_wall_s": t_cert,
                      "reached_c_max": bool(cert.certified and cert.c >= min(
@@ -350,7 +352,8 @@ def _certify_imitator_loop(loop: ClosedLoop, plant: PlantConfig, config, fmu_pat
         return first["extended"]
 
     cert = certify_loop(loop, scale=scale, margin=config.margin, grid=config.grid,
-                        bisections=config.bisections, time_limit=config.time_limit,
+                        bisections=config.bisections, node_limit=config.node_limit,
+                        time_limit=config.time_limit,
                         c_max_factor=config.c_max_factor, extend=worth_extending,
                         # the MILPs need not look beyond the limiters' level either
                         c_max=lambda P: limiter_level(P, plant),
@@ -434,6 +437,8 @@ def _certificate_rows(cert, config, doc: dict, summary: dict, plant_doc: dict, c
             ["imitator loop: closed-form level c0 (origin's region)", cert.c0],
             ["closed form bound by", cert.binding],
             ["MILP extension beyond c0", doc["milp_extension"]],
+            ["MILPs stopped by the time limit (their outcome depends on the machine)",
+             doc["milp_stopped_by_time_limit"]],
             ["required decrease V(x+) <= lam^2 V(x), lam^2", cert.lam2],
             ["plant error ratio eta (sampled, on the set)", eta],
             ["lam + safety x eta", lam + config.safety * eta],

@@ -238,7 +238,9 @@ class _Milp:
     def eq(self, coeffs: dict, value: float) -> None:
         self.row(coeffs, value, value)
 
-    def solve(self, time_limit: float):
+    def solve(self, node_limit: int, time_limit: float):
+        """HiGHS's branch and bound within ``node_limit`` nodes (a work limit: the same outcome on
+        any machine at any load) and ``time_limit`` s (a safety only, reported where it binds)."""
         from scipy.optimize import Bounds, LinearConstraint, milp
         from scipy.sparse import coo_matrix
 
@@ -256,7 +258,8 @@ class _Milp:
             cost[j] += a
         return milp(cost, constraints=LinearConstraint(A, self.rlo, self.rhi),
                     integrality=np.array(self.integer), bounds=Bounds(self.lb, self.ub),
-                    options={"time_limit": time_limit, "mip_rel_gap": 1e-6, "presolve": True})
+                    options={"node_limit": int(node_limit), "time_limit": time_limit,
+                             "mip_rel_gap": 1e-6, "presolve": True})
 
 
 def _interval_affine(W, b, lo, hi):

@@ -249,7 +249,9 @@ class CertificateConfig:
     ``margin`` in (0, 1): the required decrease V(x+) <= (1 - margin (1 - rho^2)) V(x) everywhere on
     the certified set, rho the spectral radius of the loop linearized at the origin. ``grid``: chord segments of the MILP's bounds of the squares (tanh gets 4 x);
     ``bisections`` on log c after growing by factors of 4 up to ``c_max_factor`` times the closed
-    form; ``time_limit`` s per MILP. ``n_error`` FMU one-step samples bound the plant's error, with
+    form; each MILP within ``node_limit`` branch-and-bound nodes (a work limit, so the certificate
+    is the same at any machine load) and ``time_limit`` s (a safety only: a check it stops is
+    reported as such in certificate.json, and its outcome depends on the machine). ``n_error`` FMU one-step samples bound the plant's error, with
     the sampled maximum multiplied by ``safety``; ``n_boundary`` FMU closed-loop runs of
     ``duration`` s (0: the validation's) from the boundary of the plant's certified set, converged
     when |x|_P has shrunk by the factor ``tolerance``.
@@ -258,7 +260,8 @@ class CertificateConfig:
     margin: float = 0.5
     grid: int = 24
     bisections: int = 3
-    time_limit: float = 30.0
+    node_limit: int = 1000
+    time_limit: float = 300.0
     c_max_factor: float = 1e4
     n_error: int = 2000
     safety: float = 2.0

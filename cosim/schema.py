@@ -72,6 +72,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "certificate.margin": (0.0, 1.0, False, False),
     "certificate.grid": (2, None, True, False),
     "certificate.bisections": (0, None, True, False),
+    "certificate.node_limit": (1, None, True, False),
     "certificate.time_limit": (0.0, None, False, False),
     "certificate.c_max_factor": (1.0, None, True, False),
     "certificate.n_error": (2, None, True, False),

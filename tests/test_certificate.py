@@ -162,3 +162,34 @@ def test_loop_from_models_matches_the_training_rollout():
     np.testing.assert_allclose(loop.control(x), u.numpy(), rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(loop.step(x), ref, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(loop.offset, f0.numpy()[0], rtol=1e-12)
+
+
+def _random_loop(seed: int, hidden: int = 6) -> ClosedLoop:
+    # a stable 3-state plant with a small residual network and a random leaky-ReLU controller:
+    # MILPs that branch (unlike the 1-state planted loop, solved at the root)
+    rng = np.random.default_rng(seed)
+    n = 3
+    A = 0.85 * np.eye(n) + 0.05 * rng.normal(size=(n, n))
+    B = 0.1 * rng.normal(size=(n, 1))
+    ctl = PwaNetwork((rng.normal(size=(hidden, n)), 0.2 * rng.normal(size=(1, hidden))),
+                     (0.2 * rng.normal(size=hidden), np.zeros(1)), 0.01)
+    im = PwaNetwork((rng.normal(size=(hidden, n + 1)), 0.02 * rng.normal(size=(n, hidden))),
+                    (0.2 * rng.normal(size=hidden), np.zeros(n)), 0.01, skip=np.hstack([A, B]))
+    ctl = ctl.shifted(ctl.forward(np.zeros(n))[0])
+    im = im.shifted(im.forward(np.zeros(n + 1))[0])
+    return ClosedLoop(ctl, im, -np.ones(1), np.ones(1), output="clip")
+
+
+def test_node_limit_gives_the_same_outcome_every_time_and_the_time_limit_is_reported():
+    loop = _random_loop(3)
+    cert = certify_loop(loop, extend=False)
+    assert cert.certified
+    first, second = (check_level(loop, cert.P, 4.0 * cert.c0, cert.lam2, grid=4, node_limit=3)
+                     for _ in range(2))
+    # the work limit, not the clock, ends the search: the same nodes, bound and maximizer
+    assert first.stopped == second.stopped == "node limit"
+    assert first.nodes == second.nodes == 3
+    assert (first.status, first.bound) == (second.status, second.bound)
+    np.testing.assert_array_equal(first.x, second.x)
+    timed = check_level(loop, cert.P, 4.0 * cert.c0, cert.lam2, grid=4, time_limit=1e-6)
+    assert timed.stopped == "time limit" and timed.status == "inconclusive"
