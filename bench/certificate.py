@@ -40,24 +40,15 @@ def main() -> int:
     parser.add_argument("--n-error", type=int, default=2000)
     args = parser.parse_args()
 
-    from cosim.certificate import certify_loop, loop_from_models
+    from cosim.certificate import certify_loop
     from cosim.certification import certify_and_check
-    from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, make_pairs
-    from cosim.scenario import load_scenario
-    from cosim.training.controller import load_controller
-    from cosim.training.imitator import load_imitator
-    from cosim.training.rollout import limiter_bounds
+    from trained_run import load_trained_run
 
-    s = load_scenario(args.scenario)
+    trained = load_trained_run(args.scenario, args.run_dir)
+    s, fmu, plant, controller, loop = (trained.scenario, trained.fmu, trained.plant,
+                                       trained.controller, trained.loop)
     run = Path(args.run_dir)
-    fmu = resolve_fmu(s.plant.fmu, fmi_version=s.plant.fmi_version)
-    plant = dataclasses.replace(s.plant, fmu=str(fmu))
-    controller = load_controller(run / "controller" / "controller.pt")
-    imitator = load_imitator(run / "imitator" / "imitator.pt")
-    lower, upper = (b.numpy() for b in limiter_bounds(s.plant))
-    loop = loop_from_models(controller, imitator, lower=lower, upper=upper,
-                            state_names=s.plant.states)
     print(f"imitator offset f(0, 0) removed: {np.array2string(loop.offset, precision=3)}")
     scale = controller.state_scale.numpy()
 
@@ -88,7 +79,7 @@ def main() -> int:
     for ch in il["checks"]:
         print(f"  level {ch['c']:.6g}: {ch['status']:<15} bound {ch['bound']:+.3e}  "
               f"at V = {ch['level']:.4g} exact delta {ch['delta']:+.3e}  {ch['binaries']} binaries,"
-              f" {ch['wall_s']:.1f} s")
+              f" {ch['nodes']} nodes{', stopped by the ' + ch['stopped'] if ch['stopped'] else ''}")
     if not il["certified"]:
         print("NOT CERTIFIED:", il.get("reason"))
         return 1

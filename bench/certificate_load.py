@@ -78,20 +78,10 @@ def main() -> int:
 
     import numpy as np
 
-    from cosim.certificate import loop_from_models
-    from cosim.scenario import load_scenario
-    from cosim.training.controller import load_controller
-    from cosim.training.imitator import load_imitator
-    from cosim.training.rollout import limiter_bounds
+    from trained_run import load_trained_run
 
-    s = load_scenario(args.scenario)
-    run = Path(args.run_dir)
-    controller = load_controller(run / "controller" / "controller.pt")
-    imitator = load_imitator(run / "imitator" / "imitator.pt")
-    lower, upper = (b.numpy() for b in limiter_bounds(s.plant))
-    loop = loop_from_models(controller, imitator, lower=lower, upper=upper,
-                            state_names=s.plant.states)
-    scale = controller.state_scale.numpy()
+    run = load_trained_run(args.scenario, args.run_dir)
+    s, loop, scale = run.scenario, run.loop, run.controller.state_scale.numpy()
     common = dict(bisections=args.bisections)
     quiet, t_quiet = _certify(loop, scale, s, node_limit=args.node_limit, time_limit=1e4, hogs=0,
                               **common)

@@ -44,19 +44,13 @@ def main() -> int:
 
     from cosim.certificate import certify_loop, loop_from_models
     from cosim.closed_loop import draw_initial_states, run_closed_loop
-    from cosim.plants import resolve_fmu
-    from cosim.scenario import load_scenario
-    from cosim.training.controller import load_controller, train_controller
-    from cosim.training.imitator import limit_threads, load_imitator
-    from cosim.training.rollout import limiter_bounds
+    from cosim.training.controller import train_controller
+    from cosim.training.imitator import limit_threads
+    from trained_run import load_trained_run
 
-    s = load_scenario(args.scenario)
-    run = Path(args.run_dir)
-    fmu = resolve_fmu(s.plant.fmu, fmi_version=s.plant.fmi_version)
-    plant = dataclasses.replace(s.plant, fmu=str(fmu))
-    imitator = load_imitator(run / "imitator" / "imitator.pt")
-    trained = load_controller(args.controller or run / "controller" / "controller.pt")
-    lower, upper = (b.numpy() for b in limiter_bounds(s.plant))
+    run = load_trained_run(args.scenario, args.run_dir, args.controller)
+    s, fmu, plant, imitator, trained = run.scenario, run.fmu, run.plant, run.imitator, run.controller
+    lower, upper = run.lower, run.upper
     x_test = np.asarray(s.validation.initial_state, dtype=float)[None, :]
     x_rand = draw_initial_states(s.controller.initial_min, s.controller.initial_max,
                                  args.n_random, s.seed)
