@@ -7,7 +7,8 @@ Classes: scenario values (every section, the keys added since the first round in
 scenario files, FMUs, output folders, interrupted or damaged runs, command-line options. Each
 case runs ``main([...])`` in this process with stdout and stderr captured at the file-descriptor
 level (so a worker's traceback is seen too) and a time limit; it is classed as
-- ``one-line``: exit 2 and a single ``cosim: error:`` line (the promised answer),
+- ``one-line``: exit 2 and a single ``cosim: error:`` line (``cosim <command>: error:`` for a
+  command-line mistake; the promised answer),
 - ``ok``: exit 0 where the input is fine after all (said so in the table),
 - ``TRACEBACK``, ``EXIT 0`` (on meaningless input), ``EXIT n`` (another code, or several lines),
   ``NO ANSWER`` (past the limit): bugs.
@@ -29,6 +30,8 @@ import zipfile
 from collections import Counter
 from pathlib import Path
 
+import tomli_w
+
 from cosim.stages import MARKER
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,39 +41,6 @@ LIMIT_S = 240
 
 class _NoAnswer(BaseException):
     """Raised by the alarm: past the time limit (a BaseException, so main does not catch it)."""
-
-
-def _value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float) and v != v:
-        return "nan"
-    if isinstance(v, float) and abs(v) == float("inf"):
-        return "inf" if v > 0 else "-inf"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(v)
-
-
-def _toml(table: dict, prefix: str = "") -> str:
-    lines = [f"{k} = {_value(v)}" for k, v in table.items()
-             if not isinstance(v, dict) and not (isinstance(v, list) and v and isinstance(v[0], dict))]
-    for k, v in table.items():
-        name = f"{prefix}{k}"
-        if isinstance(v, dict):
-            lines.append(f"[{name}]")
-            lines.append(_toml(v, f"{name}."))
-        elif isinstance(v, list) and v and isinstance(v[0], dict):
-            for item in v:
-                lines.append(f"[[{name}]]")
-                lines.append(_toml(item, f"{name}."))
-    return "\n".join(lines) + "\n"
 
 
 def scenario(folder: Path, edits: dict | None = None, name: str = "bad.toml") -> Path:
@@ -87,7 +57,7 @@ def scenario(folder: Path, edits: dict | None = None, name: str = "bad.toml") ->
         else:
             node[last] = value
     path = folder / name
-    path.write_text(_toml(table))
+    path.write_text(tomli_w.dumps(table))
     return path
 
 
@@ -445,10 +415,9 @@ def classify(code, out: str, err: str) -> tuple[str, str]:
              if line.strip() and not line.startswith(("[cosim] ", "cosim: warning: "))]
     if code == 0:
         return "ok", (out.strip().splitlines() or [""])[-1]
-    if code == 2 and len(lines) == 1 and lines[0].startswith(("cosim: error: ", "usage:")):
+    # "cosim: error: ..." or, for a command-line mistake, "cosim <command>: error: ..."
+    if code == 2 and len(lines) == 1 and re.match(r"cosim( [a-z-]+)*: error: ", lines[0]):
         return "one-line", lines[0]
-    if code == 2 and len(lines) == 2 and lines[0].startswith("usage:"):
-        return "one-line", lines[1]  # argparse: its usage line and its error line
     return f"EXIT {code}", " / ".join(lines[-3:])
 
 

@@ -403,10 +403,17 @@ def _extension_commands() -> list[Command]:
     return commands
 
 
+class _Parser(argparse.ArgumentParser):
+    """A command-line mistake is one line, as every other error (the usage is --help's)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _build_parser() -> argparse.ArgumentParser:
     from cosim import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="cosim",
         description="Neural-network controllers for FMU plants with limiters: record, train, "
                     "export, validate, report.",

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import tomli_w
 
 import cosim
 from cosim.cli import main
@@ -61,10 +62,13 @@ def test_version(capsys):
     assert capsys.readouterr().out.strip() == f"cosim {cosim.__version__}"
 
 
-def test_usage_errors_exit_with_2(capsys):
-    assert main([]) == 2
-    assert main(["run"]) == 2
-    assert "scenario" in capsys.readouterr().err
+@pytest.mark.parametrize("argv", [[], ["run"], ["nope"], ["fmus", "nope"], ["run", "--nope", "s.toml"]])
+def test_usage_errors_are_one_line_with_exit_2(argv, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    # one line naming the command, as every other error (the usage is what --help prints)
+    assert err.count("\n") == 1 and err.startswith("cosim") and "error:" in err
+    assert "--help" in err
 
 
 @pytest.mark.parametrize("argv", [
@@ -76,6 +80,7 @@ def test_a_count_below_one_is_refused_before_any_run_is_read(argv, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and argv[-2] in err and ("at least 1" in err or "whole" in err)
+    assert err.count("\n") == 1
 
 
 def test_run_help_names_the_stages(capsys):
@@ -202,37 +207,6 @@ def test_report_of_a_run_folder(tmp_path, capsys):
 # Hardening (issue 16): many broken inputs per class, each one line naming the file and the key
 # (or the FMU variable, the folder), exit code 2, and no traceback, through main([...]).
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(v)
-
-
-def _toml(table: dict) -> str:
-    """A scenario table as TOML (scalars first, then sections and arrays of tables)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in table.items() if not isinstance(v, dict)]
-    for section, body in table.items():
-        if not isinstance(body, dict):
-            continue
-        lines.append(f"[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in body.items()
-                  if not (isinstance(v, list) and v and isinstance(v[0], dict))]
-        for k, v in body.items():
-            if isinstance(v, list) and v and isinstance(v[0], dict):
-                for item in v:
-                    lines.append(f"[[{section}.{k}]]")
-                    lines += [f"{ik} = {_toml_value(iv)}" for ik, iv in item.items()]
-    return "\n".join(lines) + "\n"
-
-
 def _scenario_table() -> dict:
     import tomllib
 
@@ -252,7 +226,7 @@ def _broken(tmp_path, edits: dict) -> Path:
         else:
             node[last] = value
     path = tmp_path / "bad.toml"
-    path.write_text(_toml(table))
+    path.write_text(tomli_w.dumps(table))
     return path
 
 
