@@ -399,9 +399,8 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="cosim-controller-") as tmp:
         tmp = Path(tmp)
-        model_c = "controller_delay_model.c" if window else "controller_model.c"
         for template, target in (("controller_config.h", "config.h"),
-                                 (model_c, "controller_model.c")):
+                                 ("controller_model.c", "controller_model.c")):
             text = string.Template((_TEMPLATES / template).read_text()).substitute(fields)
             (tmp / target).write_text(text)
         (tmp / "controller_network.c").write_text(network.source)
