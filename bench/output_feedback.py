@@ -52,6 +52,9 @@ def main() -> int:
     parser.add_argument("--controller-epochs", type=int, default=0,
                         help="controller epochs (0: the scenario's)")
     parser.add_argument("--seed", type=int, default=None)
+    parser.add_argument("--lqr-runs", type=int, default=64,
+                        help="closed-loop runs of the observer LQR added to the recording")
+    parser.add_argument("--dither", type=float, default=2.0, help="their dither, V")
     args = parser.parse_args()
 
     import torch
@@ -59,7 +62,8 @@ def main() -> int:
     from cosim.closed_loop import OnnxController, draw_initial_states, validate_closed_loop
     from cosim.baseline import design_baseline
     from cosim.fmu import read_model
-    from cosim.output_feedback import ObserverLQR, draw_windows, start_plant, window_gain
+    from cosim.output_feedback import (ObserverLQR, draw_windows, record_output_runs,
+                                       start_plant, trace_windows, window_gain)
     from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, record_excitation
     from cosim.scenario import load_scenario
@@ -89,8 +93,34 @@ def main() -> int:
     print(f"recording: {len(recording.runs)} runs, states recorded {list(recording.state_names)}, "
           f"outputs {list(recording.output_names)}")
 
-    t0 = time.perf_counter()
     n_max = sc.imitator.order or len(model.states)
+    lqr = design_baseline(full, sc.baseline, sc.validation, fmu_path=fmu)
+    c = np.zeros((len(outputs), len(full.states)))
+    for i, v in enumerate(outputs):
+        c[i, full.states.index(v)] = 1.0
+    cfg = sc.controller
+    if args.controller_epochs:
+        cfg = dataclasses.replace(cfg, epochs=args.controller_epochs)
+    lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
+    if args.lqr_runs:
+        # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of
+        # the observer LQR with a dither, from start states of a stream of their own
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([seed, 0x1A])
+        x_lqr = lo + (hi - lo) * rng.random((args.lqr_runs, lo.size))
+        deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, n_max, plant.input_min,
+                               plant.input_max, observer="deadbeat")
+        extra = record_output_runs(fmu, full, deadbeat, x_lqr, sc.excitation.duration,
+                                   dither=args.dither, seed=[seed, 0x1B])
+        recording = dataclasses.replace(recording, runs=tuple(recording.runs) + tuple(extra))
+        counts = {}
+        for r in extra:
+            counts[r.category] = counts.get(r.category, 0) + 1
+        times["record closed loop"] = time.perf_counter() - t0
+        print(f"  + {len(extra)} closed-loop runs of the LQR with its deadbeat window (dither "
+              f"{args.dither:g} V), categories {counts}")
+
+    t0 = time.perf_counter()
     orders = [int(o) for o in args.orders.split(",")] if args.orders else list(range(1, n_max + 1))
     icfg = sc.imitator if not args.epochs else dataclasses.replace(sc.imitator, epochs=args.epochs)
     with limit_threads(1):
@@ -109,35 +139,32 @@ def main() -> int:
     verdict = "meets the target" if found["met"] else "best of those tried, target missed"
     print(f"  order found: n = {order} ({verdict})")
 
-    lqr = design_baseline(full, sc.baseline, sc.validation, fmu_path=fmu)
-    c = np.zeros((len(outputs), len(full.states)))
-    for i, v in enumerate(outputs):
-        c[i, full.states.index(v)] = 1.0
     gain = window_gain(lqr.K, lqr.ad, lqr.bd, c, order)
 
     t0 = time.perf_counter()
-    cfg = sc.controller
-    if args.controller_epochs:
-        cfg = dataclasses.replace(cfg, epochs=args.controller_epochs)
-    lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
     rng = np.random.default_rng([seed, 0x0F])
     x_train = lo + (hi - lo) * rng.random((cfg.n_train, lo.size))
     x_hold = lo + (hi - lo) * rng.random((cfg.n_holdout, lo.size))
     w_train = draw_windows(fmu, full, x_train, outputs, order)
     w_hold = draw_windows(fmu, full, x_hold, outputs, order)
+    # the warm start's fit: the windows the observer LQR meets along its own FMU runs
+    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
+                           plant.input_max, observer="deadbeat")
+    w_lqr = trace_windows(fmu, full, deadbeat, x_train, cfg.horizon, every=5)
     times["windows"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     with limit_threads(1):
         result = train_output_controller(imitator, plant, cfg, sc.validation, outputs=outputs,
                                          order=order, windows=w_train, holdout=w_hold,
-                                         window_gain=gain, out_dir=out / "controller", seed=seed,
+                                         window_gain=gain, distill=w_lqr, out_dir=out / "controller",
+                                         seed=seed,
                                          meta={"ts": plant.ts})
     times["controller"] = time.perf_counter() - t0
     print(f"\ncontroller {result.model.n_x}-{'-'.join(map(str, result.model.hidden))}-"
           f"{result.model.n_u} on the window: best epoch {result.best_epoch}, held-out loss "
           f"{result.best_holdout_loss:.4g}, warm-start error {result.warm_start_error}, "
           f"training {result.train_time_s:.0f} s")
-    both = np.vstack([w_train, w_hold])
+    both = np.vstack([w_train, w_hold, w_lqr])
     onnx_path = export_controller(result.model, out / "controller.onnx",
                                   input_ranges=[(both.min(0), both.max(0))], dtype="float64",
                                   tolerance=1e-7,

@@ -28,6 +28,8 @@ from cosim.scenario import PlantConfig
 __all__ = [
     "start_plant",
     "draw_windows",
+    "trace_windows",
+    "record_output_runs",
     "window_observer",
     "window_gain",
     "ObserverLQR",
@@ -74,6 +76,43 @@ def draw_windows(fmu_path: str | os.PathLike, plant: PlantConfig, x0s, outputs: 
     else:
         y = res.y[..., cols]
     return history_window(y[:, :n], res.u[:, :n - 1], n - 1, n)
+
+
+def trace_windows(fmu_path: str | os.PathLike, plant: PlantConfig, controller, x0s,
+                  duration: float, *, every: int = 1) -> np.ndarray:
+    """The windows (m, n (n_y + n_u)) ``controller`` (an output-feedback controller: its
+    ``inputs`` name the outputs and the order n) reads along its closed-loop FMU runs from
+    ``x0s`` (b, len(plant.states)) over ``duration`` s, every ``every``-th sample from the first
+    full window on: the windows a controller meets in closed loop, not only at its start."""
+    from cosim.closed_loop import run_closed_loop
+
+    outputs, n = controller.inputs.outputs, controller.inputs.order
+    res = run_closed_loop(fmu_path, plant, controller, x0s, duration, engine="python")
+    cols = [res.output_names.index(v) if v in res.output_names else None for v in outputs]
+    if None in cols:
+        y = res.x[..., [plant.states.index(v) for v in outputs]]
+    else:
+        y = res.y[..., cols]
+    ks = range(n - 1, res.u.shape[1], max(1, int(every)))
+    return np.concatenate([history_window(y, res.u, k, n) for k in ks], axis=0)
+
+
+def record_output_runs(fmu_path: str | os.PathLike, plant: PlantConfig, controller, x0s,
+                       duration: float, *, dither: float = 0.0, dither_hold: float = 0.05,
+                       seed=0) -> list:
+    """Closed-loop runs of an output-feedback ``controller`` (``cosim.recording.Run``, labelled
+    and dithered as ``cosim.recording.record_closed_loop`` does) from the start states ``x0s``
+    (b, len(plant.states)) as an output-feedback recording keeps them: the outputs, the inputs and
+    the limiter activity, the FMU's states only set at the start (``x`` of each run has no
+    columns). These are the data where a controller's runs go: moving starts, braking against
+    the limits, the pre-roll's windows, which excitation from rest does not reach."""
+    import dataclasses
+
+    from cosim.recording import record_closed_loop
+
+    runs = record_closed_loop(fmu_path, plant, controller, x0s, duration, dither=dither,
+                              dither_hold=dither_hold, seed=seed)
+    return [dataclasses.replace(r, x=np.zeros((len(r.t), 0))) for r in runs]
 
 
 def window_observer(ad, bd, c, order: int) -> np.ndarray:

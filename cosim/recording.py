@@ -409,6 +409,15 @@ class _Dithered:
 
     def __init__(self, controller, d: np.ndarray):
         self.controller, self.d, self.k = controller, d, 0
+        # what the loop reads off a controller: an output-feedback window's inputs, a contract
+        for name in ("inputs", "contract"):
+            if hasattr(controller, name):
+                setattr(self, name, getattr(controller, name))
+
+    def start(self, n: int) -> None:
+        """A new chunk: the controller's own start (an observer forgets its estimates)."""
+        if hasattr(self.controller, "start"):
+            self.controller.start(n)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if len(x) != len(self.d):

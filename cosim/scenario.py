@@ -99,7 +99,9 @@ class ImitatorConfig:
     delay mode (0: the FMU's number of continuous states). With ``search`` the structure grows
     from eq. 7 for up to ``search_steps`` steps (delay mode without states: the order grows from
     1) until the worst free-run NRMSE on held-out runs is at most ``search_target``. ``residual``
-    predicts the increment. A missed target is a warning, an error with ``require_target``.
+    predicts the increment; ``difference`` (delay mode) reads the output history as its
+    differences, for a plant whose dynamics do not depend on the output's level. A missed target
+    is a warning, an error with ``require_target``.
     """
 
     mode: str = "state"
@@ -118,6 +120,7 @@ class ImitatorConfig:
     residual: bool = True
     require_target: bool = False
     order: int = 0
+    difference: bool = False
 
 
 @dataclass(frozen=True)

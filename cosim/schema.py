@@ -242,6 +242,10 @@ def check_measured(s) -> None:
     """What a scenario measures: the states, or (``plant.states`` empty) only the outputs, which
     is output feedback: a delay-mode imitator and a regulation controller on the window of the
     last n outputs and inputs (docs/design.md, "Output feedback"). ``s`` is a ``Scenario``."""
+    if s.imitator.difference and (s.imitator.mode != "delay" or not s.imitator.residual):
+        raise ScenarioError("the imitator reads output differences in delay mode and predicts "
+                            "the increment (mode = 'delay', residual = true)",
+                            "imitator.difference")
     if s.plant.states:
         return
     if s.imitator.mode != "delay":

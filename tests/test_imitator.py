@@ -285,3 +285,58 @@ def test_training_errors_name_the_problem(pairs, tmp_path):
                        progress=False)
     with pytest.raises(TrainingError, match="not found"):
         load_imitator(tmp_path / "nothing.pt")
+
+
+def integrator_recording(duration: float = 2.0) -> Recording:
+    """An angle that integrates the limited first-order speed of ``limited_step``: phi[k+1] =
+    phi[k] + TS v[k], only phi measured (the HydraulicDrive's shape, in small)."""
+    n = int(round(duration / TS))
+    t = np.arange(n + 1) * TS
+    runs = []
+    for amp in (0.3, 1.0):
+        for freq in (0.5, 1.0, 2.0, 5.0):
+            s = np.sin(2 * np.pi * freq * t[:-1])
+            u = amp * np.where(s >= 0, 1.0, -1.0)
+            v, phi = np.zeros(n + 1), np.zeros(n + 1)
+            for k in range(n):
+                v[k + 1] = limited_step(v[k], u[k])
+                phi[k + 1] = phi[k] + TS * v[k]
+            x = np.stack([v, phi], axis=1)
+            active = (np.abs(v) >= D)[:, None]
+            runs.append(Run(t=t, u=u[:, None], x=x, y=phi[:, None], active=active,
+                            category="sat" if active.any() else "none",
+                            signal={"kind": "meander", "amplitude": amp, "frequency": freq}))
+    return Recording(runs=tuple(runs), input_names=("u",), state_names=("v", "phi"),
+                     output_names=("phi",), limiter_names=("sat",), ts=TS,
+                     meta={"ts": TS, "scenario_hash": "test-hash"})
+
+
+def test_difference_imitator_is_the_same_at_every_level(tmp_path):
+    rec = integrator_recording()
+    dpairs = make_pairs(rec, mode="delay", n_delay=2, test_fraction=0.25, seed=0)
+    cfg = ImitatorConfig(mode="delay", hidden=(12,), epochs=60, batch_size=256, difference=True)
+    res = train_imitator(dpairs, cfg, n_sat=1, n_lin=1, out_dir=tmp_path, progress=False)
+    model = res.model
+    # 2 phi samples read as their 1 difference, with the 2 inputs
+    assert model.structure.difference and model.layers()[0].in_features == 3
+    assert load_imitator(res.path).structure.difference
+    ev = evaluate_imitator(model, rec, dpairs.test_runs)
+    # phi[k+1] - phi[k] = TS v[k] and v is a function of the difference and u[k-1] off the
+    # limit: a loose bound for a 60-epoch fit (the range of phi is about 0.25)
+    assert ev["worst_one_step"] <= 0.01
+    s = torch.as_tensor(dpairs.x_test[:50, 2:])
+    u = torch.as_tensor(dpairs.x_test[:50, :2])
+    with torch.no_grad():
+        shifted = model(s + 100.0, u) - 100.0
+        # translation invariance is exact up to rounding of 100 + phi (1e-14 relative to 100)
+        assert torch.allclose(shifted, model(s, u), rtol=0, atol=1e-10)
+
+
+def test_difference_needs_the_delay_mode_and_the_increment():
+    from cosim.errors import ScenarioError
+
+    with pytest.raises(ScenarioError, match="difference"):
+        Structure(mode="state", n_state=2, n_input=1, n_output=2, hidden=(4,), difference=True)
+    with pytest.raises(ScenarioError, match="difference"):
+        Structure(mode="delay", n_state=2, n_input=2, n_output=1, hidden=(4,), residual=False,
+                  difference=True)

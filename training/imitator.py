@@ -91,7 +91,9 @@ class Imitator(nn.Module):
         self.structure = s
         self.dtype_name = dtype
         self.info: dict = {}
-        for name, n in (("state", s.n_state), ("input", s.n_input), ("output", s.n_output)):
+        # a difference imitator normalizes the n - 1 differences of its output history
+        n_feat = s.n_state - (s.n_output if s.difference else 0)
+        for name, n in (("state", n_feat), ("input", s.n_input), ("output", s.n_output)):
             self.register_buffer(f"{name}_shift", torch.zeros(n, dtype=td))
             self.register_buffer(f"{name}_scale", torch.ones(n, dtype=td))
         # the training data range, for drawing export checks and judging extrapolation
@@ -99,7 +101,7 @@ class Imitator(nn.Module):
             self.register_buffer(f"{name}_low", -torch.ones(n, dtype=td))
             self.register_buffer(f"{name}_high", torch.ones(n, dtype=td))
         layers: list[nn.Module] = []
-        width = s.n_state + s.n_input
+        width = s.n_features()
         if s.linear:
             layers.append(nn.Linear(width, s.linear, bias=False, dtype=td))
             width = s.linear
@@ -113,9 +115,19 @@ class Imitator(nn.Module):
         """The affine layers in order (the linear one first when there is one)."""
         return [m for m in self.net if isinstance(m, nn.Linear)]
 
+    def state_features(self, state: torch.Tensor) -> torch.Tensor:
+        """The state part of the network input before its normalization: ``state`` itself, or
+        with ``structure.difference`` the differences of consecutive output samples
+        (batch, n_state - n_output)."""
+        if not self.structure.difference:
+            return state
+        n_y = self.structure.n_output
+        return state[..., :-n_y] - state[..., n_y:]
+
     def features(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
-        """The normalized network input (batch, n_state + n_input), in the pairs' column order."""
-        zs = (state - self.state_shift) / self.state_scale
+        """The normalized network input (batch, ``structure.n_features()``), in the pairs' column
+        order."""
+        zs = (self.state_features(state) - self.state_shift) / self.state_scale
         zu = (input - self.input_shift) / self.input_scale
         return torch.cat([zs, zu], dim=-1) if self.structure.mode == "state" else torch.cat([zu, zs], dim=-1)
 
@@ -182,7 +194,8 @@ def _scale(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
     target = y - s[:, : y.shape[1]] if model.structure.residual else y
     with torch.no_grad():
-        for name, a in (("state", s), ("input", u), ("output", target)):
+        feat = model.state_features(torch.as_tensor(s)).numpy()
+        for name, a in (("state", feat), ("input", u), ("output", target)):
             shift, scale = _scale(a)
             getattr(model, f"{name}_shift").copy_(torch.as_tensor(shift))
             getattr(model, f"{name}_scale").copy_(torch.as_tensor(scale))

@@ -31,6 +31,7 @@ __all__ = [
     "WindowStep",
     "window_plant",
     "train_output_controller",
+    "distill_controller",
     "search_order",
 ]
 
@@ -70,15 +71,20 @@ def window_plant(plant: PlantConfig, outputs: Sequence[str], order: int) -> Plan
 def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: ControllerConfig,
                             validation: ValidationConfig, *, outputs: Sequence[str], order: int,
                             windows: np.ndarray, holdout: np.ndarray, window_gain=None,
-                            out_dir: str | Path, seed: int = 0, meta: dict | None = None,
-                            progress: bool = False):
+                            distill: np.ndarray | None = None, out_dir: str | Path,
+                            seed: int = 0, meta: dict | None = None, progress: bool = False):
     """Train an output-feedback controller by BPTT through the frozen delay-mode ``imitator``.
 
     ``windows`` (n_train, width) / ``holdout`` (n_holdout, width): windows that start plant runs
     (``cosim.output_feedback.draw_windows``); ``window_gain`` (n_u, width): the warm start's
     linear control on the window (the LQR with its window observer,
     ``cosim.output_feedback.window_gain``) when ``config.warm_start = "lqr"``. Everything else
-    as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). The checkpoint's
+    as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). ``distill``
+    (m, width): windows met along closed-loop runs of the observer LQR
+    (``cosim.output_feedback.trace_windows``); with them and ``warm_start = "lqr"`` the warm
+    start fits u = clip(-window_gain w) on those windows and the input scales come from their
+    ranges, instead of the fit on the box of the start windows (whose past inputs are all the
+    pre-roll's zeros, so the fit there never sees the gain's share of them). The checkpoint's
     info names the mode ``"output"``, the window columns, the measured outputs and the order,
     which the export writes into the controller contract. Returns the ``ControllerResult``.
     """
@@ -97,9 +103,15 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
                               initial_max=tuple(both.max(axis=0)), n_train=len(windows),
                               n_holdout=len(holdout), certificate_weight=0.0)
     step = WindowStep(imitator, order, len(outputs), len(plant.inputs))
+    initial = None
+    if distill is not None and config.warm_start == "lqr":
+        initial = distill_controller(wplant, box, window_gain, distill, seed=seed,
+                                     dtype=next(imitator.parameters()).dtype)
     result = train_controller(step, wplant, box, validation, lqr_gain=window_gain,
-                              out_dir=out_dir, seed=seed, meta=meta, progress=progress,
-                              starts=(windows, holdout))
+                              initial=initial, out_dir=out_dir, seed=seed, meta=meta,
+                              progress=progress, starts=(windows, holdout))
+    if initial is not None:
+        result.warm_start_error = initial.info["warm_start_error"]
     info = {**result.model.info, "mode": "output", "history": list(wplant.states),
             "states": [], "outputs": list(outputs), "order": int(order)}
     result.model.info = info
@@ -107,6 +119,36 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     ckpt["info"] = info
     save_checkpoint(ckpt, result.path)
     return result
+
+
+def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, windows: np.ndarray,
+                       *, seed: int = 0, steps: int = 3000, batch: int = 256, lr: float = 3e-3,
+                       dtype: torch.dtype = torch.float64):
+    """A fresh controller on the window fitted to u = clip(-gain w) on ``windows`` (m, width),
+    its input scales the windows' ranges; ``info["warm_start_error"]`` the RMS error over all
+    of them divided by the actuator range."""
+    from cosim.training.controller import build_controller
+
+    w = torch.as_tensor(np.asarray(windows, dtype=float), dtype=dtype)
+    controller = build_controller(wplant, config, w.min(0).values.numpy(),
+                                  w.max(0).values.numpy(), dtype=dtype)
+    k = torch.as_tensor(np.atleast_2d(np.asarray(gain, dtype=float)), dtype=dtype)
+    target = torch.clamp(-(w @ k.T), controller.u_min, controller.u_max)
+    span = controller.u_max - controller.u_min
+    g = torch.Generator().manual_seed(int(seed) + 0x0D15)
+    opt = torch.optim.Adam(controller.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * lr)
+    for _ in range(steps):
+        idx = torch.randint(len(w), (min(batch, len(w)),), generator=g)
+        loss = (((controller(w[idx]) - target[idx]) / span) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        err = float(torch.sqrt((((controller(w) - target) / span) ** 2).mean()))
+    controller.info = {"warm_start_error": err}
+    return controller
 
 
 def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_dir: str | Path,

@@ -57,7 +57,11 @@ class Structure:
     delay mode: the output history n n_y and the control history n n_u), ``n_output`` the width of
     the prediction. ``linear`` > 0 is a first hidden layer without activation and without bias,
     ``hidden`` the ReLU layers (with bias). ``residual``: the network predicts the increment of the
-    first ``n_output`` state columns rather than their next value.
+    first ``n_output`` state columns rather than their next value. ``difference`` (delay mode,
+    with ``residual``): the network reads the output history as its n - 1 differences
+    y[k] - y[k-1] .. y[k-n+2] - y[k-n+1] instead of the n values, so that a plant whose dynamics
+    do not depend on the output's level (an angle that integrates a speed) is imitated the same
+    at every level, far outside the recorded ones too.
     """
 
     mode: str
@@ -67,6 +71,17 @@ class Structure:
     hidden: tuple[int, ...]
     linear: int = 0
     residual: bool = True
+    difference: bool = False
+
+    def __post_init__(self):
+        if self.difference and (self.mode != "delay" or not self.residual):
+            raise ScenarioError("a difference imitator is in delay mode and predicts the "
+                                "increment (imitator.mode = 'delay', residual = true)",
+                                "imitator.difference")
+
+    def n_features(self) -> int:
+        """Width of the network's input: the state part (differenced or not) and the input."""
+        return self.n_state - (self.n_output if self.difference else 0) + self.n_input
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -98,7 +113,8 @@ def resolve_structure(config, *, n_state: int, n_input: int, n_output: int, n_sa
     if config.linear < 0:
         raise ScenarioError(f"must be >= 0, got {config.linear}", "imitator.linear")
     return Structure(mode=config.mode, n_state=n_state, n_input=n_input, n_output=n_output,
-                     hidden=hidden, linear=config.linear, residual=residual)
+                     hidden=hidden, linear=config.linear, residual=residual,
+                     difference=bool(getattr(config, "difference", False)))
 
 
 def grow_structure(hidden: tuple[int, ...], step: int) -> tuple[int, ...]:
