@@ -63,7 +63,8 @@ def main() -> int:
     from cosim.baseline import design_baseline
     from cosim.fmu import read_model
     from cosim.output_feedback import (ObserverLQR, draw_windows, record_output_runs,
-                                       start_plant, trace_windows, window_gain)
+                                       start_plant, trace_windows, window_coordinates,
+                                       window_gain)
     from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, record_excitation
     from cosim.scenario import load_scenario
@@ -140,6 +141,7 @@ def main() -> int:
     print(f"  order found: n = {order} ({verdict})")
 
     gain = window_gain(lqr.K, lqr.ad, lqr.bd, c, order)
+    coords = window_coordinates(lqr.ad, lqr.bd, c, order)
 
     t0 = time.perf_counter()
     rng = np.random.default_rng([seed, 0x0F])
@@ -156,7 +158,8 @@ def main() -> int:
     with limit_threads(1):
         result = train_output_controller(imitator, plant, cfg, sc.validation, outputs=outputs,
                                          order=order, windows=w_train, holdout=w_hold,
-                                         window_gain=gain, distill=w_lqr, out_dir=out / "controller",
+                                         window_gain=gain, distill=w_lqr, coordinates=coords,
+                                         out_dir=out / "controller",
                                          seed=seed,
                                          meta={"ts": plant.ts})
     times["controller"] = time.perf_counter() - t0

@@ -32,6 +32,7 @@ __all__ = [
     "record_output_runs",
     "window_observer",
     "window_gain",
+    "window_coordinates",
     "ObserverLQR",
 ]
 
@@ -151,6 +152,26 @@ def window_observer(ad, bd, c, order: int) -> np.ndarray:
 def window_gain(K, ad, bd, c, order: int) -> np.ndarray:
     """The LQR on the reconstructed state as a gain on the window: u = -(K M) window."""
     return np.atleast_2d(np.asarray(K, dtype=float)) @ window_observer(ad, bd, c, order)
+
+
+def window_coordinates(ad, bd, c, order: int) -> np.ndarray:
+    """T (width, width) for a controller's training (``train_output_controller``): z = T w is
+    y[k], then the states the window implies for the linear model (``window_observer``, those
+    rows of x[k] that C does not measure), then the past inputs as they are. Square and
+    invertible only when n n_y equals n_x (the window holds exactly the state); otherwise the
+    identity (the window itself). C must pick states (one 1 per row)."""
+    c = np.atleast_2d(np.asarray(c, dtype=float))
+    m = window_observer(ad, bd, c, order)
+    n_y, n_x = c.shape
+    width = m.shape[1]
+    n_u = width // order - n_y
+    if order * n_y != n_x:
+        return np.eye(width)
+    hidden = [j for j in range(n_x) if not c[:, j].any()]
+    t = np.vstack([np.eye(width)[:n_y], m[hidden], np.eye(width)[order * n_y:]])
+    if t.shape != (width, width) or np.linalg.matrix_rank(t) < width:
+        return np.eye(width)
+    return t
 
 
 class ObserverLQR:

@@ -100,7 +100,8 @@ class ImitatorConfig:
     from eq. 7 for up to ``search_steps`` steps (delay mode without states: the order grows from
     1) until the worst free-run NRMSE on held-out runs is at most ``search_target``. ``residual``
     predicts the increment; ``difference`` (delay mode) reads the output history as its
-    differences, for a plant whose dynamics do not depend on the output's level. A missed target
+    differences, for a plant whose dynamics do not depend on the output's level; ``skip`` adds
+    the least-squares linear fit of the runs without limits to the network. A missed target
     is a warning, an error with ``require_target``.
     """
 
@@ -121,6 +122,7 @@ class ImitatorConfig:
     require_target: bool = False
     order: int = 0
     difference: bool = False
+    skip: bool = False
 
 
 @dataclass(frozen=True)

@@ -311,16 +311,31 @@ def integrator_recording(duration: float = 2.0) -> Recording:
                      meta={"ts": TS, "scenario_hash": "test-hash"})
 
 
-def test_difference_imitator_is_the_same_at_every_level(tmp_path):
+@pytest.mark.parametrize("skip", [False, True])
+def test_difference_imitator_is_the_same_at_every_level(tmp_path, skip):
     rec = integrator_recording()
     dpairs = make_pairs(rec, mode="delay", n_delay=2, test_fraction=0.25, seed=0)
-    cfg = ImitatorConfig(mode="delay", hidden=(12,), epochs=60, batch_size=256, difference=True)
+    cfg = ImitatorConfig(mode="delay", hidden=(12,), epochs=60, batch_size=256, difference=True,
+                         skip=skip)
     res = train_imitator(dpairs, cfg, n_sat=1, n_lin=1, out_dir=tmp_path, progress=False)
     model = res.model
     # 2 phi samples read as their 1 difference, with the 2 inputs
     assert model.structure.difference and model.layers()[0].in_features == 3
     assert load_imitator(res.path).structure.difference
     ev = evaluate_imitator(model, rec, dpairs.test_runs)
+    if skip:
+        # off the limit the plant is linear in the difference and the inputs: the linear part
+        # alone predicts the runs without limits to rounding (1e-9 of phi's range of ~0.25)
+        with torch.no_grad():
+            f = torch.cat([model.state_features(s_all := torch.as_tensor(
+                dpairs.x_train[:, 2:])), torch.as_tensor(dpairs.x_train[:, :2])], dim=1)
+            pred = s_all[:, :1] + f @ model.skip_weight.T + model.skip_bias
+        free = dpairs.category_train == "none"
+        assert np.abs(pred.numpy()[free] - dpairs.y_train[free]).max() <= 1e-9
+        # at rest with no input the prediction is rest (pin_rest), to rounding
+        rest = torch.zeros(1, 2, dtype=torch.float64)
+        with torch.no_grad():
+            assert abs(float(model(rest, rest)[0, 0])) <= 1e-15
     # phi[k+1] - phi[k] = TS v[k] and v is a function of the difference and u[k-1] off the
     # limit: a loose bound for a 60-epoch fit (the range of phi is about 0.25)
     assert ev["worst_one_step"] <= 0.01

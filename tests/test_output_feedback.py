@@ -137,6 +137,45 @@ def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
     assert np.all(ref.u[0, :2, 0] == 0.0) and np.any(ref.u[0, 2:, 0] != 0.0)  # the pre-roll
 
 
+def test_window_coordinates_are_the_output_then_the_implied_states():
+    """z = T w on trajectories of a linear model measured in its first state: y[k], then the
+    other states of x[k] (independent integration), then the past inputs; a model whose state
+    the window does not hold (order below n_x) keeps the window."""
+    from cosim.output_feedback import window_coordinates
+
+    rng = np.random.default_rng(2)
+    ad = np.array([[0.9, 0.1, 0.0], [0.0, 0.95, 0.2], [0.05, 0.0, 0.8]])
+    bd = np.array([[0.0], [0.1], [0.3]])
+    c = np.array([[1.0, 0.0, 0.0]])
+    xs, us = [rng.normal(size=(3,))], rng.normal(size=(8, 1))
+    for k in range(8):
+        xs.append(ad @ xs[-1] + bd @ us[k])
+    xs = np.array(xs)
+    t = window_coordinates(ad, bd, c, 3)
+    w = history_window((xs @ c.T)[None], us[None], 6, 3)[0]
+    # rtol 1e-9: the observability matrix of this model has condition ~1e3
+    np.testing.assert_allclose(t @ w, [*xs[6], *us[5::-1, 0][:3]], rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(window_coordinates(ad, bd, c, 2), np.eye(4))
+
+
+def test_a_controller_trained_in_coordinates_folds_into_one_on_the_window():
+    import torch
+
+    from cosim.training.controller import Controller
+    from cosim.training.output_feedback import fold_coordinates
+
+    rng = np.random.default_rng(3)
+    t = np.eye(6) + np.triu(rng.normal(scale=30.0, size=(6, 6)), 1)
+    on_z = Controller(6, 1, u_min=[-2.0], u_max=[3.0], state_scale=rng.uniform(0.5, 4, 6),
+                      hidden=(7, 3))
+    on_w = fold_coordinates(on_z, t, rng.uniform(0.1, 2, 6))
+    w = torch.as_tensor(rng.normal(size=(50, 6)))
+    with torch.no_grad():
+        # the same function: only the first layer's affine map is composed with T (1e-12 of u)
+        torch.testing.assert_close(on_w(w), on_z(w @ torch.as_tensor(t).T), rtol=0, atol=1e-12)
+    assert on_w.spec()["hidden"] == [7, 3] and on_w.n_x == 6
+
+
 def _small(scenario: str, tmp_path: Path):
     s = load_scenario(ROOT / "scenarios" / scenario)
     plant = dataclasses.replace(s.plant, fmu=str(resolve_fmu(s.plant.fmu)), states=())

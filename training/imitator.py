@@ -100,6 +100,9 @@ class Imitator(nn.Module):
         for name, n in (("state", s.n_state), ("input", s.n_input)):
             self.register_buffer(f"{name}_low", -torch.ones(n, dtype=td))
             self.register_buffer(f"{name}_high", torch.ones(n, dtype=td))
+        if s.skip:  # the fixed linear part (physical units), fitted before the network
+            self.register_buffer("skip_weight", torch.zeros(s.n_output, s.n_features(), dtype=td))
+            self.register_buffer("skip_bias", torch.zeros(s.n_output, dtype=td))
         layers: list[nn.Module] = []
         width = s.n_features()
         if s.linear:
@@ -135,11 +138,29 @@ class Imitator(nn.Module):
         """The network's raw output (batch, n_output): the normalized target."""
         return self.net(self.features(state, input))
 
-    def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
-        out = self.normalized(state, input) * self.output_scale + self.output_shift
-        if self.structure.residual:
-            out = out + state[..., : self.structure.n_output]
+    def base(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor | float:
+        """What the prediction adds to the network's scaled output: the current output with
+        ``residual``, plus the linear part with ``skip`` (batch, n_output), physical units."""
+        out = state[..., : self.structure.n_output] if self.structure.residual else 0.0
+        if self.structure.skip:
+            v = torch.cat([self.state_features(state), input], dim=-1)
+            out = out + v @ self.skip_weight.T + self.skip_bias
         return out
+
+    def pin_rest(self) -> None:
+        """With ``skip``: shift the last bias so that the prediction at rest (zero output
+        differences, zero inputs) is no change at all, the plant's equilibrium, which a fit leaves
+        a few 1e-5 off (a controller trained through the imitator then holds a false offset)."""
+        s = self.structure
+        with torch.no_grad():
+            zs = torch.zeros(1, s.n_state, dtype=self.state_shift.dtype)
+            zu = torch.zeros(1, s.n_input, dtype=self.state_shift.dtype)
+            error = self(zs, zu)[0] - zs[0, :s.n_output]
+            self.layers()[-1].bias.sub_(error / self.output_scale)
+
+    def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
+        return self.normalized(state, input) * self.output_scale + self.output_shift + \
+            self.base(state, input)
 
     def input_ranges(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(low, high) of ``state`` and ``input`` over the training data, for export checks."""
@@ -191,9 +212,23 @@ def _scale(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return shift, scale
 
 
-def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+def _fit_skip(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray, free) -> None:
+    """The linear part: least squares of the target on the physical features over the pairs
+    ``free`` (bool (n,), those of runs that reach no limiter; all when too few)."""
+    feat = np.hstack([model.state_features(torch.as_tensor(s)).numpy(), u])
     target = y - s[:, : y.shape[1]] if model.structure.residual else y
+    if free.sum() <= 2 * (feat.shape[1] + 1):
+        free = np.ones(len(y), dtype=bool)
+    design = np.hstack([feat[free], np.ones((free.sum(), 1))])
+    coef, *_ = np.linalg.lstsq(design, target[free], rcond=None)
     with torch.no_grad():
+        model.skip_weight.copy_(torch.as_tensor(coef[:-1].T))
+        model.skip_bias.copy_(torch.as_tensor(coef[-1]))
+
+
+def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+    with torch.no_grad():
+        target = y - np.asarray(model.base(torch.as_tensor(s), torch.as_tensor(u)))
         feat = model.state_features(torch.as_tensor(s)).numpy()
         for name, a in (("state", feat), ("input", u), ("output", target)):
             shift, scale = _scale(a)
@@ -419,13 +454,15 @@ def _start_model(pairs, config, plan: _Plan, seed, meta) -> tuple[Imitator, _Dat
     if plan.given is not None:
         model.load_state_dict(plan.given.state_dict())
     else:
+        if plan.structure.skip:
+            _fit_skip(model, s_np, u_np, pairs.y_train, pairs.category_train == "none")
         _fit_normalization(model, s_np, u_np, pairs.y_train)
     td = _DTYPES[plan.dtype_name]
 
     def tensors(s, u, y):
         s, u, y = (torch.as_tensor(np.ascontiguousarray(a), dtype=td) for a in (s, u, y))
-        base = s[:, : y.shape[1]] if plan.structure.residual else 0.0
         with torch.no_grad():
+            base = model.base(s, u)
             return s, u, y, model.features(s, u), (y - base - model.output_shift) / model.output_scale
 
     s, u, y, z, t = tensors(s_np, u_np, pairs.y_train)
@@ -594,6 +631,8 @@ def _polish_and_score(run: _AdamRun, pairs, config) -> dict:
     lbfgs_rounds = 0
     if config.lbfgs and not (config.target_loss > 0 and adam_loss <= config.target_loss):
         _, lbfgs_rounds = _polish_lbfgs(model, d.z, d.t, d.z_te, d.t_te)
+    if run.plan.structure.skip:
+        model.pin_rest()
     train_time = run.train_time + time.perf_counter() - t1
     model.eval()
     nrmse = _one_step_nrmse(model, d.s_te, d.u_te, d.y_te, d.ranges)

@@ -32,6 +32,7 @@ __all__ = [
     "window_plant",
     "train_output_controller",
     "distill_controller",
+    "fold_coordinates",
     "search_order",
 ]
 
@@ -71,8 +72,9 @@ def window_plant(plant: PlantConfig, outputs: Sequence[str], order: int) -> Plan
 def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: ControllerConfig,
                             validation: ValidationConfig, *, outputs: Sequence[str], order: int,
                             windows: np.ndarray, holdout: np.ndarray, window_gain=None,
-                            distill: np.ndarray | None = None, out_dir: str | Path,
-                            seed: int = 0, meta: dict | None = None, progress: bool = False):
+                            distill: np.ndarray | None = None, coordinates=None,
+                            out_dir: str | Path, seed: int = 0, meta: dict | None = None,
+                            progress: bool = False):
     """Train an output-feedback controller by BPTT through the frozen delay-mode ``imitator``.
 
     ``windows`` (n_train, width) / ``holdout`` (n_holdout, width): windows that start plant runs
@@ -84,7 +86,13 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     (``cosim.output_feedback.trace_windows``); with them and ``warm_start = "lqr"`` the warm
     start fits u = clip(-window_gain w) on those windows and the input scales come from their
     ranges, instead of the fit on the box of the start windows (whose past inputs are all the
-    pre-roll's zeros, so the fit there never sees the gain's share of them). The checkpoint's
+    pre-roll's zeros, so the fit there never sees the gain's share of them). ``coordinates``
+    T (width, width), invertible, its first row picking y[k]
+    (``cosim.output_feedback.window_coordinates``): the training runs in z = T w, where the
+    window's phi samples become the states they imply, each on its own scale (on the raw window a
+    speed is a difference of two nearly equal inputs, which needs first-layer weights of 1e3 that
+    Adam does not reach); the result is folded back into a controller on the window, the same
+    function to rounding. The checkpoint's
     info names the mode ``"output"``, the window columns, the measured outputs and the order,
     which the export writes into the controller contract. Returns the ``ControllerResult``.
     """
@@ -103,6 +111,18 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
                               initial_max=tuple(both.max(axis=0)), n_train=len(windows),
                               n_holdout=len(holdout), certificate_weight=0.0)
     step = WindowStep(imitator, order, len(outputs), len(plant.inputs))
+    t = np.eye(width) if coordinates is None else np.asarray(coordinates, dtype=float)
+    if t.shape != (width, width) or not np.allclose(t[0], np.eye(width)[0]):
+        raise TrainingError(f"the coordinates must be ({width}, {width}) with y[k] first")
+    t_inv = np.linalg.inv(t)
+    if coordinates is not None:
+        step = _Coordinates(step, t, t_inv)
+        windows, holdout = windows @ t.T, holdout @ t.T
+        distill = None if distill is None else np.asarray(distill) @ t.T
+        window_gain = None if window_gain is None else np.asarray(window_gain) @ t_inv
+        both = np.vstack([windows, holdout])
+        box = dataclasses.replace(box, initial_min=tuple(both.min(axis=0)),
+                                  initial_max=tuple(both.max(axis=0)))
     initial = None
     if distill is not None and config.warm_start == "lqr":
         initial = distill_controller(wplant, box, window_gain, distill, seed=seed,
@@ -114,11 +134,48 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
         result.warm_start_error = initial.info["warm_start_error"]
     info = {**result.model.info, "mode": "output", "history": list(wplant.states),
             "states": [], "outputs": list(outputs), "order": int(order)}
-    result.model.info = info
     ckpt = read_checkpoint(result.path, "cosim.controller/1", "controller")
+    if coordinates is not None:
+        result.model = fold_coordinates(result.model, t, np.abs(windows @ t_inv.T).max(axis=0))
+        ckpt["spec"], ckpt["state_dict"] = result.model.spec(), result.model.state_dict()
+    result.model.info = info
     ckpt["info"] = info
     save_checkpoint(ckpt, result.path)
     return result
+
+
+class _Coordinates(nn.Module):
+    """``step`` in the coordinates z = T w: ``forward(z, u) = T step(T^-1 z, u)``."""
+
+    def __init__(self, step: nn.Module, t: np.ndarray, t_inv: np.ndarray):
+        super().__init__()
+        self.step = step
+        dtype = next(step.imitator.parameters()).dtype
+        self.register_buffer("t", torch.as_tensor(t, dtype=dtype))
+        self.register_buffer("t_inv", torch.as_tensor(t_inv, dtype=dtype))
+
+    def forward(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.step(z @ self.t_inv.T, u) @ self.t.T
+
+
+def fold_coordinates(controller, t: np.ndarray, scale: np.ndarray):
+    """The controller on the window w equal to ``controller`` on z = T w: T folded into its
+    first layer, the window's input scales ``scale`` (width,) (zeros become 1)."""
+    from cosim.training.controller import Controller
+
+    spec = controller.spec()
+    dtype = getattr(torch, spec.pop("dtype"))
+    scale = np.where(np.asarray(scale, dtype=float) > 0, scale, 1.0)
+    spec["state_scale"] = scale.tolist()
+    folded = Controller(dtype=dtype, **spec)
+    folded.load_state_dict({k: v for k, v in controller.state_dict().items()
+                            if k != "state_scale"}, strict=False)
+    first = [m for m in folded.net if isinstance(m, nn.Linear)][0]
+    with torch.no_grad():
+        tt = torch.as_tensor(t, dtype=dtype)
+        w_z = first.weight / controller.state_scale  # on z itself
+        first.weight.copy_(w_z @ tt * torch.as_tensor(scale, dtype=dtype))
+    return folded
 
 
 def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, windows: np.ndarray,

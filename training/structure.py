@@ -61,7 +61,10 @@ class Structure:
     with ``residual``): the network reads the output history as its n - 1 differences
     y[k] - y[k-1] .. y[k-n+2] - y[k-n+1] instead of the n values, so that a plant whose dynamics
     do not depend on the output's level (an angle that integrates a speed) is imitated the same
-    at every level, far outside the recorded ones too.
+    at every level, far outside the recorded ones too. ``skip`` (delay mode): a fixed affine map
+    of the network's physical input, the least-squares fit on the runs that reach no limiter,
+    adds to the prediction, so that the network learns only what the limits change and small
+    signals keep the accuracy of the linear fit.
     """
 
     mode: str
@@ -72,8 +75,12 @@ class Structure:
     linear: int = 0
     residual: bool = True
     difference: bool = False
+    skip: bool = False
 
     def __post_init__(self):
+        if self.skip and self.mode != "delay":
+            raise ScenarioError("the linear skip is for the delay mode (imitator.mode = 'delay')",
+                                "imitator.skip")
         if self.difference and (self.mode != "delay" or not self.residual):
             raise ScenarioError("a difference imitator is in delay mode and predicts the "
                                 "increment (imitator.mode = 'delay', residual = true)",
@@ -114,7 +121,8 @@ def resolve_structure(config, *, n_state: int, n_input: int, n_output: int, n_sa
         raise ScenarioError(f"must be >= 0, got {config.linear}", "imitator.linear")
     return Structure(mode=config.mode, n_state=n_state, n_input=n_input, n_output=n_output,
                      hidden=hidden, linear=config.linear, residual=residual,
-                     difference=bool(getattr(config, "difference", False)))
+                     difference=bool(getattr(config, "difference", False)),
+                     skip=bool(getattr(config, "skip", False)))
 
 
 def grow_structure(hidden: tuple[int, ...], step: int) -> tuple[int, ...]:
