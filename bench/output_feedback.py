@@ -51,6 +51,8 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=0, help="imitator epochs (0: the scenario's)")
     parser.add_argument("--controller-epochs", type=int, default=0,
                         help="controller epochs (0: the scenario's)")
+    parser.add_argument("--controller-batch", type=int, default=0,
+                        help="controller batch size (0: the scenario's)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=64,
                         help="closed-loop runs of the observer LQR added to the recording")
@@ -102,6 +104,8 @@ def main() -> int:
     cfg = sc.controller
     if args.controller_epochs:
         cfg = dataclasses.replace(cfg, epochs=args.controller_epochs)
+    if args.controller_batch:
+        cfg = dataclasses.replace(cfg, batch_size=args.controller_batch)
     lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
     if args.lqr_runs:
         # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of

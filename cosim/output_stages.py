@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from cosim.artifacts import write_json
-from cosim.output_feedback import ObserverLQR, draw_windows, start_plant, window_gain
+from cosim.output_feedback import (ObserverLQR, draw_windows, start_plant, trace_windows,
+                                   window_coordinates, window_gain)
 
 __all__ = ["window_order", "run_imitator", "run_controller", "run_certify", "run_export",
            "run_validate"]
@@ -113,15 +114,21 @@ def run_controller(ctx, d: Path, meta: dict) -> dict:
     write_json(d / "lqr.json", {**lqr.to_dict(), "c": c.tolist(), "outputs": outputs,
                                 "order": order, "states": list(full.states)})
     cfg = s.controller
-    windows = [draw_windows(ctx.model.path, full, _start_states(cfg, n, s.seed, stream), outputs,
-                            order) for n, stream in ((cfg.n_train, 0x0F), (cfg.n_holdout, 0xF0))]
+    starts = _start_states(cfg, cfg.n_train, s.seed, 0x0F)
+    windows = [draw_windows(ctx.model.path, full, x0, outputs, order)
+               for x0 in (starts, _start_states(cfg, cfg.n_holdout, s.seed, 0xF0))]
+    # the warm start's fit: the windows the observer LQR meets along its own FMU runs
+    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
+                           plant.input_max, observer="deadbeat")
+    traced = trace_windows(ctx.model.path, full, deadbeat, starts, cfg.horizon, every=5)
     with limit_threads(1):
         result = train_output_controller(
             load_imitator(ctx.artifact("imitator", "imitator.pt")), plant, cfg, s.validation,
             outputs=outputs, order=order, windows=windows[0], holdout=windows[1],
-            window_gain=window_gain(lqr.K, lqr.ad, lqr.bd, c, order), out_dir=d, seed=s.seed,
+            window_gain=window_gain(lqr.K, lqr.ad, lqr.bd, c, order), distill=traced,
+            coordinates=window_coordinates(lqr.ad, lqr.bd, c, order), out_dir=d, seed=s.seed,
             meta=meta, progress=ctx.progress)
-    both = np.vstack(windows)
+    both = np.vstack([*windows, traced])
     write_json(d / "windows.json", {"low": both.min(0).tolist(), "high": both.max(0).tolist()})
     return {"lqr_gain": lqr.K.tolist(), "order": order, "best_epoch": result.best_epoch,
             "best_holdout_loss": result.best_holdout_loss,

@@ -14,17 +14,20 @@ over: that training starts afresh and overwrites it.
 
 from __future__ import annotations
 
+import hashlib
 import io
+import json
 from pathlib import Path
 from typing import Callable, TypeVar
 
+import numpy as np
 import torch
 
 from cosim.artifacts import write_atomic
 from cosim.errors import TrainingError
 
 __all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore_network",
-           "load_controller_network"]
+           "load_controller_network", "hash_pairs", "hash_state"]
 
 T = TypeVar("T")
 
@@ -109,3 +112,23 @@ def load_controller_network(path: str | Path, fmt: str, what: str, cls: Callable
     model = restore_network(path, what, build, ckpt.get("state_dict", {}))
     model.info = dict(ckpt.get("info", {}))
     return model
+
+
+def hash_pairs(pairs) -> str:
+    """sha256 of training pairs: their arrays, mode and column names."""
+    h = hashlib.sha256()
+    for a in (pairs.x_train, pairs.y_train, pairs.x_test, pairs.y_test):
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    h.update(json.dumps([pairs.mode, list(pairs.input_names), list(pairs.output_names)]).encode())
+    return h.hexdigest()
+
+
+def hash_state(model) -> str:
+    """sha256 of a module's state dict (names and values)."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()

@@ -31,10 +31,11 @@ from torch import nn
 from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
 from cosim.progress import progress_bar
-from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
-                                       save_checkpoint)
+from cosim.training.checkpoint import (hash_pairs, hash_state, read_checkpoint,
+                                       read_training_state, restore_network, save_checkpoint)
 from cosim.training.initial_weights import build_structured_start, draw_default_weights
-from cosim.training.initial_weights import find_limited_states, revive_dead_relus
+from cosim.training.initial_weights import (find_limited_states, fit_normalization, fit_skip,
+                                            revive_dead_relus)
 from cosim.training.initial_weights import normalized_mse as _mse
 from cosim.training.initial_weights import polish_lbfgs as _polish_lbfgs
 from cosim.training.structure import Structure, resolve_structure
@@ -205,58 +206,6 @@ def _columns(pairs, x: np.ndarray, n_state: int) -> tuple[np.ndarray, np.ndarray
     return x[:, n_input:], x[:, :n_input]
 
 
-def _scale(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    shift, scale = a.mean(axis=0), a.std(axis=0)
-    # a constant column (a state that never moved) keeps unit scale instead of dividing by zero
-    scale = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(shift)), scale, 1.0)
-    return shift, scale
-
-
-def _fit_skip(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray, free) -> None:
-    """The linear part: least squares of the target on the physical features over the pairs
-    ``free`` (bool (n,), those of runs that reach no limiter; all when too few)."""
-    feat = np.hstack([model.state_features(torch.as_tensor(s)).numpy(), u])
-    target = y - s[:, : y.shape[1]] if model.structure.residual else y
-    if free.sum() <= 2 * (feat.shape[1] + 1):
-        free = np.ones(len(y), dtype=bool)
-    design = np.hstack([feat[free], np.ones((free.sum(), 1))])
-    coef, *_ = np.linalg.lstsq(design, target[free], rcond=None)
-    with torch.no_grad():
-        model.skip_weight.copy_(torch.as_tensor(coef[:-1].T))
-        model.skip_bias.copy_(torch.as_tensor(coef[-1]))
-
-
-def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
-    with torch.no_grad():
-        target = y - np.asarray(model.base(torch.as_tensor(s), torch.as_tensor(u)))
-        feat = model.state_features(torch.as_tensor(s)).numpy()
-        for name, a in (("state", feat), ("input", u), ("output", target)):
-            shift, scale = _scale(a)
-            getattr(model, f"{name}_shift").copy_(torch.as_tensor(shift))
-            getattr(model, f"{name}_scale").copy_(torch.as_tensor(scale))
-        for name, a in (("state", s), ("input", u)):
-            getattr(model, f"{name}_low").copy_(torch.as_tensor(a.min(axis=0)))
-            getattr(model, f"{name}_high").copy_(torch.as_tensor(a.max(axis=0)))
-
-
-def _hash_data(pairs) -> str:
-    h = hashlib.sha256()
-    for a in (pairs.x_train, pairs.y_train, pairs.x_test, pairs.y_test):
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    h.update(json.dumps([pairs.mode, list(pairs.input_names), list(pairs.output_names)]).encode())
-    return h.hexdigest()
-
-
-def _hash_state(model: nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
 def _untimed(history: list[dict]) -> list[dict]:
     """``history`` without its wall times, as checkpoints keep it (same seed, same bytes)."""
     return [{k: v for k, v in rec.items() if k != "time_s"} for rec in history]
@@ -410,7 +359,7 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
                                 f"+{structure.n_input} -> {structure.n_output}) does not fit the "
                                 f"pairs ({pairs.mode} mode, {n_state}+{n_input} -> "
                                 f"{pairs.y_train.shape[1]})")
-        init_key = ["given", _hash_state(given)]
+        init_key = ["given", hash_state(given)]
     else:
         if init not in ("structured", "random"):
             raise TrainingError(f"init must be 'structured', 'random' or an Imitator, got {init!r}")
@@ -418,7 +367,7 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
                                       n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
                                       residual=config.residual if residual is None else residual)
         dtype_name, init_key = config.dtype, init
-    data_hash = _hash_data(pairs)
+    data_hash = hash_pairs(pairs)
     fingerprint = hashlib.sha256(json.dumps(
         [FORMAT, structure.to_dict(), dataclasses.asdict(config), int(seed), data_hash, init_key,
          meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
@@ -455,8 +404,8 @@ def _start_model(pairs, config, plan: _Plan, seed, meta) -> tuple[Imitator, _Dat
         model.load_state_dict(plan.given.state_dict())
     else:
         if plan.structure.skip:
-            _fit_skip(model, s_np, u_np, pairs.y_train, pairs.category_train == "none")
-        _fit_normalization(model, s_np, u_np, pairs.y_train)
+            fit_skip(model, s_np, u_np, pairs.y_train, pairs.category_train == "none")
+        fit_normalization(model, s_np, u_np, pairs.y_train)
     td = _DTYPES[plan.dtype_name]
 
     def tensors(s, u, y):

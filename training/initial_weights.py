@@ -5,6 +5,7 @@ parks a kink outside the data or kills a ReLU, and the network settles in a basi
 the structure can represent (measured on the SaturationLink with 4 ReLUs: four of six seeds stuck
 at a one-step error of 1.3-1.7 % of the range at the limit, where an exact answer exists). So:
 
+- ``fit_normalization``, ``fit_skip``: the scaling of the pairs and the fixed linear part;
 - ``draw_default_weights``: PyTorch's default init from our own seeded generator, every kink put
   through a training point;
 - ``build_structured_start``: the exact construction of ``cosim.training.structure`` for the linear law
@@ -27,8 +28,44 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["draw_default_weights", "find_limited_states", "build_structured_start",
-           "revive_dead_relus", "normalized_mse", "polish_lbfgs"]
+__all__ = ["fit_normalization", "fit_skip", "draw_default_weights", "find_limited_states",
+           "build_structured_start", "revive_dead_relus", "normalized_mse", "polish_lbfgs"]
+
+
+def _scale(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    shift, scale = a.mean(axis=0), a.std(axis=0)
+    # a constant column (a state that never moved) keeps unit scale instead of dividing by zero
+    scale = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(shift)), scale, 1.0)
+    return shift, scale
+
+
+def fit_skip(model, s: np.ndarray, u: np.ndarray, y: np.ndarray, free) -> None:
+    """The linear part: least squares of the target on the physical features over the pairs
+    ``free`` (bool (n,), those of runs that reach no limiter; all when too few)."""
+    feat = np.hstack([model.state_features(torch.as_tensor(s)).numpy(), u])
+    target = y - s[:, : y.shape[1]] if model.structure.residual else y
+    if free.sum() <= 2 * (feat.shape[1] + 1):
+        free = np.ones(len(y), dtype=bool)
+    design = np.hstack([feat[free], np.ones((free.sum(), 1))])
+    coef, *_ = np.linalg.lstsq(design, target[free], rcond=None)
+    with torch.no_grad():
+        model.skip_weight.copy_(torch.as_tensor(coef[:-1].T))
+        model.skip_bias.copy_(torch.as_tensor(coef[-1]))
+
+
+def fit_normalization(model, s: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
+    """The input and target scaling (mean, std; the target after ``model.base``) and the data
+    range of the pairs' physical ``s``, ``u``, ``y``, into the model's buffers."""
+    with torch.no_grad():
+        target = y - np.asarray(model.base(torch.as_tensor(s), torch.as_tensor(u)))
+        feat = model.state_features(torch.as_tensor(s)).numpy()
+        for name, a in (("state", feat), ("input", u), ("output", target)):
+            shift, scale = _scale(a)
+            getattr(model, f"{name}_shift").copy_(torch.as_tensor(shift))
+            getattr(model, f"{name}_scale").copy_(torch.as_tensor(scale))
+        for name, a in (("state", s), ("input", u)):
+            getattr(model, f"{name}_low").copy_(torch.as_tensor(a.min(axis=0)))
+            getattr(model, f"{name}_high").copy_(torch.as_tensor(a.max(axis=0)))
 
 
 def _aim_kinks(layer: nn.Linear, h: torch.Tensor, rows: torch.Tensor, g: torch.Generator) -> None:
