@@ -242,18 +242,16 @@ def check_measured(s) -> None:
     """What a scenario measures: the states, or (``plant.states`` empty) only the outputs, which
     is output feedback: a delay-mode imitator and a regulation controller on the window of the
     last n outputs and inputs (docs/design.md, "Output feedback"). ``s`` is a ``Scenario``."""
-    if s.imitator.difference and (s.imitator.mode != "delay" or not s.imitator.residual):
-        raise ScenarioError("the imitator reads output differences in delay mode and predicts "
-                            "the increment (mode = 'delay', residual = true)",
-                            "imitator.difference")
-    if s.plant.states:
-        return
-    if s.imitator.mode != "delay":
+    if not s.plant.states and s.imitator.mode != "delay":
         raise ScenarioError("without plant.states only the outputs are measured: the imitator "
                             "needs imitator.mode = 'delay'", "imitator.mode")
-    if s.controller.mode != "regulation":
+    if not s.plant.states and s.controller.mode != "regulation":
         raise ScenarioError("output feedback (no plant.states) trains a regulation controller",
                             "controller.mode")
+    for key in ("difference", "skip"):
+        if getattr(s.imitator, key) and (s.imitator.mode != "delay" or not s.imitator.residual):
+            raise ScenarioError(f"imitator.{key} is for the delay mode predicting the increment "
+                                "(mode = 'delay', residual = true)", f"imitator.{key}")
 
 
 def check_reference(s) -> None:

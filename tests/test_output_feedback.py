@@ -290,3 +290,33 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     assert "pre-roll" in validate["start"] and set(validate["comparison"]) == {
         "network", "LQR + observer"}
     assert (run / "report" / "report.html").is_file()
+
+
+def test_closed_loop_windows_and_runs_keep_only_what_is_measured():
+    """``trace_windows`` gives the window the controller read at every sample (checked against
+    the run it leaves, after the pre-roll); ``record_output_runs`` keeps the output, the input
+    and the activity, the state only set at the start."""
+    from cosim.output_feedback import record_output_runs, trace_windows
+
+    fmu = resolve_fmu("SaturationLink")
+    base = ObserverLQR([[2.0]], [[0.9]], [[0.2]], [[1.0]], ["x"], 2, [-1.0], [1.0],
+                       observer="deadbeat")
+    x0 = np.array([[0.8], [-0.5]])
+    seen = []
+
+    class Recorder:
+        inputs = base.inputs
+
+        def __call__(self, w):
+            seen.append(np.array(w))
+            return base(w)
+
+    run_closed_loop(fmu, SAT, Recorder(), x0, 0.3, engine="python")
+    traced = trace_windows(fmu, SAT, base, x0, 0.3)
+    # the controller is called from sample n - 1 = 1 on, every sample, both runs at once
+    np.testing.assert_array_equal(traced, np.concatenate(seen))
+    assert traced.shape == (2 * 29, 4)
+    runs = record_output_runs(fmu, SAT, base, x0, 0.3, dither=0.1, seed=0)
+    assert len(runs) == 2 and runs[0].x.shape == (31, 0) and runs[0].y.shape[0] == 31
+    assert runs[0].y[0, 0] == 0.8 and runs[0].u[0, 0] == 0.0  # the start, the pre-roll
+    assert runs[0].signal["kind"] == "closed_loop"
