@@ -53,6 +53,9 @@ def main() -> int:
                         help="controller epochs (0: the scenario's)")
     parser.add_argument("--controller-batch", type=int, default=0,
                         help="controller batch size (0: the scenario's)")
+    parser.add_argument("--controller-order", type=int, default=0,
+                        help="the window order of the controller and the baselines (0: the "
+                             "order search's; its imitator must be among --orders)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=64,
                         help="closed-loop runs of the observer LQR added to the recording")
@@ -143,6 +146,13 @@ def main() -> int:
               f"{'meets' if row['meets'] else 'misses'}  ({row['train_time_s']:.0f} s)")
     verdict = "meets the target" if found["met"] else "best of those tried, target missed"
     print(f"  order found: n = {order} ({verdict})")
+    if args.controller_order and args.controller_order != order:
+        from cosim.training.imitator import load_imitator
+
+        order = args.controller_order
+        imitator = load_imitator(out / "imitator" / f"order-{order}")
+        print(f"  the controller and the baselines use n = {order} (--controller-order), not "
+              f"the search's")
 
     gain = window_gain(lqr.K, lqr.ad, lqr.bd, c, order)
     coords = window_coordinates(lqr.ad, lqr.bd, c, order)
@@ -215,7 +225,7 @@ def main() -> int:
          f"ratio {sn / best_lqr:.3f} (LQR {best_lqr:.3f} s)"),
         (f"{args.n_random} random states, none unsettled (2 %)",
          rnd["2%"]["unsettled_network"] == 0, f"{rnd['2%']['unsettled_network']} unsettled"),
-        ("order found by the search", found["met"], f"n = {order}"),
+        ("order found by the search", found["met"], f"n = {found['order']}"),
     ]
     print("\nacceptance:")
     for label, ok, detail in checks:

@@ -157,21 +157,27 @@ def window_gain(K, ad, bd, c, order: int) -> np.ndarray:
 def window_coordinates(ad, bd, c, order: int) -> np.ndarray:
     """T (width, width) for a controller's training (``train_output_controller``): z = T w is
     y[k], then the states the window implies for the linear model (``window_observer``, those
-    rows of x[k] that C does not measure), then the past inputs as they are. Square and
-    invertible only when n n_y equals n_x (the window holds exactly the state); otherwise the
-    identity (the window itself). C must pick states (one 1 per row)."""
+    rows of x[k] that C does not measure), then the past inputs as they are, when n n_y equals
+    n_x (the window holds exactly the state); otherwise y[k] and its backward differences of
+    order 1 .. n-1 (the same information, triangular), then the past inputs. C must pick states
+    (one 1 per row)."""
+    from math import comb
+
     c = np.atleast_2d(np.asarray(c, dtype=float))
     m = window_observer(ad, bd, c, order)
     n_y, n_x = c.shape
     width = m.shape[1]
-    n_u = width // order - n_y
-    if order * n_y != n_x:
-        return np.eye(width)
+    past = np.eye(width)[order * n_y:]
     hidden = [j for j in range(n_x) if not c[:, j].any()]
-    t = np.vstack([np.eye(width)[:n_y], m[hidden], np.eye(width)[order * n_y:]])
-    if t.shape != (width, width) or np.linalg.matrix_rank(t) < width:
-        return np.eye(width)
-    return t
+    if order * n_y == n_x and len(hidden) == n_x - n_y:
+        t = np.vstack([np.eye(width)[:n_y], m[hidden], past])
+        if np.linalg.matrix_rank(t) == width:
+            return t
+    diff = np.zeros((order * n_y, width))
+    for j in range(order):  # the j-th backward difference of y at k: sum (-1)^i C(j, i) y[k-i]
+        for i in range(j + 1):
+            diff[j * n_y:(j + 1) * n_y, i * n_y:(i + 1) * n_y] = (-1) ** i * comb(j, i) * np.eye(n_y)
+    return np.vstack([diff, past])
 
 
 class ObserverLQR:

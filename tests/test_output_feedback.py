@@ -139,8 +139,8 @@ def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
 
 def test_window_coordinates_are_the_output_then_the_implied_states():
     """z = T w on trajectories of a linear model measured in its first state: y[k], then the
-    other states of x[k] (independent integration), then the past inputs; a model whose state
-    the window does not hold (order below n_x) keeps the window."""
+    other states of x[k] (independent integration), then the past inputs; a window that does not
+    hold the state (order below n_x) gives y[k] and its differences."""
     from cosim.output_feedback import window_coordinates
 
     rng = np.random.default_rng(2)
@@ -155,7 +155,9 @@ def test_window_coordinates_are_the_output_then_the_implied_states():
     w = history_window((xs @ c.T)[None], us[None], 6, 3)[0]
     # rtol 1e-9: the observability matrix of this model has condition ~1e3
     np.testing.assert_allclose(t @ w, [*xs[6], *us[5::-1, 0][:3]], rtol=1e-9, atol=1e-9)
-    np.testing.assert_array_equal(window_coordinates(ad, bd, c, 2), np.eye(4))
+    # order 2 < n_x: x[k], x[k] - x[k-1], then u[k-1], u[k-2]
+    np.testing.assert_array_equal(window_coordinates(ad, bd, c, 2) @ [3.0, 1.0, 5.0, 7.0],
+                                  [3.0, 2.0, 5.0, 7.0])
 
 
 def test_a_controller_trained_in_coordinates_folds_into_one_on_the_window():
