@@ -56,6 +56,9 @@ def main() -> int:
     parser.add_argument("--controller-order", type=int, default=0,
                         help="the window order of the controller and the baselines (0: the "
                              "order search's; its imitator must be among --orders)")
+    for key in ("horizon", "learning_rate", "grad_clip"):
+        parser.add_argument(f"--controller-{key.replace('_', '-')}", type=float, default=None,
+                            help=f"controller.{key} (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=64,
                         help="closed-loop runs of the observer LQR added to the recording")
@@ -109,6 +112,9 @@ def main() -> int:
         cfg = dataclasses.replace(cfg, epochs=args.controller_epochs)
     if args.controller_batch:
         cfg = dataclasses.replace(cfg, batch_size=args.controller_batch)
+    for key in ("horizon", "learning_rate", "grad_clip"):
+        if getattr(args, f"controller_{key}") is not None:
+            cfg = dataclasses.replace(cfg, **{key: getattr(args, f"controller_{key}")})
     lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
     if args.lqr_runs:
         # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of
