@@ -4,12 +4,20 @@
                                     [--n-random 200] [--orders 1,2,3,4] [--epochs N] [--seed N]
                                     [--controller-epochs N]
 
+    [--lqr-runs 64] [--dither 2] [--controller-order N] [--controller-batch N]
+    [--controller-horizon S] [--controller-learning-rate R] [--controller-grad-clip G]
+
 The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
-excitation recording (phi, u and the limiter activity outputs only), the search of the order n
+excitation recording (phi, u and the limiter activity outputs only) plus ``--lqr-runs``
+dithered closed-loop runs of the LQR with its deadbeat window (``record_output_runs``: the
+FMU's states set at the start only), the search of the order n
 (the smallest n whose delay-mode imitator meets imitator.search_target on the free run of the
 held-out runs), the LQR of the linearized FMU with a Kalman observer on the same window (and the
 deadbeat window observer, both printed), the controller trained by BPTT through the delay-mode
-imitator from windows of FMU runs, its ONNX export (history input), and the onnxruntime closed
+imitator from windows of FMU runs (in the window's state coordinates, from a warm start fitted
+on the windows of the LQR's own FMU runs; ``--controller-order`` overrides the search's order
+for the controller and the baselines, the check still reports the search's), its ONNX export
+(history input), and the onnxruntime closed
 loop against the FMU from the paper's test case [0, 0, 50, 1] and from ``--n-random`` random
 start states (uniform in controller.initial_min/max, a stream the training does not use).
 
