@@ -137,6 +137,47 @@ def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
     assert np.all(ref.u[0, :2, 0] == 0.0) and np.any(ref.u[0, 2:, 0] != 0.0)  # the pre-roll
 
 
+def test_window_coordinates_are_the_output_then_the_implied_states():
+    """z = T w on trajectories of a linear model measured in its first state: y[k], then the
+    other states of x[k] (independent integration), then the past inputs; a window that does not
+    hold the state (order below n_x) gives y[k] and its differences."""
+    from cosim.output_feedback import window_coordinates
+
+    rng = np.random.default_rng(2)
+    ad = np.array([[0.9, 0.1, 0.0], [0.0, 0.95, 0.2], [0.05, 0.0, 0.8]])
+    bd = np.array([[0.0], [0.1], [0.3]])
+    c = np.array([[1.0, 0.0, 0.0]])
+    xs, us = [rng.normal(size=(3,))], rng.normal(size=(8, 1))
+    for k in range(8):
+        xs.append(ad @ xs[-1] + bd @ us[k])
+    xs = np.array(xs)
+    t = window_coordinates(ad, bd, c, 3)
+    w = history_window((xs @ c.T)[None], us[None], 6, 3)[0]
+    # rtol 1e-9: the observability matrix of this model has condition ~1e3
+    np.testing.assert_allclose(t @ w, [*xs[6], *us[5::-1, 0][:3]], rtol=1e-9, atol=1e-9)
+    # order 2 < n_x: x[k], x[k] - x[k-1], then u[k-1], u[k-2]
+    np.testing.assert_array_equal(window_coordinates(ad, bd, c, 2) @ [3.0, 1.0, 5.0, 7.0],
+                                  [3.0, 2.0, 5.0, 7.0])
+
+
+def test_a_controller_trained_in_coordinates_folds_into_one_on_the_window():
+    import torch
+
+    from cosim.training.controller import Controller
+    from cosim.training.output_feedback import fold_coordinates
+
+    rng = np.random.default_rng(3)
+    t = np.eye(6) + np.triu(rng.normal(scale=30.0, size=(6, 6)), 1)
+    on_z = Controller(6, 1, u_min=[-2.0], u_max=[3.0], state_scale=rng.uniform(0.5, 4, 6),
+                      hidden=(7, 3))
+    on_w = fold_coordinates(on_z, t, rng.uniform(0.1, 2, 6))
+    w = torch.as_tensor(rng.normal(size=(50, 6)))
+    with torch.no_grad():
+        # the same function: only the first layer's affine map is composed with T (1e-12 of u)
+        torch.testing.assert_close(on_w(w), on_z(w @ torch.as_tensor(t).T), rtol=0, atol=1e-12)
+    assert on_w.spec()["hidden"] == [7, 3] and on_w.n_x == 6
+
+
 def _small(scenario: str, tmp_path: Path):
     s = load_scenario(ROOT / "scenarios" / scenario)
     plant = dataclasses.replace(s.plant, fmu=str(resolve_fmu(s.plant.fmu)), states=())
@@ -251,3 +292,33 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     assert "pre-roll" in validate["start"] and set(validate["comparison"]) == {
         "network", "LQR + observer"}
     assert (run / "report" / "report.html").is_file()
+
+
+def test_closed_loop_windows_and_runs_keep_only_what_is_measured():
+    """``trace_windows`` gives the window the controller read at every sample (checked against
+    the run it leaves, after the pre-roll); ``record_output_runs`` keeps the output, the input
+    and the activity, the state only set at the start."""
+    from cosim.output_feedback import record_output_runs, trace_windows
+
+    fmu = resolve_fmu("SaturationLink")
+    base = ObserverLQR([[2.0]], [[0.9]], [[0.2]], [[1.0]], ["x"], 2, [-1.0], [1.0],
+                       observer="deadbeat")
+    x0 = np.array([[0.8], [-0.5]])
+    seen = []
+
+    class Recorder:
+        inputs = base.inputs
+
+        def __call__(self, w):
+            seen.append(np.array(w))
+            return base(w)
+
+    run_closed_loop(fmu, SAT, Recorder(), x0, 0.3, engine="python")
+    traced = trace_windows(fmu, SAT, base, x0, 0.3)
+    # the controller is called from sample n - 1 = 1 on, every sample, both runs at once
+    np.testing.assert_array_equal(traced, np.concatenate(seen))
+    assert traced.shape == (2 * 29, 4)
+    runs = record_output_runs(fmu, SAT, base, x0, 0.3, dither=0.1, seed=0)
+    assert len(runs) == 2 and runs[0].x.shape == (31, 0) and runs[0].y.shape[0] == 31
+    assert runs[0].y[0, 0] == 0.8 and runs[0].u[0, 0] == 0.0  # the start, the pre-roll
+    assert runs[0].signal["kind"] == "closed_loop"

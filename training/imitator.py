@@ -31,10 +31,11 @@ from torch import nn
 from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
 from cosim.progress import progress_bar
-from cosim.training.checkpoint import (read_checkpoint, read_training_state, restore_network,
-                                       save_checkpoint)
+from cosim.training.checkpoint import (hash_pairs, hash_state, read_checkpoint,
+                                       read_training_state, restore_network, save_checkpoint)
 from cosim.training.initial_weights import build_structured_start, draw_default_weights
-from cosim.training.initial_weights import find_limited_states, revive_dead_relus
+from cosim.training.initial_weights import (find_limited_states, fit_normalization, fit_skip,
+                                            revive_dead_relus)
 from cosim.training.initial_weights import normalized_mse as _mse
 from cosim.training.initial_weights import polish_lbfgs as _polish_lbfgs
 from cosim.training.structure import Structure, resolve_structure
@@ -91,15 +92,20 @@ class Imitator(nn.Module):
         self.structure = s
         self.dtype_name = dtype
         self.info: dict = {}
-        for name, n in (("state", s.n_state), ("input", s.n_input), ("output", s.n_output)):
+        # a difference imitator normalizes the n - 1 differences of its output history
+        n_feat = s.n_state - (s.n_output if s.difference else 0)
+        for name, n in (("state", n_feat), ("input", s.n_input), ("output", s.n_output)):
             self.register_buffer(f"{name}_shift", torch.zeros(n, dtype=td))
             self.register_buffer(f"{name}_scale", torch.ones(n, dtype=td))
         # the training data range, for drawing export checks and judging extrapolation
         for name, n in (("state", s.n_state), ("input", s.n_input)):
             self.register_buffer(f"{name}_low", -torch.ones(n, dtype=td))
             self.register_buffer(f"{name}_high", torch.ones(n, dtype=td))
+        if s.skip:  # the fixed linear part (physical units), fitted before the network
+            self.register_buffer("skip_weight", torch.zeros(s.n_output, s.n_features(), dtype=td))
+            self.register_buffer("skip_bias", torch.zeros(s.n_output, dtype=td))
         layers: list[nn.Module] = []
-        width = s.n_state + s.n_input
+        width = s.n_features()
         if s.linear:
             layers.append(nn.Linear(width, s.linear, bias=False, dtype=td))
             width = s.linear
@@ -113,9 +119,19 @@ class Imitator(nn.Module):
         """The affine layers in order (the linear one first when there is one)."""
         return [m for m in self.net if isinstance(m, nn.Linear)]
 
+    def state_features(self, state: torch.Tensor) -> torch.Tensor:
+        """The state part of the network input before its normalization: ``state`` itself, or
+        with ``structure.difference`` the differences of consecutive output samples
+        (batch, n_state - n_output)."""
+        if not self.structure.difference:
+            return state
+        n_y = self.structure.n_output
+        return state[..., :-n_y] - state[..., n_y:]
+
     def features(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
-        """The normalized network input (batch, n_state + n_input), in the pairs' column order."""
-        zs = (state - self.state_shift) / self.state_scale
+        """The normalized network input (batch, ``structure.n_features()``), in the pairs' column
+        order."""
+        zs = (self.state_features(state) - self.state_shift) / self.state_scale
         zu = (input - self.input_shift) / self.input_scale
         return torch.cat([zs, zu], dim=-1) if self.structure.mode == "state" else torch.cat([zu, zs], dim=-1)
 
@@ -123,11 +139,29 @@ class Imitator(nn.Module):
         """The network's raw output (batch, n_output): the normalized target."""
         return self.net(self.features(state, input))
 
-    def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
-        out = self.normalized(state, input) * self.output_scale + self.output_shift
-        if self.structure.residual:
-            out = out + state[..., : self.structure.n_output]
+    def base(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor | float:
+        """What the prediction adds to the network's scaled output: the current output with
+        ``residual``, plus the linear part with ``skip`` (batch, n_output), physical units."""
+        out = state[..., : self.structure.n_output] if self.structure.residual else 0.0
+        if self.structure.skip:
+            v = torch.cat([self.state_features(state), input], dim=-1)
+            out = out + v @ self.skip_weight.T + self.skip_bias
         return out
+
+    def pin_rest(self) -> None:
+        """With ``skip``: shift the last bias so that the prediction at rest (zero output
+        differences, zero inputs) is no change at all, the plant's equilibrium, which a fit leaves
+        a few 1e-5 off (a controller trained through the imitator then holds a false offset)."""
+        s = self.structure
+        with torch.no_grad():
+            zs = torch.zeros(1, s.n_state, dtype=self.state_shift.dtype)
+            zu = torch.zeros(1, s.n_input, dtype=self.state_shift.dtype)
+            error = self(zs, zu)[0] - zs[0, :s.n_output]
+            self.layers()[-1].bias.sub_(error / self.output_scale)
+
+    def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
+        return self.normalized(state, input) * self.output_scale + self.output_shift + \
+            self.base(state, input)
 
     def input_ranges(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(low, high) of ``state`` and ``input`` over the training data, for export checks."""
@@ -170,43 +204,6 @@ def _columns(pairs, x: np.ndarray, n_state: int) -> tuple[np.ndarray, np.ndarray
         return x[:, :n_state], x[:, n_state:]
     n_input = x.shape[1] - n_state
     return x[:, n_input:], x[:, :n_input]
-
-
-def _scale(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    shift, scale = a.mean(axis=0), a.std(axis=0)
-    # a constant column (a state that never moved) keeps unit scale instead of dividing by zero
-    scale = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(shift)), scale, 1.0)
-    return shift, scale
-
-
-def _fit_normalization(model: Imitator, s: np.ndarray, u: np.ndarray, y: np.ndarray) -> None:
-    target = y - s[:, : y.shape[1]] if model.structure.residual else y
-    with torch.no_grad():
-        for name, a in (("state", s), ("input", u), ("output", target)):
-            shift, scale = _scale(a)
-            getattr(model, f"{name}_shift").copy_(torch.as_tensor(shift))
-            getattr(model, f"{name}_scale").copy_(torch.as_tensor(scale))
-        for name, a in (("state", s), ("input", u)):
-            getattr(model, f"{name}_low").copy_(torch.as_tensor(a.min(axis=0)))
-            getattr(model, f"{name}_high").copy_(torch.as_tensor(a.max(axis=0)))
-
-
-def _hash_data(pairs) -> str:
-    h = hashlib.sha256()
-    for a in (pairs.x_train, pairs.y_train, pairs.x_test, pairs.y_test):
-        a = np.ascontiguousarray(a, dtype=np.float64)
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    h.update(json.dumps([pairs.mode, list(pairs.input_names), list(pairs.output_names)]).encode())
-    return h.hexdigest()
-
-
-def _hash_state(model: nn.Module) -> str:
-    h = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        h.update(name.encode())
-        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 def _untimed(history: list[dict]) -> list[dict]:
@@ -362,7 +359,7 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
                                 f"+{structure.n_input} -> {structure.n_output}) does not fit the "
                                 f"pairs ({pairs.mode} mode, {n_state}+{n_input} -> "
                                 f"{pairs.y_train.shape[1]})")
-        init_key = ["given", _hash_state(given)]
+        init_key = ["given", hash_state(given)]
     else:
         if init not in ("structured", "random"):
             raise TrainingError(f"init must be 'structured', 'random' or an Imitator, got {init!r}")
@@ -370,7 +367,7 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
                                       n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
                                       residual=config.residual if residual is None else residual)
         dtype_name, init_key = config.dtype, init
-    data_hash = _hash_data(pairs)
+    data_hash = hash_pairs(pairs)
     fingerprint = hashlib.sha256(json.dumps(
         [FORMAT, structure.to_dict(), dataclasses.asdict(config), int(seed), data_hash, init_key,
          meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
@@ -406,13 +403,15 @@ def _start_model(pairs, config, plan: _Plan, seed, meta) -> tuple[Imitator, _Dat
     if plan.given is not None:
         model.load_state_dict(plan.given.state_dict())
     else:
-        _fit_normalization(model, s_np, u_np, pairs.y_train)
+        if plan.structure.skip:
+            fit_skip(model, s_np, u_np, pairs.y_train, pairs.category_train == "none")
+        fit_normalization(model, s_np, u_np, pairs.y_train)
     td = _DTYPES[plan.dtype_name]
 
     def tensors(s, u, y):
         s, u, y = (torch.as_tensor(np.ascontiguousarray(a), dtype=td) for a in (s, u, y))
-        base = s[:, : y.shape[1]] if plan.structure.residual else 0.0
         with torch.no_grad():
+            base = model.base(s, u)
             return s, u, y, model.features(s, u), (y - base - model.output_shift) / model.output_scale
 
     s, u, y, z, t = tensors(s_np, u_np, pairs.y_train)
@@ -581,6 +580,8 @@ def _polish_and_score(run: _AdamRun, pairs, config) -> dict:
     lbfgs_rounds = 0
     if config.lbfgs and not (config.target_loss > 0 and adam_loss <= config.target_loss):
         _, lbfgs_rounds = _polish_lbfgs(model, d.z, d.t, d.z_te, d.t_te)
+    if run.plan.structure.skip:
+        model.pin_rest()
     train_time = run.train_time + time.perf_counter() - t1
     model.eval()
     nrmse = _one_step_nrmse(model, d.s_te, d.u_te, d.y_te, d.ranges)

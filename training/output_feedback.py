@@ -31,6 +31,8 @@ __all__ = [
     "WindowStep",
     "window_plant",
     "train_output_controller",
+    "distill_controller",
+    "fold_coordinates",
     "search_order",
 ]
 
@@ -70,6 +72,7 @@ def window_plant(plant: PlantConfig, outputs: Sequence[str], order: int) -> Plan
 def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: ControllerConfig,
                             validation: ValidationConfig, *, outputs: Sequence[str], order: int,
                             windows: np.ndarray, holdout: np.ndarray, window_gain=None,
+                            distill: np.ndarray | None = None, coordinates=None,
                             out_dir: str | Path, seed: int = 0, meta: dict | None = None,
                             progress: bool = False):
     """Train an output-feedback controller by BPTT through the frozen delay-mode ``imitator``.
@@ -78,7 +81,18 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     (``cosim.output_feedback.draw_windows``); ``window_gain`` (n_u, width): the warm start's
     linear control on the window (the LQR with its window observer,
     ``cosim.output_feedback.window_gain``) when ``config.warm_start = "lqr"``. Everything else
-    as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). The checkpoint's
+    as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). ``distill``
+    (m, width): windows met along closed-loop runs of the observer LQR
+    (``cosim.output_feedback.trace_windows``); with them and ``warm_start = "lqr"`` the warm
+    start fits u = clip(-window_gain w) on those windows and the input scales come from their
+    ranges, instead of the fit on the box of the start windows (whose past inputs are all the
+    pre-roll's zeros, so the fit there never sees the gain's share of them). ``coordinates``
+    T (width, width), invertible, its first row picking y[k]
+    (``cosim.output_feedback.window_coordinates``): the training runs in z = T w, where the
+    window's phi samples become the states they imply, each on its own scale (on the raw window a
+    speed is a difference of two nearly equal inputs, which needs first-layer weights of 1e3 that
+    Adam does not reach); the result is folded back into a controller on the window, the same
+    function to rounding. The checkpoint's
     info names the mode ``"output"``, the window columns, the measured outputs and the order,
     which the export writes into the controller contract. Returns the ``ControllerResult``.
     """
@@ -97,16 +111,101 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
                               initial_max=tuple(both.max(axis=0)), n_train=len(windows),
                               n_holdout=len(holdout), certificate_weight=0.0)
     step = WindowStep(imitator, order, len(outputs), len(plant.inputs))
+    t = np.eye(width) if coordinates is None else np.asarray(coordinates, dtype=float)
+    if t.shape != (width, width) or not np.allclose(t[0], np.eye(width)[0]):
+        raise TrainingError(f"the coordinates must be ({width}, {width}) with y[k] first")
+    t_inv = np.linalg.inv(t)
+    if coordinates is not None:
+        step = _Coordinates(step, t, t_inv)
+        windows, holdout = windows @ t.T, holdout @ t.T
+        distill = None if distill is None else np.asarray(distill) @ t.T
+        window_gain = None if window_gain is None else np.asarray(window_gain) @ t_inv
+        both = np.vstack([windows, holdout])
+        box = dataclasses.replace(box, initial_min=tuple(both.min(axis=0)),
+                                  initial_max=tuple(both.max(axis=0)))
+    initial = None
+    if distill is not None and config.warm_start == "lqr":
+        initial = distill_controller(wplant, box, window_gain, distill, seed=seed,
+                                     dtype=next(imitator.parameters()).dtype)
     result = train_controller(step, wplant, box, validation, lqr_gain=window_gain,
-                              out_dir=out_dir, seed=seed, meta=meta, progress=progress,
-                              starts=(windows, holdout))
+                              initial=initial, out_dir=out_dir, seed=seed, meta=meta,
+                              progress=progress, starts=(windows, holdout))
+    if initial is not None:
+        result.warm_start_error = initial.info["warm_start_error"]
     info = {**result.model.info, "mode": "output", "history": list(wplant.states),
             "states": [], "outputs": list(outputs), "order": int(order)}
-    result.model.info = info
     ckpt = read_checkpoint(result.path, "cosim.controller/1", "controller")
+    if coordinates is not None:
+        result.model = fold_coordinates(result.model, t, np.abs(windows @ t_inv.T).max(axis=0))
+        ckpt["spec"], ckpt["state_dict"] = result.model.spec(), result.model.state_dict()
+    result.model.info = info
     ckpt["info"] = info
     save_checkpoint(ckpt, result.path)
     return result
+
+
+class _Coordinates(nn.Module):
+    """``step`` in the coordinates z = T w: ``forward(z, u) = T step(T^-1 z, u)``."""
+
+    def __init__(self, step: nn.Module, t: np.ndarray, t_inv: np.ndarray):
+        super().__init__()
+        self.step = step
+        dtype = next(step.imitator.parameters()).dtype
+        self.register_buffer("t", torch.as_tensor(t, dtype=dtype))
+        self.register_buffer("t_inv", torch.as_tensor(t_inv, dtype=dtype))
+
+    def forward(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.step(z @ self.t_inv.T, u) @ self.t.T
+
+
+def fold_coordinates(controller, t: np.ndarray, scale: np.ndarray):
+    """The controller on the window w equal to ``controller`` on z = T w: T folded into its
+    first layer, the window's input scales ``scale`` (width,) (zeros become 1)."""
+    from cosim.training.controller import Controller
+
+    spec = controller.spec()
+    dtype = getattr(torch, spec.pop("dtype"))
+    scale = np.where(np.asarray(scale, dtype=float) > 0, scale, 1.0)
+    spec["state_scale"] = scale.tolist()
+    folded = Controller(dtype=dtype, **spec)
+    folded.load_state_dict({k: v for k, v in controller.state_dict().items()
+                            if k != "state_scale"}, strict=False)
+    first = [m for m in folded.net if isinstance(m, nn.Linear)][0]
+    with torch.no_grad():
+        tt = torch.as_tensor(t, dtype=dtype)
+        w_z = first.weight / controller.state_scale  # on z itself
+        first.weight.copy_(w_z @ tt * torch.as_tensor(scale, dtype=dtype))
+    return folded
+
+
+def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, windows: np.ndarray,
+                       *, seed: int = 0, steps: int = 3000, batch: int = 256, lr: float = 3e-3,
+                       dtype: torch.dtype = torch.float64):
+    """A fresh controller on the window fitted to u = clip(-gain w) on ``windows`` (m, width),
+    its input scales the windows' ranges; ``info["warm_start_error"]`` the RMS error over all
+    of them divided by the actuator range."""
+    from cosim.training.controller import build_controller
+
+    w = torch.as_tensor(np.asarray(windows, dtype=float), dtype=dtype)
+    controller = build_controller(wplant, config, w.min(0).values.numpy(),
+                                  w.max(0).values.numpy(), dtype=dtype)
+    k = torch.as_tensor(np.atleast_2d(np.asarray(gain, dtype=float)), dtype=dtype)
+    target = torch.clamp(-(w @ k.T), controller.u_min, controller.u_max)
+    span = controller.u_max - controller.u_min
+    g = torch.Generator().manual_seed(int(seed) + 0x0D15)
+    opt = torch.optim.Adam(controller.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps, eta_min=0.05 * lr)
+    for _ in range(steps):
+        idx = torch.randint(len(w), (min(batch, len(w)),), generator=g)
+        loss = (((controller(w[idx]) - target[idx]) / span) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    with torch.no_grad():
+        err = float(torch.sqrt((((controller(w) - target) / span) ** 2).mean()))
+    controller.info = {"warm_start_error": err}
+    return controller
 
 
 def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_dir: str | Path,
