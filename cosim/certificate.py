@@ -52,7 +52,7 @@ import numpy as np
 
 from cosim.pwa import (CertificateError, ClosedLoop, PwaNetwork, _Ellipsoid, _encode_control,
                        _encode_level, _encode_next_level, _encode_outside, _encode_successor,
-                       _Milp, loop_from_models)
+                       _Milp, _stopped, inscribed_box, loop_from_models)
 
 __all__ = [
     "CertificateError",
@@ -324,21 +324,9 @@ class LevelCheck:
     stopped: str = ""
 
 
-def _stopped(res) -> str:
-    """Which limit ended the branch and bound: "" (solved), "node limit" (the work limit: the same
-    on every machine) or "time limit" (the safety: the outcome then depends on the machine's
-    speed and load, so the certificate is no longer reproducible byte for byte)."""
-    if res.status == 1:
-        return "time limit"
-    if res.status == 4 and "Solution limit" in (res.message or ""):
-        return "node limit"
-    return ""
-
-
 def _judge_level(m: _Milp, res, loop: ClosedLoop, x: list, P, c, lam2, t0) -> LevelCheck:
-    """The MILP's outcome: certified (bound below -tol c, also from a solve the node or time limit
-    stopped: its dual bound holds), a counterexample (its maximizer fails on the exact loop) or
-    inconclusive."""
+    """The MILP's outcome: certified (bound below -tol c, also from a stopped solve: its dual bound
+    holds), a counterexample (its maximizer fails on the exact loop) or inconclusive."""
     extra = {"binaries": int(sum(m.integer)), "wall_s": time.perf_counter() - t0,
              "nodes": int(getattr(res, "mip_node_count", 0) or 0), "stopped": _stopped(res)}
     if res.status == 2:
@@ -604,12 +592,3 @@ def certify_loop(loop: ClosedLoop, *, q=None, scale=None, margin: float = 0.5,
     cert.wall_s = time.perf_counter() - t0
     return cert
 
-
-def inscribed_box(P: np.ndarray, c: float) -> np.ndarray:
-    """Half-widths (n_x,) of the largest box centred at 0 inside {x' P x <= c} with the aspect
-    of the ellipsoid's own half-widths sqrt(c P^-1_ii): scaled until its worst corner is on it."""
-    P = np.asarray(P, dtype=float)
-    h = np.sqrt(np.diag(np.linalg.inv(P)))
-    worst = max(float((h * e) @ P @ (h * e)) for e in itertools.product((-1.0, 1.0),
-                                                                        repeat=len(h)))
-    return h * math.sqrt(c / worst)

@@ -13,6 +13,7 @@ Shapes: states (n_x,) or (batch, n_x) in physical units; weights ``W`` (n_out, n
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ __all__ = [
     "PwaNetwork",
     "ClosedLoop",
     "loop_from_models",
+    "inscribed_box",
 ]
 
 class CertificateError(CosimError):
@@ -260,6 +262,16 @@ class _Milp:
                     integrality=np.array(self.integer), bounds=Bounds(self.lb, self.ub),
                     options={"node_limit": int(node_limit), "time_limit": time_limit,
                              "mip_rel_gap": 1e-6, "presolve": True})
+
+
+def _stopped(res) -> str:
+    """"", "node limit" (the work limit: the same everywhere) or "time limit" (the safety: the
+    outcome then depends on the machine's speed and load)."""
+    if res.status == 1:
+        return "time limit"
+    if res.status == 4 and "Solution limit" in (res.message or ""):
+        return "node limit"
+    return ""
 
 
 def _interval_affine(W, b, lo, hi):
@@ -566,3 +578,13 @@ def _encode_outside(m: _Milp, x: list, exclude, ell: _Ellipsoid) -> int:
     if nus:
         m.row({k: 1.0 for k in nus}, lo=1.0)
     return len(nus)
+
+
+def inscribed_box(P: np.ndarray, c: float) -> np.ndarray:
+    """Half-widths (n_x,) of the largest box centred at 0 inside {x' P x <= c} with the aspect
+    of the ellipsoid's own half-widths sqrt(c P^-1_ii): scaled until its worst corner is on it."""
+    P = np.asarray(P, dtype=float)
+    h = np.sqrt(np.diag(np.linalg.inv(P)))
+    worst = max(float((h * e) @ P @ (h * e)) for e in itertools.product((-1.0, 1.0),
+                                                                        repeat=len(h)))
+    return h * math.sqrt(c / worst)
