@@ -65,6 +65,8 @@ def _arguments():
                                                                  "scenario's rule)")
     parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
     parser.add_argument("--quantile", type=float, default=0.9)
+    parser.add_argument("--corners", type=int, default=0, help="vertices of the spread added as "
+                        "variants, those where the nominal controller loses most to the LQR")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -77,7 +79,7 @@ def _arguments():
     return parser.parse_args()
 
 
-def _train(s, args, fmu, run: Path, out: Path):
+def _train(s, args, fmu, run: Path, out: Path, gain):
     """Step 1: the variants' imitators and the robust controller, with their times."""
     from cosim.recording import BalanceWarning
     from cosim.training.robust import train_robust_controller
@@ -88,9 +90,14 @@ def _train(s, args, fmu, run: Path, out: Path):
         robust = train_robust_controller(s, fmu, run / "imitator" / "imitator.pt",
                                          run / "controller" / "controller.pt", out,
                                          variants_dir=(out if args.train_spread else out.parent)
-                                         / "variants")
+                                         / "variants", lqr_gain=gain)
     t_train = time.perf_counter() - t0
     r = robust.result
+    if robust.vertices:
+        print("\nvertices of the spread, nominal controller against the LQR (worst first):")
+        for v in sorted(robust.vertices, key=lambda v: (-v["share_not_faster"], -v["median_ratio"])):
+            print(f"  {', '.join(f'{k}={x:.4g}' for k, x in v['parameters'].items())}: not faster "
+                  f"in {100 * v['share_not_faster']:.0f} %, median ratio {v['median_ratio']:.2f}")
     print("\nvariants:")
     for f in robust.imitators:
         print(f"  {', '.join(f'{k}={v:.4g}' for k, v in f['parameters'].items())}: imitator test "
@@ -163,7 +170,8 @@ def main() -> None:
                                      chunk_size=500),
         controller=dataclasses.replace(s.controller, robust=True, robust_variants=args.variants,
                                        robust_loss=args.loss, robust_quantile=args.quantile,
-                                       robust_epochs=args.epochs or 0))
+                                       robust_epochs=args.epochs or 0,
+                                       robust_corners=args.corners))
     run = s.run_dir
     fmu = resolve_fmu(s.plant.fmu, s.plant.fmi_version)
     out = run / "robust-bench" / args.name
@@ -172,7 +180,7 @@ def main() -> None:
           f"{', '.join(f'{k} +-{v:g} %' for k, v in trained.items())}; {args.variants} variants, "
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
-    _train(s, args, fmu, run, out)
+    _train(s, args, fmu, run, out, gain)
     onnx, nominal_case, heavy_case = _cases(s, fmu, run, out, gain)
     res = _sweep(s, args, onnx, gain, judged, out)
 

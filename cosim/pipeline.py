@@ -219,7 +219,8 @@ def _controller_run(ctx: RunContext, d: Path) -> dict:
         from cosim.training.robust import run_robust_stage
 
         robust = run_robust_stage(s, ctx.model.path, ctx.artifact("imitator", "imitator.pt"),
-                                  nominal / "controller.pt", d, progress=ctx.progress)
+                                  nominal / "controller.pt", d, lqr_gain=lqr.K,
+                                  progress=ctx.progress)
     return {
         "lqr_gain": lqr.K.tolist(),
         "best_epoch": result.best_epoch,

@@ -140,6 +140,8 @@ class ControllerConfig:
     state scales (training/certified_region.py; regulation only; 0: off), to enlarge the certificate.
     ``robust``: go on training through imitators of ``robust_variants`` FMU variants of [sweep]
     for ``robust_epochs`` (0: epochs/3), ``robust_loss`` over them (mean or ``robust_quantile``).
+    ``robust_corners`` adds that many vertices of the spread's box as variants: those where the
+    nominal controller loses most often to the LQR (FMU runs from random initial states).
     """
 
     mode: str = "regulation"
@@ -171,6 +173,7 @@ class ControllerConfig:
     robust_loss: str = "mean"
     robust_quantile: float = 0.9
     robust_epochs: int = 0
+    robust_corners: int = 0
 
 
 @dataclass(frozen=True)

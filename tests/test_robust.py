@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from cosim.contract import read_network_metadata
+from cosim.errors import ScenarioError
 from cosim.fmu import CoSimSession
 from cosim.plants import resolve_fmu
 from cosim.recording import load_recording, make_pairs, record_excitation
@@ -20,7 +21,8 @@ from cosim.scenario import (ControllerConfig, ExcitationConfig, ImitatorConfig, 
 from cosim.training.controller import (_draw_training_states, initial_ranges, load_controller,
                                        train_controller)
 from cosim.training.imitator import load_imitator, train_imitator
-from cosim.training.robust import draw_variants, spread_box, train_robust_controller
+from cosim.training.robust import (draw_variants, rank_vertices, spread_box, spread_vertices,
+                                   train_robust_controller)
 from cosim.training.rollout import limiter_bounds, rollout, rollout_loss
 
 torch.set_num_threads(1)
@@ -79,6 +81,42 @@ def test_variants_are_a_latin_hypercube_of_the_spread(tmp_path):
     assert not np.array_equal(v, draw_variants(5, 2, low, high))
 
 
+def test_vertices_ranked_by_the_sweep_criterion(nominal):
+    from cosim.closed_loop import draw_initial_states, run_closed_loop
+    from cosim.controllers import LinearController
+    from cosim.fmu import read_model
+
+    fmu = resolve_fmu("SaturationLink")
+    names, _, low, high = spread_box(nominal, read_model(fmu))
+    v = spread_vertices(low, high)
+    np.testing.assert_allclose(v, [[0.07, 1.4], [0.13, 1.4], [0.07, 2.6], [0.13, 2.6]], rtol=1e-12)
+    controller = load_controller(nominal.run_dir / "controller" / "controller.pt")
+    order, ranking = rank_vertices(nominal, fmu, controller, [[0.5]], names, v, n_states=4)
+    # recomputed vertex by vertex with the parameters as the plant's (not as variations)
+    lo, hi = initial_ranges(nominal.plant, nominal.controller, nominal.validation)
+    x0 = draw_initial_states(lo, hi, 4, nominal.seed + 0x2B05)
+    lqr = LinearController(np.array([[0.5]]), nominal.plant.input_min, nominal.plant.input_max)
+
+    def net(x):
+        with torch.no_grad():
+            return controller(torch.as_tensor(x)).numpy()
+
+    shares = []
+    for row, r in zip(v, ranking):
+        p = dict(zip(names, row.tolist()))
+        assert r["parameters"] == p
+        t = [np.array([m["settling_time"]["2%"] for m in run_closed_loop(
+            fmu, nominal.plant, c, x0, nominal.validation.duration, parameters=p).metrics()])
+            for c in (net, lqr)]
+        shares.append(np.mean(t[0] >= t[1]))
+    np.testing.assert_allclose([r["share_not_faster"] for r in ranking], shares, atol=0)
+    assert np.all(np.diff(np.asarray(shares)[order]) <= 0)
+    with pytest.raises(ScenarioError, match="LQR"):
+        train_robust_controller(dataclasses.replace(nominal, controller=dataclasses.replace(
+            nominal.controller, robust_corners=1)), fmu, nominal.run_dir / "imitator" / "imitator.pt",
+            nominal.run_dir / "controller" / "controller.pt", nominal.run_dir / "x")
+
+
 def _member_losses(sc, controller, members) -> torch.Tensor:
     """Each member's held-out loss of ``controller``, through the module rollout."""
     low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
@@ -98,13 +136,20 @@ def _member_losses(sc, controller, members) -> torch.Tensor:
 def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
     from cosim.export.network import export_controller
 
+    corners = 1 if loss == "mean" else 0
     sc = dataclasses.replace(nominal, controller=dataclasses.replace(
-        nominal.controller, robust_loss=loss, robust_quantile=0.75))
+        nominal.controller, robust_loss=loss, robust_quantile=0.75, robust_corners=corners))
     run = sc.run_dir
     fmu = resolve_fmu("SaturationLink")
     res = train_robust_controller(sc, fmu, run / "imitator" / "imitator.pt",
-                                  run / "controller" / "controller.pt", tmp_path)
-    assert res.variants.shape == (3, 2) and set(res.times) == {"record", "imitators", "controller"}
+                                  run / "controller" / "controller.pt", tmp_path,
+                                  lqr_gain=[[0.5]])
+    assert res.variants.shape == (3 + corners, 2)
+    assert set(res.times) == {"rank", "record", "imitators", "controller"}
+    if corners:
+        # the worst vertex of the ranking, after the Latin hypercube
+        worst = max(res.vertices, key=lambda v: (v["share_not_faster"], v["median_ratio"]))
+        assert dict(zip(res.parameter_names, res.variants[-1])) == worst["parameters"]
     # each variant's recording is the FMU with its parameters: a run replays exactly
     for i, row in enumerate(res.variants):
         params = dict(zip(res.parameter_names, row.tolist()))
@@ -116,7 +161,8 @@ def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
     assert all(f["test_loss_after"] < f["test_loss_before"] for f in res.imitators)
     # the objective: mean / 0.75-quantile over nominal + variants of each member's own loss
     members = [load_imitator(run / "imitator" / "imitator.pt")] + [
-        load_imitator(tmp_path / "variants" / f"variant-{i}" / "imitator.pt") for i in range(3)]
+        load_imitator(tmp_path / "variants" / f"variant-{i}" / "imitator.pt")
+        for i in range(3 + corners)]
     robust = load_controller(tmp_path / "controller.pt")
     losses = _member_losses(sc, robust, members)
     expected = losses.mean() if loss == "mean" else torch.quantile(losses, 0.75)

@@ -35,8 +35,8 @@ from cosim.errors import ScenarioError
 from cosim.scenario import Scenario
 from cosim.training.controller import ControllerResult, load_controller, train_controller
 
-__all__ = ["RobustResult", "spread_box", "draw_variants", "fit_variant_imitators",
-           "train_robust_controller", "run_robust_stage"]
+__all__ = ["RobustResult", "spread_box", "draw_variants", "spread_vertices", "rank_vertices",
+           "fit_variant_imitators", "train_robust_controller", "run_robust_stage"]
 
 _STREAM = 0x2B05  # the variants' own stream of the scenario seed
 
@@ -55,6 +55,7 @@ class RobustResult:
     spread: dict
     imitators: list[dict]
     times: dict
+    vertices: list[dict] = dataclasses.field(default_factory=list)
 
 
 def spread_box(scenario: Scenario, model) -> tuple[tuple[str, ...], dict, np.ndarray, np.ndarray]:
@@ -86,6 +87,58 @@ def draw_variants(n: int, seed: int, low, high) -> np.ndarray:
     strata = np.stack([rng.permutation(n) for _ in range(low.size)], axis=1)
     u = (strata + rng.random((n, low.size))) / n
     return low + (high - low) * u
+
+
+def spread_vertices(low, high) -> np.ndarray:
+    """The 2^n_p vertices (2^n_p, n_p) of the box [low, high], vertex i taking parameter j at its
+    high end where bit j of i is set."""
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    bits = (np.arange(2 ** low.size)[:, None] >> np.arange(low.size)) & 1
+    return np.where(bits == 1, high, low)
+
+
+def rank_vertices(scenario: Scenario, fmu_path, controller, lqr_gain, names, vertices, *,
+                  n_states: int = 16) -> tuple[np.ndarray, list[dict]]:
+    """The ``vertices`` (V, n_p; parameters ``names``) ordered worst first for ``controller``
+    (the nominal one): at each, the controller and the LQR ``lqr_gain`` run on the FMU from the
+    same ``n_states`` random initial states of the training box (the sweep's criterion: the
+    first band's settling time), scored by the share where the controller is not faster than
+    the LQR, ties by the median ratio of their settling times. Returns (the order (V,), per
+    vertex ``{"parameters", "share_not_faster", "median_ratio"}``)."""
+    import torch
+
+    from cosim.closed_loop import draw_initial_states
+    from cosim.controllers import LinearController
+    from cosim.training.controller import initial_ranges
+    from cosim.variations import run_variations
+
+    s = scenario
+    low, high = initial_ranges(s.plant, s.controller, s.validation)
+    x0 = draw_initial_states(low, high, n_states, s.seed + _STREAM)
+    vertices = np.atleast_2d(vertices)
+    xs, ps = np.tile(x0, (len(vertices), 1)), np.repeat(vertices, len(x0), axis=0)
+    band = s.validation.bands[0]
+
+    def network(x):
+        with torch.no_grad():
+            return controller(torch.as_tensor(x, dtype=controller.u_min.dtype)).numpy()
+
+    settling = []
+    for ctl in (network, LinearController(np.asarray(lqr_gain, dtype=float), s.plant.input_min,
+                                          s.plant.input_max)):
+        runs, _ = run_variations(str(fmu_path), s.plant, ctl, xs, ps, names,
+                                 s.validation.duration, bands=(band,))
+        label = next(iter(next(r for r in runs if r)["settling_time"]))
+        settling.append(np.asarray([r["settling_time"][label] if r else np.inf for r in runs])
+                        .reshape(len(vertices), len(x0)))
+    net, lqr = settling
+    not_faster = (net >= lqr).mean(axis=1)
+    with np.errstate(invalid="ignore"):
+        ratio = np.nanmedian(np.where(np.isinf(net) & np.isinf(lqr), 1.0,
+                                      net / np.maximum(lqr, s.plant.ts)), axis=1)
+    order = np.lexsort((-ratio, -not_faster))
+    return order, [{"parameters": dict(zip(names, v.tolist())), "share_not_faster": float(a),
+                    "median_ratio": float(r)} for v, a, r in zip(vertices, not_faster, ratio)]
 
 
 def fit_variant_imitators(scenario: Scenario, fmu_path, imitator_path, names, variants, out_dir,
@@ -126,7 +179,7 @@ def fit_variant_imitators(scenario: Scenario, fmu_path, imitator_path, names, va
 def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, controller_path, out_dir,
                             *, n_variants: int | None = None, epochs: int | None = None,
                             client=None, meta: Mapping | None = None, variants_dir=None,
-                            progress: bool = False) -> RobustResult:
+                            lqr_gain=None, progress: bool = False) -> RobustResult:
     """The robust controller of ``scenario`` (regulation), trained on from the nominal controller
     at ``controller_path`` through the nominal imitator at ``imitator_path`` and those of
     ``n_variants`` (default ``controller.robust_variants``) FMU variants of the ``[sweep]``
@@ -144,6 +197,17 @@ def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, control
         raise ScenarioError("robust training is for regulation controllers", "controller.mode")
     names, nominal, low, high = spread_box(s, read_model(fmu_path))
     variants = draw_variants(n_variants or c.robust_variants, s.seed, low, high)
+    nominal_controller = load_controller(controller_path)
+    t0 = time.perf_counter()
+    ranking = []
+    if c.robust_corners:
+        if lqr_gain is None:
+            raise ScenarioError("robust_corners ranks the spread's vertices against the LQR: "
+                                "give the LQR gain", "controller.robust_corners")
+        vertices = spread_vertices(low, high)
+        order, ranking = rank_vertices(s, fmu_path, nominal_controller, lqr_gain, names, vertices)
+        variants = np.vstack([variants, vertices[order[:c.robust_corners]]])
+    t_rank = time.perf_counter() - t0
     out_dir = Path(out_dir)
     members, figures, times = fit_variant_imitators(s, fmu_path, imitator_path, names, variants,
                                                     variants_dir or out_dir / "variants",
@@ -154,7 +218,7 @@ def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, control
               "variants": variants.tolist(), "loss": c.robust_loss, "quantile": quantile}
     config = dataclasses.replace(c, robust=True, epochs=int(epochs or c.robust_epochs
                                                             or max(1, c.epochs // 3)))
-    nominal_controller = load_controller(controller_path)
+    times["rank"] = t_rank
     t0 = time.perf_counter()
     with limit_threads(1):
         result = train_controller([load_imitator(imitator_path), *members], s.plant, config,
@@ -164,16 +228,16 @@ def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, control
                                         **dict(meta or {}), "robust": spread})
     times["controller"] = time.perf_counter() - t0
     return RobustResult(result=result, parameter_names=names, variants=variants, spread=spread,
-                        imitators=figures, times=times)
+                        imitators=figures, times=times, vertices=ranking)
 
 
 def run_robust_stage(scenario: Scenario, fmu_path, imitator_path, nominal_path, out_dir, *,
-                     meta: Mapping | None = None, progress: bool = False) -> dict:
+                     meta: Mapping | None = None, lqr_gain=None, progress: bool = False) -> dict:
     """The controller stage's robust part (``controller.robust``): ``train_robust_controller``
     from the nominal controller at ``nominal_path`` into ``out_dir``; returns the stage summary's
     ``robust`` entry (spread, training figures, times) and its table of variants."""
     r = train_robust_controller(scenario, fmu_path, imitator_path, nominal_path, out_dir,
-                                meta=meta, progress=progress)
+                                meta=meta, lqr_gain=lqr_gain, progress=progress)
     res = r.result
     rows = [[i, *[f"{v:.4g}" for v in f["parameters"].values()], f"{f['test_loss_before']:.3g}",
              f"{f['test_loss_after']:.3g}", f"{f['time_s']:.1f}"] for i, f in enumerate(r.imitators)]
