@@ -67,6 +67,8 @@ def _arguments():
     parser.add_argument("--quantile", type=float, default=0.9)
     parser.add_argument("--corners", type=int, default=0, help="vertices of the spread added as "
                         "variants, those where the nominal controller loses most to the LQR")
+    parser.add_argument("--local-radius", type=float, default=None, help="the robust training's "
+                        "controller.local_radius (default: the scenario's)")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -171,7 +173,10 @@ def main() -> None:
         controller=dataclasses.replace(s.controller, robust=True, robust_variants=args.variants,
                                        robust_loss=args.loss, robust_quantile=args.quantile,
                                        robust_epochs=args.epochs or 0,
-                                       robust_corners=args.corners))
+                                       robust_corners=args.corners,
+                                       local_radius=(s.controller.local_radius
+                                                     if args.local_radius is None
+                                                     else args.local_radius)))
     run = s.run_dir
     fmu = resolve_fmu(s.plant.fmu, s.plant.fmi_version)
     out = run / "robust-bench" / args.name
