@@ -69,6 +69,8 @@ def _arguments():
                         "variants, those where the nominal controller loses most to the LQR")
     parser.add_argument("--local-radius", type=float, default=None, help="the robust training's "
                         "controller.local_radius (default: the scenario's)")
+    parser.add_argument("--soft-band-relative", type=float, default=0.0, help="the robust "
+                        "training's controller.soft_band_relative (a band relative to |phi0|)")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -174,6 +176,7 @@ def main() -> None:
                                        robust_loss=args.loss, robust_quantile=args.quantile,
                                        robust_epochs=args.epochs or 0,
                                        robust_corners=args.corners,
+                                       soft_band_relative=args.soft_band_relative,
                                        local_radius=(s.controller.local_radius
                                                      if args.local_radius is None
                                                      else args.local_radius)))

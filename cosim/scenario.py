@@ -134,6 +134,8 @@ class ControllerConfig:
     drawn uniform in [1 - spread, 1 + spread], for robustness to the imitator's errors.
     ``soft_band`` (units of the output) > 0 makes the error term b log(1 + |e| / b): linear in the
     band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
+    ``soft_band_relative`` > 0 (regulation) makes that band this fraction of each trajectory's own
+    initial |y - r|, as the settling bands are (training/rollout.py ``rollout_loss``).
     ``local_radius`` in (0, 1) adds a hinge on the spectral radius of the imitator loop linearized
     at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
     that weight times a surrogate of how far the closed-form certified set falls short of the
@@ -166,6 +168,7 @@ class ControllerConfig:
     clamp_limiters: bool = True
     model_spread: float = 0.0
     soft_band: float = 0.0
+    soft_band_relative: float = 0.0
     local_radius: float = 0.0
     certificate_weight: float = 0.0
     robust: bool = False

@@ -25,6 +25,15 @@ def test_loss_values_on_known_errors():
     # soft band b: b log(1 + |e| / b)
     soft = rollout_loss(xs, us, loss="iae", soft_band=0.1, **kw).item()
     assert soft == pytest.approx(0.1 * math.log(1 + 5.0), rel=1e-12)
+    # relative band: a fraction 0.02 of each trajectory's own |y(0)| (2 and 0.2 here, errors 1
+    # and 0.1 held): b0 log(1 + |e| / b) with b0 = soft_band / y_scale, equal for both scales
+    rel = torch.cat([torch.full((1, 11, 1), 1.0), torch.full((1, 11, 1), 0.1)]).double()
+    rel[:, 0] *= 2.0
+    both = rollout_loss(rel, us.expand(2, -1, -1), loss="iae", soft_band=0.1,
+                        soft_band_relative=0.02, **kw).item()
+    assert both == pytest.approx(0.1 * math.log(1 + 1.0 / 0.04), rel=1e-12)
+    plain = rollout_loss(rel[:1], us, loss="iae", soft_band_relative=0.02, **kw).item()
+    assert plain == pytest.approx(math.log(1 + 25.0), rel=1e-12)
     # effort and terminal terms add their means: (u/u_scale)^2 = 1, |x_end| = 0.5
     us1 = torch.ones(1, 10, 1, dtype=torch.float64)
     full = rollout_loss(xs, us1, loss="iae", effort_weight=2.0, terminal_weight=3.0, **kw).item()

@@ -420,7 +420,8 @@ class _Training:
         self.loss_kw = dict(output_index=out_idx, y_scale=y_scale, state_scale=controller.state_scale,
                             u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
                             ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
-                            terminal_weight=config.terminal_weight, soft_band=config.soft_band)
+                            terminal_weight=config.terminal_weight, soft_band=config.soft_band,
+                            soft_band_relative=config.soft_band_relative)
         self.batch = max(1, min(config.batch_size, config.n_train))
         self.n_batches = max(1, config.n_train // self.batch)
         total = max(1, config.epochs * self.n_batches)

@@ -261,7 +261,8 @@ def error_total(e: torch.Tensor, a: torch.Tensor, us: torch.Tensor, *, loss: str
 def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_scale: float,
                  state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
                  effort_weight: float = 0.0, terminal_weight: float = 0.0,
-                 soft_band: float = 0.0, reference: torch.Tensor | None = None) -> torch.Tensor:
+                 soft_band: float = 0.0, soft_band_relative: float = 0.0,
+                 reference: torch.Tensor | None = None) -> torch.Tensor:
     """Mean loss of a batch of rollouts (dimensionless, about 1 for an error of ``y_scale`` held
     over the horizon).
 
@@ -270,13 +271,22 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
     b log(1 + |y - r| / b) for itae and iae. ``effort_weight`` adds the mean (u / u_scale)^2;
     ``terminal_weight`` adds the mean |x_end| / state_scale over the last tenth of the horizon, so
     that the states that settle the output (speed, pressure) are brought to rest, not only y.
+    ``soft_band_relative`` > 0 makes each trajectory's band that fraction of its own |y(0) - r|
+    (the settling band's measure; at least 1e-3 of ``y_scale``), the error term then
+    b0 log(1 + |y - r| / b) with b0 = ``soft_band`` / ``y_scale`` (1 without it): about the
+    logarithm of the error in units of the settling band, so a slow creep into a small band
+    costs as much as one into a large band.
     """
     y = xs[:, 1:, output_index]
     r = 0.0 if reference is None else reference[:, :1]
     e = (y - r) / y_scale
     n = e.shape[1]
     a = e.abs()
-    if soft_band > 0:
+    if soft_band_relative > 0:
+        e0 = (xs[:, :1, output_index] - r) / y_scale
+        band = torch.clamp(soft_band_relative * e0.abs(), min=1e-3)
+        a = (soft_band / y_scale if soft_band > 0 else 1.0) * torch.log1p(a / band)
+    elif soft_band > 0:
         # about |e| inside the band, logarithmic beyond: a large unavoidable excursion no longer
         # drowns the small errors that decide the settling time
         band = soft_band / y_scale
