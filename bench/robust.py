@@ -1,13 +1,16 @@
 """Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
 side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
 
-    python bench/robust.py [--output DIR] [--variants 8] [--epochs N] [--loss mean|quantile]
-                           [--quantile 0.9] [--spread 20] [--variations 10000] [--workers 2]
+    python bench/robust.py [--output DIR] [--variants 8] [--corners K] [--epochs N]
+                           [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
+                           [--soft-band-relative F] [--spread 20] [--variations 10000]
+                           [--workers 2] [--train-spread NAME=PERCENT] [--name NAME]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator and controller
 checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
-1. ``--variants`` FMU variants of +-``--spread`` % on J, b, L, E (a Latin hypercube), each recorded
-   and the nominal imitator fine-tuned on it; the robust controller trained on from the nominal one
+1. ``--variants`` FMU variants of +-``--spread`` % on J, b, L, E (a Latin hypercube) and
+   ``--corners`` vertices of that box where the nominal controller loses most to the LQR, each
+   recorded and the nominal imitator fine-tuned on it; the robust controller trained on from the nominal one
    through them and the nominal imitator (``cosim.training.robust.train_robust_controller``).
 2. Both controllers exported (contract ONNX, float64) and run on the FMU: the nominal test case
    (target: robust settling <= 1.00 s at 2 %) and the test case with J + 30 % (outside the trained
