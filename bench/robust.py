@@ -3,8 +3,9 @@ side by side with the nominal controller and the LQR on 10 000 variations of J, 
 
     python bench/robust.py [--output DIR] [--variants 8] [--corners K] [--epochs N]
                            [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
-                           [--soft-band-relative F] [--spread 20] [--variations 10000]
-                           [--workers 2] [--train-spread NAME=PERCENT] [--name NAME]
+                           [--soft-band-relative F] [--lqr-weight W] [--spread 20]
+                           [--variations 10000] [--workers 2] [--train-spread NAME=PERCENT]
+                           [--name NAME]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator and controller
 checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
@@ -74,6 +75,8 @@ def _arguments():
                         "controller.local_radius (default: the scenario's)")
     parser.add_argument("--soft-band-relative", type=float, default=0.0, help="the robust "
                         "training's controller.soft_band_relative (a band relative to |phi0|)")
+    parser.add_argument("--lqr-weight", type=float, default=0.0, help="the robust training's "
+                        "controller.robust_lqr_weight (excess loss over the LQR's)")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -180,6 +183,7 @@ def main() -> None:
                                        robust_epochs=args.epochs or 0,
                                        robust_corners=args.corners,
                                        soft_band_relative=args.soft_band_relative,
+                                       robust_lqr_weight=args.lqr_weight,
                                        local_radius=(s.controller.local_radius
                                                      if args.local_radius is None
                                                      else args.local_radius)))

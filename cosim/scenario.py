@@ -144,6 +144,8 @@ class ControllerConfig:
     for ``robust_epochs`` (0: epochs/3), ``robust_loss`` over them (mean or ``robust_quantile``).
     ``robust_corners`` adds that many vertices of the spread's box as variants: those where the
     nominal controller loses most often to the LQR (FMU runs from random initial states).
+    ``robust_lqr_weight`` > 0 adds that weight times each rollout's excess loss over the LQR's
+    from the same state through the same member (the sweep's criterion, in the loss's terms).
     """
 
     mode: str = "regulation"
@@ -177,6 +179,7 @@ class ControllerConfig:
     robust_quantile: float = 0.9
     robust_epochs: int = 0
     robust_corners: int = 0
+    robust_lqr_weight: float = 0.0
 
 
 @dataclass(frozen=True)

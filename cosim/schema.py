@@ -96,6 +96,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "controller.robust_quantile": (0.0, 1.0, False, True),
     "controller.robust_epochs": (0, 10_000_000, True, True),
     "controller.robust_corners": (0, 1024, True, True),
+    "controller.robust_lqr_weight": (0.0, None, True, False),
     "baseline.q[]": (0.0, None, True, False),
     "baseline.r[]": (0.0, None, False, False),
     "baseline.state_max[]": (0.0, None, False, False),

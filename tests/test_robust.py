@@ -26,6 +26,7 @@ from cosim.training.robust import (draw_variants, rank_vertices, spread_box, spr
 from cosim.training.rollout import limiter_bounds, rollout, rollout_loss
 
 torch.set_num_threads(1)
+GAIN = 8.0  # a high-gain linear law, faster than the trained controller from some states
 pytestmark = pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")
 
 
@@ -117,8 +118,9 @@ def test_vertices_ranked_by_the_sweep_criterion(nominal):
             nominal.run_dir / "controller" / "controller.pt", nominal.run_dir / "x")
 
 
-def _member_losses(sc, controller, members) -> torch.Tensor:
-    """Each member's held-out loss of ``controller``, through the module rollout."""
+def _member_losses(sc, controller, members, lqr_weight=0.0) -> torch.Tensor:
+    """Each member's held-out loss of ``controller``, through the module rollout; with
+    ``lqr_weight`` plus that times each run's excess over the run of u = clip(-GAIN x)."""
     low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
     data = _draw_training_states(sc.controller, controller, low, high, sc.seed, torch.float64)
     lower, upper = limiter_bounds(sc.plant)
@@ -127,23 +129,32 @@ def _member_losses(sc, controller, members) -> torch.Tensor:
               state_scale=controller.state_scale,
               u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()), ts=0.01,
               loss=sc.controller.loss)
+    def lqr(x, reference=None):
+        return torch.clamp(-GAIN * x, -1.0, 1.0)
+
+    out = []
     with torch.no_grad():
-        return torch.stack([rollout_loss(*rollout(controller, m, data.x_hold, steps, lower=lower,
-                                                  upper=upper), **kw) for m in members])
+        for m in members:
+            own, base = (rollout_loss(*rollout(c, m, data.x_hold, steps, lower=lower, upper=upper),
+                                      reduce=False, **kw) for c in (controller, lqr))
+            out.append((own + lqr_weight * torch.relu(own - base)).mean())
+    return torch.stack(out)
 
 
 @pytest.mark.parametrize("loss", ["mean", pytest.param("quantile", marks=pytest.mark.slow)])
 def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
     from cosim.export.network import export_controller
 
-    corners = 1 if loss == "mean" else 0
+    # the mean case also adds the worst vertex and holds each run against the LQR's
+    corners, lqr_weight = (1, 2.0) if loss == "mean" else (0, 0.0)
     sc = dataclasses.replace(nominal, controller=dataclasses.replace(
-        nominal.controller, robust_loss=loss, robust_quantile=0.75, robust_corners=corners))
+        nominal.controller, robust_loss=loss, robust_quantile=0.75, robust_corners=corners,
+        robust_lqr_weight=lqr_weight))
     run = sc.run_dir
     fmu = resolve_fmu("SaturationLink")
     res = train_robust_controller(sc, fmu, run / "imitator" / "imitator.pt",
                                   run / "controller" / "controller.pt", tmp_path,
-                                  lqr_gain=[[0.5]])
+                                  lqr_gain=[[GAIN]])
     assert res.variants.shape == (3 + corners, 2)
     assert set(res.times) == {"rank", "record", "imitators", "controller"}
     if corners:
@@ -164,10 +175,15 @@ def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
         load_imitator(tmp_path / "variants" / f"variant-{i}" / "imitator.pt")
         for i in range(3 + corners)]
     robust = load_controller(tmp_path / "controller.pt")
-    losses = _member_losses(sc, robust, members)
+    losses = _member_losses(sc, robust, members, lqr_weight)
     expected = losses.mean() if loss == "mean" else torch.quantile(losses, 0.75)
     assert res.result.best_holdout_loss == pytest.approx(expected.item(), rel=1e-9)
-    start = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members)
+    start = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members,
+                           lqr_weight)
+    if lqr_weight:
+        # the LQR term is active: some runs of the nominal controller lose to the LQR's
+        plain = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members)
+        assert torch.all(start >= plain) and torch.any(start > plain)
     expected0 = start.mean() if loss == "mean" else torch.quantile(start, 0.75)
     assert res.result.history[0]["holdout_loss"] == pytest.approx(expected0.item(), rel=1e-9)
     # the spread is in the checkpoint and, through the one contract, in the ONNX metadata

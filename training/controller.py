@@ -32,8 +32,8 @@ from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import load_controller_network, read_training_state, save_checkpoint
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
-                                   linearize_imitator, local_spectral_radius, rollout, rollout_loss,
-                                   spread_loss, stack_imitators)
+                                   linear_policy_losses, linearize_imitator, local_spectral_radius,
+                                   rollout, rollout_loss, spread_loss, stack_imitators)
 
 __all__ = ["Controller", "ControllerResult", "build_controller", "initial_ranges",
            "sample_initial_states", "fit_linear_gain", "train_controller", "load_controller"]
@@ -311,7 +311,7 @@ def train_controller(
     # A resumed training takes the weights the warm start led to from its checkpoint.
     if config.warm_start == "lqr" and ckpt is None and initial is None:
         warm_err = fit_linear_gain(controller, lqr_gain, low, high, generator=data.generator)
-    run = _Training(controller, members, plant, config, data)
+    run = _Training(controller, members, plant, config, data, lqr_gain)
     if ckpt is not None:
         start_epoch = run.restore(ckpt)
     else:
@@ -409,7 +409,7 @@ class _Training:
     with its schedule, the running best and the history."""
 
     def __init__(self, controller: Controller, members: list[nn.Module], plant: PlantConfig,
-                 config: ControllerConfig, data: _States):
+                 config: ControllerConfig, data: _States, lqr_gain=None):
         self.controller, self.members, self.config, self.data = controller, members, config, data
         dtype = controller.u_min.dtype
         self.steps = max(1, int(round(config.horizon / plant.ts)))
@@ -436,6 +436,11 @@ class _Training:
         self.robust = bool(config.robust) and len(members) > 1
         self.stacked = stack_imitators(self.fused) if self.robust else None
         self.quantile = config.robust_quantile if config.robust_loss == "quantile" else None
+        self.anchor = None  # the LQR's losses per member: (training (K, n_train), held-out)
+        if self.robust and config.robust_lqr_weight > 0 and lqr_gain is not None:
+            kw = dict(u_min=controller.u_min, u_max=controller.u_max, **self.clamp, **self.loss_kw)
+            self.anchor = tuple(linear_policy_losses(lqr_gain, members, x, self.steps, **kw)
+                                for x in (data.x_train, data.x_hold))
         self.local = []
         if config.local_radius > 0 and not controller.n_ref:
             self.local = [linearize_imitator(m, controller.n_x, controller.n_u, dtype) for m in members]
@@ -458,16 +463,19 @@ class _Training:
         return rollout(self.controller, self.members[member], x0, self.steps, reference,
                        spread=spread, **self.clamp)
 
-    def member_losses(self, x0, reference, spread=None) -> torch.Tensor:
-        """(K,) the loss of the batch through each member."""
+    def member_losses(self, x0, reference, spread=None, anchor=None) -> torch.Tensor:
+        """(K,) the loss of the batch through each member; with ``anchor`` (K, batch: the LQR's
+        own losses) plus ``robust_lqr_weight`` times the mean excess of each rollout over it."""
         if self.stacked is None:
-            return torch.stack([rollout_loss(*self.rollout(i, x0, reference, spread),
-                                             reference=reference, **self.loss_kw)
-                                for i in range(len(self.members))])
-        xs, us = fused_rollout(self.controller, self.stacked, x0.expand(len(self.members), -1, -1),
-                               self.steps, reference, spread=spread, **self.clamp)
-        return torch.stack([rollout_loss(x, u, reference=reference, **self.loss_kw)
-                            for x, u in zip(xs, us)])
+            runs = [self.rollout(i, x0, reference, spread) for i in range(len(self.members))]
+        else:
+            runs = zip(*fused_rollout(self.controller, self.stacked, x0.expand(
+                len(self.members), -1, -1), self.steps, reference, spread=spread, **self.clamp))
+        losses = torch.stack([rollout_loss(x, u, reference=reference, reduce=False, **self.loss_kw)
+                              for x, u in runs])
+        if anchor is not None:
+            losses = losses + self.config.robust_lqr_weight * torch.relu(losses - anchor)
+        return losses.mean(1)
 
     def stability_penalty(self) -> torch.Tensor:
         """Hinge on the origin's local spectral radius in the imitator loop (worst member): a
@@ -484,7 +492,7 @@ class _Training:
     def holdout_loss(self) -> float:
         d = self.data
         with torch.no_grad():
-            losses = self.member_losses(d.x_hold, d.r_hold)
+            losses = self.member_losses(d.x_hold, d.r_hold, anchor=self.anchor and self.anchor[1])
         penalty = self.stability_penalty().detach().item() if self.local else 0.0
         penalty += self.region_penalty().detach().item() if self.region else 0.0
         return float(spread_loss(losses, self.quantile if self.robust else None)) + penalty
@@ -499,7 +507,8 @@ class _Training:
             r = d.r_train[idx] if d.r_train is not None else None
             spread = draw_spread(len(idx), c.n_x, cfg.model_spread, d.generator, c.u_min.dtype)
             if self.robust:
-                loss = spread_loss(self.member_losses(d.x_train[idx], r, spread), self.quantile)
+                anchor = self.anchor[0][:, idx] if self.anchor else None
+                loss = spread_loss(self.member_losses(d.x_train[idx], r, spread, anchor), self.quantile)
             else:
                 member = (epoch * self.n_batches + b) % len(self.members)
                 xs, us = self.rollout(member, d.x_train[idx], r, spread)

@@ -223,6 +223,7 @@ def train_robust_controller(scenario: Scenario, fmu_path, imitator_path, control
     with limit_threads(1):
         result = train_controller([load_imitator(imitator_path), *members], s.plant, config,
                                   s.validation, initial=nominal_controller, out_dir=out_dir,
+                                  lqr_gain=lqr_gain,
                                   seed=s.seed, progress=progress,
                                   meta={**(nominal_controller.info.get("meta") or {}),
                                         **dict(meta or {}), "robust": spread})

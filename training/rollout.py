@@ -262,9 +262,9 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
                  state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
                  effort_weight: float = 0.0, terminal_weight: float = 0.0,
                  soft_band: float = 0.0, soft_band_relative: float = 0.0,
-                 reference: torch.Tensor | None = None) -> torch.Tensor:
+                 reference: torch.Tensor | None = None, reduce: bool = True) -> torch.Tensor:
     """Mean loss of a batch of rollouts (dimensionless, about 1 for an error of ``y_scale`` held
-    over the horizon).
+    over the horizon); without ``reduce`` each rollout's (batch,).
 
     ``itae``: time-weighted |y - r|, normalized by its value for a constant error; ``iae``: plain
     |y - r|; ``mse``: (y - r)^2. With ``soft_band`` (units of y) > 0, |y - r| is replaced by
@@ -297,7 +297,22 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
     if terminal_weight:
         tail = max(1, n // 10)
         total = total + terminal_weight * (xs[:, -tail:, :].abs() / state_scale).mean((1, 2))
-    return total.mean()
+    return total.mean() if reduce else total
+
+
+def linear_policy_losses(gain, members, x0: torch.Tensor, steps: int, *, u_min, u_max,
+                         lower=None, upper=None, **loss_kw) -> torch.Tensor:
+    """(K, batch) the ``rollout_loss`` of each rollout of u = clip(-gain x) (``gain`` (n_u, n_x),
+    the LQR) from ``x0`` (batch, n_x) through each of the K imitators ``members``: what a robust
+    controller's own rollouts are held against (``controller.robust_lqr_weight``)."""
+    k = torch.as_tensor(gain, dtype=x0.dtype)
+
+    def policy(x, reference=None):
+        return torch.maximum(torch.minimum(-x @ k.T, u_max), u_min)
+
+    with torch.no_grad():
+        return torch.stack([rollout_loss(*rollout(policy, m, x0, steps, lower=lower, upper=upper),
+                                         reduce=False, **loss_kw) for m in members])
 
 
 def linearize_imitator(imitator: Callable, n_x: int, n_u: int,
