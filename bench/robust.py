@@ -115,8 +115,8 @@ def _train(s, args, fmu, run: Path, out: Path, gain):
     print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
           f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
     t = robust.times
-    print(f"time: recording {t['record']:.0f} s, imitators {t['imitators']:.0f} s, controller "
-          f"{t['controller']:.0f} s, total {t_train:.0f} s")
+    print(f"time: ranking vertices {t['rank']:.0f} s, recording {t['record']:.0f} s, imitators "
+          f"{t['imitators']:.0f} s, controller {t['controller']:.0f} s, total {t_train:.0f} s")
 
 
 def _cases(s, fmu, run: Path, out: Path, gain) -> tuple[dict, dict, dict]:
