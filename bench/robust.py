@@ -1,9 +1,9 @@
 """Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
 side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
 
-    python bench/robust.py [--output DIR] [--variants 8] [--corners K] [--epochs N]
+    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 30]
                            [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
-                           [--soft-band-relative F] [--lqr-weight W] [--spread 20]
+                           [--soft-band-relative 0.005] [--lqr-weight 5] [--spread 20]
                            [--variations 10000] [--workers 2] [--train-spread NAME=PERCENT]
                            [--name NAME]
 
@@ -64,18 +64,18 @@ def _print_case(title: str, metrics: dict) -> None:
 def _arguments():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=None, help="parent of the run folder")
-    parser.add_argument("--variants", type=int, default=8)
-    parser.add_argument("--epochs", type=int, default=None, help="robust epochs (default: the "
-                                                                 "scenario's rule)")
+    parser.add_argument("--variants", type=int, default=6)
+    parser.add_argument("--epochs", type=int, default=30, help="robust epochs (0: the "
+                                                               "scenario's rule)")
     parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
     parser.add_argument("--quantile", type=float, default=0.9)
-    parser.add_argument("--corners", type=int, default=0, help="vertices of the spread added as "
+    parser.add_argument("--corners", type=int, default=4, help="vertices of the spread added as "
                         "variants, those where the nominal controller loses most to the LQR")
     parser.add_argument("--local-radius", type=float, default=None, help="the robust training's "
                         "controller.local_radius (default: the scenario's)")
-    parser.add_argument("--soft-band-relative", type=float, default=0.0, help="the robust "
+    parser.add_argument("--soft-band-relative", type=float, default=0.005, help="the robust "
                         "training's controller.soft_band_relative (a band relative to |phi0|)")
-    parser.add_argument("--lqr-weight", type=float, default=0.0, help="the robust training's "
+    parser.add_argument("--lqr-weight", type=float, default=5.0, help="the robust training's "
                         "controller.robust_lqr_weight (excess loss over the LQR's)")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
@@ -84,7 +84,7 @@ def _arguments():
                         help="train over a wider spread of this parameter than the sweep's "
                              "(e.g. J=35 to cover J + 30 %%); its variants then live in the "
                              "--name folder")
-    parser.add_argument("--name", default="mean", help="folder of this training's controller "
+    parser.add_argument("--name", default="final", help="folder of this training's controller "
                         "and sweep under <run>/robust-bench (the variants are shared)")
     return parser.parse_args()
 
