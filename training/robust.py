@@ -5,7 +5,10 @@ The spread is the scenario's ``[sweep]`` one (``spread_percent`` around the nomi
 ``controller.robust_variants`` FMU variants from it as a Latin hypercube (each parameter's interval
 cut into that many equal strata, one value at random inside each, the strata paired at random),
 with a stream of the seed of its own: the variants reach from end to end of every parameter's
-interval, and they are not the sweep's variations. Each variant is recorded with the scenario's
+interval, and they are not the sweep's variations. ``controller.robust_corners`` adds that many
+vertices of the spread's box after them, those where the nominal controller is most often not
+faster than the LQR (``rank_vertices``): a few Latin-hypercube variants miss the corners, and a
+corner (low J and E on the HydraulicDrive) is where the network loses. Each variant is recorded with the scenario's
 excitation, its parameters set as FMU start values, and the nominal imitator fine-tuned on it
 (``cosim.training.adaptation.record_variant`` and ``fine_tune_imitator``, the mechanism of
 adaptation: a fifth of the imitator's epochs at 0.3 its learning rate). Every variant's imitator
@@ -46,8 +49,9 @@ class RobustResult:
     """A robust training: the controller (``result``, saved as ``out_dir/controller.pt``), the
     variants (``parameter_names``, ``variants`` (K, n_p)), ``spread`` (as recorded in the
     controller's ``meta["robust"]``, the contract's ``cosim.robust``) and the time (s) of each
-    step: ``times["record"]``, ``["imitators"]``, ``["controller"]``; ``imitators`` per variant
-    (fine-tuning figures)."""
+    step: ``times["rank"]``, ``["record"]``, ``["imitators"]``, ``["controller"]``; ``imitators``
+    per variant (fine-tuning figures); ``vertices``: the ranking of the spread's vertices
+    (``rank_vertices``' figures; empty without ``controller.robust_corners``)."""
 
     result: ControllerResult
     parameter_names: tuple[str, ...]
