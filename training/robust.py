@@ -8,8 +8,9 @@ with a stream of the seed of its own: the variants reach from end to end of ever
 interval, and they are not the sweep's variations. ``controller.robust_corners`` adds that many
 vertices of the spread's box after them, those where the nominal controller is most often not
 faster than the LQR (``rank_vertices``): a few Latin-hypercube variants miss the corners, and a
-corner (low J and E on the HydraulicDrive) is where the network loses. Each variant is recorded with the scenario's
-excitation, its parameters set as FMU start values, and the nominal imitator fine-tuned on it
+corner (low J and E on the HydraulicDrive) is where the network loses. Each variant is recorded
+with the scenario's excitation, its parameters set as FMU start values, and the nominal imitator
+fine-tuned on it
 (``cosim.training.adaptation.record_variant`` and ``fine_tune_imitator``, the mechanism of
 adaptation: a fifth of the imitator's epochs at 0.3 its learning rate). Every variant's imitator
 has the nominal's structure, so the controller rolls out through all of them, and the nominal
