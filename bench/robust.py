@@ -21,6 +21,12 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
    than the LQR in >= 99 % at 2 % and at 5 %, none unsettled. Writes sweep.json, sweep.png,
    sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
+
+Measured with the defaults (seed 0, 10 000 variations; the nominal controller in brackets):
+faster than the LQR in 97.97 % (92.78 %) at 2 % and 96.21 % (90.80 %) at 5 %, none unsettled;
+nominal test case 1.02 s / 1.00 s (0.99 / 0.97 s); J + 30 % overshoot 79.0 % (141.8 %). The
+targets 99 %, 1.00 s and 10 % are not reached; the network still loses most at low J (7.1 % of
+J in [0.80, 0.88] at 2 %), where the LQR's loop at the origin is fastest.
 """
 
 from __future__ import annotations
