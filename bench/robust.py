@@ -1,13 +1,17 @@
 """Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
 side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
 
-    python bench/robust.py [--output DIR] [--variants 8] [--epochs N] [--loss mean|quantile]
-                           [--quantile 0.9] [--spread 20] [--variations 10000] [--workers 2]
+    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 30]
+                           [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
+                           [--soft-band-relative 0.005] [--lqr-weight 5] [--spread 20]
+                           [--variations 10000] [--workers 2] [--train-spread NAME=PERCENT]
+                           [--name NAME]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator and controller
 checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
-1. ``--variants`` FMU variants of +-``--spread`` % on J, b, L, E (a Latin hypercube), each recorded
-   and the nominal imitator fine-tuned on it; the robust controller trained on from the nominal one
+1. ``--variants`` FMU variants of +-``--spread`` % on J, b, L, E (a Latin hypercube) and
+   ``--corners`` vertices of that box where the nominal controller loses most to the LQR, each
+   recorded and the nominal imitator fine-tuned on it; the robust controller trained on from the nominal one
    through them and the nominal imitator (``cosim.training.robust.train_robust_controller``).
 2. Both controllers exported (contract ONNX, float64) and run on the FMU: the nominal test case
    (target: robust settling <= 1.00 s at 2 %) and the test case with J + 30 % (outside the trained
@@ -17,6 +21,12 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
    than the LQR in >= 99 % at 2 % and at 5 %, none unsettled. Writes sweep.json, sweep.png,
    sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
+
+Measured with the defaults (seed 0, 10 000 variations; the nominal controller in brackets):
+faster than the LQR in 97.97 % (92.78 %) at 2 % and 96.21 % (90.80 %) at 5 %, none unsettled;
+nominal test case 1.02 s / 1.00 s (0.99 / 0.97 s); J + 30 % overshoot 79.0 % (141.8 %). The
+targets 99 %, 1.00 s and 10 % are not reached; the network still loses most at low J (7.1 % of
+J in [0.80, 0.88] at 2 %), where the LQR's loop at the origin is fastest.
 """
 
 from __future__ import annotations
@@ -60,11 +70,19 @@ def _print_case(title: str, metrics: dict) -> None:
 def _arguments():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=None, help="parent of the run folder")
-    parser.add_argument("--variants", type=int, default=8)
-    parser.add_argument("--epochs", type=int, default=None, help="robust epochs (default: the "
-                                                                 "scenario's rule)")
+    parser.add_argument("--variants", type=int, default=6)
+    parser.add_argument("--epochs", type=int, default=30, help="robust epochs (0: the "
+                                                               "scenario's rule)")
     parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
     parser.add_argument("--quantile", type=float, default=0.9)
+    parser.add_argument("--corners", type=int, default=4, help="vertices of the spread added as "
+                        "variants, those where the nominal controller loses most to the LQR")
+    parser.add_argument("--local-radius", type=float, default=None, help="the robust training's "
+                        "controller.local_radius (default: the scenario's)")
+    parser.add_argument("--soft-band-relative", type=float, default=0.005, help="the robust "
+                        "training's controller.soft_band_relative (a band relative to |phi0|)")
+    parser.add_argument("--lqr-weight", type=float, default=5.0, help="the robust training's "
+                        "controller.robust_lqr_weight (excess loss over the LQR's)")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -72,12 +90,12 @@ def _arguments():
                         help="train over a wider spread of this parameter than the sweep's "
                              "(e.g. J=35 to cover J + 30 %%); its variants then live in the "
                              "--name folder")
-    parser.add_argument("--name", default="mean", help="folder of this training's controller "
+    parser.add_argument("--name", default="final", help="folder of this training's controller "
                         "and sweep under <run>/robust-bench (the variants are shared)")
     return parser.parse_args()
 
 
-def _train(s, args, fmu, run: Path, out: Path):
+def _train(s, args, fmu, run: Path, out: Path, gain):
     """Step 1: the variants' imitators and the robust controller, with their times."""
     from cosim.recording import BalanceWarning
     from cosim.training.robust import train_robust_controller
@@ -88,9 +106,14 @@ def _train(s, args, fmu, run: Path, out: Path):
         robust = train_robust_controller(s, fmu, run / "imitator" / "imitator.pt",
                                          run / "controller" / "controller.pt", out,
                                          variants_dir=(out if args.train_spread else out.parent)
-                                         / "variants")
+                                         / "variants", lqr_gain=gain)
     t_train = time.perf_counter() - t0
     r = robust.result
+    if robust.vertices:
+        print("\nvertices of the spread, nominal controller against the LQR (worst first):")
+        for v in sorted(robust.vertices, key=lambda v: (-v["share_not_faster"], -v["median_ratio"])):
+            print(f"  {', '.join(f'{k}={x:.4g}' for k, x in v['parameters'].items())}: not faster "
+                  f"in {100 * v['share_not_faster']:.0f} %, median ratio {v['median_ratio']:.2f}")
     print("\nvariants:")
     for f in robust.imitators:
         print(f"  {', '.join(f'{k}={v:.4g}' for k, v in f['parameters'].items())}: imitator test "
@@ -98,8 +121,8 @@ def _train(s, args, fmu, run: Path, out: Path):
     print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
           f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
     t = robust.times
-    print(f"time: recording {t['record']:.0f} s, imitators {t['imitators']:.0f} s, controller "
-          f"{t['controller']:.0f} s, total {t_train:.0f} s")
+    print(f"time: ranking vertices {t['rank']:.0f} s, recording {t['record']:.0f} s, imitators "
+          f"{t['imitators']:.0f} s, controller {t['controller']:.0f} s, total {t_train:.0f} s")
 
 
 def _cases(s, fmu, run: Path, out: Path, gain) -> tuple[dict, dict, dict]:
@@ -163,7 +186,13 @@ def main() -> None:
                                      chunk_size=500),
         controller=dataclasses.replace(s.controller, robust=True, robust_variants=args.variants,
                                        robust_loss=args.loss, robust_quantile=args.quantile,
-                                       robust_epochs=args.epochs or 0))
+                                       robust_epochs=args.epochs or 0,
+                                       robust_corners=args.corners,
+                                       soft_band_relative=args.soft_band_relative,
+                                       robust_lqr_weight=args.lqr_weight,
+                                       local_radius=(s.controller.local_radius
+                                                     if args.local_radius is None
+                                                     else args.local_radius)))
     run = s.run_dir
     fmu = resolve_fmu(s.plant.fmu, s.plant.fmi_version)
     out = run / "robust-bench" / args.name
@@ -172,7 +201,7 @@ def main() -> None:
           f"{', '.join(f'{k} +-{v:g} %' for k, v in trained.items())}; {args.variants} variants, "
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
-    _train(s, args, fmu, run, out)
+    _train(s, args, fmu, run, out, gain)
     onnx, nominal_case, heavy_case = _cases(s, fmu, run, out, gain)
     res = _sweep(s, args, onnx, gain, judged, out)
 

@@ -139,12 +139,18 @@ class ControllerConfig:
     drawn uniform in [1 - spread, 1 + spread], for robustness to the imitator's errors.
     ``soft_band`` (units of the output) > 0 makes the error term b log(1 + |e| / b): linear in the
     band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
+    ``soft_band_relative`` > 0 (regulation) makes that band this fraction of each trajectory's own
+    initial |y - r|, as the settling bands are (training/rollout.py ``rollout_loss``).
     ``local_radius`` in (0, 1) adds a hinge on the spectral radius of the imitator loop linearized
     at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
     that weight times a surrogate of how far the closed-form certified set falls short of the
     state scales (training/certified_region.py; regulation only; 0: off), to enlarge the certificate.
     ``robust``: go on training through imitators of ``robust_variants`` FMU variants of [sweep]
     for ``robust_epochs`` (0: epochs/3), ``robust_loss`` over them (mean or ``robust_quantile``).
+    ``robust_corners`` adds that many vertices of the spread's box as variants: those where the
+    nominal controller loses most often to the LQR (FMU runs from random initial states).
+    ``robust_lqr_weight`` > 0 adds that weight times each rollout's excess loss over the LQR's
+    from the same state through the same member (the sweep's criterion, in the loss's terms).
     """
 
     mode: str = "regulation"
@@ -169,6 +175,7 @@ class ControllerConfig:
     clamp_limiters: bool = True
     model_spread: float = 0.0
     soft_band: float = 0.0
+    soft_band_relative: float = 0.0
     local_radius: float = 0.0
     certificate_weight: float = 0.0
     robust: bool = False
@@ -176,6 +183,8 @@ class ControllerConfig:
     robust_loss: str = "mean"
     robust_quantile: float = 0.9
     robust_epochs: int = 0
+    robust_corners: int = 0
+    robust_lqr_weight: float = 0.0
 
 
 @dataclass(frozen=True)

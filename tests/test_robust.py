@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from cosim.contract import read_network_metadata
+from cosim.errors import ScenarioError
 from cosim.fmu import CoSimSession
 from cosim.plants import resolve_fmu
 from cosim.recording import load_recording, make_pairs, record_excitation
@@ -20,10 +21,12 @@ from cosim.scenario import (ControllerConfig, ExcitationConfig, ImitatorConfig, 
 from cosim.training.controller import (_draw_training_states, initial_ranges, load_controller,
                                        train_controller)
 from cosim.training.imitator import load_imitator, train_imitator
-from cosim.training.robust import draw_variants, spread_box, train_robust_controller
+from cosim.training.robust import (draw_variants, rank_vertices, spread_box, spread_vertices,
+                                   train_robust_controller)
 from cosim.training.rollout import limiter_bounds, rollout, rollout_loss
 
 torch.set_num_threads(1)
+GAIN = 8.0  # a high-gain linear law, faster than the trained controller from some states
 pytestmark = pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")
 
 
@@ -79,8 +82,45 @@ def test_variants_are_a_latin_hypercube_of_the_spread(tmp_path):
     assert not np.array_equal(v, draw_variants(5, 2, low, high))
 
 
-def _member_losses(sc, controller, members) -> torch.Tensor:
-    """Each member's held-out loss of ``controller``, through the module rollout."""
+def test_vertices_ranked_by_the_sweep_criterion(nominal):
+    from cosim.closed_loop import draw_initial_states, run_closed_loop
+    from cosim.controllers import LinearController
+    from cosim.fmu import read_model
+
+    fmu = resolve_fmu("SaturationLink")
+    names, _, low, high = spread_box(nominal, read_model(fmu))
+    v = spread_vertices(low, high)
+    np.testing.assert_allclose(v, [[0.07, 1.4], [0.13, 1.4], [0.07, 2.6], [0.13, 2.6]], rtol=1e-12)
+    controller = load_controller(nominal.run_dir / "controller" / "controller.pt")
+    order, ranking = rank_vertices(nominal, fmu, controller, [[0.5]], names, v, n_states=4)
+    # recomputed vertex by vertex with the parameters as the plant's (not as variations)
+    lo, hi = initial_ranges(nominal.plant, nominal.controller, nominal.validation)
+    x0 = draw_initial_states(lo, hi, 4, nominal.seed + 0x2B05)
+    lqr = LinearController(np.array([[0.5]]), nominal.plant.input_min, nominal.plant.input_max)
+
+    def net(x):
+        with torch.no_grad():
+            return controller(torch.as_tensor(x)).numpy()
+
+    shares = []
+    for row, r in zip(v, ranking):
+        p = dict(zip(names, row.tolist()))
+        assert r["parameters"] == p
+        t = [np.array([m["settling_time"]["2%"] for m in run_closed_loop(
+            fmu, nominal.plant, c, x0, nominal.validation.duration, parameters=p).metrics()])
+            for c in (net, lqr)]
+        shares.append(np.mean(t[0] >= t[1]))
+    np.testing.assert_allclose([r["share_not_faster"] for r in ranking], shares, atol=0)
+    assert np.all(np.diff(np.asarray(shares)[order]) <= 0)
+    with pytest.raises(ScenarioError, match="LQR"):
+        train_robust_controller(dataclasses.replace(nominal, controller=dataclasses.replace(
+            nominal.controller, robust_corners=1)), fmu, nominal.run_dir / "imitator" / "imitator.pt",
+            nominal.run_dir / "controller" / "controller.pt", nominal.run_dir / "x")
+
+
+def _member_losses(sc, controller, members, lqr_weight=0.0) -> torch.Tensor:
+    """Each member's held-out loss of ``controller``, through the module rollout; with
+    ``lqr_weight`` plus that times each run's excess over the run of u = clip(-GAIN x)."""
     low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
     data = _draw_training_states(sc.controller, controller, low, high, sc.seed, torch.float64)
     lower, upper = limiter_bounds(sc.plant)
@@ -89,22 +129,38 @@ def _member_losses(sc, controller, members) -> torch.Tensor:
               state_scale=controller.state_scale,
               u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()), ts=0.01,
               loss=sc.controller.loss)
+    def lqr(x, reference=None):
+        return torch.clamp(-GAIN * x, -1.0, 1.0)
+
+    out = []
     with torch.no_grad():
-        return torch.stack([rollout_loss(*rollout(controller, m, data.x_hold, steps, lower=lower,
-                                                  upper=upper), **kw) for m in members])
+        for m in members:
+            own, base = (rollout_loss(*rollout(c, m, data.x_hold, steps, lower=lower, upper=upper),
+                                      reduce=False, **kw) for c in (controller, lqr))
+            out.append((own + lqr_weight * torch.relu(own - base)).mean())
+    return torch.stack(out)
 
 
 @pytest.mark.parametrize("loss", ["mean", pytest.param("quantile", marks=pytest.mark.slow)])
 def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
     from cosim.export.network import export_controller
 
+    # the mean case also adds the worst vertex and holds each run against the LQR's
+    corners, lqr_weight = (1, 2.0) if loss == "mean" else (0, 0.0)
     sc = dataclasses.replace(nominal, controller=dataclasses.replace(
-        nominal.controller, robust_loss=loss, robust_quantile=0.75))
+        nominal.controller, robust_loss=loss, robust_quantile=0.75, robust_corners=corners,
+        robust_lqr_weight=lqr_weight))
     run = sc.run_dir
     fmu = resolve_fmu("SaturationLink")
     res = train_robust_controller(sc, fmu, run / "imitator" / "imitator.pt",
-                                  run / "controller" / "controller.pt", tmp_path)
-    assert res.variants.shape == (3, 2) and set(res.times) == {"record", "imitators", "controller"}
+                                  run / "controller" / "controller.pt", tmp_path,
+                                  lqr_gain=[[GAIN]])
+    assert res.variants.shape == (3 + corners, 2)
+    assert set(res.times) == {"rank", "record", "imitators", "controller"}
+    if corners:
+        # the worst vertex of the ranking, after the Latin hypercube
+        worst = max(res.vertices, key=lambda v: (v["share_not_faster"], v["median_ratio"]))
+        assert dict(zip(res.parameter_names, res.variants[-1])) == worst["parameters"]
     # each variant's recording is the FMU with its parameters: a run replays exactly
     for i, row in enumerate(res.variants):
         params = dict(zip(res.parameter_names, row.tolist()))
@@ -116,12 +172,18 @@ def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
     assert all(f["test_loss_after"] < f["test_loss_before"] for f in res.imitators)
     # the objective: mean / 0.75-quantile over nominal + variants of each member's own loss
     members = [load_imitator(run / "imitator" / "imitator.pt")] + [
-        load_imitator(tmp_path / "variants" / f"variant-{i}" / "imitator.pt") for i in range(3)]
+        load_imitator(tmp_path / "variants" / f"variant-{i}" / "imitator.pt")
+        for i in range(3 + corners)]
     robust = load_controller(tmp_path / "controller.pt")
-    losses = _member_losses(sc, robust, members)
+    losses = _member_losses(sc, robust, members, lqr_weight)
     expected = losses.mean() if loss == "mean" else torch.quantile(losses, 0.75)
     assert res.result.best_holdout_loss == pytest.approx(expected.item(), rel=1e-9)
-    start = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members)
+    start = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members,
+                           lqr_weight)
+    if lqr_weight:
+        # the LQR term is active: some runs of the nominal controller lose to the LQR's
+        plain = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members)
+        assert torch.all(start >= plain) and torch.any(start > plain)
     expected0 = start.mean() if loss == "mean" else torch.quantile(start, 0.75)
     assert res.result.history[0]["holdout_loss"] == pytest.approx(expected0.item(), rel=1e-9)
     # the spread is in the checkpoint and, through the one contract, in the ONNX metadata
