@@ -31,6 +31,7 @@ from cosim.errors import TrainingError
 from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import load_controller_network, read_training_state, save_checkpoint
+from cosim.training.initial_weights import fit_linear_gain, sample_initial_states
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
                                    linear_policy_losses, linearize_imitator, local_spectral_radius,
                                    rollout, rollout_loss, spread_loss, stack_imitators)
@@ -161,14 +162,6 @@ def initial_ranges(plant: PlantConfig, config: ControllerConfig,
     return lo, hi
 
 
-def sample_initial_states(low, high, n: int, generator: torch.Generator,
-                          dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    """``n`` states (n, n_x) uniform in the box [low, high]."""
-    low = torch.as_tensor(low, dtype=dtype)
-    high = torch.as_tensor(high, dtype=dtype)
-    return low + (high - low) * torch.rand(n, low.numel(), generator=generator, dtype=dtype)
-
-
 def _state_scale(plant: PlantConfig, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     scale = np.maximum(np.abs(low), np.abs(high))
     for lim in plant.limiters:
@@ -190,28 +183,6 @@ def build_controller(plant: PlantConfig, config: ControllerConfig, low, high,
                       n_ref=n_ref, reference_scale=reference_scale, hidden=config.hidden,
                       activation=config.activation, zero_at_origin=config.zero_at_origin,
                       dtype=dtype)
-
-
-def fit_linear_gain(controller: Controller, gain, low, high, *, steps: int = 1500,
-                    batch: int = 256, lr: float = 3e-3, generator: torch.Generator) -> float:
-    """Warm start: fit the controller to u = clip(-gain x) on states uniform in [low, high].
-
-    ``gain`` (n_u, n_x). Returns the final RMS error divided by the actuator range."""
-    dtype = controller.u_min.dtype
-    k = torch.as_tensor(np.asarray(gain, dtype=float), dtype=dtype).reshape(controller.n_u, controller.n_x)
-    span = controller.u_max - controller.u_min
-    opt = torch.optim.Adam(controller.parameters(), lr=lr)
-    err = math.nan
-    for _ in range(steps):
-        x = sample_initial_states(low, high, batch, generator, dtype)
-        target = torch.clamp(-(x @ k.T), controller.u_min, controller.u_max)
-        ref = torch.zeros(batch, controller.n_ref, dtype=dtype) if controller.n_ref else None
-        loss = (((controller(x, ref) - target) / span) ** 2).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        err = math.sqrt(loss.item())
-    return err
 
 
 def _training_key(config, plant, seed, low, high, members, lqr_gain, starts=None) -> str:

@@ -1,10 +1,12 @@
-"""Initial weights of the imitator, and keeping its ReLUs alive while it trains.
+"""Initial weights of the imitator and the controller, and keeping the ReLUs alive in training.
 
 The minimal structure of eq. 7 has no neuron to spare: from PyTorch's default start, Adam often
 parks a kink outside the data or kills a ReLU, and the network settles in a basin well above what
 the structure can represent (measured on the SaturationLink with 4 ReLUs: four of six seeds stuck
 at a one-step error of 1.3-1.7 % of the range at the limit, where an exact answer exists). So:
 
+- ``sample_initial_states``, ``fit_linear_gain``: the controller's start states and its warm start
+  on a linear gain (the LQR's);
 - ``fit_normalization``, ``fit_skip``: the scaling of the pairs and the fixed linear part;
 - ``draw_default_weights``: PyTorch's default init from our own seeded generator, every kink put
   through a training point;
@@ -28,8 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["fit_normalization", "fit_skip", "draw_default_weights", "find_limited_states",
-           "build_structured_start", "revive_dead_relus", "normalized_mse", "polish_lbfgs"]
+__all__ = ["sample_initial_states", "fit_linear_gain", "fit_normalization", "fit_skip",
+           "draw_default_weights", "find_limited_states", "build_structured_start", "revive_dead_relus", "normalized_mse", "polish_lbfgs"]
 
 
 def _scale(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,3 +278,34 @@ def polish_lbfgs(model, z, t, z_te, t_te, rounds: int = 8,
                 break
     model.load_state_dict(best_state)
     return best, improved
+
+
+def sample_initial_states(low, high, n: int, generator: torch.Generator,
+                          dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """``n`` states (n, n_x) uniform in the box [low, high]."""
+    low = torch.as_tensor(low, dtype=dtype)
+    high = torch.as_tensor(high, dtype=dtype)
+    return low + (high - low) * torch.rand(n, low.numel(), generator=generator, dtype=dtype)
+
+
+def fit_linear_gain(controller: nn.Module, gain, low, high, *, steps: int = 1500,
+                    batch: int = 256, lr: float = 3e-3, generator: torch.Generator) -> float:
+    """Warm start: fit the controller (a ``cosim.training.controller.Controller``) to
+    u = clip(-gain x) on states uniform in [low, high].
+
+    ``gain`` (n_u, n_x). Returns the final RMS error divided by the actuator range."""
+    dtype = controller.u_min.dtype
+    k = torch.as_tensor(np.asarray(gain, dtype=float), dtype=dtype).reshape(controller.n_u, controller.n_x)
+    span = controller.u_max - controller.u_min
+    opt = torch.optim.Adam(controller.parameters(), lr=lr)
+    err = math.nan
+    for _ in range(steps):
+        x = sample_initial_states(low, high, batch, generator, dtype)
+        target = torch.clamp(-(x @ k.T), controller.u_min, controller.u_max)
+        ref = torch.zeros(batch, controller.n_ref, dtype=dtype) if controller.n_ref else None
+        loss = (((controller(x, ref) - target) / span) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        err = math.sqrt(loss.item())
+    return err
