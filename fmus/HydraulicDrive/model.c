@@ -94,29 +94,39 @@ void model_derivatives(const ModelInstance *m, double dx[N_STATES])
     dx[3] = v[VR_OMEGA];
 }
 
+/* The free rates at the bounds cost divisions; only those the present mode reads are formed
+   (the indicators and updates are evaluated after every solver sub-step). */
 void model_event_indicators(const ModelInstance *m, double z[N_EVENT_INDICATORS])
 {
     const double *v = m->v;
     const double d1 = v[VR_D1], d2 = v[VR_D2];
+    const int mg = m->modes[MODE_GAMMA], mp = m->modes[MODE_P];
     /* rate scales: full cradle stroke over T_g; pressure rise rate of the full pump flow */
-    z[0] = limiter_indicator(m->modes[MODE_GAMMA], v[VR_GAMMA], d1, free_gamma_rate(v, d1),
-                             free_gamma_rate(v, -d1), d1 / v[VR_T_G]);
-    z[1] = limiter_indicator(m->modes[MODE_P], v[VR_P], d2, free_p_rate(v, d2), free_p_rate(v, -d2),
-                             v[VR_E] / v[VR_V] * v[VR_G] * d1 / MPA);
+    z[0] = limiter_indicator(mg, v[VR_GAMMA], d1, mg == 1 ? free_gamma_rate(v, d1) : 0.0,
+                             mg == -1 ? free_gamma_rate(v, -d1) : 0.0,
+                             mg != 0 ? d1 / v[VR_T_G] : 0.0);
+    z[1] = limiter_indicator(mp, v[VR_P], d2, mp == 1 ? free_p_rate(v, d2) : 0.0,
+                             mp == -1 ? free_p_rate(v, -d2) : 0.0,
+                             mp != 0 ? v[VR_E] / v[VR_V] * v[VR_G] * d1 / MPA : 0.0);
 }
 
 void model_update_modes(ModelInstance *m)
 {
     double *v = m->v;
     int pass;
+    bool upper, lower;
     const double d1 = v[VR_D1], d2 = v[VR_D2];
     /* The relief valve's free rate depends on gamma: a second pass settles a cradle switch. */
     for (pass = 0; pass < 2; pass++) {
-        if (limiter_update(&m->modes[MODE_GAMMA], &v[VR_GAMMA], d1, free_gamma_rate(v, d1),
-                           free_gamma_rate(v, -d1))) {
+        limiter_rates_read(m->modes[MODE_GAMMA], v[VR_GAMMA], d1, &upper, &lower);
+        if (limiter_update(&m->modes[MODE_GAMMA], &v[VR_GAMMA], d1,
+                           upper ? free_gamma_rate(v, d1) : 0.0,
+                           lower ? free_gamma_rate(v, -d1) : 0.0)) {
             m->states_changed = true;
         }
-        if (limiter_update(&m->modes[MODE_P], &v[VR_P], d2, free_p_rate(v, d2), free_p_rate(v, -d2))) {
+        limiter_rates_read(m->modes[MODE_P], v[VR_P], d2, &upper, &lower);
+        if (limiter_update(&m->modes[MODE_P], &v[VR_P], d2, upper ? free_p_rate(v, d2) : 0.0,
+                           lower ? free_p_rate(v, -d2) : 0.0)) {
             m->states_changed = true;
         }
     }

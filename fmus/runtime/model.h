@@ -162,6 +162,15 @@ Status state_restore(ModelInstance *m, const void *from, size_t size);
 /* solver.c: the Co-Simulation internal solver (RK4 sub-steps with event localization) */
 Status solver_do_step(ModelInstance *m, double current_time, double step_size);
 
+/* Which free derivatives limiter_update reads for this mode and state: *upper for f_upper, *lower
+   for f_lower (a model may pass anything for the other, e.g. to spare the divisions of a rate). */
+static inline void limiter_rates_read(int mode, double x, double bound, bool *upper, bool *lower)
+{
+    const double eps = 1e-9 * bound;
+    *upper = mode == 1 || (mode == 0 && x >= bound - eps);
+    *lower = mode == -1 || (mode == 0 && x <= -bound + eps);
+}
+
 /* Saturation-type limiter (paper eq. 3) event update, shared by the plants: *mode in {-1, 0, +1},
    f_upper / f_lower the free derivative with the state on the upper / lower bound. Returns true
    when it moved *x. A free state within a relative 1e-9 of a bound counts as on it, so an event

@@ -14,33 +14,42 @@
 #define MAX_EVENTS_PER_SUBSTEP 100   /* more means chattering: a modelling error, reported */
 #define ACCURACY_LIMIT 1.0           /* rk4's accuracy ratio beyond which accuracy is lost */
 
+/* fmax without the libm call (the solver's hot path): a NaN loses to a number, as in fmax. */
+static inline double max_of(double a, double b)
+{
+    return (a > b || b != b) ? a : b;
+}
+
 /* RK4 over h from x0 into x1 (and m->v). Returns the accuracy ratio of the step: the largest
    |h (k4 - k1)| over max(|x0|, |x1|, nominal), per state. For x' = lambda x it is about
    |lambda h|^2 at |lambda h| < 1, so above ACCURACY_LIMIT the step is far beyond RK4's accurate
    range (local error of percents, or instability): the solver step is too large for the
-   dynamics. */
+   dynamics. The factors 0.5 h and h / 6 are formed once: the same products as written out per
+   state, so the states are bit for bit those of the plain formula. */
 static double rk4(ModelInstance *m, const double x0[], double h, double x1[])
 {
 #if N_STATES > 0
     double k1[N_STATES], k2[N_STATES], k3[N_STATES], k4[N_STATES];
     double worst = 0.0;
+    const double half = 0.5 * h, sixth = h / 6.0;
+    double *v = m->v;
     int i;
     const unsigned *s = model_state_vr;
 
-    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i];
+    for (i = 0; i < N_STATES; i++) v[s[i]] = x0[i];
     model_derivatives(m, k1);
-    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + 0.5 * h * k1[i];
+    for (i = 0; i < N_STATES; i++) v[s[i]] = x0[i] + half * k1[i];
     model_derivatives(m, k2);
-    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + 0.5 * h * k2[i];
+    for (i = 0; i < N_STATES; i++) v[s[i]] = x0[i] + half * k2[i];
     model_derivatives(m, k3);
-    for (i = 0; i < N_STATES; i++) m->v[s[i]] = x0[i] + h * k3[i];
+    for (i = 0; i < N_STATES; i++) v[s[i]] = x0[i] + h * k3[i];
     model_derivatives(m, k4);
     for (i = 0; i < N_STATES; i++) {
-        double scale, ratio;
-        x1[i] = x0[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
-        m->v[s[i]] = x1[i];
-        scale = fmax(fmax(fabs(x0[i]), fabs(x1[i])), model_variables[s[i]].nominal);
-        ratio = fabs(h * (k4[i] - k1[i])) / scale;
+        const double x = x0[i] + sixth * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        const double scale = max_of(max_of(fabs(x0[i]), fabs(x)), model_variables[s[i]].nominal);
+        const double ratio = fabs(h * (k4[i] - k1[i])) / scale;
+        x1[i] = x;
+        v[s[i]] = x;
         if (ratio > worst || ratio != ratio) worst = ratio;
     }
     return worst;
@@ -66,13 +75,14 @@ static bool event_pending(ModelInstance *m)
     return false;
 }
 
-static Status check_finite(ModelInstance *m)
+/* Are the states x (as m->v holds them) finite? */
+static Status check_finite(ModelInstance *m, const double x[])
 {
     int i;
     for (i = 0; i < N_STATES; i++) {
-        if (!isfinite(m->v[model_state_vr[i]])) {
+        if (!isfinite(x[i])) {
             log_error(m, "fmiDoStep: state %s became %g at t = %.17g (diverged).",
-                      model_variables[model_state_vr[i]].name, m->v[model_state_vr[i]], m->time);
+                      model_variables[model_state_vr[i]].name, x[i], m->time);
             return STATUS_ERROR;
         }
     }
@@ -92,8 +102,8 @@ static Status advance(ModelInstance *m, double h, double *accuracy)
         ratio = rk4(m, x0, remaining, x1);
         if (!event_pending(m)) {
             m->time += remaining;
-            *accuracy = fmax(*accuracy, ratio);
-            return check_finite(m);
+            *accuracy = max_of(*accuracy, ratio);
+            return check_finite(m, x1);
         }
         {
             double lo = 0.0, hi = remaining;
@@ -106,7 +116,7 @@ static Status advance(ModelInstance *m, double h, double *accuracy)
                     lo = mid;
                 }
             }
-            *accuracy = fmax(*accuracy, rk4(m, x0, hi, x1));
+            *accuracy = max_of(*accuracy, rk4(m, x0, hi, x1));
             m->time += hi;
             remaining -= hi;
         }
@@ -119,7 +129,8 @@ static Status advance(ModelInstance *m, double h, double *accuracy)
         }
         log_message(m, STATUS_OK, "logEvents", "event at t = %.17g", m->time);
     }
-    return check_finite(m);
+    for (i = 0; i < N_STATES; i++) x1[i] = m->v[model_state_vr[i]];
+    return check_finite(m, x1);
 }
 
 Status solver_do_step(ModelInstance *m, double current_time, double step_size)
