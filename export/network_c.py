@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,6 +74,14 @@ _BINARY = {
     "Or": "(double)({0} != 0.0 || {1} != 0.0)",
     "Xor": "(double)(({0} != 0.0) != ({1} != 0.0))",
 }
+_BLOCK = 8  # output sums a Gemm/MatMul keeps in registers at once (SSE2 has 16)
+
+
+def _at_column(expr: str, j: int) -> str:
+    """``expr`` with the loop index ``j`` (a whole identifier) replaced by the column ``j``."""
+    return re.sub(r"\bj\b", str(j), expr)
+
+
 _VARIADIC = {"Sum": "+", "Min": "fmin", "Max": "fmax", "Mean": "+"}
 # Data movement: positions of the inputs whose elements move (the others must be constant).
 _MOVE = {
@@ -297,12 +306,24 @@ class _Emitter:
             off_o = int(np.ravel_multi_index(index, batch)) * m * n if batch else 0
             pa = f"{ea} + {off_a * size_a}" if off_a else ea
             pb = f"{eb} + {off_b * size_b}" if off_b else eb
-            self.body.append(
-                f"    for (int i = 0; i < {m}; ++i) for (int j = 0; j < {n}; ++j) {{\n"
-                f"        double s = 0.0;\n"
-                f"        for (int k = 0; k < {k}; ++k) s += ({pa})[{ia}] * ({pb})[{ib}];\n"
-                f"        {out.expr}[{off_o} + i * {n} + j] = {scale}s"
-                f"{' + ' + bias if bias else ''};\n    }}")
+            # the sums of up to _BLOCK outputs side by side in registers, each over k in order
+            # (the same sums as one after the other, so the same bits): their adds overlap
+            # instead of each waiting on the one before
+            for j0 in range(0, n, _BLOCK):
+                js = range(j0, min(n, j0 + _BLOCK))
+                zero = ", ".join(f"s{j} = 0.0" for j in js)
+                adds = " ".join(f"s{j} += a * ({pb})[{_at_column(ib, j)}];" for j in js)
+                stores = " ".join(f"{out.expr}[{off_o} + i * {n} + {j}] = {scale}s{j}"
+                                  f"{' + ' + _at_column(bias, j) if bias else ''};"
+                                  for j in js)
+                self.body.append(
+                    f"    for (int i = 0; i < {m}; ++i) {{\n"
+                    f"        double {zero};\n"
+                    f"        for (int k = 0; k < {k}; ++k) {{\n"
+                    f"            const double a = ({pa})[{ia}];\n"
+                    f"            {adds}\n"
+                    f"        }}\n"
+                    f"        {stores}\n    }}")
         return out
 
     def emit_move(self, node, inputs: list, positions) -> list:
