@@ -98,8 +98,10 @@ class ImitatorConfig:
     HydraulicDrive variant). ``mode`` is ``"state"`` or ``"delay"``; ``order`` the delays n of
     delay mode (0: the FMU's number of continuous states). With ``search`` the structure grows
     from eq. 7 for up to ``search_steps`` steps (delay mode without states: the order grows from
-    1) until the worst free-run NRMSE on held-out runs is at most ``search_target``. ``residual``
-    predicts the increment. A missed target is a warning, an error with ``require_target``.
+    1) until the worst free-run NRMSE on held-out runs is at most ``search_target``;
+    ``search_from`` > 0 skips training the first growth steps (known to miss: the structures
+    tried are those of the growth from eq. 7 either way). ``residual`` predicts the increment. A
+    missed target is a warning, an error with ``require_target``.
     """
 
     mode: str = "state"
@@ -114,6 +116,7 @@ class ImitatorConfig:
     dtype: str = "float64"
     search: bool = False
     search_steps: int = 4
+    search_from: int = 0
     search_target: float = 0.01
     residual: bool = True
     require_target: bool = False
@@ -453,6 +456,9 @@ def _check_meaning(s: Scenario) -> None:
         if 0 < value < 2 * p.ts:
             raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s "
                                 "(0 takes validation.duration)", key)
+    if s.imitator.search_from > s.imitator.search_steps:
+        raise ScenarioError(f"search_from {s.imitator.search_from} is beyond search_steps "
+                            f"{s.imitator.search_steps}", "imitator.search_from")
     if s.aggregation.enabled and c.mode != "regulation":
         raise ScenarioError("aggregation fine-tunes regulation controllers only", "aggregation.enabled")
     if s.aggregation.dither_hold < p.ts:

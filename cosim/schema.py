@@ -65,6 +65,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "imitator.target_loss": (0.0, None, True, False),
     "imitator.patience": (1, None, True, False),
     "imitator.search_steps": (0, 100, True, True),
+    "imitator.search_from": (0, 100, True, True),
     "imitator.order": (0, 100, True, True),
     "imitator.search_target": (0.0, 1.0, False, True),
     "controller.hidden[]": (1, 100_000, True, True),

@@ -237,6 +237,25 @@ def test_search_grows_until_the_target(recording, pairs, tmp_path):
     assert met.met and len(met.table) == 1 and met.table[0]["free_run_nrmse_max"] <= 1e-3
 
 
+def test_a_search_from_a_later_step_trains_the_same_structures_from_there(recording, pairs,
+                                                                           tmp_path):
+    # search_from skips structures known to miss: the grown ones stay those from eq. 7, and each
+    # one's training depends only on the pairs, the config and the seed, so it is the same network
+    cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False)
+    full = search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "a", target=0.0,
+                            recording=recording, steps=2, meta=recording.meta, progress=False)
+    later = search_structure(pairs, dataclasses.replace(cfg, search_from=1), n_sat=1, n_lin=0,
+                             out_dir=tmp_path / "b", target=0.0, recording=recording, steps=2,
+                             meta=recording.meta, progress=False)
+    assert [r["structure"] for r in full.table] == ["2-4-1", "2-8-1", "2-8-8-1"]
+    assert [r["structure"] for r in later.table] == ["2-8-1", "2-8-8-1"]
+    assert [r["error"] for r in later.table] == [r["error"] for r in full.table[1:]]
+    for step in (1, 2):
+        assert states_equal(load_imitator(tmp_path / "b" / f"search-{step}"),
+                            load_imitator(tmp_path / "a" / f"search-{step}"))
+    assert not (tmp_path / "b" / "search-0").exists()
+
+
 def test_train_with_search_keeps_the_chosen_network(recording, pairs, tmp_path):
     cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False, search=True, search_steps=2)
     with pytest.raises(TrainingError, match="fit_imitator"):

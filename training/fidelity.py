@@ -163,7 +163,9 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
     """Step-by-step growth of the hidden part (paper section 3) until the requirement is met.
 
     Starts at ``config.hidden`` or eq. 7 and grows as ``grow_structure`` (width doubled, then a
-    layer added), ``steps`` (default ``config.search_steps``) times at most. The requirement: with a
+    layer added), ``steps`` (default ``config.search_steps``) times at most; the first
+    ``config.search_from`` structures of that growth are not trained (each structure's training
+    depends only on the pairs, the config and the seed, so the others are the same). The requirement: with a
     ``recording``, the worst free-run NRMSE over states and categories on ``pairs.test_runs`` is
     <= ``target``; without one, the worst one-step NRMSE on the test pairs. Each structure trains
     into ``out_dir/search-<i>``. Returns the table (structure vs test error) and the first result
@@ -177,7 +179,7 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
     criterion = "worst free-run NRMSE on held-out runs" if recording is not None \
         else "worst one-step NRMSE on the test pairs"
     table, best = [], None
-    for step in range(steps + 1):
+    for step in range(min(config.search_from, steps), steps + 1):
         cfg = dataclasses.replace(config, hidden=grow_structure(base, step), search=False)
         res = train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir / f"search-{step}",
                              seed=seed, meta=meta, progress=progress)
