@@ -167,3 +167,42 @@ def test_symbolic_feature_dimension_is_rejected(tmp_path):
     model.graph.input[0].type.tensor_type.shape.dim[1].dim_param = "n"
     with pytest.raises(ExportError, match="state"):
         generate_network_c(model)
+
+
+class Wide(torch.nn.Module):
+    """One Gemm of 19 outputs (two blocks of register sums and a part block), then a MatMul."""
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(3)
+        self.l1 = torch.nn.Linear(5, 19).double()
+        self.w2 = torch.nn.Parameter(torch.randn(19, 2, generator=g, dtype=torch.float64))
+
+    def forward(self, state):
+        return self.l1(state) @ self.w2
+
+
+def test_gemm_sums_each_output_over_k_in_order(tmp_path):
+    # the blocked sums must be the plain sums term by term (the compiled closed loop's runs stay
+    # bit for bit those of the straightforward loop): checked with exact equality against the
+    # sums formed in Python in that order
+    torch.manual_seed(0)
+    module = Wide()
+    path = export_torch(module, (torch.zeros(1, 5, dtype=torch.float64),), ["state"],
+                        tmp_path / "wide.onnx")
+    compiled = compile_network(generate_network_c(path), tmp_path / "build")
+    w1, b1 = module.l1.weight.detach().numpy(), module.l1.bias.detach().numpy()
+    w2 = module.w2.detach().numpy()
+    x = np.random.default_rng(2).normal(size=(50, 5))
+
+    def in_order(a, w):  # a (k,), w (n, k): sum_k a[k] w[j, k] from 0.0, k ascending
+        out = []
+        for row in w:
+            s = 0.0
+            for ak, wk in zip(a, row):
+                s += float(ak) * float(wk)
+            out.append(s)
+        return np.array(out)
+
+    expected = np.array([in_order(in_order(row, w1) + b1, w2.T) for row in x])
+    assert np.array_equal(compiled.evaluate(x), expected)
