@@ -37,6 +37,8 @@ __all__ = [
 
 
 _PROTOCOLS = ("tcp", "tls", "ucx", "ws", "wss", "inproc")
+_LOCAL_WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
+                        "distributed.admin.tick.interval": "1s"}
 
 
 def parse_scheduler_address(address: str, key: str = "sweep.scheduler") -> str:
@@ -87,8 +89,15 @@ def make_executor(scheduler: str = "", workers: int = 2, *, timeout: float = 5.0
         else:
             if workers < 1:
                 raise ScenarioError(f"need at least one worker, got {workers}", "sweep.workers")
-            cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)
+            import dask
+
+            # the workers get this config: no statistical profiler (it samples the task thread
+            # every 10 ms for a dashboard we do not start) and a slower event-loop tick; together
+            # they took a third as much CPU as the tasks on each worker of a 10 000-variation sweep
+            with dask.config.set(_LOCAL_WORKER_CONFIG):
+                cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
+                                       processes=True, dashboard_address=None,
+                                       silence_logs=logging.ERROR)
             client = Client(cluster, timeout=timeout)
     except (OSError, TimeoutError) as err:
         if cluster is not None:

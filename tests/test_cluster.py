@@ -59,6 +59,18 @@ def test_tasks_run_on_both_workers(client):
     assert not failures and len(set(results)) == 2
 
 
+def _worker_config() -> tuple:
+    import dask
+
+    return (dask.config.get("distributed.worker.profile.enabled"),
+            dask.config.get("distributed.admin.tick.interval"))
+
+
+def test_local_workers_run_without_the_statistical_profiler(client):
+    # the profiler and a 20 ms tick cost a third of the tasks' CPU on each worker of a sweep
+    assert set(client.run(_worker_config).values()) == {(False, "1s")}
+
+
 def _pid_after(seconds: float) -> int:
     import os
 
