@@ -2,7 +2,7 @@
 Python loop it replaced, and 10 000 variations on a local cluster of 2 worker processes.
 
     python bench/sweep.py [--controller ONNX] [--output DIR] [--variations 10000]
-                          [--ref-variations 64] [--spread 20] [--duration 5] [--chunk 500]
+                          [--ref-variations 64] [--spread 20] [--duration 5] [--chunk 1000]
                           [--initial random]
 
 1. Serially in this process, on the same ``--ref-variations`` variations: closed-loop runs per
@@ -58,7 +58,7 @@ def main() -> None:
     parser.add_argument("--spread", type=float, default=20.0, help="percent on J, b, L, E")
     parser.add_argument("--duration", type=float, default=5.0, help="s per closed-loop run")
     parser.add_argument("--initial", choices=("random", "test_case"), default="random")
-    parser.add_argument("--chunk", type=int, default=500, help="variations per task")
+    parser.add_argument("--chunk", type=int, default=1000, help="variations per task")
     args = parser.parse_args()
 
     from cosim.cluster import make_executor
