@@ -17,7 +17,6 @@ alone (c0, its time): the ratios c/c0 and t(certificate)/t(closed form) say what
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import sys
@@ -30,11 +29,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from trained_run import run_parser  # noqa: E402 (the bench folder is on sys.path)
+
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "hydraulic_drive.toml"))
-    parser.add_argument("--run-dir", default="/tmp/hd_cert/hydraulic_drive")
+    parser = run_parser(__doc__)
     parser.add_argument("--out", default="", help="work folder (default: a temporary one)")
     parser.add_argument("--n-boundary", type=int, default=1000)
     parser.add_argument("--n-error", type=int, default=2000)

@@ -17,7 +17,6 @@ follow the load.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import sys
@@ -26,6 +25,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from trained_run import run_parser  # noqa: E402 (the bench folder is on sys.path)
 
 
 def _spin(stop) -> None:
@@ -68,9 +69,7 @@ def _print(label: str, cert, wall: float) -> None:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "hydraulic_drive.toml"))
-    parser.add_argument("--run-dir", default="/tmp/hd_cert/hydraulic_drive")
+    parser = run_parser(__doc__)
     parser.add_argument("--node-limit", type=int, default=200)
     parser.add_argument("--hogs", type=int, default=4)
     parser.add_argument("--bisections", type=int, default=2)

@@ -15,7 +15,6 @@ baseline (both measured in this process). Training times are wall-clock on a sha
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import math
 import sys
@@ -28,11 +27,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from trained_run import run_parser  # noqa: E402 (the bench folder is on sys.path)
+
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("scenario", nargs="?", default=str(ROOT / "scenarios" / "hydraulic_drive.toml"))
-    parser.add_argument("--run-dir", default="/tmp/hd_cert/hydraulic_drive")
+    parser = run_parser(__doc__)
     parser.add_argument("--weight", type=float, default=1.0)
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--n-random", type=int, default=100)

@@ -1,5 +1,6 @@
 """The trained networks of a finished run, as the certificate benches read them.
 
+``run_parser(doc)``: the command line every such bench starts from (the scenario, ``--run-dir``);
 ``load_trained_run(scenario, run_dir)``: the scenario, its plant with the FMU resolved, the
 controller and imitator checkpoints of ``run_dir`` (a run folder of ``cosim run``) and their
 closed loop as the certify stage builds it (the predicted states clamped at the limiters).
@@ -7,11 +8,24 @@ closed loop as the certify stage builds it (the predicted states clamped at the 
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from pathlib import Path
 from types import SimpleNamespace
 
-__all__ = ["load_trained_run"]
+__all__ = ["run_parser", "load_trained_run"]
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_parser(doc: str) -> argparse.ArgumentParser:
+    """A parser described by ``doc``'s first line, with the scenario and ``--run-dir`` (a run
+    folder of ``cosim run scenarios/hydraulic_drive.toml --output /tmp/hd_cert``)."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("scenario", nargs="?",
+                        default=str(ROOT / "scenarios" / "hydraulic_drive.toml"))
+    parser.add_argument("--run-dir", default="/tmp/hd_cert/hydraulic_drive")
+    return parser
 
 
 def load_trained_run(scenario: str, run_dir: str, controller: str = "") -> SimpleNamespace:
