@@ -13,28 +13,13 @@ from cosim.closed_loop import run_closed_loop
 from cosim.fmu import CoSimSession
 from cosim.plants import resolve_fmu
 from cosim.recording import load_recording, make_pairs, record_excitation
-from cosim.scenario import (ControllerConfig, ExcitationConfig, ImitatorConfig, Limiter, PlantConfig,
-                            Scenario, ValidationConfig)
 from cosim.training.adaptation import _TorchPolicy, adapt_plant, fine_tune_imitator, format_adaptation
 from cosim.training.controller import load_controller, train_controller
 from cosim.training.imitator import load_imitator, train_imitator
+from tiny_saturation import tiny_saturation_scenario
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning")
-
-
-def _scenario(tmp_path) -> Scenario:
-    plant = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",),
-                        input_min=(-1.0,), input_max=(1.0,), ts=0.01,
-                        limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
-    return Scenario(
-        name="sat", plant=plant, seed=1, output=str(tmp_path),
-        excitation=ExcitationConfig(frequencies=(0.5, 2.0), duration=1.0, runs_per_category=3,
-                                    workers=1, test_fraction=0.25),
-        imitator=ImitatorConfig(epochs=40, batch_size=256),
-        controller=ControllerConfig(hidden=(8,), horizon=0.5, initial_min=(-1.0,), initial_max=(1.0,),
-                                    n_train=32, n_holdout=16, epochs=6, batch_size=16),
-        validation=ValidationConfig(initial_state=(0.8,), duration=0.8, n_random=4))
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +27,7 @@ def trained(tmp_path_factory):
     """Imitator and controller of the nominal plant (k = 2) in a run folder, as the pipeline
     leaves them."""
     tmp = tmp_path_factory.mktemp("run")
-    sc = _scenario(tmp)
+    sc = tiny_saturation_scenario(tmp)
     run = sc.run_dir
     rec = record_excitation(sc.plant, sc.excitation, run / "record" / "recording.npz", seed=1,
                             progress=False)

@@ -16,14 +16,14 @@ from cosim.errors import ScenarioError
 from cosim.fmu import CoSimSession
 from cosim.plants import resolve_fmu
 from cosim.recording import load_recording, make_pairs, record_excitation
-from cosim.scenario import (ControllerConfig, ExcitationConfig, ImitatorConfig, Limiter, PlantConfig,
-                            Scenario, SweepConfig, ValidationConfig)
+from cosim.scenario import Scenario, SweepConfig
 from cosim.training.controller import (_draw_training_states, initial_ranges, load_controller,
                                        train_controller)
 from cosim.training.imitator import load_imitator, train_imitator
 from cosim.training.robust import (draw_variants, rank_vertices, spread_box, spread_vertices,
                                    train_robust_controller)
 from cosim.training.rollout import limiter_bounds, rollout, rollout_loss
+from tiny_saturation import tiny_saturation_scenario
 
 torch.set_num_threads(1)
 GAIN = 8.0  # a high-gain linear law, faster than the trained controller from some states
@@ -31,19 +31,8 @@ pytestmark = pytest.mark.filterwarnings("ignore::cosim.recording.BalanceWarning"
 
 
 def _scenario(tmp_path, **controller) -> Scenario:
-    plant = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("x",),
-                        input_min=(-1.0,), input_max=(1.0,), ts=0.01,
-                        limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
-    return Scenario(
-        name="sat", plant=plant, seed=1, output=str(tmp_path),
-        excitation=ExcitationConfig(frequencies=(0.5, 2.0), duration=1.0, runs_per_category=3,
-                                    workers=1, test_fraction=0.25),
-        imitator=ImitatorConfig(epochs=40, batch_size=256),
-        controller=ControllerConfig(hidden=(8,), horizon=0.5, initial_min=(-1.0,), initial_max=(1.0,),
-                                    n_train=32, n_holdout=16, epochs=6, batch_size=16,
-                                    robust=True, robust_variants=3, robust_epochs=3, **controller),
-        validation=ValidationConfig(initial_state=(0.8,), duration=0.8, n_random=4),
-        sweep=SweepConfig(spread_percent={"k": 30.0, "T": 30.0}))
+    return tiny_saturation_scenario(tmp_path, sweep=SweepConfig(spread_percent={"k": 30.0, "T": 30.0}),
+                                    robust=True, robust_variants=3, robust_epochs=3, **controller)
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,8 @@ from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, l
                                    rollout, rollout_loss, spread_loss, stack_imitators)
 
 __all__ = ["Controller", "ControllerResult", "build_controller", "initial_ranges",
-           "sample_initial_states", "fit_linear_gain", "train_controller", "load_controller"]
+           "sample_initial_states", "fit_linear_gain", "build_optimizer", "train_controller",
+           "load_controller"]
 
 FORMAT = "cosim.controller/1"
 FINAL_NAME = "controller.pt"
@@ -359,6 +360,19 @@ def _draw_training_states(config: ControllerConfig, controller: Controller, low,
     return _States(x_train, x_hold, r_train, r_hold, g_train)
 
 
+def build_optimizer(controller: nn.Module, config: ControllerConfig):
+    """(batch size, batches per epoch, Adam, its scheduler) of a controller's training, shared by
+    regulation and tracking: the learning rate follows a cosine from 1 to 0.1 of
+    ``config.learning_rate`` over all of ``config.epochs``."""
+    batch = max(1, min(config.batch_size, config.n_train))
+    n_batches = max(1, config.n_train // batch)
+    total = max(1, config.epochs * n_batches)
+    opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+    return batch, n_batches, opt, sched
+
+
 def _optimizer_step(run, loss: torch.Tensor, epoch: int, what: str) -> float:
     """One step of ``run``'s optimizer and schedule on ``loss`` (gradient clipped at
     ``run.config.grad_clip`` when > 0); a non-finite loss is a TrainingError. Returns the loss.
@@ -393,12 +407,7 @@ class _Training:
                             ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
                             terminal_weight=config.terminal_weight, soft_band=config.soft_band,
                             soft_band_relative=config.soft_band_relative)
-        self.batch = max(1, min(config.batch_size, config.n_train))
-        self.n_batches = max(1, config.n_train // self.batch)
-        total = max(1, config.epochs * self.n_batches)
-        self.opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            self.opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+        self.batch, self.n_batches, self.opt, self.sched = build_optimizer(controller, config)
         lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
         self.clamp = dict(lower=lower, upper=upper)
         self.fused = [fuse_imitator(m) for m in members]

@@ -36,7 +36,8 @@ from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import save_checkpoint
-from cosim.training.controller import Controller, _optimizer_step, _state_scale, initial_ranges
+from cosim.training.controller import (Controller, _optimizer_step, _state_scale, build_optimizer,
+                                       initial_ranges)
 from cosim.training.rollout import error_total, limiter_bounds
 
 __all__ = [
@@ -481,12 +482,7 @@ class _TrackingRun:
         self.lower, self.upper = limiter_bounds(plant) if config.clamp_limiters else (None, None)
         self.hinge_refs = torch.linspace(config.reference_min, config.reference_max, 3,
                                          dtype=torch.float64)[:, None].expand(3, controller.n_ref)
-        self.batch = max(1, min(config.batch_size, config.n_train))
-        self.n_batches = max(1, config.n_train // self.batch)
-        total = max(1, config.epochs * self.n_batches)
-        self.opt = torch.optim.Adam(controller.parameters(), lr=config.learning_rate)
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            self.opt, lambda i: 0.1 + 0.45 * (1.0 + math.cos(math.pi * min(i, total) / total)))
+        self.batch, self.n_batches, self.opt, self.sched = build_optimizer(controller, config)
         self.best_loss, self.best_epoch, self.best_state = math.inf, -1, None
         self.history: list[dict] = []
 
