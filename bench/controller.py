@@ -1,5 +1,5 @@
 """Acceptance of issue 5: a controller trained only through the imitator beats the LQR on the FMU;
-and the cost of a training epoch, fused rollout against the module path (issue 15).
+and the cost of a training epoch, fused rollout against the module path and the compiled kernel (issue 15).
 
     python bench/controller.py [scenarios/hydraulic_drive.toml] [--out DIR] [--n-random 200]
                                [--imitator PATH] [--recording PATH] [--seed N] [--threads 1]
@@ -7,8 +7,8 @@ and the cost of a training epoch, fused rollout against the module path (issue 1
                                [--rollout-only] [--rollout-epochs 3]
 
 First, seconds per training epoch of the scenario's controller section (n_train / batch_size
-rollouts of the horizon, forward, backward and Adam, then the held-out rollout) with the fused
-rollout and with the module path, the same epochs on the same imitator (``--imitator`` or one of
+rollouts of the horizon, forward, backward and Adam, then the held-out rollout) with the compiled
+kernel (training/rollout_kernel.py), the fused torch rollout and the module path, the same epochs on the same imitator (``--imitator`` or one of
 the scenario's structure with random weights: the cost does not depend on the weights), CPU and
 wall seconds (the machine is shared: CPU seconds are the steadier figure), and the ratio;
 ``--rollout-only`` stops there.
@@ -54,39 +54,48 @@ RECIPE = {
 
 
 def bench_rollout(sc, imitator, epochs: int) -> None:
-    """Seconds per epoch of the controller training, fused and module rollout, side by side."""
+    """Seconds per epoch of the controller training with the compiled kernel, the fused torch
+    rollout and the module path, side by side (the kernel with its default threads)."""
     import torch
 
     from cosim.training.controller import (_draw_training_states, _Training, build_controller,
                                            initial_ranges)
+    from cosim.training.rollout_kernel import kernel_threads
 
     low, high = initial_ranges(sc.plant, sc.controller, sc.validation)
     print(f"controller epoch: {sc.controller.n_train} training states in batches of "
           f"{sc.controller.batch_size}, {sc.controller.n_holdout} held out, "
           f"{round(sc.controller.horizon / sc.plant.ts)} steps, imitator "
-          f"{imitator.structure.describe()}, torch threads {torch.get_num_threads()}")
+          f"{imitator.structure.describe()}, torch threads {torch.get_num_threads()}, kernel "
+          f"threads {kernel_threads()}")
     timing = {}
-    for label in ("module", "fused", "module ", "fused "):
+    for label in ("kernel", "fused", "module", "kernel", "fused", "module"):
         torch.manual_seed(0)
         controller = build_controller(sc.plant, sc.controller, low, high)
         data = _draw_training_states(sc.controller, controller, low, high, 0, torch.float64)
         run = _Training(controller, [imitator], sc.plant, sc.controller, data)
-        if label.strip() == "module":
+        if label == "kernel" and run.kernel is None:
+            continue
+        if label != "kernel":
+            run.kernel = None
+        if label == "module":
             run.fused = [None]
         run.train_epoch(0)  # warm-up: first-call allocations
         w0, c0 = time.perf_counter(), time.process_time()
         for e in range(epochs):
             run.train_epoch(e + 1)
             run.holdout_loss()
-        timing.setdefault(label.strip(), []).append(
+        timing.setdefault(label, []).append(
             ((time.perf_counter() - w0) / epochs, (time.process_time() - c0) / epochs))
     best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in timing.items()}
     for k, (w, c) in best.items():
         print(f"  {k:7s} rollout: {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
-    (wm, cm), (wf, cf) = best["module"], best["fused"]
-    print(f"  ratio module / fused: {cm / cf:.2f} CPU, {wm / wf:.2f} wall; {sc.controller.epochs} "
-          f"epochs: about {sc.controller.epochs * cf:.0f} s CPU fused vs "
-          f"{sc.controller.epochs * cm:.0f} s module")
+    n = sc.controller.epochs
+    for a, b in (("module", "fused"), ("fused", "kernel"), ("module", "kernel")):
+        if a in best and b in best:
+            (wa, ca), (wb, cb) = best[a], best[b]
+            print(f"  ratio {a} / {b}: {ca / cb:.2f} CPU, {wa / wb:.2f} wall; {n} epochs: about "
+                  f"{n * wb:.0f} s wall {b} vs {n * wa:.0f} s {a}")
 
 
 def random_imitator(sc):

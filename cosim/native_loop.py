@@ -38,6 +38,7 @@ __all__ = [
     "compile_onnx_controller",
     "compile_c_controller",
     "load_loop_library",
+    "load_library",
 ]
 
 _SOURCE = Path(__file__).with_name("native_loop.c")
@@ -95,6 +96,12 @@ def _load(library: Path) -> ctypes.CDLL:
     if key not in _LIBRARIES:
         _LIBRARIES[key] = ctypes.CDLL(key)
     return _LIBRARIES[key]
+
+
+def load_library(source: str, stem: str, extra: Sequence[str] = ()) -> ctypes.CDLL:
+    """C ``source`` compiled once into the cache (with ``extra`` flags) and loaded: the one way
+    this package builds its helper libraries (also ``cosim.training.rollout_kernel``)."""
+    return _load(_compile_cached(source, stem, extra))
 
 
 def load_loop_library() -> ctypes.CDLL:

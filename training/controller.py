@@ -35,6 +35,7 @@ from cosim.training.initial_weights import fit_linear_gain, sample_initial_state
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
                                    linear_policy_losses, linearize_imitator, local_spectral_radius,
                                    rollout, rollout_loss, spread_loss, stack_imitators)
+from cosim.training.rollout_kernel import build_kernel
 
 __all__ = ["Controller", "ControllerResult", "build_controller", "initial_ranges",
            "sample_initial_states", "fit_linear_gain", "build_optimizer", "train_controller",
@@ -390,7 +391,8 @@ def _optimizer_step(run, loss: torch.Tensor, epoch: int, what: str) -> float:
 
 
 class _Training:
-    """One controller training: the loss, the rollouts (fused where the imitator allows), Adam
+    """One controller training: the loss, the rollouts (compiled with their gradient where the
+    kernel applies and the training is not robust, else fused where the imitator allows), Adam
     with its schedule, the running best and the history."""
 
     def __init__(self, controller: Controller, members: list[nn.Module], plant: PlantConfig,
@@ -415,6 +417,8 @@ class _Training:
         # loss taken over the spread; else the members take the batches in turn
         self.robust = bool(config.robust) and len(members) > 1
         self.stacked = stack_imitators(self.fused) if self.robust else None
+        self.kernel = None if self.robust else build_kernel(
+            controller, self.fused, self.loss_kw, lower, upper, self.steps)
         self.quantile = config.robust_quantile if config.robust_loss == "quantile" else None
         self.anchor = None  # the LQR's losses per member: (training (K, n_train), held-out)
         if self.robust and config.robust_lqr_weight > 0 and lqr_gain is not None:
@@ -446,6 +450,9 @@ class _Training:
     def member_losses(self, x0, reference, spread=None, anchor=None) -> torch.Tensor:
         """(K,) the loss of the batch through each member; with ``anchor`` (K, batch: the LQR's
         own losses) plus ``robust_lqr_weight`` times the mean excess of each rollout over it."""
+        if self.kernel is not None:
+            return torch.stack([self.kernel.losses(i, x0, spread).mean()
+                                for i in range(len(self.members))])
         if self.stacked is None:
             runs = [self.rollout(i, x0, reference, spread) for i in range(len(self.members))]
         else:
@@ -491,8 +498,9 @@ class _Training:
                 loss = spread_loss(self.member_losses(d.x_train[idx], r, spread, anchor), self.quantile)
             else:
                 member = (epoch * self.n_batches + b) % len(self.members)
-                xs, us = self.rollout(member, d.x_train[idx], r, spread)
-                loss = rollout_loss(xs, us, reference=r, **self.loss_kw)
+                x0 = d.x_train[idx]
+                loss = self.kernel.losses(member, x0, spread).mean() if self.kernel else \
+                    rollout_loss(*self.rollout(member, x0, r, spread), reference=r, **self.loss_kw)
             if self.local:
                 loss = loss + self.stability_penalty()
             if self.region:
