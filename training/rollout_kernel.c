@@ -1,24 +1,32 @@
 /* The controller's training rollout and its gradient in plain C (cosim.training.rollout_kernel).
 
-   One trajectory at a time: the closed loop controller -> fused imitator over the horizon, every
-   activation kept, the trajectory's loss as cosim.training.rollout.rollout_loss computes it (no
-   reference), then reverse mode through time to the gradient of that loss in every controller
-   weight. The layer sizes come at run time (rk_problem), so one compiled library serves every
-   network. Trajectories are split over threads in fixed contiguous blocks and each writes its own
-   gradient row, so the result does not depend on the number of threads; rk_reduce sums the rows
-   in trajectory order.
+   The closed loop controller -> fused imitator over the horizon, every activation kept, each
+   trajectory's loss as cosim.training.rollout.rollout_loss computes it (no reference), then
+   reverse mode through time to the gradient of that loss in every controller weight. The layer
+   sizes come at run time (rk_problem), so one compiled library serves every network.
+
+   Trajectories run LANES side by side: every value is stored as [dimension][lane] and every
+   inner loop runs over the lanes, independent sums the compiler vectorizes (a network's own
+   widths, 1 to 24 here, are too small for that). No operation mixes lanes, so each trajectory
+   gets the bits it would get alone. Blocks of lanes are split over threads in fixed contiguous
+   ranges and each trajectory writes its own gradient row; rk_reduce sums the rows in trajectory
+   order: the result does not depend on the number of threads.
 
    Parameters are packed as torch's controller.parameters(): per linear layer the weight
    (out x in, row-major) then the bias. The imitator comes fused (training/rollout.py,
    FusedImitator) in the same packing: first layer on [x, u], ReLU hidden layers, a linear last
    layer with the output scaling folded in. */
 
+#define _POSIX_C_SOURCE 200112L
 #include <math.h>
 #include <pthread.h>
 #include <stdlib.h>
 #include <string.h>
 
 #define RK_MAX_LAYERS 16
+#define RK_MAX_WIDTH 256   /* of a controller layer */
+#define LANES 8             /* four pairs: the vector code below is written for 8 */
+#define EACH for (int t = 0; t < LANES; t++)
 
 enum { ACT_LEAKY_RELU = 0, ACT_RELU = 1, ACT_TANH = 2 };
 enum { LOSS_ITAE = 0, LOSS_IAE = 1, LOSS_MSE = 2 };
@@ -41,39 +49,40 @@ typedef struct {
     const double *u_scale, *state_scale;
 } rk_problem;
 
-/* offsets of one step's record and of the parameters */
+/* offsets (in doubles) of one step's record and of the parameters; the record's offsets count
+   whole lane vectors (dimension x LANES) */
 typedef struct {
     long stride, n_params, width;
     long x, v, u, t, pre;
     long cz[RK_MAX_LAYERS], ca[RK_MAX_LAYERS], mh[RK_MAX_LAYERS];
     long cw[RK_MAX_LAYERS], mw[RK_MAX_LAYERS];
-    const double *ct, *mt;     /* the transposed weights (transpose_layers) for the forward */
+    double oz[RK_MAX_LAYERS][RK_MAX_WIDTH], oa[RK_MAX_LAYERS][RK_MAX_WIDTH];   /* the controller at the origin */
 } layout;
 
 static int make_layout(const rk_problem *p, layout *o) {
-    long at = 0, w = 0, width = p->n_x + p->n_u;
+    long at = 0, w = 0, mw = 0, width = p->n_x + p->n_u;
     if (p->c_layers < 1 || p->c_layers > RK_MAX_LAYERS || p->m_layers < 1 ||
-        p->m_layers > RK_MAX_LAYERS)
+        p->m_layers > RK_MAX_LAYERS || p->n_u > RK_MAX_WIDTH)
         return -1;
-    o->x = at; at += p->n_x;
-    o->v = at; at += p->n_x;
+    o->x = at; at += p->n_x * LANES;
+    o->v = at; at += p->n_x * LANES;
     for (int l = 0; l < p->c_layers; l++) {
         int out = p->c_sizes[l + 1];
-        o->cz[l] = at; at += out;
-        o->ca[l] = at; at += out;
+        o->cz[l] = at; at += out * LANES;
+        o->ca[l] = at; at += out * LANES;
         o->cw[l] = w; w += (long)out * p->c_sizes[l] + out;
         if (out > width) width = out;
+        if (out > RK_MAX_WIDTH) return -1;
     }
-    o->t = at; at += p->n_u;
-    o->u = at; at += p->n_u;
-    long mw = 0;
+    o->t = at; at += p->n_u * LANES;
+    o->u = at; at += p->n_u * LANES;
     for (int l = 0; l < p->m_layers; l++) {
         int out = p->m_sizes[l + 1];
-        o->mh[l] = at; at += out;
+        o->mh[l] = at; at += out * LANES;
         o->mw[l] = mw; mw += (long)out * p->m_sizes[l] + out;
         if (out > width) width = out;
     }
-    o->pre = at; at += p->n_x;
+    o->pre = at; at += p->n_x * LANES;
     o->stride = at;
     o->n_params = w;
     o->width = width;
@@ -99,200 +108,249 @@ static double act_slope(int kind, double z, double a) {
     return kind == ACT_RELU ? 0.0 : 0.01;
 }
 
-/* out (n_out) = W in + b from the transposed weight wt (n_in x n_out, then the bias): the
-   inner loop runs over the outputs, independent sums the compiler can vectorize */
-static void affine(const double *restrict wt, int n_out, int n_in, const double *restrict in,
+static double sgn(double v) { return v > 0 ? 1.0 : (v < 0 ? -1.0 : 0.0); }
+
+/* A lane vector (LANES = 8 doubles) as four GNU C vectors of two, each sum held in its own
+   register (SSE2 pairs on plain x86-64; a wider vector type gets spilled to the stack) */
+typedef double v2 __attribute__((vector_size(2 * sizeof(double))));
+#define SPLAT(c) ((v2){(c), (c)})
+typedef long long v2i __attribute__((vector_size(2 * sizeof(long long))));
+
+/* per element m ? a : b for m from a vector comparison (all bits or none): no branch, so the
+   random signs of activations cost no mispredictions */
+static inline v2 pick(v2i m, v2 a, v2 b) { return (v2)(((v2i)a & m) | ((v2i)b & ~m)); }
+
+/* a = act(z) over n doubles (a multiple of LANES) */
+static void act_lanes(int kind, const double *z, double *a, long n) {
+    if (kind == ACT_TANH) {
+        for (long i = 0; i < n; i++) a[i] = tanh(z[i]);
+        return;
+    }
+    const v2 *zv = (const v2 *)z, zero = SPLAT(0.0), left = SPLAT(0.01);
+    v2 *av = (v2 *)a;
+    for (long i = 0; i < n / 2; i++)
+        av[i] = pick(zv[i] > zero, zv[i], kind == ACT_RELU ? zero : left * zv[i]);
+}
+
+/* g *= act'(z) over n doubles, a = act(z) (torch's rules: the ReLUs take the left slope at 0) */
+static void act_slope_lanes(int kind, const double *z, const double *a, double *g, long n) {
+    const v2 *zv = (const v2 *)z, *av = (const v2 *)a, one = SPLAT(1.0), zero = SPLAT(0.0);
+    v2 left = SPLAT(kind == ACT_RELU ? 0.0 : 0.01), *gv = (v2 *)g;
+    for (long i = 0; i < n / 2; i++)
+        gv[i] *= kind == ACT_TANH ? one - av[i] * av[i] : pick(zv[i] > zero, one, left);
+}
+
+/* g = h > 0 ? g : 0 over n doubles: the ReLU's backward from its output h */
+static void relu_mask(const double *h, double *g, long n) {
+    const v2 *hv = (const v2 *)h, zero = SPLAT(0.0);
+    v2 *gv = (v2 *)g;
+    for (long i = 0; i < n / 2; i++) gv[i] = pick(hv[i] > zero, gv[i], zero);
+}
+
+/* out (n_out lanes) = W (n_out x n_in) in + b */
+static void affine(const double *restrict w, int n_out, int n_in, const double *restrict in,
                    double *restrict out) {
-    const double *b = wt + (long)n_out * n_in;
-    for (int i = 0; i < n_out; i++) out[i] = 0.0;
-    for (int j = 0; j < n_in; j++) {
-        const double *restrict row = wt + (long)j * n_out;
-        double x = in[j];
-        for (int i = 0; i < n_out; i++) out[i] += row[i] * x;
-    }
-    for (int i = 0; i < n_out; i++) out[i] += b[i];
-}
-
-/* the transposed copy of packed layers (sizes n_layers + 1): per layer W^T then the bias */
-static double *transpose_layers(int n_layers, const int *sizes, const double *params) {
-    long n = 0;
-    for (int l = 0; l < n_layers; l++) n += (long)sizes[l + 1] * sizes[l] + sizes[l + 1];
-    double *t = malloc(sizeof(double) * (size_t)n);
-    if (!t) return NULL;
-    long at = 0;
-    for (int l = 0; l < n_layers; l++) {
-        int out = sizes[l + 1], in = sizes[l];
-        for (int i = 0; i < out; i++)
-            for (int j = 0; j < in; j++) t[at + (long)j * out + i] = params[at + (long)i * in + j];
-        memcpy(t + at + (long)out * in, params + at + (long)out * in, sizeof(double) * out);
-        at += (long)out * in + out;
-    }
-    return t;
-}
-
-/* g_in (n_in) = W^T g_out */
-static void affine_back(const double *restrict w, int n_out, int n_in,
-                        const double *restrict g_out, double *restrict g_in) {
-    for (int j = 0; j < n_in; j++) g_in[j] = 0.0;
+    const double *b = w + (long)n_out * n_in;
+    const v2 *x = (const v2 *)in;
+    v2 *y = (v2 *)out;
     for (int i = 0; i < n_out; i++) {
         const double *row = w + (long)i * n_in;
-        double g = g_out[i];
-        for (int j = 0; j < n_in; j++) g_in[j] += row[j] * g;
+        v2 a0 = SPLAT(0.0), a1 = a0, a2 = a0, a3 = a0;
+        for (int j = 0; j < n_in; j++) {
+            v2 c = SPLAT(row[j]);
+            const v2 *xj = x + 4 * j;
+            a0 += c * xj[0]; a1 += c * xj[1]; a2 += c * xj[2]; a3 += c * xj[3];
+        }
+        v2 bi = SPLAT(b[i]);
+        y[4 * i] = a0 + bi; y[4 * i + 1] = a1 + bi; y[4 * i + 2] = a2 + bi; y[4 * i + 3] = a3 + bi;
     }
 }
 
-/* gW += g_out in^T, gb += g_out */
+/* g_in (n_in lanes) = W^T g_out */
+static void affine_back(const double *restrict w, int n_out, int n_in,
+                        const double *restrict g_out, double *restrict g_in) {
+    const v2 *g = (const v2 *)g_out;
+    v2 *y = (v2 *)g_in;
+    for (int j = 0; j < n_in; j++) {
+        v2 a0 = SPLAT(0.0), a1 = a0, a2 = a0, a3 = a0;
+        for (int i = 0; i < n_out; i++) {
+            v2 c = SPLAT(w[(long)i * n_in + j]);
+            const v2 *gi = g + 4 * i;
+            a0 += c * gi[0]; a1 += c * gi[1]; a2 += c * gi[2]; a3 += c * gi[3];
+        }
+        y[4 * j] = a0; y[4 * j + 1] = a1; y[4 * j + 2] = a2; y[4 * j + 3] = a3;
+    }
+}
+
+/* gW += g_out in^T, gb += g_out, per lane (gw: n_params entries of LANES) */
 static void affine_grad(double *restrict gw, int n_out, int n_in, const double *restrict g_out,
                         const double *restrict in) {
-    double *gb = gw + (long)n_out * n_in;
+    v2 *row = (v2 *)gw, *gb = row + 4 * (long)n_out * n_in;
+    const v2 *g = (const v2 *)g_out, *x = (const v2 *)in;
     for (int i = 0; i < n_out; i++) {
-        double *row = gw + (long)i * n_in;
-        double g = g_out[i];
-        for (int j = 0; j < n_in; j++) row[j] += g * in[j];
-        gb[i] += g;
+        v2 g0 = g[4 * i], g1 = g[4 * i + 1], g2 = g[4 * i + 2], g3 = g[4 * i + 3];
+        for (int j = 0; j < n_in; j++) {
+            v2 *r = row + 4 * ((long)i * n_in + j);
+            const v2 *xj = x + 4 * j;
+            r[0] += g0 * xj[0]; r[1] += g1 * xj[1]; r[2] += g2 * xj[2]; r[3] += g3 * xj[3];
+        }
+        gb[4 * i] += g0; gb[4 * i + 1] += g1; gb[4 * i + 2] += g2; gb[4 * i + 3] += g3;
     }
 }
 
-/* the controller's network at the origin: pre-activations oz and activations oa per layer */
-static void origin_forward(const rk_problem *p, const layout *o, double *oz, double *oa) {
-    int w = (int)o->width;
-    memcpy(oz, p->c_params + o->cw[0] + (long)p->c_sizes[1] * p->c_sizes[0],
-           sizeof(double) * p->c_sizes[1]);
+/* the controller's network at the origin (one value, shared by the lanes) */
+static void origin_forward(const rk_problem *p, layout *o) {
     for (int l = 0; l < p->c_layers; l++) {
-        int out = p->c_sizes[l + 1];
-        if (l > 0)
-            affine(o->ct + o->cw[l], out, p->c_sizes[l], oa + (long)(l - 1) * w,
-                   oz + (long)l * w);
-        for (int i = 0; i < out; i++)
-            oa[(long)l * w + i] = act(p->c_act, oz[(long)l * w + i]);
+        int out = p->c_sizes[l + 1], in = p->c_sizes[l];
+        const double *w = p->c_params + o->cw[l], *b = w + (long)out * in;
+        for (int i = 0; i < out; i++) {
+            double acc = 0.0;
+            if (l > 0)
+                for (int j = 0; j < in; j++) acc += w[(long)i * in + j] * o->oa[l - 1][j];
+            o->oz[l][i] = l > 0 ? acc + b[i] : b[i];
+            o->oa[l][i] = act(p->c_act, o->oz[l][i]);
+        }
     }
 }
 
-static void step_forward(const rk_problem *p, const layout *o, const double *oz, double *r,
-                         const double *s, double *next, double *tmp) {
-    int n_x = p->n_x, n_u = p->n_u, w = (int)o->width, L = p->c_layers;
+static void step_forward(const rk_problem *p, const layout *o, double *r, const double *s,
+                         double *next, double *tmp) {
+    int n_x = p->n_x, n_u = p->n_u, L = p->c_layers, M = p->m_layers;
     const double *x = r + o->x;
-    double *v = r + o->v, *u = r + o->u, *t = r + o->t;
-    for (int j = 0; j < n_x; j++) v[j] = x[j] / p->c_scale[j];
+    double *v = r + o->v, *u = r + o->u, *th = r + o->t;
+    for (int j = 0; j < n_x; j++) EACH v[j * LANES + t] = x[j * LANES + t] / p->c_scale[j];
     const double *in = v;
     for (int l = 0; l < L; l++) {
         int out = p->c_sizes[l + 1];
         double *z = r + o->cz[l];
-        affine(o->ct + o->cw[l], out, p->c_sizes[l], in, z);
+        affine(p->c_params + o->cw[l], out, p->c_sizes[l], in, z);
         if (l < L - 1) {
             double *a = r + o->ca[l];
-            for (int i = 0; i < out; i++) a[i] = act(p->c_act, z[i]);
+            act_lanes(p->c_act, z, a, (long)out * LANES);
             in = a;
         }
     }
     double *z = r + o->cz[L - 1];
     for (int i = 0; i < n_u; i++) {
-        if (p->zero_origin) {
-            z[i] -= oz[(long)(L - 1) * w + i];
-            t[i] = tanh(z[i]);
-            u[i] = (z[i] >= 0 ? p->u_max[i] : -p->u_min[i]) * t[i];
-        } else {
-            t[i] = tanh(z[i]);
-            u[i] = 0.5 * (p->u_max[i] + p->u_min[i]) + 0.5 * (p->u_max[i] - p->u_min[i]) * t[i];
+        double hi = p->u_max[i], lo = p->u_min[i], h = o->oz[L - 1][i];
+        double *zi = z + i * LANES, *ti = th + i * LANES;
+        if (p->zero_origin) EACH zi[t] -= h;
+        EACH ti[t] = tanh(zi[t]);
+        v2 *ui = (v2 *)(u + i * LANES), half = SPLAT(0.5 * (hi - lo)), mid = SPLAT(0.5 * (hi + lo));
+        for (int q = 0; q < LANES / 2; q++) {
+            v2 zq = ((v2 *)zi)[q], tq = ((v2 *)ti)[q];
+            ui[q] = p->zero_origin ? pick(zq >= SPLAT(0.0), SPLAT(hi), SPLAT(-lo)) * tq
+                                   : mid + half * tq;
         }
     }
-    memcpy(tmp, x, sizeof(double) * n_x);
-    memcpy(tmp + n_x, u, sizeof(double) * n_u);
+    memcpy(tmp, x, sizeof(double) * n_x * LANES);
+    memcpy(tmp + n_x * LANES, u, sizeof(double) * n_u * LANES);
     in = tmp;
-    int M = p->m_layers;
-    double *d = tmp + n_x + n_u;
+    double *d = tmp + (n_x + n_u) * LANES;
     for (int l = 0; l < M; l++) {
         int out = p->m_sizes[l + 1];
         double *h = l < M - 1 ? r + o->mh[l] : d;
-        affine(o->mt + o->mw[l], out, p->m_sizes[l], in, h);
+        affine(p->m_params + o->mw[l], out, p->m_sizes[l], in, h);
         if (l < M - 1)
-            for (int i = 0; i < out; i++) h[i] = h[i] > 0 ? h[i] : 0.0;
+            relu_mask(h, h, (long)out * LANES);
         in = h;
     }
-    double *pre = r + o->pre;
+    const v2 *xv = (const v2 *)x, *dv = (const v2 *)d, *sv = (const v2 *)s;
+    v2 *pre = (v2 *)(r + o->pre), *nv = (v2 *)next;
     for (int j = 0; j < n_x; j++) {
-        if (p->residual) pre[j] = s ? x[j] + s[j] * d[j] : x[j] + d[j];
-        else pre[j] = s ? x[j] + s[j] * (d[j] - x[j]) : d[j];
-        double c = pre[j] < p->lower[j] ? p->lower[j] : pre[j];
-        next[j] = c > p->upper[j] ? p->upper[j] : c;
+        v2 lo = SPLAT(p->lower[j]), hi = SPLAT(p->upper[j]);
+        for (int k = j * LANES / 2; k < (j + 1) * LANES / 2; k++) {
+            if (p->residual) pre[k] = s ? xv[k] + sv[k] * dv[k] : xv[k] + dv[k];
+            else pre[k] = s ? xv[k] + sv[k] * (dv[k] - xv[k]) : dv[k];
+            v2 c = pick(pre[k] < lo, lo, pre[k]);
+            nv[k] = pick(c > hi, hi, c);
+        }
     }
 }
 
 typedef struct {
-    double band, gain;    /* soft band (units of e) and its factor; band 0: plain |e| */
-    double wsum, tail_n;  /* ITAE weight sum; first step of the terminal tail */
+    double band[LANES], gain;  /* soft band (units of e) per lane and its factor; 0: plain |e| */
+    double wsum;               /* the ITAE weights' sum */
+    int tail;                  /* first step of the terminal tail */
 } loss_terms;
 
 static loss_terms make_terms(const rk_problem *p, const double *x0) {
-    loss_terms q = {0.0, 1.0, 0.0, 0.0};
+    loss_terms q;
+    q.gain = 1.0;
+    EACH q.band[t] = 0.0;
     if (p->soft_band_relative > 0) {
-        double e0 = fabs(x0[p->out_index] / p->y_scale) * p->soft_band_relative;
-        q.band = e0 < 1e-3 ? 1e-3 : e0;
+        EACH {
+            double e0 = fabs(x0[p->out_index * LANES + t] / p->y_scale) * p->soft_band_relative;
+            q.band[t] = e0 < 1e-3 ? 1e-3 : e0;
+        }
         q.gain = p->soft_band > 0 ? p->soft_band / p->y_scale : 1.0;
     } else if (p->soft_band > 0) {
-        q.band = p->soft_band / p->y_scale;
-        q.gain = q.band;
+        EACH q.band[t] = p->soft_band / p->y_scale;
+        q.gain = p->soft_band / p->y_scale;
     }
+    q.wsum = 0.0;
     for (int k = 1; k <= p->steps; k++) q.wsum += (double)k * p->ts;
-    int tail = p->steps / 10 > 1 ? p->steps / 10 : 1;
-    q.tail_n = p->steps + 1 - tail;
+    q.tail = p->steps + 1 - (p->steps / 10 > 1 ? p->steps / 10 : 1);
     return q;
 }
 
-/* the trajectory's loss from its records (steps + 1 of them, the last only its state) */
-static double trajectory_loss(const rk_problem *p, const layout *o, const double *rec,
-                              const loss_terms *q) {
+/* each lane's loss from the records (steps + 1 of them, the last only its state) */
+static void block_loss(const rk_problem *p, const layout *o, const double *rec,
+                       const loss_terms *q, double *loss) {
     int n = p->steps, n_x = p->n_x, n_u = p->n_u;
-    double err = 0.0, effort = 0.0, terminal = 0.0;
+    double err[LANES] = {0}, effort[LANES] = {0}, terminal[LANES] = {0};
     for (int k = 1; k <= n; k++) {
-        double e = rec[(long)k * o->stride + o->x + p->out_index] / p->y_scale;
-        double a = q->band > 0 ? q->gain * log1p(fabs(e) / q->band) : fabs(e);
-        if (p->loss == LOSS_ITAE) err += a * ((double)k * p->ts);
-        else if (p->loss == LOSS_IAE) err += a;
-        else err += e * e;
+        const double *y = rec + k * o->stride + o->x + p->out_index * LANES;
+        double wk = (double)k * p->ts;
+        EACH {
+            double e = y[t] / p->y_scale;
+            double a = q->band[t] > 0 ? q->gain * log1p(fabs(e) / q->band[t]) : fabs(e);
+            err[t] += p->loss == LOSS_ITAE ? a * wk : (p->loss == LOSS_IAE ? a : e * e);
+        }
     }
-    err = p->loss == LOSS_ITAE ? err / q->wsum : err / n;
+    EACH loss[t] = p->loss == LOSS_ITAE ? err[t] / q->wsum : err[t] / n;
     if (p->effort_weight) {
         for (int k = 0; k < n; k++)
             for (int i = 0; i < n_u; i++) {
-                double c = rec[(long)k * o->stride + o->u + i] / p->u_scale[i];
-                effort += c * c;
+                const double *u = rec + k * o->stride + o->u + i * LANES;
+                EACH { double c = u[t] / p->u_scale[i]; effort[t] += c * c; }
             }
-        err += p->effort_weight * (effort / ((double)n * n_u));
+        EACH loss[t] += p->effort_weight * (effort[t] / ((double)n * n_u));
     }
     if (p->terminal_weight) {
-        int first = (int)q->tail_n;
-        for (int k = first; k <= n; k++)
-            for (int j = 0; j < n_x; j++)
-                terminal += fabs(rec[(long)k * o->stride + o->x + j]) / p->state_scale[j];
-        err += p->terminal_weight * (terminal / ((double)(n + 1 - first) * n_x));
+        for (int k = q->tail; k <= n; k++)
+            for (int j = 0; j < n_x; j++) {
+                const double *x = rec + k * o->stride + o->x + j * LANES;
+                EACH terminal[t] += fabs(x[t]) / p->state_scale[j];
+            }
+        EACH loss[t] += p->terminal_weight * (terminal[t] / ((double)(n + 1 - q->tail) * n_x));
     }
-    return err;
 }
 
-static double sgn(double v) { return v > 0 ? 1.0 : (v < 0 ? -1.0 : 0.0); }
-
-/* d loss / d x_k of the loss's own terms at step k >= 1, added to gx */
+/* d loss / d x_k of the loss's own terms at step k >= 1, added to gx (lanes) */
 static void loss_grad_x(const rk_problem *p, const double *x, int k, const loss_terms *q,
                         double *gx) {
-    int n = p->steps;
-    double e = x[p->out_index] / p->y_scale, ga;
-    if (p->loss == LOSS_MSE) {
-        ga = 2.0 * e / n;
-    } else {
-        double w = p->loss == LOSS_ITAE ? ((double)k * p->ts) / q->wsum : 1.0 / n;
-        double slope = q->band > 0 ? q->gain / q->band / (1.0 + fabs(e) / q->band) : 1.0;
-        ga = w * slope * sgn(e);
+    int n = p->steps, m = p->out_index * LANES;
+    double w = p->loss == LOSS_ITAE ? ((double)k * p->ts) / q->wsum : 1.0 / n;
+    EACH {
+        double e = x[m + t] / p->y_scale, ga, b = q->band[t];
+        if (p->loss == LOSS_MSE) {
+            ga = 2.0 * e / n;
+        } else {
+            double slope = b > 0 ? q->gain / b / (1.0 + fabs(e) / b) : 1.0;
+            ga = w * slope * sgn(e);
+        }
+        gx[m + t] += ga / p->y_scale;
     }
-    gx[p->out_index] += ga / p->y_scale;
-    if (p->terminal_weight && k >= (int)q->tail_n) {
-        double c = p->terminal_weight / ((double)(n + 1 - (int)q->tail_n) * p->n_x);
-        for (int j = 0; j < p->n_x; j++) gx[j] += c * sgn(x[j]) / p->state_scale[j];
+    if (p->terminal_weight && k >= q->tail) {
+        double c = p->terminal_weight / ((double)(n + 1 - q->tail) * p->n_x);
+        for (int j = 0; j < p->n_x; j++)
+            EACH gx[j * LANES + t] += c * sgn(x[j * LANES + t]) / p->state_scale[j];
     }
 }
 
-/* controller backward from gz (n_u, d loss / d z of the last layer) at record r into g; the
-   gradient of the state (through v = x / scale) added to gx; ba, bb scratch (width each) */
+/* controller backward from gz (n_u lanes, d loss / d z of the last layer) at record r into g;
+   the gradient of the state (through v = x / scale) added to gx; ba, bb scratch (width lanes) */
 static void controller_back(const rk_problem *p, const layout *o, const double *r,
                             const double *gz, double *g, double *gx, double *ba, double *bb) {
     const double *cur = gz;
@@ -300,123 +358,163 @@ static void controller_back(const rk_problem *p, const layout *o, const double *
     for (int l = p->c_layers - 1; l >= 0; l--) {
         int out = p->c_sizes[l + 1], in = p->c_sizes[l];
         const double *inp = l == 0 ? r + o->v : r + o->ca[l - 1];
-        affine_grad(g + o->cw[l], out, in, cur, inp);
+        affine_grad(g + o->cw[l] * LANES, out, in, cur, inp);
         affine_back(p->c_params + o->cw[l], out, in, cur, nxt);
         if (l == 0) {
-            for (int j = 0; j < in; j++) gx[j] += nxt[j] / p->c_scale[j];
+            for (int j = 0; j < in; j++) EACH gx[j * LANES + t] += nxt[j * LANES + t] / p->c_scale[j];
             break;
         }
         const double *z = r + o->cz[l - 1], *a = r + o->ca[l - 1];
-        for (int j = 0; j < in; j++) nxt[j] *= act_slope(p->c_act, z[j], a[j]);
+        act_slope_lanes(p->c_act, z, a, nxt, (long)in * LANES);
         cur = nxt;
         nxt = nxt == ba ? bb : ba;
     }
 }
 
-/* the origin term -net(0) of z, backward from its summed upstream gradient gsum (n_u) */
-static void origin_back(const rk_problem *p, const layout *o, const double *oz, const double *oa,
-                        const double *gsum, double *g, double *buf) {
-    int L = p->c_layers, w = (int)o->width;
-    double *cur = buf, *nxt = buf + w;
-    for (int i = 0; i < p->n_u; i++) cur[i] = -gsum[i];
-    for (int l = L - 1; l >= 0; l--) {
+/* the origin term -net(0) of z, backward from its summed upstream gradient gsum (n_u lanes) */
+static void origin_back(const rk_problem *p, const layout *o, const double *gsum, double *g,
+                        double *ba, double *bb) {
+    double *cur = ba, *nxt = bb;
+    for (int i = 0; i < p->n_u * LANES; i++) cur[i] = -gsum[i];
+    for (int l = p->c_layers - 1; l >= 0; l--) {
         int out = p->c_sizes[l + 1], in = p->c_sizes[l];
-        double *gb = g + o->cw[l] + (long)out * in;
-        if (l == 0) {  /* the input is zero: only the bias */
-            for (int i = 0; i < out; i++) gb[i] += cur[i];
-            break;
-        }
-        affine_grad(g + o->cw[l], out, in, cur, oa + (long)(l - 1) * w);
+        double *gw = g + o->cw[l] * LANES, *gb = gw + (long)out * in * LANES;
+        for (int i = 0; i < out; i++) EACH gb[i * LANES + t] += cur[i * LANES + t];
+        if (l == 0) break;  /* the input is zero: no weight gradient */
+        const double *a = o->oa[l - 1], *z = o->oz[l - 1];
+        for (int i = 0; i < out; i++)
+            for (int j = 0; j < in; j++)
+                EACH gw[((long)i * in + j) * LANES + t] += cur[i * LANES + t] * a[j];
         affine_back(p->c_params + o->cw[l], out, in, cur, nxt);
-        for (int j = 0; j < in; j++)
-            nxt[j] *= act_slope(p->c_act, oz[(long)(l - 1) * w + j], oa[(long)(l - 1) * w + j]);
+        for (int j = 0; j < in; j++) {
+            double slope = act_slope(p->c_act, z[j], a[j]);
+            EACH nxt[j * LANES + t] *= slope;
+        }
         double *sw = cur; cur = nxt; nxt = sw;
     }
 }
 
-/* one trajectory: forward, its loss, and (g not NULL) its gradient in g (n_params, zeroed here) */
-static double run_one(const rk_problem *p, const layout *o, const double *oz, const double *oa,
-                      const double *x0, const double *s, double *rec, double *tmp, double *g) {
+/* one block of lanes from x0 and s (n_x lanes each, s NULL without spread): the losses, and
+   with g (n_params x LANES, zeroed here) the gradients */
+static void run_block(const rk_problem *p, const layout *o, const double *x0, const double *s,
+                      double *rec, double *tmp, double *g, double *loss) {
     int n = p->steps, n_x = p->n_x, n_u = p->n_u, w = (int)o->width, M = p->m_layers;
     long S = o->stride;
-    memcpy(rec + o->x, x0, sizeof(double) * n_x);
-    for (int k = 0; k < n; k++)
-        step_forward(p, o, oz, rec + k * S, s, rec + (k + 1) * S + o->x, tmp);
+    memcpy(rec + o->x, x0, sizeof(double) * n_x * LANES);
+    for (int k = 0; k < n; k++) step_forward(p, o, rec + k * S, s, rec + (k + 1) * S + o->x, tmp);
     loss_terms q = make_terms(p, x0);
-    double loss = trajectory_loss(p, o, rec, &q);
-    if (!g) return loss;
-    memset(g, 0, sizeof(double) * o->n_params);
-    /* scratch: gx, gn (n_x), gin (n_x + n_u), gz, gsum (n_u), four layer buffers (width) */
-    double *gx = tmp, *gn = gx + n_x, *gin = gn + n_x, *gz = gin + n_x + n_u, *gsum = gz + n_u;
-    double *b0 = gsum + n_u, *b1 = b0 + w, *b2 = b1 + w;
-    memset(gn, 0, sizeof(double) * n_x);
-    memset(gsum, 0, sizeof(double) * n_u);
+    block_loss(p, o, rec, &q, loss);
+    if (!g) return;
+    memset(g, 0, sizeof(double) * o->n_params * LANES);
+    /* scratch lanes: gx, gn (n_x), gin (n_x + n_u), gz, gsum (n_u), three layer buffers */
+    double *gx = tmp, *gn = gx + n_x * LANES, *gin = gn + n_x * LANES;
+    double *gz = gin + (n_x + n_u) * LANES, *gsum = gz + n_u * LANES;
+    double *b0 = gsum + n_u * LANES, *b1 = b0 + w * LANES, *gd = b1 + w * LANES;
+    memset(gn, 0, sizeof(double) * n_x * LANES);
+    memset(gsum, 0, sizeof(double) * n_u * LANES);
     loss_grad_x(p, rec + n * S + o->x, n, &q, gn);
     for (int k = n - 1; k >= 0; k--) {
-        const double *r = rec + k * S, *x = r + o->x, *pre = r + o->pre;
-        double *gd = b2;
+        const double *r = rec + k * S, *x = r + o->x;
+        const v2 *pre = (const v2 *)(r + o->pre), *gnv = (const v2 *)gn, *sv = (const v2 *)s;
+        v2 *gxv = (v2 *)gx, *gdv = (v2 *)gd, zero = SPLAT(0.0);
         for (int j = 0; j < n_x; j++) {
-            double gp = (pre[j] >= p->lower[j] && pre[j] <= p->upper[j]) ? gn[j] : 0.0;
-            if (p->residual) { gx[j] = gp; gd[j] = s ? s[j] * gp : gp; }
-            else if (s) { gx[j] = gp - s[j] * gp; gd[j] = s[j] * gp; }
-            else { gx[j] = 0.0; gd[j] = gp; }
+            v2 lo = SPLAT(p->lower[j]), hi = SPLAT(p->upper[j]);
+            for (int i = j * LANES / 2; i < (j + 1) * LANES / 2; i++) {
+                v2 gp = pick((pre[i] >= lo) & (pre[i] <= hi), gnv[i], zero);
+                if (p->residual) { gxv[i] = gp; gdv[i] = s ? sv[i] * gp : gp; }
+                else if (s) { gxv[i] = gp - sv[i] * gp; gdv[i] = sv[i] * gp; }
+                else { gxv[i] = zero; gdv[i] = gp; }
+            }
         }
         /* imitator backward, no weight gradients (frozen) */
-        double *cur = gd, *nxt = b0;
+        const double *cur = gd;
+        double *nxt = b0;
         for (int l = M - 1; l >= 0; l--) {
             int out = p->m_sizes[l + 1], in = p->m_sizes[l];
             double *dst = l == 0 ? gin : nxt;
             affine_back(p->m_params + o->mw[l], out, in, cur, dst);
             if (l > 0) {
                 const double *h = r + o->mh[l - 1];
-                for (int j = 0; j < in; j++) if (!(h[j] > 0)) dst[j] = 0.0;
-                cur = dst; nxt = dst == b0 ? b1 : b0;
+                relu_mask(h, dst, (long)in * LANES);
+                cur = dst;
+                nxt = dst == b0 ? b1 : b0;
             }
         }
-        for (int j = 0; j < n_x; j++) gx[j] += gin[j];
-        const double *u = r + o->u, *t = r + o->t, *z = r + o->cz[p->c_layers - 1];
+        for (int j = 0; j < n_x * LANES; j++) gx[j] += gin[j];
+        const double *u = r + o->u, *th = r + o->t, *z = r + o->cz[p->c_layers - 1];
         for (int i = 0; i < n_u; i++) {
-            double gu = gin[n_x + i];
-            if (p->effort_weight)
-                gu += p->effort_weight / ((double)n * n_u) * 2.0 * (u[i] / p->u_scale[i]) /
-                      p->u_scale[i];
-            double side = p->zero_origin ? (z[i] >= 0 ? p->u_max[i] : -p->u_min[i])
-                                         : 0.5 * (p->u_max[i] - p->u_min[i]);
-            gz[i] = gu * side * (1.0 - t[i] * t[i]);
-            gsum[i] += gz[i];
+            double hi = p->u_max[i], lo = p->u_min[i], us = p->u_scale[i];
+            double ce = p->effort_weight / ((double)n * n_u);
+            for (int m = i * LANES / 2; m < (i + 1) * LANES / 2; m++) {
+                v2 gu = ((const v2 *)gin)[n_x * LANES / 2 + m], uq = ((const v2 *)u)[m];
+                v2 zq = ((const v2 *)z)[m], tq = ((const v2 *)th)[m];
+                if (p->effort_weight) gu += SPLAT(ce) * SPLAT(2.0) * (uq / SPLAT(us)) / SPLAT(us);
+                v2 side = p->zero_origin ? pick(zq >= SPLAT(0.0), SPLAT(hi), SPLAT(-lo))
+                                         : SPLAT(0.5 * (hi - lo));
+                ((v2 *)gz)[m] = gu * side * (SPLAT(1.0) - tq * tq);
+                ((v2 *)gsum)[m] += ((v2 *)gz)[m];
+            }
         }
         controller_back(p, o, r, gz, g, gx, b0, b1);
         if (k > 0) loss_grad_x(p, x, k, &q, gx);
-        memcpy(gn, gx, sizeof(double) * n_x);
+        memcpy(gn, gx, sizeof(double) * n_x * LANES);
     }
-    if (p->zero_origin) origin_back(p, o, oz, oa, gsum, g, b0);
-    return loss;
+    if (p->zero_origin) origin_back(p, o, gsum, g, b0, b1);
+}
+
+/* n doubles, 64-byte aligned (and every lane vector starts at a multiple of LANES) */
+static double *lane_alloc(size_t n) {
+    void *a = NULL;
+    return posix_memalign(&a, 64, sizeof(double) * (n ? n : 1)) ? NULL : (double *)a;
 }
 
 typedef struct {
     const rk_problem *p;
     const layout *o;
-    const double *oz, *oa, *x0, *spread;
+    const double *x0, *spread;
     double *losses, *grads;
-    int first, last, failed;
+    int batch, first, last, failed;   /* blocks first .. last - 1 */
 } job;
 
-static void *run_block(void *arg) {
+/* a job's blocks: trajectories gathered into lanes (a last partial block repeats its first
+   trajectory in the spare lanes, whose results are dropped), run, scattered back */
+static void *run_job(void *arg) {
     job *j = (job *)arg;
     const rk_problem *p = j->p;
     const layout *o = j->o;
-    double *rec = malloc(sizeof(double) * (size_t)o->stride * (p->steps + 1));
-    double *tmp = malloc(sizeof(double) * (size_t)(4 * (p->n_x + p->n_u) + 4 * o->width + 8));
-    if (!rec || !tmp) {
+    int n_x = p->n_x;
+    long np = o->n_params;
+    size_t n_rec = (size_t)o->stride * (p->steps + 1);
+    size_t n_tmp = (size_t)(4 * (n_x + p->n_u) + 3 * o->width) * LANES;
+    double *rec = lane_alloc(n_rec), *tmp = lane_alloc(n_tmp);
+    double *x0 = lane_alloc((size_t)2 * n_x * LANES), *s = x0 ? x0 + n_x * LANES : NULL;
+    double *g = j->grads ? lane_alloc((size_t)np * LANES) : NULL;
+    if (!rec || !tmp || !x0 || (j->grads && !g)) {
         j->failed = 1;
     } else {
-        for (int b = j->first; b < j->last; b++)
-            j->losses[b] = run_one(p, o, j->oz, j->oa, j->x0 + (long)b * p->n_x,
-                                   j->spread ? j->spread + (long)b * p->n_x : NULL, rec, tmp,
-                                   j->grads ? j->grads + (long)b * o->n_params : NULL);
+        for (int blk = j->first; blk < j->last; blk++) {
+            int b0 = blk * LANES;
+            double loss[LANES];
+            EACH {
+                int b = b0 + t < j->batch ? b0 + t : b0;
+                for (int i = 0; i < n_x; i++) {
+                    x0[i * LANES + t] = j->x0[(long)b * n_x + i];
+                    if (j->spread) s[i * LANES + t] = j->spread[(long)b * n_x + i];
+                }
+            }
+            run_block(p, o, x0, j->spread ? s : NULL, rec, tmp, g, loss);
+            EACH {
+                if (b0 + t >= j->batch) break;
+                j->losses[b0 + t] = loss[t];
+                if (g)
+                    for (long k = 0; k < np; k++) j->grads[(long)(b0 + t) * np + k] = g[k * LANES + t];
+            }
+        }
     }
     free(rec);
     free(tmp);
+    free(x0);
+    free(g);
     return NULL;
 }
 
@@ -424,41 +522,27 @@ static void *run_block(void *arg) {
    (batch x n_params) not NULL each trajectory's gradient in its row. 0 on success. */
 int rk_run(const rk_problem *p, int batch, const double *x0, const double *spread,
            double *losses, double *grads, int threads) {
-    layout o;
+    static layout zero;
+    layout o = zero;
     if (make_layout(p, &o) || batch < 0) return -1;
-    double *oz = calloc((size_t)o.width * p->c_layers, sizeof(double));
-    double *oa = calloc((size_t)o.width * p->c_layers, sizeof(double));
-    double *ct = transpose_layers(p->c_layers, p->c_sizes, p->c_params);
-    double *mt = transpose_layers(p->m_layers, p->m_sizes, p->m_params);
-    if (!oz || !oa || !ct || !mt) {
-        free(oz); free(oa); free(ct); free(mt);
-        return -2;
-    }
-    o.ct = ct;
-    o.mt = mt;
-    origin_forward(p, &o, oz, oa);
+    origin_forward(p, &o);
+    int blocks = (batch + LANES - 1) / LANES;
+    if (threads > blocks) threads = blocks;
     if (threads < 1) threads = 1;
-    if (threads > batch) threads = batch > 0 ? batch : 1;
+    if (threads > 64) threads = 64;
     job jobs[64];
     pthread_t ids[64];
-    if (threads > 64) threads = 64;
-    int failed = 0;
-    for (int i = 0; i < threads; i++) {
-        jobs[i] = (job){p, &o, oz, oa, x0, spread, losses, grads,
-                        (int)((long)batch * i / threads), (int)((long)batch * (i + 1) / threads), 0};
-    }
+    for (int i = 0; i < threads; i++)
+        jobs[i] = (job){p, &o, x0, spread, losses, grads, batch, blocks * i / threads,
+                        blocks * (i + 1) / threads, 0};
     int started = 0;
     for (int i = 1; i < threads; i++, started++)
-        if (pthread_create(&ids[i], NULL, run_block, &jobs[i])) break;
-    /* blocks whose thread did not start run here */
-    for (int i = started + 1; i < threads; i++) run_block(&jobs[i]);
-    run_block(&jobs[0]);
+        if (pthread_create(&ids[i], NULL, run_job, &jobs[i])) break;
+    for (int i = started + 1; i < threads; i++) run_job(&jobs[i]);  /* a thread that did not start */
+    run_job(&jobs[0]);
+    int failed = 0;
     for (int i = 1; i <= started; i++) pthread_join(ids[i], NULL);
     for (int i = 0; i < threads; i++) failed |= jobs[i].failed;
-    free(oz);
-    free(oa);
-    free(ct);
-    free(mt);
     return failed ? -2 : 0;
 }
 
