@@ -155,3 +155,31 @@ def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise
     assert build_kernel(ctl32, run.fused, run.loss_kw, None, None, 10) is None
     tracking = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], n_ref=1)
     assert build_kernel(tracking, run.fused, run.loss_kw, None, None, 10) is None
+
+
+@pytest.mark.parametrize("activation, origin, u_max", [("leaky_relu", True, 10.0),
+                                                      ("tanh", False, 10.0), ("relu", True, 6.0)])
+def test_warm_start_fit_equals_torch(activation, origin, u_max):
+    """The warm start's loss mean(((u - clip(-K x)) / span)^2) and its gradient from the C fit
+    equal torch's to 1e-12, on a batch (253) that is no multiple of the 8 lanes and states where
+    the clipped target and the controller saturate."""
+    from cosim.training.rollout_kernel import build_fit
+
+    torch.manual_seed(0)
+    ctl = Controller(4, 1, u_min=[-10.0], u_max=[u_max], state_scale=SCALE, activation=activation,
+                     zero_at_origin=origin)
+    x, _ = _starts(253, 0.0)
+    gain = torch.tensor([[55.74, 0.4566, 0.8879, 6.524]], dtype=torch.float64)  # the Bryson LQR
+    target = torch.clamp(-(x @ gain.T), ctl.u_min, ctl.u_max)
+    assert (target.abs() == 10.0).any()
+    span = ctl.u_max - ctl.u_min
+    expected = (((ctl(x) - target) / span) ** 2).mean()
+    expected.backward()
+    grads = [p.grad.clone() for p in ctl.parameters()]
+    ctl.zero_grad()
+    fit = build_fit(ctl, span)
+    loss = fit.loss(x, target)
+    loss.backward()
+    assert abs(loss.item() - expected.item()) <= 1e-12 * expected.item()
+    for a, p in zip(grads, ctl.parameters()):
+        assert torch.allclose(p.grad, a, rtol=1e-12, atol=1e-12 * a.abs().max().item())

@@ -30,6 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from cosim.training.rollout_kernel import build_fit
+
 __all__ = ["sample_initial_states", "fit_linear_gain", "fit_normalization", "fit_skip",
            "draw_default_weights", "find_limited_states", "build_structured_start", "revive_dead_relus", "normalized_mse", "polish_lbfgs"]
 
@@ -299,11 +301,12 @@ def fit_linear_gain(controller: nn.Module, gain, low, high, *, steps: int = 1500
     span = controller.u_max - controller.u_min
     opt = torch.optim.Adam(controller.parameters(), lr=lr)
     err = math.nan
+    fit = build_fit(controller, span)  # the loss and its gradient in C where it applies
     for _ in range(steps):
         x = sample_initial_states(low, high, batch, generator, dtype)
         target = torch.clamp(-(x @ k.T), controller.u_min, controller.u_max)
         ref = torch.zeros(batch, controller.n_ref, dtype=dtype) if controller.n_ref else None
-        loss = (((controller(x, ref) - target) / span) ** 2).mean()
+        loss = fit.loss(x, target) if fit else (((controller(x, ref) - target) / span) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()

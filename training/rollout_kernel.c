@@ -61,7 +61,7 @@ typedef struct {
 
 static int make_layout(const rk_problem *p, layout *o) {
     long at = 0, w = 0, mw = 0, width = p->n_x + p->n_u;
-    if (p->c_layers < 1 || p->c_layers > RK_MAX_LAYERS || p->m_layers < 1 ||
+    if (p->c_layers < 1 || p->c_layers > RK_MAX_LAYERS || p->m_layers < 0 ||
         p->m_layers > RK_MAX_LAYERS || p->n_u > RK_MAX_WIDTH)
         return -1;
     o->x = at; at += p->n_x * LANES;
@@ -213,9 +213,9 @@ static void origin_forward(const rk_problem *p, layout *o) {
     }
 }
 
-static void step_forward(const rk_problem *p, const layout *o, double *r, const double *s,
-                         double *next, double *tmp) {
-    int n_x = p->n_x, n_u = p->n_u, L = p->c_layers, M = p->m_layers;
+/* the controller on the record's states: v, the layers, tanh and u */
+static void controller_forward(const rk_problem *p, const layout *o, double *r) {
+    int n_x = p->n_x, n_u = p->n_u, L = p->c_layers;
     const double *x = r + o->x;
     double *v = r + o->v, *u = r + o->u, *th = r + o->t;
     for (int j = 0; j < n_x; j++) EACH v[j * LANES + t] = x[j * LANES + t] / p->c_scale[j];
@@ -243,6 +243,13 @@ static void step_forward(const rk_problem *p, const layout *o, double *r, const 
                                    : mid + half * tq;
         }
     }
+}
+
+static void step_forward(const rk_problem *p, const layout *o, double *r, const double *s,
+                         double *next, double *tmp) {
+    int n_x = p->n_x, n_u = p->n_u, M = p->m_layers;
+    const double *x = r + o->x, *u = r + o->u, *in;
+    controller_forward(p, o, r);
     memcpy(tmp, x, sizeof(double) * n_x * LANES);
     memcpy(tmp + n_x * LANES, u, sizeof(double) * n_u * LANES);
     in = tmp;
@@ -349,6 +356,22 @@ static void loss_grad_x(const rk_problem *p, const double *x, int k, const loss_
     }
 }
 
+/* gz = d loss / d z of the controller's last layer from gu = d loss / d u (n_u lanes each),
+   also summed into gsum (for the origin term) */
+static void output_back(const rk_problem *p, const layout *o, const double *r, const double *gu,
+                        double *gz, double *gsum) {
+    const v2 *th = (const v2 *)(r + o->t), *z = (const v2 *)(r + o->cz[p->c_layers - 1]);
+    const v2 *g = (const v2 *)gu;
+    for (int m = 0; m < p->n_u * LANES / 2; m++) {
+        int i = m / (LANES / 2);
+        double hi = p->u_max[i], lo = p->u_min[i];
+        v2 side = p->zero_origin ? pick(z[m] >= SPLAT(0.0), SPLAT(hi), SPLAT(-lo))
+                                 : SPLAT(0.5 * (hi - lo));
+        ((v2 *)gz)[m] = g[m] * side * (SPLAT(1.0) - th[m] * th[m]);
+        ((v2 *)gsum)[m] += ((v2 *)gz)[m];
+    }
+}
+
 /* controller backward from gz (n_u lanes, d loss / d z of the last layer) at record r into g;
    the gradient of the state (through v = x / scale) added to gx; ba, bb scratch (width lanes) */
 static void controller_back(const rk_problem *p, const layout *o, const double *r,
@@ -441,20 +464,16 @@ static void run_block(const rk_problem *p, const layout *o, const double *x0, co
             }
         }
         for (int j = 0; j < n_x * LANES; j++) gx[j] += gin[j];
-        const double *u = r + o->u, *th = r + o->t, *z = r + o->cz[p->c_layers - 1];
-        for (int i = 0; i < n_u; i++) {
-            double hi = p->u_max[i], lo = p->u_min[i], us = p->u_scale[i];
+        v2 *gu = (v2 *)(gin + n_x * LANES);
+        if (p->effort_weight) {
+            const v2 *u = (const v2 *)(r + o->u);
             double ce = p->effort_weight / ((double)n * n_u);
-            for (int m = i * LANES / 2; m < (i + 1) * LANES / 2; m++) {
-                v2 gu = ((const v2 *)gin)[n_x * LANES / 2 + m], uq = ((const v2 *)u)[m];
-                v2 zq = ((const v2 *)z)[m], tq = ((const v2 *)th)[m];
-                if (p->effort_weight) gu += SPLAT(ce) * SPLAT(2.0) * (uq / SPLAT(us)) / SPLAT(us);
-                v2 side = p->zero_origin ? pick(zq >= SPLAT(0.0), SPLAT(hi), SPLAT(-lo))
-                                         : SPLAT(0.5 * (hi - lo));
-                ((v2 *)gz)[m] = gu * side * (SPLAT(1.0) - tq * tq);
-                ((v2 *)gsum)[m] += ((v2 *)gz)[m];
+            for (int m = 0; m < n_u * LANES / 2; m++) {
+                v2 us = SPLAT(p->u_scale[m / (LANES / 2)]);
+                gu[m] += SPLAT(ce) * SPLAT(2.0) * (u[m] / us) / us;
             }
         }
+        output_back(p, o, r, (const double *)gu, gz, gsum);
         controller_back(p, o, r, gz, g, gx, b0, b1);
         if (k > 0) loss_grad_x(p, x, k, &q, gx);
         memcpy(gn, gx, sizeof(double) * n_x * LANES);
@@ -554,4 +573,57 @@ void rk_reduce(int batch, long n, const double *weights, const double *rows, dou
         const double *row = rows + (long)b * n;
         for (long j = 0; j < n; j++) out[j] += w * row[j];
     }
+}
+
+/* The warm start's fit (cosim.training.initial_weights.fit_linear_gain): loss (one value) =
+   mean over the batch and the inputs of ((u(x) - target) / span)^2 and, in grad (n_params), its
+   gradient, for x (batch x n_x), target (batch x n_u), span (n_u); the imitator fields unused.
+   One thread; per lane sums over the blocks, the lanes summed in order. 0 on success. */
+int rk_fit(const rk_problem *p, int batch, const double *x, const double *target,
+           const double *span, double *loss, double *grad) {
+    static layout zero;
+    layout o = zero;
+    if (make_layout(p, &o) || batch < 1) return -1;
+    origin_forward(p, &o);
+    int n_x = p->n_x, n_u = p->n_u;
+    long np = o.n_params, w = o.width;
+    double *rec = lane_alloc(o.stride), *g = lane_alloc((size_t)np * LANES);
+    double *buf = lane_alloc((size_t)(3 * n_u + n_x + 2 * w) * LANES);
+    if (!rec || !g || !buf) {
+        free(rec); free(g); free(buf);
+        return -2;
+    }
+    double *gu = buf, *gz = gu + n_u * LANES, *gsum = gz + n_u * LANES, *gx = gsum + n_u * LANES;
+    double *b0 = gx + n_x * LANES, *b1 = b0 + w * LANES, sums[LANES] = {0};
+    memset(g, 0, sizeof(double) * np * LANES);
+    memset(gsum, 0, sizeof(double) * n_u * LANES);
+    double count = (double)batch * n_u;
+    for (int b0i = 0; b0i < batch; b0i += LANES) {
+        EACH {
+            int b = b0i + t < batch ? b0i + t : b0i;
+            for (int j = 0; j < n_x; j++) rec[o.x + j * LANES + t] = x[(long)b * n_x + j];
+        }
+        controller_forward(p, &o, rec);
+        for (int i = 0; i < n_u; i++) EACH {
+            int b = b0i + t, k = i * LANES + t;
+            double e = b < batch ? (rec[o.u + k] - target[(long)b * n_u + i]) / span[i] : 0.0;
+            sums[t] += e * e;
+            gu[k] = 2.0 * e / count / span[i];
+        }
+        output_back(p, &o, rec, gu, gz, gsum);
+        controller_back(p, &o, rec, gz, g, gx, b0, b1);
+    }
+    if (p->zero_origin) origin_back(p, &o, gsum, g, b0, b1);
+    double total = 0.0;
+    EACH total += sums[t];
+    *loss = total / count;
+    for (long k = 0; k < np; k++) {
+        double acc = 0.0;
+        EACH acc += g[k * LANES + t];
+        grad[k] = acc;
+    }
+    free(rec);
+    free(g);
+    free(buf);
+    return 0;
 }

@@ -29,12 +29,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["RolloutKernel", "build_kernel", "kernel_threads"]
+from cosim.errors import BuildError
+
+__all__ = ["RolloutKernel", "ControllerFit", "build_kernel", "build_fit", "kernel_threads"]
 
 _SOURCE = Path(__file__).with_name("rollout_kernel.c")
 _ACTIVATIONS = {"leaky_relu": 0, "relu": 1, "tanh": 2}
 _LOSSES = {"itae": 0, "iae": 1, "mse": 2}
-_MAX_LAYERS = 16  # RK_MAX_LAYERS of the C source
+_MAX_LAYERS, _MAX_WIDTH = 16, 256  # RK_MAX_LAYERS, RK_MAX_WIDTH of the C source
 _LIBRARY: list[ctypes.CDLL] = []
 
 
@@ -65,6 +67,8 @@ def _library() -> ctypes.CDLL:
         lib.rk_n_params.restype, lib.rk_n_params.argtypes = ctypes.c_long, [p]
         lib.rk_run.restype = ctypes.c_int
         lib.rk_run.argtypes = [p, ctypes.c_int, p, p, p, p, ctypes.c_int]
+        lib.rk_fit.restype = ctypes.c_int
+        lib.rk_fit.argtypes = [p, ctypes.c_int, p, p, p, p, p]
         lib.rk_reduce.restype = None
         lib.rk_reduce.argtypes = [ctypes.c_int, ctypes.c_long, p, p, p]
         _LIBRARY.append(lib)
@@ -119,11 +123,47 @@ class _KernelLosses(torch.autograd.Function):
         total = np.empty(ctx.rows.shape[1])
         _library().rk_reduce(len(weights), total.size, _address(weights), _address(ctx.rows),
                              _address(total))
-        grads, at = [], 0
-        for p in ctx.kernel.controller.parameters():
-            grads.append(torch.from_numpy(total[at:at + p.numel()].copy()).reshape(p.shape))
-            at += p.numel()
-        return (None, None, None, None, *grads)
+        return (None, None, None, None, *_split(ctx.kernel.params, total))
+
+
+def _split(params, flat: np.ndarray) -> list[torch.Tensor]:
+    """The flat gradient (n_params,) as one tensor per parameter of ``params``."""
+    grads, at = [], 0
+    for p in params:
+        grads.append(torch.from_numpy(flat[at:at + p.numel()].copy()).reshape(p.shape))
+        at += p.numel()
+    return grads
+
+
+class _ControllerPart:
+    """The controller's fields of ``rk_problem``: layer widths, activation, scales and limits
+    (the arrays kept alive here), its weights packed at each call."""
+
+    def __init__(self, controller):
+        self.controller = controller
+        # the tensors themselves: the optimizer and load_state_dict change them in place
+        self.params = list(controller.parameters())
+        layers = [m for m in controller.net if isinstance(m, torch.nn.Linear)]
+        self.sizes = np.asarray([controller.n_x] + [m.out_features for m in layers], dtype=np.intc)
+        self.fixed = {name: _array(getattr(controller, name))
+                      for name in ("state_scale", "u_min", "u_max")}
+        self.n_params = sum(p.numel() for p in self.params)
+        self.settings = dict(n_x=controller.n_x, n_u=controller.n_u, c_layers=len(layers),
+                             c_act=_ACTIVATIONS[controller.activation],
+                             zero_origin=int(controller.zero_at_origin))
+
+    def fields(self) -> tuple[dict, np.ndarray]:
+        """(the problem's controller fields, the packed weights they point to)."""
+        params = _array(torch.cat([p.detach().reshape(-1) for p in self.params]))
+        f = self.fixed
+        return dict(**self.settings, c_sizes=_address(self.sizes), c_params=_address(params),
+                    c_scale=_address(f["state_scale"]), u_min=_address(f["u_min"]),
+                    u_max=_address(f["u_max"])), params
+
+
+def _check(lib, problem: _Problem, n_params: int) -> None:
+    if lib.rk_n_params(ctypes.byref(problem)) != n_params:
+        raise RuntimeError("rollout kernel: parameter layout differs from the controller's")
 
 
 class RolloutKernel:
@@ -134,36 +174,29 @@ class RolloutKernel:
                  threads: int | None = None):
         self.controller = controller
         self.threads = kernel_threads() if threads is None else max(1, int(threads))
-        n_x, n_u = controller.n_x, controller.n_u
-        layers = [m for m in controller.net if isinstance(m, torch.nn.Linear)]
-        self._c_sizes = np.asarray([n_x] + [m.out_features for m in layers], dtype=np.intc)
+        self._part = _ControllerPart(controller)
+        self.params = self._part.params
+        n_x = controller.n_x
         self._members = [_pack_imitator(m) for m in members]
         self._residual = [bool(m.residual) for m in members]
         inf = np.full(n_x, np.inf)
         self._lower = -inf if lower is None else _array(lower)
         self._upper = inf if upper is None else _array(upper)
-        self._fixed = {name: _array(getattr(controller, name))
-                       for name in ("state_scale", "u_min", "u_max")}
         self._u_scale = _array(loss_kw["u_scale"])
         self._loss_scale = _array(loss_kw["state_scale"])
         self._settings = dict(
-            n_x=n_x, n_u=n_u, steps=int(steps), c_layers=len(layers),
-            c_act=_ACTIVATIONS[controller.activation], zero_origin=int(controller.zero_at_origin),
-            loss=_LOSSES[loss_kw["loss"]], out_index=int(loss_kw["output_index"]),
+            steps=int(steps), loss=_LOSSES[loss_kw["loss"]], out_index=int(loss_kw["output_index"]),
             y_scale=float(loss_kw["y_scale"]), ts=float(loss_kw["ts"]),
             soft_band=float(loss_kw.get("soft_band", 0.0)),
             soft_band_relative=float(loss_kw.get("soft_band_relative", 0.0)),
             effort_weight=float(loss_kw.get("effort_weight", 0.0)),
             terminal_weight=float(loss_kw.get("terminal_weight", 0.0)))
-        self.n_params = sum(p.numel() for p in controller.parameters())
+        self.n_params = self._part.n_params
 
-    def _problem(self, member: int, c_params: np.ndarray) -> _Problem:
+    def _problem(self, member: int, fields: dict) -> _Problem:
         sizes, m_params = self._members[member]
-        f = self._fixed
         return _Problem(
-            **self._settings, c_sizes=_address(self._c_sizes), c_params=_address(c_params),
-            c_scale=_address(f["state_scale"]), u_min=_address(f["u_min"]),
-            u_max=_address(f["u_max"]), m_layers=len(sizes) - 1, m_sizes=_address(sizes),
+            **self._settings, **fields, m_layers=len(sizes) - 1, m_sizes=_address(sizes),
             m_params=_address(m_params), residual=int(self._residual[member]),
             lower=_address(self._lower), upper=_address(self._upper),
             u_scale=_address(self._u_scale), state_scale=_address(self._loss_scale))
@@ -175,14 +208,12 @@ class RolloutKernel:
         x0 = _array(x0)
         batch = x0.shape[0]
         s = None if spread is None else _array(spread)
-        c_params = _array(torch.cat([p.detach().reshape(-1)
-                                     for p in self.controller.parameters()]))
-        problem = self._problem(member, c_params)
+        fields, c_params = self._part.fields()  # c_params: kept alive over the call
+        problem = self._problem(member, fields)
         losses = np.empty(batch)
         rows = np.empty((batch, self.n_params)) if gradient else None
         lib = _library()
-        if lib.rk_n_params(ctypes.byref(problem)) != self.n_params:
-            raise RuntimeError("rollout kernel: parameter layout differs from the controller's")
+        _check(lib, problem, self.n_params)
         status = lib.rk_run(ctypes.byref(problem), batch, _address(x0), _address(s),
                             _address(losses), _address(rows), self.threads)
         if status != 0:
@@ -192,10 +223,75 @@ class RolloutKernel:
     def losses(self, member: int, x0, spread=None) -> torch.Tensor:
         """Per-trajectory losses (batch,) as ``rollout_loss(..., reduce=False)`` of the rollout;
         differentiable in the controller's parameters when autograd is on."""
-        params = list(self.controller.parameters())
-        if torch.is_grad_enabled() and any(p.requires_grad for p in params):
-            return _KernelLosses.apply(self, member, x0, spread, *params)
+        if torch.is_grad_enabled() and any(p.requires_grad for p in self.params):
+            return _KernelLosses.apply(self, member, x0, spread, *self.params)
         return torch.from_numpy(self.run(member, x0, spread)[0])
+
+
+class _FitLoss(torch.autograd.Function):
+    """The warm start's loss (a scalar) whose backward is the kernel's gradient."""
+
+    @staticmethod
+    def forward(ctx, fit, x, target, *params):
+        value, grad = fit.run(x, target)
+        ctx.fit, ctx.grad = fit, grad
+        return torch.tensor(value, dtype=torch.float64)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return (None, None, None, *_split(ctx.fit.params, ctx.grad * float(grad)))
+
+
+class ControllerFit:
+    """The warm start's loss mean(((u(x) - target) / span)^2) over a batch (x (batch, n_x),
+    target (batch, n_u), span (n_u,)) and its gradient in the controller's weights, in C
+    (``fit_linear_gain``'s 1500 steps otherwise spend their time in autograd's overhead)."""
+
+    def __init__(self, controller, span):
+        self.controller = controller
+        self._part = _ControllerPart(controller)
+        self.params = self._part.params
+        self._span = _array(span)
+
+    def run(self, x, target) -> tuple[float, np.ndarray]:
+        """(the loss, its gradient (n_params,)) with the controller's current weights."""
+        x, target = _array(x), _array(target)
+        fields, c_params = self._part.fields()
+        problem = _Problem(**fields, m_layers=0)
+        loss, grad = ctypes.c_double(), np.empty(self._part.n_params)
+        lib = _library()
+        _check(lib, problem, self._part.n_params)
+        status = lib.rk_fit(ctypes.byref(problem), x.shape[0], _address(x), _address(target),
+                            _address(self._span), ctypes.byref(loss), _address(grad))
+        if status != 0:
+            raise MemoryError(f"rollout kernel fit failed (status {status})")
+        return loss.value, grad
+
+    def loss(self, x, target) -> torch.Tensor:
+        """The loss as a tensor, differentiable in the controller's parameters."""
+        return _FitLoss.apply(self, x, target, *self.params)
+
+
+def _supported(controller) -> bool:
+    """Whether the kernel computes this controller: regulation (no reference), float64, an
+    activation and depth the C source has."""
+    if controller.n_ref or controller.activation not in _ACTIVATIONS:
+        return False
+    if any(t.dtype != torch.float64 for t in [controller.u_min, *controller.parameters()]):
+        return False
+    layers = [m for m in controller.net if isinstance(m, torch.nn.Linear)]
+    if len(layers) > _MAX_LAYERS or any(m.out_features > _MAX_WIDTH for m in layers):
+        return False
+    try:
+        _library()
+    except (BuildError, OSError):
+        return False
+    return True
+
+
+def build_fit(controller, span) -> ControllerFit | None:
+    """The compiled warm-start loss for ``controller``, None where the kernel does not apply."""
+    return ControllerFit(controller, span) if _supported(controller) else None
 
 
 def build_kernel(controller, fused: list, loss_kw: dict, lower, upper, steps: int,
@@ -203,20 +299,11 @@ def build_kernel(controller, fused: list, loss_kw: dict, lower, upper, steps: in
     """The kernel for this training, or None where it does not apply (a reference input, a
     member not fused or stacked, another dtype, activation or loss, too many layers, no C
     compiler): the trainer's torch path then runs."""
-    from cosim.errors import BuildError
-
-    if controller.n_ref or not fused or any(m is None or m.a_x.dim() != 2 for m in fused):
+    if not fused or any(m is None or m.a_x.dim() != 2 or m.a_x.dtype != torch.float64
+                            for m in fused):
         return None
-    tensors = [controller.u_min, *controller.parameters()] + [m.a_x for m in fused]
-    if any(t.dtype != torch.float64 for t in tensors):
+    if loss_kw.get("loss") not in _LOSSES or any(len(m.hidden) + 2 > _MAX_LAYERS for m in fused):
         return None
-    if controller.activation not in _ACTIVATIONS or loss_kw.get("loss") not in _LOSSES:
-        return None
-    n_linear = sum(isinstance(m, torch.nn.Linear) for m in controller.net)
-    if n_linear > _MAX_LAYERS or any(len(m.hidden) + 2 > _MAX_LAYERS for m in fused):
-        return None
-    try:
-        _library()
-    except (BuildError, OSError):
+    if not _supported(controller):
         return None
     return RolloutKernel(controller, fused, loss_kw, lower, upper, steps, threads)
