@@ -24,7 +24,6 @@
 #include <string.h>
 
 #define RK_MAX_LAYERS 16
-#define RK_MAX_WIDTH 256   /* of a controller layer */
 #define LANES 8             /* four pairs: the vector code below is written for 8 */
 #define EACH for (int t = 0; t < LANES; t++)
 
@@ -56,13 +55,13 @@ typedef struct {
     long x, v, u, t, pre;
     long cz[RK_MAX_LAYERS], ca[RK_MAX_LAYERS], mh[RK_MAX_LAYERS];
     long cw[RK_MAX_LAYERS], mw[RK_MAX_LAYERS];
-    double oz[RK_MAX_LAYERS][RK_MAX_WIDTH], oa[RK_MAX_LAYERS][RK_MAX_WIDTH];   /* the controller at the origin */
+    const double *origin;      /* a record of the controller at the origin (state 0) */
 } layout;
 
 static int make_layout(const rk_problem *p, layout *o) {
     long at = 0, w = 0, mw = 0, width = p->n_x + p->n_u;
     if (p->c_layers < 1 || p->c_layers > RK_MAX_LAYERS || p->m_layers < 0 ||
-        p->m_layers > RK_MAX_LAYERS || p->n_u > RK_MAX_WIDTH)
+        p->m_layers > RK_MAX_LAYERS)
         return -1;
     o->x = at; at += p->n_x * LANES;
     o->v = at; at += p->n_x * LANES;
@@ -72,7 +71,6 @@ static int make_layout(const rk_problem *p, layout *o) {
         o->ca[l] = at; at += out * LANES;
         o->cw[l] = w; w += (long)out * p->c_sizes[l] + out;
         if (out > width) width = out;
-        if (out > RK_MAX_WIDTH) return -1;
     }
     o->t = at; at += p->n_u * LANES;
     o->u = at; at += p->n_u * LANES;
@@ -83,29 +81,13 @@ static int make_layout(const rk_problem *p, layout *o) {
         if (out > width) width = out;
     }
     o->pre = at; at += p->n_x * LANES;
-    o->stride = at;
-    o->n_params = w;
-    o->width = width;
+    o->stride = at, o->n_params = w, o->width = width;
     return 0;
 }
 
 long rk_n_params(const rk_problem *p) {
     layout o;
     return make_layout(p, &o) ? -1 : o.n_params;
-}
-
-static double act(int kind, double z) {
-    if (kind == ACT_TANH) return tanh(z);
-    if (z > 0) return z;
-    return kind == ACT_RELU ? 0.0 : 0.01 * z;
-}
-
-/* d act / dz from the pre-activation z and the activation a (as torch's backward rules: the
-   ReLUs take the left slope at 0) */
-static double act_slope(int kind, double z, double a) {
-    if (kind == ACT_TANH) return 1.0 - a * a;
-    if (z > 0) return 1.0;
-    return kind == ACT_RELU ? 0.0 : 0.01;
 }
 
 static double sgn(double v) { return v > 0 ? 1.0 : (v < 0 ? -1.0 : 0.0); }
@@ -198,23 +180,9 @@ static void affine_grad(double *restrict gw, int n_out, int n_in, const double *
     }
 }
 
-/* the controller's network at the origin (one value, shared by the lanes) */
-static void origin_forward(const rk_problem *p, layout *o) {
-    for (int l = 0; l < p->c_layers; l++) {
-        int out = p->c_sizes[l + 1], in = p->c_sizes[l];
-        const double *w = p->c_params + o->cw[l], *b = w + (long)out * in;
-        for (int i = 0; i < out; i++) {
-            double acc = 0.0;
-            if (l > 0)
-                for (int j = 0; j < in; j++) acc += w[(long)i * in + j] * o->oa[l - 1][j];
-            o->oz[l][i] = l > 0 ? acc + b[i] : b[i];
-            o->oa[l][i] = act(p->c_act, o->oz[l][i]);
-        }
-    }
-}
-
-/* the controller on the record's states: v, the layers, tanh and u */
-static void controller_forward(const rk_problem *p, const layout *o, double *r) {
+/* the controller on the record's states: v, the layers, tanh and u; with shift (and
+   zero_origin) its value at the origin taken off z */
+static void controller_forward(const rk_problem *p, const layout *o, double *r, int shift) {
     int n_x = p->n_x, n_u = p->n_u, L = p->c_layers;
     const double *x = r + o->x;
     double *v = r + o->v, *u = r + o->u, *th = r + o->t;
@@ -232,9 +200,12 @@ static void controller_forward(const rk_problem *p, const layout *o, double *r) 
     }
     double *z = r + o->cz[L - 1];
     for (int i = 0; i < n_u; i++) {
-        double hi = p->u_max[i], lo = p->u_min[i], h = o->oz[L - 1][i];
+        double hi = p->u_max[i], lo = p->u_min[i];
         double *zi = z + i * LANES, *ti = th + i * LANES;
-        if (p->zero_origin) EACH zi[t] -= h;
+        if (shift && p->zero_origin) {
+            const double *h = o->origin + o->cz[L - 1] + i * LANES;
+            EACH zi[t] -= h[t];
+        }
         EACH ti[t] = tanh(zi[t]);
         v2 *ui = (v2 *)(u + i * LANES), half = SPLAT(0.5 * (hi - lo)), mid = SPLAT(0.5 * (hi + lo));
         for (int q = 0; q < LANES / 2; q++) {
@@ -249,7 +220,7 @@ static void step_forward(const rk_problem *p, const layout *o, double *r, const 
                          double *next, double *tmp) {
     int n_x = p->n_x, n_u = p->n_u, M = p->m_layers;
     const double *x = r + o->x, *u = r + o->u, *in;
-    controller_forward(p, o, r);
+    controller_forward(p, o, r, 1);
     memcpy(tmp, x, sizeof(double) * n_x * LANES);
     memcpy(tmp + n_x * LANES, u, sizeof(double) * n_u * LANES);
     in = tmp;
@@ -394,31 +365,32 @@ static void controller_back(const rk_problem *p, const layout *o, const double *
     }
 }
 
-/* the origin term -net(0) of z, backward from its summed upstream gradient gsum (n_u lanes) */
-static void origin_back(const rk_problem *p, const layout *o, const double *gsum, double *g,
-                        double *ba, double *bb) {
-    double *cur = ba, *nxt = bb;
-    for (int i = 0; i < p->n_u * LANES; i++) cur[i] = -gsum[i];
-    for (int l = p->c_layers - 1; l >= 0; l--) {
-        int out = p->c_sizes[l + 1], in = p->c_sizes[l];
-        double *gw = g + o->cw[l] * LANES, *gb = gw + (long)out * in * LANES;
-        for (int i = 0; i < out; i++) EACH gb[i * LANES + t] += cur[i * LANES + t];
-        if (l == 0) break;  /* the input is zero: no weight gradient */
-        const double *a = o->oa[l - 1], *z = o->oz[l - 1];
-        for (int i = 0; i < out; i++)
-            for (int j = 0; j < in; j++)
-                EACH gw[((long)i * in + j) * LANES + t] += cur[i * LANES + t] * a[j];
-        affine_back(p->c_params + o->cw[l], out, in, cur, nxt);
-        for (int j = 0; j < in; j++) {
-            double slope = act_slope(p->c_act, z[j], a[j]);
-            EACH nxt[j * LANES + t] *= slope;
-        }
-        double *sw = cur; cur = nxt; nxt = sw;
-    }
-}
-
 /* one block of lanes from x0 and s (n_x lanes each, s NULL without spread): the losses, and
    with g (n_params x LANES, zeroed here) the gradients */
+/* n doubles, 64-byte aligned (and every lane vector starts at a multiple of LANES) */
+static double *lane_alloc(size_t n) {
+    void *a = NULL;
+    return posix_memalign(&a, 64, sizeof(double) * (n ? n : 1)) ? NULL : (double *)a;
+}
+
+/* the origin term -net(0) of z, backward from its summed upstream gradient gsum (n_u lanes):
+   the controller's backward at the origin's record (its zero input adds no weight gradient) */
+static void origin_back(const rk_problem *p, const layout *o, const double *gsum, double *g,
+                        double *gz, double *gx, double *ba, double *bb) {
+    for (int i = 0; i < p->n_u * LANES; i++) gz[i] = -gsum[i];
+    controller_back(p, o, o->origin, gz, g, gx, ba, bb);
+}
+
+/* the record of the controller at the origin (lanes all alike), o->origin set to it */
+static double *origin_record(const rk_problem *p, layout *o) {
+    double *r = lane_alloc(o->stride);
+    if (!r) return NULL;
+    memset(r, 0, sizeof(double) * o->stride);
+    controller_forward(p, o, r, 0);
+    o->origin = r;
+    return r;
+}
+
 static void run_block(const rk_problem *p, const layout *o, const double *x0, const double *s,
                       double *rec, double *tmp, double *g, double *loss) {
     int n = p->steps, n_x = p->n_x, n_u = p->n_u, w = (int)o->width, M = p->m_layers;
@@ -478,13 +450,7 @@ static void run_block(const rk_problem *p, const layout *o, const double *x0, co
         if (k > 0) loss_grad_x(p, x, k, &q, gx);
         memcpy(gn, gx, sizeof(double) * n_x * LANES);
     }
-    if (p->zero_origin) origin_back(p, o, gsum, g, b0, b1);
-}
-
-/* n doubles, 64-byte aligned (and every lane vector starts at a multiple of LANES) */
-static double *lane_alloc(size_t n) {
-    void *a = NULL;
-    return posix_memalign(&a, 64, sizeof(double) * (n ? n : 1)) ? NULL : (double *)a;
+    if (p->zero_origin) origin_back(p, o, gsum, g, gz, gx, b0, b1);
 }
 
 typedef struct {
@@ -544,7 +510,8 @@ int rk_run(const rk_problem *p, int batch, const double *x0, const double *sprea
     static layout zero;
     layout o = zero;
     if (make_layout(p, &o) || batch < 0) return -1;
-    origin_forward(p, &o);
+    double *orec = origin_record(p, &o);
+    if (!orec) return -2;
     int blocks = (batch + LANES - 1) / LANES;
     if (threads > blocks) threads = blocks;
     if (threads < 1) threads = 1;
@@ -562,6 +529,7 @@ int rk_run(const rk_problem *p, int batch, const double *x0, const double *sprea
     int failed = 0;
     for (int i = 1; i <= started; i++) pthread_join(ids[i], NULL);
     for (int i = 0; i < threads; i++) failed |= jobs[i].failed;
+    free(orec);
     return failed ? -2 : 0;
 }
 
@@ -584,26 +552,26 @@ int rk_fit(const rk_problem *p, int batch, const double *x, const double *target
     static layout zero;
     layout o = zero;
     if (make_layout(p, &o) || batch < 1) return -1;
-    origin_forward(p, &o);
     int n_x = p->n_x, n_u = p->n_u;
     long np = o.n_params, w = o.width;
     double *rec = lane_alloc(o.stride), *g = lane_alloc((size_t)np * LANES);
     double *buf = lane_alloc((size_t)(3 * n_u + n_x + 2 * w) * LANES);
-    if (!rec || !g || !buf) {
-        free(rec); free(g); free(buf);
+    double *orec = origin_record(p, &o);
+    if (!rec || !g || !buf || !orec) {
+        free(rec); free(g); free(buf); free(orec);
         return -2;
     }
     double *gu = buf, *gz = gu + n_u * LANES, *gsum = gz + n_u * LANES, *gx = gsum + n_u * LANES;
     double *b0 = gx + n_x * LANES, *b1 = b0 + w * LANES, sums[LANES] = {0};
     memset(g, 0, sizeof(double) * np * LANES);
-    memset(gsum, 0, sizeof(double) * n_u * LANES);
+    memset(buf, 0, sizeof(double) * (3 * n_u + n_x + 2 * w) * LANES);
     double count = (double)batch * n_u;
     for (int b0i = 0; b0i < batch; b0i += LANES) {
         EACH {
             int b = b0i + t < batch ? b0i + t : b0i;
             for (int j = 0; j < n_x; j++) rec[o.x + j * LANES + t] = x[(long)b * n_x + j];
         }
-        controller_forward(p, &o, rec);
+        controller_forward(p, &o, rec, 1);
         for (int i = 0; i < n_u; i++) EACH {
             int b = b0i + t, k = i * LANES + t;
             double e = b < batch ? (rec[o.u + k] - target[(long)b * n_u + i]) / span[i] : 0.0;
@@ -613,7 +581,7 @@ int rk_fit(const rk_problem *p, int batch, const double *x, const double *target
         output_back(p, &o, rec, gu, gz, gsum);
         controller_back(p, &o, rec, gz, g, gx, b0, b1);
     }
-    if (p->zero_origin) origin_back(p, &o, gsum, g, b0, b1);
+    if (p->zero_origin) origin_back(p, &o, gsum, g, gz, gx, b0, b1);
     double total = 0.0;
     EACH total += sums[t];
     *loss = total / count;
@@ -622,8 +590,6 @@ int rk_fit(const rk_problem *p, int batch, const double *x, const double *target
         EACH acc += g[k * LANES + t];
         grad[k] = acc;
     }
-    free(rec);
-    free(g);
-    free(buf);
+    free(rec), free(g), free(buf), free(orec);
     return 0;
 }

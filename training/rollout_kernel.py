@@ -36,7 +36,7 @@ __all__ = ["RolloutKernel", "ControllerFit", "build_kernel", "build_fit", "kerne
 _SOURCE = Path(__file__).with_name("rollout_kernel.c")
 _ACTIVATIONS = {"leaky_relu": 0, "relu": 1, "tanh": 2}
 _LOSSES = {"itae": 0, "iae": 1, "mse": 2}
-_MAX_LAYERS, _MAX_WIDTH = 16, 256  # RK_MAX_LAYERS, RK_MAX_WIDTH of the C source
+_MAX_LAYERS = 16  # RK_MAX_LAYERS of the C source
 _LIBRARY: list[ctypes.CDLL] = []
 
 
@@ -280,7 +280,7 @@ def _supported(controller) -> bool:
     if any(t.dtype != torch.float64 for t in [controller.u_min, *controller.parameters()]):
         return False
     layers = [m for m in controller.net if isinstance(m, torch.nn.Linear)]
-    if len(layers) > _MAX_LAYERS or any(m.out_features > _MAX_WIDTH for m in layers):
+    if len(layers) > _MAX_LAYERS:
         return False
     try:
         _library()
