@@ -1,5 +1,5 @@
 """Acceptance of issue 5: a controller trained only through the imitator beats the LQR on the FMU;
-and the cost of a training epoch, fused rollout against the module path and the compiled kernel (issue 15).
+and the cost of a training epoch: compiled kernel, fused rollout and module path (issue 15).
 
     python bench/controller.py [scenarios/hydraulic_drive.toml] [--out DIR] [--n-random 200]
                                [--imitator PATH] [--recording PATH] [--seed N] [--threads 1]
@@ -8,10 +8,11 @@ and the cost of a training epoch, fused rollout against the module path and the 
 
 First, seconds per training epoch of the scenario's controller section (n_train / batch_size
 rollouts of the horizon, forward, backward and Adam, then the held-out rollout) with the compiled
-kernel (training/rollout_kernel.py), the fused torch rollout and the module path, the same epochs on the same imitator (``--imitator`` or one of
-the scenario's structure with random weights: the cost does not depend on the weights), CPU and
-wall seconds (the machine is shared: CPU seconds are the steadier figure), and the ratio;
-``--rollout-only`` stops there.
+kernel (training/rollout_kernel.py, its default threads), the fused torch rollout and the module
+path, the same epochs on the same imitator (``--imitator`` or one of the scenario's structure with
+random weights: the cost does not depend on the weights), CPU and wall seconds (the machine is
+shared: CPU seconds are the steadier figure, but they add up both of the kernel's threads), the
+ratios and the load average; ``--rollout-only`` stops there.
 
 Runs the chain on the real HydraulicDrive FMU: LQR design (linearized FMU, Bryson weights),
 excitation recording, imitator, controller training through the frozen imitator, ONNX export, and
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 import warnings
@@ -67,16 +69,18 @@ def bench_rollout(sc, imitator, epochs: int) -> None:
           f"{sc.controller.batch_size}, {sc.controller.n_holdout} held out, "
           f"{round(sc.controller.horizon / sc.plant.ts)} steps, imitator "
           f"{imitator.structure.describe()}, torch threads {torch.get_num_threads()}, kernel "
-          f"threads {kernel_threads()}")
+          f"threads {kernel_threads()}, load average {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     timing = {}
-    for label in ("kernel", "fused", "module", "kernel", "fused", "module"):
+    for label in ("kernel", "kernel-1", "fused", "module") * 2:
         torch.manual_seed(0)
         controller = build_controller(sc.plant, sc.controller, low, high)
         data = _draw_training_states(sc.controller, controller, low, high, 0, torch.float64)
         run = _Training(controller, [imitator], sc.plant, sc.controller, data)
-        if label == "kernel" and run.kernel is None:
+        if label.startswith("kernel") and run.kernel is None:
             continue
-        if label != "kernel":
+        if label == "kernel-1":  # one thread: its CPU seconds are the work itself
+            run.kernel.threads = 1
+        elif label != "kernel":
             run.kernel = None
         if label == "module":
             run.fused = [None]
@@ -89,9 +93,10 @@ def bench_rollout(sc, imitator, epochs: int) -> None:
             ((time.perf_counter() - w0) / epochs, (time.process_time() - c0) / epochs))
     best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in timing.items()}
     for k, (w, c) in best.items():
-        print(f"  {k:7s} rollout: {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
+        print(f"  {k:8s} rollout: {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
     n = sc.controller.epochs
-    for a, b in (("module", "fused"), ("fused", "kernel"), ("module", "kernel")):
+    for a, b in (("module", "fused"), ("fused", "kernel"), ("module", "kernel"),
+                 ("fused", "kernel-1")):
         if a in best and b in best:
             (wa, ca), (wb, cb) = best[a], best[b]
             print(f"  ratio {a} / {b}: {ca / cb:.2f} CPU, {wa / wb:.2f} wall; {n} epochs: about "

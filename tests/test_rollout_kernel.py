@@ -183,3 +183,18 @@ def test_warm_start_fit_equals_torch(activation, origin, u_max):
     assert abs(loss.item() - expected.item()) <= 1e-12 * expected.item()
     for a, p in zip(grads, ctl.parameters()):
         assert torch.allclose(p.grad, a, rtol=1e-12, atol=1e-12 * a.abs().max().item())
+
+
+def test_kernel_training_writes_the_same_checkpoint_bytes(tmp_path):
+    """train_controller through a fused imitator (the kernel) twice with the same inputs:
+    byte-identical controller checkpoints (the warm start left out to keep this short)."""
+    from cosim.scenario import ValidationConfig
+    from cosim.training.controller import train_controller
+
+    cfg = ControllerConfig(hidden=(8,), horizon=0.3, initial_min=(-1.0,), initial_max=(1.0,),
+                           n_train=32, n_holdout=16, epochs=3, batch_size=16, soft_band=0.1,
+                           local_radius=0.9, model_spread=0.1, warm_start="none")
+    paths = [train_controller(_sat_imitator(1), SAT, cfg, ValidationConfig(),
+                              out_dir=tmp_path / name, seed=3, progress=False).path
+             for name in ("a", "b")]
+    assert paths[0].read_bytes() == paths[1].read_bytes()
