@@ -68,9 +68,11 @@ def main() -> int:
         parser.add_argument(f"--controller-{key.replace('_', '-')}", type=float, default=None,
                             help=f"controller.{key} (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--lqr-runs", type=int, default=64,
-                        help="closed-loop runs of the observer LQR added to the recording")
-    parser.add_argument("--dither", type=float, default=2.0, help="their dither, V")
+    parser.add_argument("--lqr-runs", type=int, default=None,
+                        help="closed-loop runs of the observer LQR added to the recording "
+                             "(default: the scenario's excitation.closed_loop_runs)")
+    parser.add_argument("--dither", type=float, default=None,
+                        help="their dither, V (default: excitation.closed_loop_dither)")
     args = parser.parse_args()
 
     import torch
@@ -78,7 +80,7 @@ def main() -> int:
     from cosim.closed_loop import OnnxController, draw_initial_states, validate_closed_loop
     from cosim.baseline import design_baseline
     from cosim.fmu import read_model
-    from cosim.output_feedback import (ObserverLQR, draw_windows, record_output_runs,
+    from cosim.output_feedback import (ObserverLQR, draw_windows, record_lqr_runs,
                                        start_plant, trace_windows, window_coordinates,
                                        window_gain)
     from cosim.plants import resolve_fmu
@@ -91,6 +93,10 @@ def main() -> int:
     torch.set_num_threads(1)
     sc = load_scenario(args.scenario)
     seed = sc.seed if args.seed is None else args.seed
+    if args.lqr_runs is None:
+        args.lqr_runs = sc.excitation.closed_loop_runs
+    if args.dither is None:
+        args.dither = sc.excitation.closed_loop_dither
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fmu = resolve_fmu(sc.plant.fmu, fmi_version=sc.plant.fmi_version)
@@ -128,12 +134,9 @@ def main() -> int:
         # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of
         # the observer LQR with a dither, from start states of a stream of their own
         t0 = time.perf_counter()
-        rng = np.random.default_rng([seed, 0x1A])
-        x_lqr = lo + (hi - lo) * rng.random((args.lqr_runs, lo.size))
-        deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, n_max, plant.input_min,
-                               plant.input_max, observer="deadbeat")
-        extra = record_output_runs(fmu, full, deadbeat, x_lqr, sc.excitation.duration,
-                                   dither=args.dither, seed=[seed, 0x1B])
+        extra = record_lqr_runs(fmu, full, lqr, outputs, n_max, n_runs=args.lqr_runs,
+                                duration=sc.excitation.duration, dither=args.dither, low=lo,
+                                high=hi, seed=seed)
         recording = dataclasses.replace(recording, runs=tuple(recording.runs) + tuple(extra))
         counts = {}
         for r in extra:
@@ -172,9 +175,9 @@ def main() -> int:
     coords = window_coordinates(lqr.ad, lqr.bd, c, order)
 
     t0 = time.perf_counter()
-    rng = np.random.default_rng([seed, 0x0F])
-    x_train = lo + (hi - lo) * rng.random((cfg.n_train, lo.size))
-    x_hold = lo + (hi - lo) * rng.random((cfg.n_holdout, lo.size))
+    # the start states of the pipeline's controller stage (cosim/output_stages.py)
+    x_train = lo + (hi - lo) * np.random.default_rng([seed, 0x0F]).random((cfg.n_train, lo.size))
+    x_hold = lo + (hi - lo) * np.random.default_rng([seed, 0xF0]).random((cfg.n_holdout, lo.size))
     w_train = draw_windows(fmu, full, x_train, outputs, order)
     w_hold = draw_windows(fmu, full, x_hold, outputs, order)
     # the warm start's fit: the windows the observer LQR meets along its own FMU runs

@@ -30,6 +30,7 @@ __all__ = [
     "draw_windows",
     "trace_windows",
     "record_output_runs",
+    "record_lqr_runs",
     "window_observer",
     "window_gain",
     "window_coordinates",
@@ -114,6 +115,23 @@ def record_output_runs(fmu_path: str | os.PathLike, plant: PlantConfig, controll
     runs = record_closed_loop(fmu_path, plant, controller, x0s, duration, dither=dither,
                               dither_hold=dither_hold, seed=seed)
     return [dataclasses.replace(r, x=np.zeros((len(r.t), 0))) for r in runs]
+
+
+def record_lqr_runs(fmu_path: str | os.PathLike, plant: PlantConfig, lqr, outputs: Sequence[str],
+                    order: int, *, n_runs: int, duration: float, dither: float, low, high,
+                    seed: int = 0) -> list:
+    """``n_runs`` dithered closed-loop runs (``record_output_runs``) of the LQR ``lqr`` (a
+    ``cosim.baseline`` design of the FMU's states ``plant.states``) with its deadbeat window
+    observer of ``order``, from start states uniform in [``low``, ``high``] (stream
+    ``[seed, 0x1A]``, the dither's ``[seed, 0x1B]``): the closed-loop data the record stage of an
+    output-feedback scenario adds to the excitation runs (``excitation.closed_loop_runs``)."""
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    x0s = low + (high - low) * np.random.default_rng([seed, 0x1A]).random((int(n_runs), low.size))
+    c = np.eye(len(plant.states))[[plant.states.index(v) for v in outputs]]
+    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
+                           plant.input_max, observer="deadbeat")
+    return record_output_runs(fmu_path, plant, deadbeat, x0s, duration, dither=dither,
+                              seed=[seed, 0x1B])
 
 
 def window_observer(ad, bd, c, order: int) -> np.ndarray:

@@ -24,7 +24,7 @@ from cosim.artifacts import write_json
 from cosim.output_feedback import (ObserverLQR, draw_windows, start_plant, trace_windows,
                                    window_coordinates, window_gain)
 
-__all__ = ["window_order", "run_imitator", "run_controller", "run_certify", "run_export",
+__all__ = ["window_order", "record_inputs", "add_closed_loop_runs", "run_imitator", "run_controller", "run_certify", "run_export",
            "run_validate"]
 
 
@@ -44,6 +44,43 @@ def _plants(ctx):
     """(the plant with its FMU file, the same with the FMU's states to start and record)."""
     plant = dataclasses.replace(ctx.scenario.plant, fmu=str(ctx.model.path))
     return plant, start_plant(plant, ctx.model)
+
+
+def record_inputs(ctx) -> dict:
+    """What the closed-loop runs of the record stage read besides the excitation: the LQR's
+    design, the start states' box and the window order (empty without such runs)."""
+    s = ctx.scenario
+    if not s.excitation.closed_loop_runs:
+        return {}
+    from cosim.scenario import section_hash
+
+    return {"baseline": section_hash(s.baseline), "order": s.imitator.order,
+            "starts": [list(s.controller.initial_min), list(s.controller.initial_max)]}
+
+
+def add_closed_loop_runs(ctx, recording, path: Path):
+    """``recording`` plus ``excitation.closed_loop_runs`` dithered runs of the LQR with its
+    deadbeat window observer (``record_lqr_runs``, order ``imitator.order`` or the FMU's number
+    of states), saved to ``path``; runs of that kind already in it (a resumed stage) are
+    replaced, not doubled."""
+    from cosim.baseline import design_baseline
+    from cosim.output_feedback import record_lqr_runs
+    from cosim.recording import save_recording
+
+    s = ctx.scenario
+    e, cfg = s.excitation, s.controller
+    if not e.closed_loop_runs:
+        return recording
+    plant, full = _plants(ctx)
+    lqr = design_baseline(full, s.baseline, s.validation, fmu_path=ctx.model.path)
+    runs = record_lqr_runs(ctx.model.path, full, lqr, list(plant.outputs),
+                           s.imitator.order or len(ctx.model.states), n_runs=e.closed_loop_runs,
+                           duration=e.duration, dither=e.closed_loop_dither,
+                           low=cfg.initial_min, high=cfg.initial_max, seed=s.seed)
+    kept = tuple(r for r in recording.runs if r.signal.get("kind") != "closed_loop")
+    recording = dataclasses.replace(recording, runs=kept + tuple(runs))
+    save_recording(recording, path)
+    return recording
 
 
 def run_imitator(ctx, d: Path, meta: dict) -> dict:

@@ -75,8 +75,13 @@ def _units(ctx: RunContext) -> dict[str, str]:
 
 
 def _record_inputs(ctx: RunContext) -> dict:
-    return {**_plant_inputs(ctx), "excitation": _section(ctx, "excitation"),
-            "seed": ctx.scenario.seed}
+    inputs = {**_plant_inputs(ctx), "excitation": _section(ctx, "excitation"),
+              "seed": ctx.scenario.seed}
+    if not ctx.scenario.plant.states:
+        from cosim import output_stages
+
+        inputs.update(output_stages.record_inputs(ctx))
+    return inputs
 
 
 def _record_run(ctx: RunContext, d: Path) -> dict:
@@ -87,6 +92,10 @@ def _record_run(ctx: RunContext, d: Path) -> dict:
     # recording of these very inputs (a resumed run).
     recording = record_excitation(_resolved_plant(ctx), s.excitation, d / "recording.npz",
                                   seed=s.seed, scenario_hash=s.hash, progress=ctx.progress)
+    if not s.plant.states:
+        from cosim import output_stages
+
+        recording = output_stages.add_closed_loop_runs(ctx, recording, d / "recording.npz")
     plot_coverage(recording, d / "coverage.png")
     balance = balance_report(recording)
     total = sum(v["samples"] for v in balance["counts"].values()) or 1

@@ -74,6 +74,11 @@ class ExcitationConfig:
     ``zero_mean`` adds the zero-mean designs (``centered_meander``: a meander about the run's
     start, ``doublets``: short +-pulses) to the signals ``"always"``, ``"never"``, or (``"auto"``)
     only when a category stays empty without them (an integrating plant drifting into a stop).
+    ``closed_loop_runs`` (output feedback only: ``plant.states`` empty) adds that many closed-loop
+    runs of the LQR with its deadbeat window observer of the imitator's largest order, from start
+    states uniform in ``controller.initial_min/max``, ``duration`` s each, with a random dither of
+    up to ``closed_loop_dither`` (units of the input) held 0.05 s: where a controller's runs go
+    (moving starts, braking on the limits), which excitation from rest does not reach.
     """
 
     signals: tuple[str, ...] = ("sine", "meander")
@@ -87,6 +92,8 @@ class ExcitationConfig:
     test_fraction: float = 0.1
     start_states: tuple[tuple[float, ...], ...] = ()
     zero_mean: str = "auto"
+    closed_loop_runs: int = 0
+    closed_loop_dither: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -421,6 +428,10 @@ def _check(s: Scenario) -> None:
                                 f"excitation.signals[{i}]")
     if any(f <= 0 for f in e.frequencies):
         raise ScenarioError("frequencies must be positive", "excitation.frequencies")
+    if e.closed_loop_runs and (n_x or not s.controller.initial_min):
+        raise ScenarioError("closed-loop runs are recorded for output feedback (plant.states "
+                            "empty), from the start states in controller.initial_min/max",
+                            "excitation.closed_loop_runs")
     for key, vec in (("controller.initial_min", s.controller.initial_min),
                      ("controller.initial_max", s.controller.initial_max),
                      ("validation.initial_state", s.validation.initial_state),

@@ -57,6 +57,8 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "excitation.runs_per_category": (1, 100_000, True, True),
     "excitation.workers": (1, 1024, True, True),
     "excitation.test_fraction": (0.0, 1.0, False, False),
+    "excitation.closed_loop_runs": (0, 100_000, True, True),
+    "excitation.closed_loop_dither": (0.0, None, True, False),
     "imitator.hidden[]": (1, 100_000, True, True),
     "imitator.linear": (0, 100_000, True, True),
     "imitator.epochs": (1, 10_000_000, True, True),

@@ -250,6 +250,30 @@ def test_without_states_the_imitator_must_be_in_delay_mode(tmp_path):
         load_scenario(path)
 
 
+def test_closed_loop_runs_are_recorded_for_output_feedback_only(tmp_path):
+    text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace("[excitation]\n", "[excitation]\nclosed_loop_runs = 4\n"))
+    with pytest.raises(ScenarioError, match="excitation.closed_loop_runs"):
+        load_scenario(path)  # the SaturationLink scenario measures its state
+
+
+def test_distilled_warm_start_depends_on_its_seed_only():
+    from cosim.training.output_feedback import distill_controller, window_plant
+
+    wplant = window_plant(SAT, ["x"], 2)
+    cfg = load_scenario(ROOT / "scenarios" / "saturation_link.toml").controller
+    w = np.random.default_rng(0).uniform(-1, 1, (64, 4))
+
+    def fit(global_seed):
+        torch.manual_seed(global_seed)  # what ran before must not change the fresh weights
+        return distill_controller(wplant, cfg, [[1.0, 0.5, 0.2, 0.1]], w, seed=3, steps=5)
+
+    a, b = fit(1), fit(2)
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(x, y), name
+
+
 def test_observer_lqr_reads_the_same_window_as_the_network():
     ad, bd = np.array([[1.0, 0.01], [0.0, 1.0]]), np.array([[0.0], [0.01]])
     c = np.array([[1.0, 0.0]])
@@ -274,6 +298,7 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
                                                       "order = 2\nsearch = true\n"
                                                       "search_target = 0.05\n")
     text = text.replace("epochs = 40", "epochs = 4").replace("n_random = 10", "n_random = 3")
+    text = text.replace("[excitation]\n", "[excitation]\nclosed_loop_runs = 3\n")
     text = text.replace('output = "runs"', f'output = "{tmp_path}"')
     path = tmp_path / "s.toml"
     path.write_text(text)
@@ -292,6 +317,10 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     assert "pre-roll" in validate["start"] and set(validate["comparison"]) == {
         "network", "LQR + observer"}
     assert (run / "report" / "report.html").is_file()
+    from cosim.recording import load_recording
+
+    kinds = [r.signal.get("kind") for r in load_recording(run / "record" / "recording.npz").runs]
+    assert kinds.count("closed_loop") == 3  # the LQR's closed-loop runs, once
 
 
 def test_closed_loop_windows_and_runs_keep_only_what_is_measured():

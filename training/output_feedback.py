@@ -180,15 +180,19 @@ def fold_coordinates(controller, t: np.ndarray, scale: np.ndarray):
 
 def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, windows: np.ndarray,
                        *, seed: int = 0, steps: int = 3000, batch: int = 256, lr: float = 3e-3,
-                       dtype: torch.dtype = torch.float64):
+                       dtype: torch.dtype = torch.float64, scale=None):
     """A fresh controller on the window fitted to u = clip(-gain w) on ``windows`` (m, width),
     its input scales the windows' ranges; ``info["warm_start_error"]`` the RMS error over all
     of them divided by the actuator range."""
     from cosim.training.controller import build_controller
 
     w = torch.as_tensor(np.asarray(windows, dtype=float), dtype=dtype)
-    controller = build_controller(wplant, config, w.min(0).values.numpy(),
-                                  w.max(0).values.numpy(), dtype=dtype)
+    with torch.random.fork_rng(devices=[]):  # the fresh weights from the seed, not the global stream
+        torch.manual_seed(int(seed))
+        controller = build_controller(wplant, config, w.min(0).values.numpy(),
+                                      w.max(0).values.numpy(), dtype=dtype)
+    if scale is not None:
+        controller.state_scale.copy_(torch.as_tensor(np.asarray(scale, dtype=float), dtype=dtype))
     k = torch.as_tensor(np.atleast_2d(np.asarray(gain, dtype=float)), dtype=dtype)
     target = torch.clamp(-(w @ k.T), controller.u_min, controller.u_max)
     span = controller.u_max - controller.u_min
