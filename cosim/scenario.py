@@ -161,6 +161,10 @@ class ControllerConfig:
     nominal controller loses most often to the LQR (FMU runs from random initial states).
     ``robust_lqr_weight`` > 0 adds that weight times each rollout's excess loss over the LQR's
     from the same state through the same member (the sweep's criterion, in the loss's terms).
+    ``rest_radius`` > 0 (output feedback, an imitator with ``skip``): the controller trains
+    through the imitator with its network's slope at rest removed within about that many
+    spreads of the imitator's features (``LinearAtRest`` of training/output_feedback.py), so the
+    loop near rest is the linear fit's; 0: the imitator as it is.
     """
 
     mode: str = "regulation"
@@ -195,6 +199,7 @@ class ControllerConfig:
     robust_epochs: int = 0
     robust_corners: int = 0
     robust_lqr_weight: float = 0.0
+    rest_radius: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -96,6 +96,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "controller.soft_band": (0.0, None, True, False),
     "controller.soft_band_relative": (0.0, 1.0, True, False),
     "controller.local_radius": (0.0, 1.0, True, False),
+    "controller.rest_radius": (0.0, None, True, False),
     "controller.robust_variants": (1, 10_000, True, True),
     "controller.robust_quantile": (0.0, 1.0, False, True),
     "controller.robust_epochs": (0, 10_000_000, True, True),

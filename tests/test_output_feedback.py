@@ -274,6 +274,36 @@ def test_distilled_warm_start_depends_on_its_seed_only():
         assert torch.equal(x, y), name
 
 
+def test_linear_at_rest_keeps_the_skip_slope_at_rest_and_the_imitator_far_from_it():
+    from cosim.training.imitator import Imitator
+    from cosim.training.output_feedback import LinearAtRest
+    from cosim.training.structure import Structure
+
+    torch.manual_seed(0)
+    im = Imitator(Structure("delay", 3, 3, 1, (8,), residual=True, difference=True, skip=True))
+    with torch.no_grad():
+        im.skip_weight.copy_(torch.tensor([[0.7, -0.2, 0.01, 0.02, 0.03]], dtype=torch.float64))
+        for p in im.net.parameters():
+            p.mul_(3.0)  # a network whose slope at rest is far from zero
+
+    def slope(model, s, u):
+        s, u = s.clone().requires_grad_(True), u.clone().requires_grad_(True)
+        return torch.cat(torch.autograd.grad(model(s, u).sum(), (s, u)), dim=1)
+
+    rest = LinearAtRest(im, radius=0.5)
+    z = torch.zeros(1, 3, dtype=torch.float64)
+    # at rest: residual (1 on y[k]) plus the skip on the differences y[k] - y[k-1], y[k-1] - y[k-2]
+    linear = torch.tensor([[1.7, -0.9, 0.2, 0.01, 0.02, 0.03]], dtype=torch.float64)
+    assert not torch.allclose(slope(im, z, z), linear, atol=1e-3)
+    torch.testing.assert_close(slope(rest, z, z), linear, rtol=0, atol=1e-12)
+    with torch.no_grad():
+        torch.testing.assert_close(rest(z, z), im(z, z), rtol=0, atol=0)  # the value at rest kept
+        far_s, far_u = torch.tensor([[9.0, 3.0, -2.0]]), torch.tensor([[8.0, -9.0, 7.0]])
+        # 20 spreads from rest: the fade is exp(-800), the imitator itself
+        torch.testing.assert_close(rest(far_s.double(), far_u.double()),
+                                   im(far_s.double(), far_u.double()), rtol=0, atol=1e-12)
+
+
 def test_observer_lqr_reads_the_same_window_as_the_network():
     ad, bd = np.array([[1.0, 0.01], [0.0, 1.0]]), np.array([[0.0], [0.01]])
     c = np.array([[1.0, 0.0]])

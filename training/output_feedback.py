@@ -29,6 +29,7 @@ from cosim.training.checkpoint import read_checkpoint, save_checkpoint
 
 __all__ = [
     "WindowStep",
+    "LinearAtRest",
     "window_plant",
     "train_output_controller",
     "distill_controller",
@@ -60,6 +61,40 @@ class WindowStep(nn.Module):
         return torch.cat([y_next, ys[:, :n_y - self.n_y], u, us[:, :us.shape[1] - n_u]], dim=1)
 
 
+class LinearAtRest(nn.Module):
+    """A delay-mode imitator with ``skip`` whose network adds no slope at rest: ``forward(s, u) =
+    imitator(s, u) - (J_s s + J_u u) exp(-|f|^2 / (2 radius^2))``, J the network's Jacobian at
+    rest (zero history, zero inputs; the skip's linear fit excluded), f the imitator's features
+    at (s, u) in units of their spread, without the shift. At rest the prediction's slope is the
+    linear fit of the runs without limits (the linearized plant's to 1e-6 on the HydraulicDrive),
+    within about ``radius`` spreads the network's share of it fades in; elsewhere it is the
+    imitator. Why: a ReLU network's slope at rest is some 1e-4 of the linear fit's, which a
+    near bang-bang controller's loop gain (1e3 per rad on the window) turns into an unstable
+    origin in the imitator where the plant's is stable; the controller then learns to keep its
+    gain low. ``structure`` is the imitator's."""
+
+    def __init__(self, imitator: nn.Module, radius: float):
+        super().__init__()
+        s = imitator.structure
+        if not s.skip or s.mode != "delay":
+            raise TrainingError("LinearAtRest needs a delay-mode imitator with skip")
+        self.imitator, self.structure, self.radius = imitator, s, float(radius)
+        dtype = imitator.state_scale.dtype
+        zs = torch.zeros(1, s.n_state, dtype=dtype, requires_grad=True)
+        zu = torch.zeros(1, s.n_input, dtype=dtype, requires_grad=True)
+        rows = []
+        for j in range(s.n_output):
+            share = imitator(zs, zu) - imitator.base(zs, zu)
+            rows.append(torch.cat(torch.autograd.grad(share[0, j], (zs, zu)), dim=1)[0])
+        self.register_buffer("slope", torch.stack(rows).detach())  # (n_y, n_state + n_input)
+
+    def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
+        im = self.imitator
+        f = torch.cat([im.state_features(state) / im.state_scale, input / im.input_scale], dim=-1)
+        fade = torch.exp(-0.5 * (f ** 2).sum(-1, keepdim=True) / self.radius ** 2)
+        return im(state, input) - (torch.cat([state, input], dim=-1) @ self.slope.T) * fade
+
+
 def window_plant(plant: PlantConfig, outputs: Sequence[str], order: int) -> PlantConfig:
     """The plant as the controller's training sees it: its "states" the window's columns, its
     controlled output the newest sample of the first measured output, no limiter inside the
@@ -84,9 +119,11 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). ``distill``
     (m, width): windows met along closed-loop runs of the observer LQR
     (``cosim.output_feedback.trace_windows``); with them and ``warm_start = "lqr"`` the warm
-    start fits u = clip(-window_gain w) on those windows and the input scales come from their
-    ranges, instead of the fit on the box of the start windows (whose past inputs are all the
-    pre-roll's zeros, so the fit there never sees the gain's share of them). ``coordinates``
+    start fits u = clip(-window_gain w) on those windows, instead of the fit on the box of the
+    start windows (whose past inputs are all the pre-roll's zeros, so the fit there never sees
+    the gain's share of them); the input scales (and the loss's output scale) are the start
+    windows' largest magnitudes, the past inputs' the actuator range. ``config.rest_radius`` > 0
+    trains through ``LinearAtRest`` of the imitator. ``coordinates``
     T (width, width), invertible, its first row picking y[k]
     (``cosim.output_feedback.window_coordinates``): the training runs in z = T w, where the
     window's phi samples become the states they imply, each on its own scale (on the raw window a
@@ -110,6 +147,8 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     box = dataclasses.replace(config, initial_min=tuple(both.min(axis=0)),
                               initial_max=tuple(both.max(axis=0)), n_train=len(windows),
                               n_holdout=len(holdout), certificate_weight=0.0)
+    if config.rest_radius > 0:
+        imitator = LinearAtRest(imitator, config.rest_radius)
     step = WindowStep(imitator, order, len(outputs), len(plant.inputs))
     t = np.eye(width) if coordinates is None else np.asarray(coordinates, dtype=float)
     if t.shape != (width, width) or not np.allclose(t[0], np.eye(width)[0]):
@@ -125,8 +164,16 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
                                   initial_max=tuple(both.max(axis=0)))
     initial = None
     if distill is not None and config.warm_start == "lqr":
+        # the input scales of the start windows, as a full-state controller's are its start box
+        # (the LQR's runs swing phi to 17 rad, which would scale the angle that decides the
+        # settling down to a sixth), the past inputs' the actuator range
+        scale = np.abs(both).max(axis=0)
+        n_hist = order * len(outputs)
+        scale[n_hist:] = np.tile(np.maximum(np.abs(plant.input_min), np.abs(plant.input_max)),
+                                 order)
         initial = distill_controller(wplant, box, window_gain, distill, seed=seed,
-                                     dtype=next(imitator.parameters()).dtype)
+                                     dtype=next(imitator.parameters()).dtype,
+                                     scale=np.where(scale > 0, scale, 1.0))
     result = train_controller(step, wplant, box, validation, lqr_gain=window_gain,
                               initial=initial, out_dir=out_dir, seed=seed, meta=meta,
                               progress=progress, starts=(windows, holdout))
@@ -182,8 +229,8 @@ def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, wind
                        *, seed: int = 0, steps: int = 3000, batch: int = 256, lr: float = 3e-3,
                        dtype: torch.dtype = torch.float64, scale=None):
     """A fresh controller on the window fitted to u = clip(-gain w) on ``windows`` (m, width),
-    its input scales the windows' ranges; ``info["warm_start_error"]`` the RMS error over all
-    of them divided by the actuator range."""
+    its input scales ``scale`` (width,) or else the windows' ranges; ``info["warm_start_error"]``
+    the RMS error over all of them divided by the actuator range."""
     from cosim.training.controller import build_controller
 
     w = torch.as_tensor(np.asarray(windows, dtype=float), dtype=dtype)
