@@ -161,7 +161,7 @@ def main() -> int:
         print(f"  n = {row['order']}: {row['structure']:>12s}  test loss {row['test_loss']:.3e}  "
               f"worst free-run NRMSE {row['free_run']:.4f}  "
               f"{'meets' if row['meets'] else 'misses'}  ({row['train_time_s']:.0f} s)")
-    verdict = "meets the target" if found["met"] else "best of those tried, target missed"
+    verdict = "meets the target" if found["met"] else "target missed: the largest tried"
     print(f"  order found: n = {order} ({verdict})")
     if args.controller_order and args.controller_order != order:
         from cosim.training.imitator import load_imitator

@@ -267,12 +267,14 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
     delays). Each order trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat`` limited and
     ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``. Returns ``{"order", "met",
     "table": [{"order", "structure", "test_loss", "free_run", "meets", "train_time_s"}],
-    "result"}`` (the chosen ``ImitatorResult``; the best one when none meets the target)."""
+    "result"}`` (the chosen ``ImitatorResult``; when none meets the target, the largest order
+    tried, the object's order of the paper's rule, which the window observer and the training
+    coordinates need to hold the state)."""
     from cosim.recording import make_pairs
     from cosim.training.fidelity import evaluate_imitator
     from cosim.training.imitator import train_imitator
 
-    table, best = [], None
+    table, last = [], None
     for n in orders:
         pairs = make_pairs(recording, mode="delay", n_delay=int(n), test_fraction=test_fraction,
                            seed=seed)
@@ -285,8 +287,7 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
                "test_loss": res.metrics["test_loss"], "free_run": error,
                "meets": bool(error <= target), "train_time_s": res.metrics["train_time_s"]}
         table.append(row)
-        if best is None or error < best[0]:
-            best = (error, int(n), res)
+        last = (int(n), res)
         if row["meets"]:
             return {"order": int(n), "met": True, "table": table, "result": res}
-    return {"order": best[1], "met": False, "table": table, "result": best[2]}
+    return {"order": last[0], "met": False, "table": table, "result": last[1]}
