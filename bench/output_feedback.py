@@ -6,6 +6,7 @@
 
     [--lqr-runs 64] [--dither 2] [--controller-order N] [--controller-batch N]
     [--controller-horizon S] [--controller-learning-rate R] [--controller-grad-clip G]
+    [--state-controller runs/hydraulic_drive/controller/controller.pt]
 
 The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
 excitation recording (phi, u and the limiter activity outputs only) plus ``--lqr-runs``
@@ -20,6 +21,11 @@ for the controller and the baselines, the check still reports the search's), its
 (history input), and the onnxruntime closed
 loop against the FMU from the paper's test case [0, 0, 50, 1] and from ``--n-random`` random
 start states (uniform in controller.initial_min/max, a stream the training does not use).
+
+``--state-controller``: the training starts from a full-state controller (of
+scenarios/hydraulic_drive.toml) on the window's reconstructed state x = M w instead of the LQR
+warm start, then fine-tunes it through the delay imitator: a controller that needed the full
+state once (in simulation), not one found from phi alone.
 
 Start of every run: the FMU's states set to the start state, then n - 1 samples of u = 0 that
 fill the first window (the pre-roll), then the controller; settling times count from t = 0.
@@ -67,6 +73,10 @@ def main() -> int:
     for key in ("horizon", "learning_rate", "grad_clip"):
         parser.add_argument(f"--controller-{key.replace('_', '-')}", type=float, default=None,
                             help=f"controller.{key} (default: the scenario's)")
+    parser.add_argument("--state-controller", default="",
+                        help="start the training from this full-state controller checkpoint "
+                             "(e.g. scenarios/hydraulic_drive.toml's controller.pt) on the "
+                             "window's reconstructed state instead of the LQR warm start")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=None,
                         help="closed-loop runs of the observer LQR added to the recording "
@@ -82,7 +92,7 @@ def main() -> int:
     from cosim.fmu import read_model
     from cosim.output_feedback import (ObserverLQR, draw_windows, record_lqr_runs,
                                        start_plant, trace_windows, window_coordinates,
-                                       window_gain)
+                                       window_gain, window_observer)
     from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, record_excitation
     from cosim.scenario import load_scenario
@@ -186,10 +196,19 @@ def main() -> int:
     w_lqr = trace_windows(fmu, full, deadbeat, x_train, cfg.horizon, every=5)
     times["windows"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    start = {}
+    if args.state_controller:
+        from cosim.training.controller import load_controller
+
+        start = dict(state_controller=load_controller(args.state_controller),
+                     observer=window_observer(lqr.ad, lqr.bd, c, order))
+        print(f"\nthe controller starts from {args.state_controller} on the window's "
+              f"reconstructed state (a full-state controller: not from phi alone)")
     with limit_threads(1):
         result = train_output_controller(imitator, plant, cfg, sc.validation, outputs=outputs,
                                          order=order, windows=w_train, holdout=w_hold,
                                          window_gain=gain, distill=w_lqr, coordinates=coords,
+                                         **start,
                                          out_dir=out / "controller",
                                          seed=seed,
                                          meta={"ts": plant.ts})

@@ -274,6 +274,20 @@ def test_distilled_warm_start_depends_on_its_seed_only():
         assert torch.equal(x, y), name
 
 
+def test_a_state_controller_composed_with_the_observer_reads_the_window():
+    from cosim.training.controller import Controller
+    from cosim.training.output_feedback import compose_state_controller
+
+    rng = np.random.default_rng(4)
+    on_x = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[0.3, 20.0, 60.0, 1.5],
+                      hidden=(6, 3))
+    m = rng.normal(scale=50.0, size=(4, 8))
+    on_w = compose_state_controller(on_x, m, rng.uniform(1, 10, 8))
+    w = torch.as_tensor(rng.normal(size=(40, 8)) * 0.01)
+    with torch.no_grad():  # the same function of the window: the first layer composed with M
+        torch.testing.assert_close(on_w(w), on_x(w @ torch.as_tensor(m).T), rtol=0, atol=1e-12)
+
+
 def test_linear_at_rest_keeps_the_skip_slope_at_rest_and_the_imitator_far_from_it():
     from cosim.training.imitator import Imitator
     from cosim.training.output_feedback import LinearAtRest

@@ -34,6 +34,7 @@ __all__ = [
     "train_output_controller",
     "distill_controller",
     "fold_coordinates",
+    "compose_state_controller",
     "search_order",
 ]
 
@@ -108,6 +109,7 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
                             validation: ValidationConfig, *, outputs: Sequence[str], order: int,
                             windows: np.ndarray, holdout: np.ndarray, window_gain=None,
                             distill: np.ndarray | None = None, coordinates=None,
+                            state_controller=None, observer=None,
                             out_dir: str | Path, seed: int = 0, meta: dict | None = None,
                             progress: bool = False):
     """Train an output-feedback controller by BPTT through the frozen delay-mode ``imitator``.
@@ -123,7 +125,11 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     start windows (whose past inputs are all the pre-roll's zeros, so the fit there never sees
     the gain's share of them); the input scales (and the loss's output scale) are the start
     windows' largest magnitudes, the past inputs' the actuator range. ``config.rest_radius`` > 0
-    trains through ``LinearAtRest`` of the imitator. ``coordinates``
+    trains through ``LinearAtRest`` of the imitator. ``state_controller`` (a regulation
+    ``Controller`` on the plant's states) with ``observer`` M (n_x, width,
+    ``cosim.output_feedback.window_observer``): the training starts from that controller on the
+    window's reconstruction x = M w (``compose_state_controller``) instead of the warm start,
+    e.g. a full-state controller of a simulation model where the real plant measures less. ``coordinates``
     T (width, width), invertible, its first row picking y[k]
     (``cosim.output_feedback.window_coordinates``): the training runs in z = T w, where the
     window's phi samples become the states they imply, each on its own scale (on the raw window a
@@ -163,17 +169,14 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
         box = dataclasses.replace(box, initial_min=tuple(both.min(axis=0)),
                                   initial_max=tuple(both.max(axis=0)))
     initial = None
-    if distill is not None and config.warm_start == "lqr":
-        # the input scales of the start windows, as a full-state controller's are its start box
-        # (the LQR's runs swing phi to 17 rad, which would scale the angle that decides the
-        # settling down to a sixth), the past inputs' the actuator range
-        scale = np.abs(both).max(axis=0)
-        n_hist = order * len(outputs)
-        scale[n_hist:] = np.tile(np.maximum(np.abs(plant.input_min), np.abs(plant.input_max)),
-                                 order)
+    if state_controller is not None:
+        scale = _start_scale(both, plant, order, len(outputs))
+        initial = compose_state_controller(state_controller, np.asarray(observer) @ t_inv, scale)
+        initial.info = {"warm_start_error": None}
+    elif distill is not None and config.warm_start == "lqr":
         initial = distill_controller(wplant, box, window_gain, distill, seed=seed,
                                      dtype=next(imitator.parameters()).dtype,
-                                     scale=np.where(scale > 0, scale, 1.0))
+                                     scale=_start_scale(both, plant, order, len(outputs)))
     result = train_controller(step, wplant, box, validation, lqr_gain=window_gain,
                               initial=initial, out_dir=out_dir, seed=seed, meta=meta,
                               progress=progress, starts=(windows, holdout))
@@ -189,6 +192,38 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     ckpt["info"] = info
     save_checkpoint(ckpt, result.path)
     return result
+
+
+def _start_scale(starts: np.ndarray, plant: PlantConfig, order: int, n_y: int) -> np.ndarray:
+    """The controller's input scales: the start windows' largest magnitudes, as a full-state
+    controller's are its start box (the LQR's runs swing phi to 17 rad on the HydraulicDrive,
+    which would scale the angle that decides the settling down to a sixth), the past inputs'
+    the actuator range."""
+    scale = np.abs(starts).max(axis=0)
+    scale[order * n_y:] = np.tile(np.maximum(np.abs(plant.input_min), np.abs(plant.input_max)),
+                                  order)
+    return np.where(scale > 0, scale, 1.0)
+
+
+def compose_state_controller(controller, m: np.ndarray, scale: np.ndarray):
+    """The controller on the window (or on coordinates z of it) equal to the state controller
+    ``controller`` on the reconstruction x = ``m`` w (``m`` (n_x, width)): its first layer
+    composed with m, the input scales ``scale`` (width,); the rest of the network as it is."""
+    from cosim.training.controller import Controller
+
+    spec = controller.spec()
+    dtype = getattr(torch, spec.pop("dtype"))
+    m = torch.as_tensor(np.asarray(m, dtype=float), dtype=dtype)
+    spec.update(n_x=m.shape[1], state_scale=np.asarray(scale, dtype=float).tolist())
+    composed = Controller(dtype=dtype, **spec)
+    first = [i for i, layer in enumerate(composed.net) if isinstance(layer, nn.Linear)][0]
+    weight = controller.net[first].weight.detach()  # on x / state_scale
+    composed.load_state_dict({k: v for k, v in controller.state_dict().items()
+                              if k not in ("state_scale", f"net.{first}.weight")}, strict=False)
+    with torch.no_grad():
+        composed.net[first].weight.copy_((weight / controller.state_scale) @ m
+                                         * composed.state_scale)
+    return composed
 
 
 class _Coordinates(nn.Module):
