@@ -24,8 +24,8 @@ from cosim.artifacts import write_json
 from cosim.output_feedback import (ObserverLQR, draw_windows, start_plant, trace_windows,
                                    window_coordinates, window_gain)
 
-__all__ = ["window_order", "record_inputs", "add_closed_loop_runs", "run_imitator", "run_controller", "run_certify", "run_export",
-           "run_validate"]
+__all__ = ["window_order", "record_inputs", "add_closed_loop_runs", "run_imitator",
+           "run_controller", "run_certify", "run_export", "run_validate"]
 
 
 def window_order(ctx) -> int:

@@ -129,14 +129,13 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     ``Controller`` on the plant's states) with ``observer`` M (n_x, width,
     ``cosim.output_feedback.window_observer``): the training starts from that controller on the
     window's reconstruction x = M w (``compose_state_controller``) instead of the warm start,
-    e.g. a full-state controller of a simulation model where the real plant measures less. ``coordinates``
-    T (width, width), invertible, its first row picking y[k]
+    e.g. a full-state controller of a simulation model where the real plant measures less.
+    ``coordinates`` T (width, width), invertible, its first row picking y[k]
     (``cosim.output_feedback.window_coordinates``): the training runs in z = T w, where the
     window's phi samples become the states they imply, each on its own scale (on the raw window a
     speed is a difference of two nearly equal inputs, which needs first-layer weights of 1e3 that
     Adam does not reach); the result is folded back into a controller on the window, the same
-    function to rounding. The checkpoint's
-    info names the mode ``"output"``, the window columns, the measured outputs and the order,
+    function to rounding. The checkpoint's info names the mode ``"output"``, the window columns, the measured outputs and the order,
     which the export writes into the controller contract. Returns the ``ControllerResult``.
     """
     from cosim.training.controller import train_controller
