@@ -6,6 +6,7 @@
 
     [--lqr-runs 64] [--dither 2] [--controller-order N] [--controller-batch N]
     [--controller-horizon S] [--controller-learning-rate R] [--controller-grad-clip G]
+    [--state-controller runs/hydraulic_drive/controller/controller.pt]
 
 The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
 excitation recording (phi, u and the limiter activity outputs only) plus ``--lqr-runs``
@@ -20,6 +21,11 @@ for the controller and the baselines, the check still reports the search's), its
 (history input), and the onnxruntime closed
 loop against the FMU from the paper's test case [0, 0, 50, 1] and from ``--n-random`` random
 start states (uniform in controller.initial_min/max, a stream the training does not use).
+
+``--state-controller``: the training starts from a full-state controller (of
+scenarios/hydraulic_drive.toml) on the window's reconstructed state x = M w instead of the LQR
+warm start, then fine-tunes it through the delay imitator: a controller that needed the full
+state once (in simulation), not one found from phi alone.
 
 Start of every run: the FMU's states set to the start state, then n - 1 samples of u = 0 that
 fill the first window (the pre-roll), then the controller; settling times count from t = 0.
@@ -67,10 +73,16 @@ def main() -> int:
     for key in ("horizon", "learning_rate", "grad_clip"):
         parser.add_argument(f"--controller-{key.replace('_', '-')}", type=float, default=None,
                             help=f"controller.{key} (default: the scenario's)")
+    parser.add_argument("--state-controller", default="",
+                        help="start the training from this full-state controller checkpoint "
+                             "(e.g. scenarios/hydraulic_drive.toml's controller.pt) on the "
+                             "window's reconstructed state instead of the LQR warm start")
     parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--lqr-runs", type=int, default=64,
-                        help="closed-loop runs of the observer LQR added to the recording")
-    parser.add_argument("--dither", type=float, default=2.0, help="their dither, V")
+    parser.add_argument("--lqr-runs", type=int, default=None,
+                        help="closed-loop runs of the observer LQR added to the recording "
+                             "(default: the scenario's excitation.closed_loop_runs)")
+    parser.add_argument("--dither", type=float, default=None,
+                        help="their dither, V (default: excitation.closed_loop_dither)")
     args = parser.parse_args()
 
     import torch
@@ -78,9 +90,9 @@ def main() -> int:
     from cosim.closed_loop import OnnxController, draw_initial_states, validate_closed_loop
     from cosim.baseline import design_baseline
     from cosim.fmu import read_model
-    from cosim.output_feedback import (ObserverLQR, draw_windows, record_output_runs,
+    from cosim.output_feedback import (ObserverLQR, draw_windows, record_lqr_runs,
                                        start_plant, trace_windows, window_coordinates,
-                                       window_gain)
+                                       window_gain, window_observer)
     from cosim.plants import resolve_fmu
     from cosim.recording import load_recording, record_excitation
     from cosim.scenario import load_scenario
@@ -91,6 +103,10 @@ def main() -> int:
     torch.set_num_threads(1)
     sc = load_scenario(args.scenario)
     seed = sc.seed if args.seed is None else args.seed
+    if args.lqr_runs is None:
+        args.lqr_runs = sc.excitation.closed_loop_runs
+    if args.dither is None:
+        args.dither = sc.excitation.closed_loop_dither
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fmu = resolve_fmu(sc.plant.fmu, fmi_version=sc.plant.fmi_version)
@@ -128,12 +144,9 @@ def main() -> int:
         # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of
         # the observer LQR with a dither, from start states of a stream of their own
         t0 = time.perf_counter()
-        rng = np.random.default_rng([seed, 0x1A])
-        x_lqr = lo + (hi - lo) * rng.random((args.lqr_runs, lo.size))
-        deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, n_max, plant.input_min,
-                               plant.input_max, observer="deadbeat")
-        extra = record_output_runs(fmu, full, deadbeat, x_lqr, sc.excitation.duration,
-                                   dither=args.dither, seed=[seed, 0x1B])
+        extra = record_lqr_runs(fmu, full, lqr, outputs, n_max, n_runs=args.lqr_runs,
+                                duration=sc.excitation.duration, dither=args.dither, low=lo,
+                                high=hi, seed=seed)
         recording = dataclasses.replace(recording, runs=tuple(recording.runs) + tuple(extra))
         counts = {}
         for r in extra:
@@ -158,7 +171,7 @@ def main() -> int:
         print(f"  n = {row['order']}: {row['structure']:>12s}  test loss {row['test_loss']:.3e}  "
               f"worst free-run NRMSE {row['free_run']:.4f}  "
               f"{'meets' if row['meets'] else 'misses'}  ({row['train_time_s']:.0f} s)")
-    verdict = "meets the target" if found["met"] else "best of those tried, target missed"
+    verdict = "meets the target" if found["met"] else "target missed: the largest tried"
     print(f"  order found: n = {order} ({verdict})")
     if args.controller_order and args.controller_order != order:
         from cosim.training.imitator import load_imitator
@@ -172,9 +185,9 @@ def main() -> int:
     coords = window_coordinates(lqr.ad, lqr.bd, c, order)
 
     t0 = time.perf_counter()
-    rng = np.random.default_rng([seed, 0x0F])
-    x_train = lo + (hi - lo) * rng.random((cfg.n_train, lo.size))
-    x_hold = lo + (hi - lo) * rng.random((cfg.n_holdout, lo.size))
+    # the start states of the pipeline's controller stage (cosim/output_stages.py)
+    x_train = lo + (hi - lo) * np.random.default_rng([seed, 0x0F]).random((cfg.n_train, lo.size))
+    x_hold = lo + (hi - lo) * np.random.default_rng([seed, 0xF0]).random((cfg.n_holdout, lo.size))
     w_train = draw_windows(fmu, full, x_train, outputs, order)
     w_hold = draw_windows(fmu, full, x_hold, outputs, order)
     # the warm start's fit: the windows the observer LQR meets along its own FMU runs
@@ -183,10 +196,19 @@ def main() -> int:
     w_lqr = trace_windows(fmu, full, deadbeat, x_train, cfg.horizon, every=5)
     times["windows"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    start = {}
+    if args.state_controller:
+        from cosim.training.controller import load_controller
+
+        start = dict(state_controller=load_controller(args.state_controller),
+                     observer=window_observer(lqr.ad, lqr.bd, c, order))
+        print(f"\nthe controller starts from {args.state_controller} on the window's "
+              f"reconstructed state (a full-state controller: not from phi alone)")
     with limit_threads(1):
         result = train_output_controller(imitator, plant, cfg, sc.validation, outputs=outputs,
                                          order=order, windows=w_train, holdout=w_hold,
                                          window_gain=gain, distill=w_lqr, coordinates=coords,
+                                         **start,
                                          out_dir=out / "controller",
                                          seed=seed,
                                          meta={"ts": plant.ts})

@@ -250,6 +250,74 @@ def test_without_states_the_imitator_must_be_in_delay_mode(tmp_path):
         load_scenario(path)
 
 
+def test_closed_loop_runs_are_recorded_for_output_feedback_only(tmp_path):
+    text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace("[excitation]\n", "[excitation]\nclosed_loop_runs = 4\n"))
+    with pytest.raises(ScenarioError, match="excitation.closed_loop_runs"):
+        load_scenario(path)  # the SaturationLink scenario measures its state
+
+
+def test_distilled_warm_start_depends_on_its_seed_only():
+    from cosim.training.output_feedback import distill_controller, window_plant
+
+    wplant = window_plant(SAT, ["x"], 2)
+    cfg = load_scenario(ROOT / "scenarios" / "saturation_link.toml").controller
+    w = np.random.default_rng(0).uniform(-1, 1, (64, 4))
+
+    def fit(global_seed):
+        torch.manual_seed(global_seed)  # what ran before must not change the fresh weights
+        return distill_controller(wplant, cfg, [[1.0, 0.5, 0.2, 0.1]], w, seed=3, steps=5)
+
+    a, b = fit(1), fit(2)
+    for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(x, y), name
+
+
+def test_a_state_controller_composed_with_the_observer_reads_the_window():
+    from cosim.training.controller import Controller
+    from cosim.training.output_feedback import compose_state_controller
+
+    rng = np.random.default_rng(4)
+    on_x = Controller(4, 1, u_min=[-10.0], u_max=[10.0], state_scale=[0.3, 20.0, 60.0, 1.5],
+                      hidden=(6, 3))
+    m = rng.normal(scale=50.0, size=(4, 8))
+    on_w = compose_state_controller(on_x, m, rng.uniform(1, 10, 8))
+    w = torch.as_tensor(rng.normal(size=(40, 8)) * 0.01)
+    with torch.no_grad():  # the same function of the window: the first layer composed with M
+        torch.testing.assert_close(on_w(w), on_x(w @ torch.as_tensor(m).T), rtol=0, atol=1e-12)
+
+
+def test_linear_at_rest_keeps_the_skip_slope_at_rest_and_the_imitator_far_from_it():
+    from cosim.training.imitator import Imitator
+    from cosim.training.output_feedback import LinearAtRest
+    from cosim.training.structure import Structure
+
+    torch.manual_seed(0)
+    im = Imitator(Structure("delay", 3, 3, 1, (8,), residual=True, difference=True, skip=True))
+    with torch.no_grad():
+        im.skip_weight.copy_(torch.tensor([[0.7, -0.2, 0.01, 0.02, 0.03]], dtype=torch.float64))
+        for p in im.net.parameters():
+            p.mul_(3.0)  # a network whose slope at rest is far from zero
+
+    def slope(model, s, u):
+        s, u = s.clone().requires_grad_(True), u.clone().requires_grad_(True)
+        return torch.cat(torch.autograd.grad(model(s, u).sum(), (s, u)), dim=1)
+
+    rest = LinearAtRest(im, radius=0.5)
+    z = torch.zeros(1, 3, dtype=torch.float64)
+    # at rest: residual (1 on y[k]) plus the skip on the differences y[k] - y[k-1], y[k-1] - y[k-2]
+    linear = torch.tensor([[1.7, -0.9, 0.2, 0.01, 0.02, 0.03]], dtype=torch.float64)
+    assert not torch.allclose(slope(im, z, z), linear, atol=1e-3)
+    torch.testing.assert_close(slope(rest, z, z), linear, rtol=0, atol=1e-12)
+    with torch.no_grad():
+        torch.testing.assert_close(rest(z, z), im(z, z), rtol=0, atol=0)  # the value at rest kept
+        far_s, far_u = torch.tensor([[9.0, 3.0, -2.0]]), torch.tensor([[8.0, -9.0, 7.0]])
+        # 20 spreads from rest: the fade is exp(-800), the imitator itself
+        torch.testing.assert_close(rest(far_s.double(), far_u.double()),
+                                   im(far_s.double(), far_u.double()), rtol=0, atol=1e-12)
+
+
 def test_observer_lqr_reads_the_same_window_as_the_network():
     ad, bd = np.array([[1.0, 0.01], [0.0, 1.0]]), np.array([[0.0], [0.01]])
     c = np.array([[1.0, 0.0]])
@@ -274,6 +342,7 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
                                                       "order = 2\nsearch = true\n"
                                                       "search_target = 0.05\n")
     text = text.replace("epochs = 40", "epochs = 4").replace("n_random = 10", "n_random = 3")
+    text = text.replace("[excitation]\n", "[excitation]\nclosed_loop_runs = 3\n")
     text = text.replace('output = "runs"', f'output = "{tmp_path}"')
     path = tmp_path / "s.toml"
     path.write_text(text)
@@ -292,6 +361,10 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     assert "pre-roll" in validate["start"] and set(validate["comparison"]) == {
         "network", "LQR + observer"}
     assert (run / "report" / "report.html").is_file()
+    from cosim.recording import load_recording
+
+    kinds = [r.signal.get("kind") for r in load_recording(run / "record" / "recording.npz").runs]
+    assert kinds.count("closed_loop") == 3  # the LQR's closed-loop runs, once
 
 
 def test_closed_loop_windows_and_runs_keep_only_what_is_measured():

@@ -29,10 +29,12 @@ from cosim.training.checkpoint import read_checkpoint, save_checkpoint
 
 __all__ = [
     "WindowStep",
+    "LinearAtRest",
     "window_plant",
     "train_output_controller",
     "distill_controller",
     "fold_coordinates",
+    "compose_state_controller",
     "search_order",
 ]
 
@@ -60,6 +62,40 @@ class WindowStep(nn.Module):
         return torch.cat([y_next, ys[:, :n_y - self.n_y], u, us[:, :us.shape[1] - n_u]], dim=1)
 
 
+class LinearAtRest(nn.Module):
+    """A delay-mode imitator with ``skip`` whose network adds no slope at rest: ``forward(s, u) =
+    imitator(s, u) - (J_s s + J_u u) exp(-|f|^2 / (2 radius^2))``, J the network's Jacobian at
+    rest (zero history, zero inputs; the skip's linear fit excluded), f the imitator's features
+    at (s, u) in units of their spread, without the shift. At rest the prediction's slope is the
+    linear fit of the runs without limits (the linearized plant's to 1e-6 on the HydraulicDrive),
+    within about ``radius`` spreads the network's share of it fades in; elsewhere it is the
+    imitator. Why: a ReLU network's slope at rest is some 1e-4 of the linear fit's, which a
+    near bang-bang controller's loop gain (1e3 per rad on the window) turns into an unstable
+    origin in the imitator where the plant's is stable; the controller then learns to keep its
+    gain low. ``structure`` is the imitator's."""
+
+    def __init__(self, imitator: nn.Module, radius: float):
+        super().__init__()
+        s = imitator.structure
+        if not s.skip or s.mode != "delay":
+            raise TrainingError("LinearAtRest needs a delay-mode imitator with skip")
+        self.imitator, self.structure, self.radius = imitator, s, float(radius)
+        dtype = imitator.state_scale.dtype
+        zs = torch.zeros(1, s.n_state, dtype=dtype, requires_grad=True)
+        zu = torch.zeros(1, s.n_input, dtype=dtype, requires_grad=True)
+        rows = []
+        for j in range(s.n_output):
+            share = imitator(zs, zu) - imitator.base(zs, zu)
+            rows.append(torch.cat(torch.autograd.grad(share[0, j], (zs, zu)), dim=1)[0])
+        self.register_buffer("slope", torch.stack(rows).detach())  # (n_y, n_state + n_input)
+
+    def forward(self, state: torch.Tensor, input: torch.Tensor) -> torch.Tensor:
+        im = self.imitator
+        f = torch.cat([im.state_features(state) / im.state_scale, input / im.input_scale], dim=-1)
+        fade = torch.exp(-0.5 * (f ** 2).sum(-1, keepdim=True) / self.radius ** 2)
+        return im(state, input) - (torch.cat([state, input], dim=-1) @ self.slope.T) * fade
+
+
 def window_plant(plant: PlantConfig, outputs: Sequence[str], order: int) -> PlantConfig:
     """The plant as the controller's training sees it: its "states" the window's columns, its
     controlled output the newest sample of the first measured output, no limiter inside the
@@ -73,6 +109,7 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
                             validation: ValidationConfig, *, outputs: Sequence[str], order: int,
                             windows: np.ndarray, holdout: np.ndarray, window_gain=None,
                             distill: np.ndarray | None = None, coordinates=None,
+                            state_controller=None, observer=None,
                             out_dir: str | Path, seed: int = 0, meta: dict | None = None,
                             progress: bool = False):
     """Train an output-feedback controller by BPTT through the frozen delay-mode ``imitator``.
@@ -84,16 +121,21 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     as ``train_controller`` (its horizon, loss, epochs, checkpoint and resume). ``distill``
     (m, width): windows met along closed-loop runs of the observer LQR
     (``cosim.output_feedback.trace_windows``); with them and ``warm_start = "lqr"`` the warm
-    start fits u = clip(-window_gain w) on those windows and the input scales come from their
-    ranges, instead of the fit on the box of the start windows (whose past inputs are all the
-    pre-roll's zeros, so the fit there never sees the gain's share of them). ``coordinates``
-    T (width, width), invertible, its first row picking y[k]
+    start fits u = clip(-window_gain w) on those windows, instead of the fit on the box of the
+    start windows (whose past inputs are all the pre-roll's zeros, so the fit there never sees
+    the gain's share of them); the input scales (and the loss's output scale) are the start
+    windows' largest magnitudes, the past inputs' the actuator range. ``config.rest_radius`` > 0
+    trains through ``LinearAtRest`` of the imitator. ``state_controller`` (a regulation
+    ``Controller`` on the plant's states) with ``observer`` M (n_x, width,
+    ``cosim.output_feedback.window_observer``): the training starts from that controller on the
+    window's reconstruction x = M w (``compose_state_controller``) instead of the warm start,
+    e.g. a full-state controller of a simulation model where the real plant measures less.
+    ``coordinates`` T (width, width), invertible, its first row picking y[k]
     (``cosim.output_feedback.window_coordinates``): the training runs in z = T w, where the
     window's phi samples become the states they imply, each on its own scale (on the raw window a
     speed is a difference of two nearly equal inputs, which needs first-layer weights of 1e3 that
     Adam does not reach); the result is folded back into a controller on the window, the same
-    function to rounding. The checkpoint's
-    info names the mode ``"output"``, the window columns, the measured outputs and the order,
+    function to rounding. The checkpoint's info names the mode ``"output"``, the window columns, the measured outputs and the order,
     which the export writes into the controller contract. Returns the ``ControllerResult``.
     """
     from cosim.training.controller import train_controller
@@ -110,6 +152,8 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     box = dataclasses.replace(config, initial_min=tuple(both.min(axis=0)),
                               initial_max=tuple(both.max(axis=0)), n_train=len(windows),
                               n_holdout=len(holdout), certificate_weight=0.0)
+    if config.rest_radius > 0:
+        imitator = LinearAtRest(imitator, config.rest_radius)
     step = WindowStep(imitator, order, len(outputs), len(plant.inputs))
     t = np.eye(width) if coordinates is None else np.asarray(coordinates, dtype=float)
     if t.shape != (width, width) or not np.allclose(t[0], np.eye(width)[0]):
@@ -124,9 +168,14 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
         box = dataclasses.replace(box, initial_min=tuple(both.min(axis=0)),
                                   initial_max=tuple(both.max(axis=0)))
     initial = None
-    if distill is not None and config.warm_start == "lqr":
+    if state_controller is not None:
+        scale = _start_scale(both, plant, order, len(outputs))
+        initial = compose_state_controller(state_controller, np.asarray(observer) @ t_inv, scale)
+        initial.info = {"warm_start_error": None}
+    elif distill is not None and config.warm_start == "lqr":
         initial = distill_controller(wplant, box, window_gain, distill, seed=seed,
-                                     dtype=next(imitator.parameters()).dtype)
+                                     dtype=next(imitator.parameters()).dtype,
+                                     scale=_start_scale(both, plant, order, len(outputs)))
     result = train_controller(step, wplant, box, validation, lqr_gain=window_gain,
                               initial=initial, out_dir=out_dir, seed=seed, meta=meta,
                               progress=progress, starts=(windows, holdout))
@@ -142,6 +191,38 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
     ckpt["info"] = info
     save_checkpoint(ckpt, result.path)
     return result
+
+
+def _start_scale(starts: np.ndarray, plant: PlantConfig, order: int, n_y: int) -> np.ndarray:
+    """The controller's input scales: the start windows' largest magnitudes, as a full-state
+    controller's are its start box (the LQR's runs swing phi to 17 rad on the HydraulicDrive,
+    which would scale the angle that decides the settling down to a sixth), the past inputs'
+    the actuator range."""
+    scale = np.abs(starts).max(axis=0)
+    scale[order * n_y:] = np.tile(np.maximum(np.abs(plant.input_min), np.abs(plant.input_max)),
+                                  order)
+    return np.where(scale > 0, scale, 1.0)
+
+
+def compose_state_controller(controller, m: np.ndarray, scale: np.ndarray):
+    """The controller on the window (or on coordinates z of it) equal to the state controller
+    ``controller`` on the reconstruction x = ``m`` w (``m`` (n_x, width)): its first layer
+    composed with m, the input scales ``scale`` (width,); the rest of the network as it is."""
+    from cosim.training.controller import Controller
+
+    spec = controller.spec()
+    dtype = getattr(torch, spec.pop("dtype"))
+    m = torch.as_tensor(np.asarray(m, dtype=float), dtype=dtype)
+    spec.update(n_x=m.shape[1], state_scale=np.asarray(scale, dtype=float).tolist())
+    composed = Controller(dtype=dtype, **spec)
+    first = [i for i, layer in enumerate(composed.net) if isinstance(layer, nn.Linear)][0]
+    weight = controller.net[first].weight.detach()  # on x / state_scale
+    composed.load_state_dict({k: v for k, v in controller.state_dict().items()
+                              if k not in ("state_scale", f"net.{first}.weight")}, strict=False)
+    with torch.no_grad():
+        composed.net[first].weight.copy_((weight / controller.state_scale) @ m
+                                         * composed.state_scale)
+    return composed
 
 
 class _Coordinates(nn.Module):
@@ -180,15 +261,19 @@ def fold_coordinates(controller, t: np.ndarray, scale: np.ndarray):
 
 def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, windows: np.ndarray,
                        *, seed: int = 0, steps: int = 3000, batch: int = 256, lr: float = 3e-3,
-                       dtype: torch.dtype = torch.float64):
+                       dtype: torch.dtype = torch.float64, scale=None):
     """A fresh controller on the window fitted to u = clip(-gain w) on ``windows`` (m, width),
-    its input scales the windows' ranges; ``info["warm_start_error"]`` the RMS error over all
-    of them divided by the actuator range."""
+    its input scales ``scale`` (width,) or else the windows' ranges; ``info["warm_start_error"]``
+    the RMS error over all of them divided by the actuator range."""
     from cosim.training.controller import build_controller
 
     w = torch.as_tensor(np.asarray(windows, dtype=float), dtype=dtype)
-    controller = build_controller(wplant, config, w.min(0).values.numpy(),
-                                  w.max(0).values.numpy(), dtype=dtype)
+    with torch.random.fork_rng(devices=[]):  # the fresh weights from the seed, not the global stream
+        torch.manual_seed(int(seed))
+        controller = build_controller(wplant, config, w.min(0).values.numpy(),
+                                      w.max(0).values.numpy(), dtype=dtype)
+    if scale is not None:
+        controller.state_scale.copy_(torch.as_tensor(np.asarray(scale, dtype=float), dtype=dtype))
     k = torch.as_tensor(np.atleast_2d(np.asarray(gain, dtype=float)), dtype=dtype)
     target = torch.clamp(-(w @ k.T), controller.u_min, controller.u_max)
     span = controller.u_max - controller.u_min
@@ -216,12 +301,14 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
     delays). Each order trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat`` limited and
     ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``. Returns ``{"order", "met",
     "table": [{"order", "structure", "test_loss", "free_run", "meets", "train_time_s"}],
-    "result"}`` (the chosen ``ImitatorResult``; the best one when none meets the target)."""
+    "result"}`` (the chosen ``ImitatorResult``; when none meets the target, the largest order
+    tried, the object's order of the paper's rule, which the window observer and the training
+    coordinates need to hold the state)."""
     from cosim.recording import make_pairs
     from cosim.training.fidelity import evaluate_imitator
     from cosim.training.imitator import train_imitator
 
-    table, best = [], None
+    table, last = [], None
     for n in orders:
         pairs = make_pairs(recording, mode="delay", n_delay=int(n), test_fraction=test_fraction,
                            seed=seed)
@@ -234,8 +321,7 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
                "test_loss": res.metrics["test_loss"], "free_run": error,
                "meets": bool(error <= target), "train_time_s": res.metrics["train_time_s"]}
         table.append(row)
-        if best is None or error < best[0]:
-            best = (error, int(n), res)
+        last = (int(n), res)
         if row["meets"]:
             return {"order": int(n), "met": True, "table": table, "result": res}
-    return {"order": best[1], "met": False, "table": table, "result": best[2]}
+    return {"order": last[0], "met": False, "table": table, "result": last[1]}
