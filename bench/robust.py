@@ -3,7 +3,9 @@ side by side with the nominal controller and the LQR on 10 000 variations of J, 
 
     python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 30]
                            [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
-                           [--soft-band-relative 0.005] [--lqr-weight 5] [--spread 20]
+                           [--soft-band-relative 0.005] [--lqr-weight 5] [--radius-weight W]
+                           [--overshoot-weight W]
+                           [--spread 20]
                            [--variations 10000] [--workers 2] [--train-spread NAME=PERCENT]
                            [--name NAME]
 
@@ -83,6 +85,11 @@ def _arguments():
                         "training's controller.soft_band_relative (a band relative to |phi0|)")
     parser.add_argument("--lqr-weight", type=float, default=5.0, help="the robust training's "
                         "controller.robust_lqr_weight (excess loss over the LQR's)")
+    parser.add_argument("--radius-weight", type=float, default=0.0, help="the robust training's "
+                        "controller.robust_radius_weight (excess spectral radius at the origin "
+                        "over the LQR's, per variant)")
+    parser.add_argument("--overshoot-weight", type=float, default=0.0, help="the robust "
+                        "training's controller.overshoot_weight")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -190,6 +197,8 @@ def main() -> None:
                                        robust_corners=args.corners,
                                        soft_band_relative=args.soft_band_relative,
                                        robust_lqr_weight=args.lqr_weight,
+                                       robust_radius_weight=args.radius_weight,
+                                       overshoot_weight=args.overshoot_weight,
                                        local_radius=(s.controller.local_radius
                                                      if args.local_radius is None
                                                      else args.local_radius)))
@@ -201,9 +210,14 @@ def main() -> None:
           f"{', '.join(f'{k} +-{v:g} %' for k, v in trained.items())}; {args.variants} variants, "
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
+    times = [time.perf_counter()]
     _train(s, args, fmu, run, out, gain)
+    times.append(time.perf_counter())
     onnx, nominal_case, heavy_case = _cases(s, fmu, run, out, gain)
+    times.append(time.perf_counter())
     res = _sweep(s, args, onnx, gain, judged, out)
+    times.append(time.perf_counter())
+    t_train, t_cases, t_sweep = np.diff(times)
 
     cmp, rob = res.summary["comparisons"], res.summary["robust"]
     print("\nacceptance:")
@@ -220,6 +234,9 @@ def main() -> None:
     ov = heavy_case["robust"]["overshoot"]
     print(f"  robust J + 30 % overshoot: {100 * ov:.1f} % (target <= 10 %) "
           f"{'PASS' if ov <= 0.10 else 'FAIL'}")
+    print(f"  time (wall, under the machine's load): robust training {t_train:.0f} s; both test "
+          f"cases {t_cases:.1f} s (with the export); the sweep (both bands, unsettled; "
+          f"{args.variations} variations x 3 controllers) {t_sweep:.0f} s")
 
 
 if __name__ == "__main__":

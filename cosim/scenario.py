@@ -144,6 +144,8 @@ class ControllerConfig:
     band, logarithmic beyond, so the loss counts time outside the band more than excursion size.
     ``soft_band_relative`` > 0 (regulation) makes that band this fraction of each trajectory's own
     initial |y - r|, as the settling bands are (training/rollout.py ``rollout_loss``).
+    ``overshoot_weight`` > 0 (regulation) adds that weight times each trajectory's overshoot (the
+    metric's, as a fraction of its initial |y - r|, capped at 1) to the loss.
     ``local_radius`` in (0, 1) adds a hinge on the spectral radius of the imitator loop linearized
     at the origin above that value (regulation only; 0: off). ``certificate_weight`` >= 0 adds
     that weight times a surrogate of how far the closed-form certified set falls short of the
@@ -154,6 +156,10 @@ class ControllerConfig:
     nominal controller loses most often to the LQR (FMU runs from random initial states).
     ``robust_lqr_weight`` > 0 adds that weight times each rollout's excess loss over the LQR's
     from the same state through the same member (the sweep's criterion, in the loss's terms).
+    ``robust_radius_weight`` > 0 adds that weight times the mean over the members of the excess
+    of the loop's spectral radius at the origin over the LQR loop's through the same member (both
+    linearized through that member's imitator): near the origin, where the settling bands are
+    crossed, the network then decays at least as fast as the LQR on every variant.
     """
 
     mode: str = "regulation"
@@ -179,6 +185,7 @@ class ControllerConfig:
     model_spread: float = 0.0
     soft_band: float = 0.0
     soft_band_relative: float = 0.0
+    overshoot_weight: float = 0.0
     local_radius: float = 0.0
     certificate_weight: float = 0.0
     robust: bool = False
@@ -188,6 +195,7 @@ class ControllerConfig:
     robust_epochs: int = 0
     robust_corners: int = 0
     robust_lqr_weight: float = 0.0
+    robust_radius_weight: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,8 @@ from cosim.training.controller import (_draw_training_states, initial_ranges, lo
 from cosim.training.imitator import load_imitator, train_imitator
 from cosim.training.robust import (draw_variants, rank_vertices, spread_box, spread_vertices,
                                    train_robust_controller)
-from cosim.training.rollout import limiter_bounds, rollout, rollout_loss
+from cosim.training.rollout import (limiter_bounds, linear_policy_radii, radius_excess, rollout,
+                                    rollout_loss)
 from tiny_saturation import tiny_saturation_scenario
 
 torch.set_num_threads(1)
@@ -134,11 +135,12 @@ def _member_losses(sc, controller, members, lqr_weight=0.0) -> torch.Tensor:
 def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
     from cosim.export.network import export_controller
 
-    # the mean case also adds the worst vertex and holds each run against the LQR's
-    corners, lqr_weight = (1, 2.0) if loss == "mean" else (0, 0.0)
+    # the mean case also adds the worst vertex, holds each run against the LQR's and each
+    # member's loop at the origin against the LQR's
+    corners, lqr_weight, radius_weight = (1, 2.0, 3.0) if loss == "mean" else (0, 0.0, 0.0)
     sc = dataclasses.replace(nominal, controller=dataclasses.replace(
         nominal.controller, robust_loss=loss, robust_quantile=0.75, robust_corners=corners,
-        robust_lqr_weight=lqr_weight))
+        robust_lqr_weight=lqr_weight, robust_radius_weight=radius_weight))
     run = sc.run_dir
     fmu = resolve_fmu("SaturationLink")
     res = train_robust_controller(sc, fmu, run / "imitator" / "imitator.pt",
@@ -165,16 +167,25 @@ def test_robust_training_over_k_and_t(nominal, tmp_path, loss):
         for i in range(3 + corners)]
     robust = load_controller(tmp_path / "controller.pt")
     losses = _member_losses(sc, robust, members, lqr_weight)
+    anchors = linear_policy_radii([[GAIN]], members, 1, 1)
+
+    def radius(c):
+        return radius_weight * radius_excess(c, anchors).item() if radius_weight else 0.0
+
     expected = losses.mean() if loss == "mean" else torch.quantile(losses, 0.75)
-    assert res.result.best_holdout_loss == pytest.approx(expected.item(), rel=1e-9)
-    start = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members,
-                           lqr_weight)
+    assert res.result.best_holdout_loss == pytest.approx(expected.item() + radius(robust), rel=1e-9)
+    start_controller = load_controller(run / "controller" / "controller.pt")
+    start = _member_losses(sc, start_controller, members, lqr_weight)
     if lqr_weight:
         # the LQR term is active: some runs of the nominal controller lose to the LQR's
         plain = _member_losses(sc, load_controller(run / "controller" / "controller.pt"), members)
         assert torch.all(start >= plain) and torch.any(start > plain)
     expected0 = start.mean() if loss == "mean" else torch.quantile(start, 0.75)
-    assert res.result.history[0]["holdout_loss"] == pytest.approx(expected0.item(), rel=1e-9)
+    if radius_weight:
+        # the radius term is active: the nominal controller's loop is slower than the LQR's
+        assert radius(start_controller) > 0
+    assert res.result.history[0]["holdout_loss"] == pytest.approx(
+        expected0.item() + radius(start_controller), rel=1e-9)
     # the spread is in the checkpoint and, through the one contract, in the ONNX metadata
     assert robust.info["meta"]["robust"]["variants"] == res.variants.tolist()
     low, high = initial_ranges(sc.plant, sc.controller, sc.validation)

@@ -45,6 +45,23 @@ def test_loss_values_on_known_errors():
     assert rollout_loss(late, us, **kw) > rollout_loss(early, us, **kw)
 
 
+
+def test_overshoot_term_is_the_metric_capped_at_one():
+    # y(0) = 0.5 then 0.2, -0.1, -0.3, 0 ...: overshoot 0.3 / 0.5 = 0.6 of the metric; a start at
+    # y(0) = 0.01 swinging to -0.5 (50 |y(0)|) counts 1; one that never crosses 0 counts 0
+    xs = torch.zeros(3, 6, 1, dtype=torch.float64)
+    xs[0, :4, 0] = torch.tensor([0.5, 0.2, -0.1, -0.3], dtype=torch.float64)
+    xs[1, :3, 0] = torch.tensor([0.01, -0.2, -0.5], dtype=torch.float64)
+    xs[2, :3, 0] = torch.tensor([-0.4, -0.2, -0.1], dtype=torch.float64)
+    us = torch.zeros(3, 5, 1, dtype=torch.float64)
+    kw = dict(output_index=0, y_scale=1.0, state_scale=torch.ones(1, dtype=torch.float64),
+              u_scale=torch.ones(1, dtype=torch.float64), ts=0.01, loss="iae", reduce=False)
+    base = rollout_loss(xs, us, **kw)
+    extra = rollout_loss(xs, us, overshoot_weight=2.0, **kw) - base
+    torch.testing.assert_close(extra, torch.tensor([1.2, 2.0, 0.0], dtype=torch.float64),
+                               rtol=0, atol=1e-12)
+
+
 def test_rollout_clamps_to_limiter_bounds_and_spreads():
     class Overshooting(torch.nn.Module):
         def forward(self, state, input):
@@ -192,3 +209,59 @@ def test_spread_loss_is_the_mean_or_the_quantile():
     assert q.item() == pytest.approx(2.5, rel=1e-15)
     q.backward()
     assert losses.grad.tolist() == [0.0, 0.0, 0.5, 0.5]
+
+
+class _Linear(torch.nn.Module):
+    """x+ = A x + B u, an imitator whose linearization is known exactly."""
+
+    def __init__(self, a, b):
+        super().__init__()
+        self.a, self.b = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+
+    def forward(self, x, u):
+        return x @ self.a.T + u @ self.b.T
+
+
+class _Gain(torch.nn.Module):
+    """u = -F x with a trainable F (1, 2)."""
+
+    n_x, n_u, n_ref = 2, 1, 0
+
+    def __init__(self, f):
+        super().__init__()
+        self.f = torch.nn.Parameter(torch.tensor(f, dtype=torch.float64))
+
+    def forward(self, x, reference=None):
+        return -x @ self.f.T
+
+
+def test_radius_excess_over_the_lqr_loop_per_member():
+    import numpy as np
+
+    from cosim.training.rollout import linear_policy_radii, radius_excess
+
+    # a discrete double integrator (ts 0.01) with a light and a heavy load
+    a = [[1.0, 0.01], [0.0, 0.98]]
+    members = [_Linear(a, [[0.0], [0.01 * g]]) for g in (1.25, 0.8)]
+    k, f = [[40.0, 12.0]], [[10.0, 6.0]]
+    anchors = linear_policy_radii(k, members, 2, 1)
+
+    def rho(b, gain):
+        return np.abs(np.linalg.eigvals(np.asarray(a) - np.asarray(b) @ np.asarray(gain))).max()
+
+    bs = [[[0.0], [0.0125]], [[0.0], [0.008]]]
+    for (am, bm, r), b in zip(anchors, bs):
+        np.testing.assert_allclose(am.numpy(), a, rtol=0, atol=1e-15)  # exact for a linear step
+        np.testing.assert_allclose(bm.numpy(), b, rtol=0, atol=1e-15)
+        assert r.item() == pytest.approx(rho(b, k), rel=1e-12)  # numpy's eigenvalues, not torch's
+    excess = [max(0.0, rho(b, f) - rho(b, k)) for b in bs]
+    assert min(excess) > 0  # the slower gain loses on both members
+    gain = _Gain(f)
+    value = radius_excess(gain, anchors)
+    assert value.item() == pytest.approx(np.mean(excess), rel=1e-12)
+    value.backward()
+    assert torch.all(gain.f.grad != 0)
+    # the LQR gain itself has no excess
+    gain = _Gain(k)
+    value = radius_excess(gain, anchors)
+    assert value.item() == pytest.approx(0.0, abs=1e-12)

@@ -33,8 +33,9 @@ from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import load_controller_network, read_training_state, save_checkpoint
 from cosim.training.initial_weights import fit_linear_gain, sample_initial_states
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
-                                   linear_policy_losses, linearize_imitator, local_spectral_radius,
-                                   rollout, rollout_loss, spread_loss, stack_imitators)
+                                   linear_policy_losses, linear_policy_radii, linearize_imitator,
+                                   local_spectral_radius, radius_excess, rollout, rollout_loss,
+                                   spread_loss, stack_imitators)
 
 __all__ = ["Controller", "ControllerResult", "build_controller", "initial_ranges",
            "sample_initial_states", "fit_linear_gain", "build_optimizer", "train_controller",
@@ -406,7 +407,8 @@ class _Training:
                             u_scale=torch.maximum(controller.u_max.abs(), controller.u_min.abs()),
                             ts=plant.ts, loss=config.loss, effort_weight=config.effort_weight,
                             terminal_weight=config.terminal_weight, soft_band=config.soft_band,
-                            soft_band_relative=config.soft_band_relative)
+                            soft_band_relative=config.soft_band_relative,
+                            overshoot_weight=config.overshoot_weight)
         self.batch, self.n_batches, self.opt, self.sched = build_optimizer(controller, config)
         lower, upper = limiter_bounds(plant, dtype) if config.clamp_limiters else (None, None)
         self.clamp = dict(lower=lower, upper=upper)
@@ -424,6 +426,9 @@ class _Training:
         self.local = []
         if config.local_radius > 0 and not controller.n_ref:
             self.local = [linearize_imitator(m, controller.n_x, controller.n_u, dtype) for m in members]
+        self.radius_anchor = []
+        if self.robust and config.robust_radius_weight > 0 and lqr_gain is not None:
+            self.radius_anchor = linear_policy_radii(lqr_gain, members, controller.n_x, controller.n_u, dtype)
         self.region = []
         if config.certificate_weight > 0 and not controller.n_ref:
             from cosim.training.certified_region import certified_radius_penalty
@@ -473,9 +478,16 @@ class _Training:
         d = self.data
         with torch.no_grad():
             losses = self.member_losses(d.x_hold, d.r_hold, anchor=self.anchor and self.anchor[1])
-        penalty = self.stability_penalty().detach().item() if self.local else 0.0
-        penalty += self.region_penalty().detach().item() if self.region else 0.0
-        return float(spread_loss(losses, self.quantile if self.robust else None)) + penalty
+        return float(spread_loss(losses, self.quantile if self.robust else None)
+                     + self.penalties().detach())
+
+    def penalties(self) -> torch.Tensor:
+        """The sum of the configured penalties on the controller itself (0 without any)."""
+        def radius():
+            return self.config.robust_radius_weight * radius_excess(self.controller, self.radius_anchor)
+        return sum((f() for on, f in ((self.local, self.stability_penalty), (self.region,
+                    self.region_penalty), (self.radius_anchor, radius)) if on),
+                   torch.zeros((), dtype=self.controller.u_min.dtype))
 
     def train_epoch(self, epoch: int) -> float:
         """One pass over the training states in batches; the mean batch loss."""
@@ -493,10 +505,7 @@ class _Training:
                 member = (epoch * self.n_batches + b) % len(self.members)
                 xs, us = self.rollout(member, d.x_train[idx], r, spread)
                 loss = rollout_loss(xs, us, reference=r, **self.loss_kw)
-            if self.local:
-                loss = loss + self.stability_penalty()
-            if self.region:
-                loss = loss + self.region_penalty()
+            loss = loss + self.penalties()
             running += _optimizer_step(self, loss, epoch, "controller")
         return running / self.n_batches
 
@@ -576,15 +585,15 @@ def _finish_training(run: _Training, plant: PlantConfig, config: ControllerConfi
         "ts": plant.ts, "mode": config.mode, "config": dataclasses.asdict(config),
         "initial_min": low.tolist(), "initial_max": high.tolist(), "seed": seed,
         "best_epoch": run.best_epoch, "best_holdout_loss": run.best_loss,
-        "warm_start_error": run.warm_err,
-        "n_imitators": len(run.members), "local_radius": radii, "versions": collect_versions(),
+        "warm_start_error": run.warm_err, "n_imitators": len(run.members), "local_radius": radii,
+        "versions": collect_versions(),
         "meta": dict(meta or {}),
     }, default=str))
     path = out_dir / FINAL_NAME
     save_checkpoint({"format": FORMAT, "spec": controller.spec(), "state_dict": controller.state_dict(),
-                  "info": controller.info,
-                  "history": [{k: v for k, v in h.items() if k != "time_s"} for h in run.history]},
-                 path)
+                     "info": controller.info,
+                     "history": [{k: v for k, v in h.items() if k != "time_s"} for h in run.history]},
+                    path)
     ckpt_path.unlink(missing_ok=True)
     return ControllerResult(model=controller, path=path, history=run.history,
                             best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,

@@ -23,6 +23,8 @@ __all__ = [
     "fused_rollout",
     "stack_imitators",
     "spread_loss",
+    "linear_policy_radii",
+    "radius_excess",
     "limiter_bounds",
     "draw_spread",
     "rollout_loss",
@@ -262,7 +264,8 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
                  state_scale: torch.Tensor, u_scale: torch.Tensor, ts: float, loss: str = "itae",
                  effort_weight: float = 0.0, terminal_weight: float = 0.0,
                  soft_band: float = 0.0, soft_band_relative: float = 0.0,
-                 reference: torch.Tensor | None = None, reduce: bool = True) -> torch.Tensor:
+                 overshoot_weight: float = 0.0, reference: torch.Tensor | None = None,
+                 reduce: bool = True) -> torch.Tensor:
     """Mean loss of a batch of rollouts (dimensionless, about 1 for an error of ``y_scale`` held
     over the horizon); without ``reduce`` each rollout's (batch,).
 
@@ -275,7 +278,10 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
     (the settling band's measure; at least 1e-3 of ``y_scale``), the error term then
     b0 log(1 + |y - r| / b) with b0 = ``soft_band`` / ``y_scale`` (1 without it): about the
     logarithm of the error in units of the settling band, so a slow creep into a small band
-    costs as much as one into a large band.
+    costs as much as one into a large band. ``overshoot_weight`` adds that weight times each
+    trajectory's overshoot (the metric's: the largest excursion of y - r of the sign opposite to
+    y(0) - r, over |y(0) - r|, at least 1e-3 of ``y_scale``) capped at 1: past a full |y(0) - r|
+    the excursion is the unavoidable swing of a start moving away fast, not a late braking.
     """
     y = xs[:, 1:, output_index]
     r = 0.0 if reference is None else reference[:, :1]
@@ -294,6 +300,10 @@ def rollout_loss(xs: torch.Tensor, us: torch.Tensor, *, output_index: int, y_sca
     itae_weight = torch.arange(1, n + 1, dtype=e.dtype) * ts if loss == "itae" else None
     total = error_total(e, a, us, loss=loss, itae_weight=itae_weight,
                         effort_weight=effort_weight, u_scale=u_scale)
+    if overshoot_weight:
+        e0 = (xs[:, :1, output_index] - r) / y_scale
+        excursion = torch.relu(-torch.sign(e0) * e).amax(1) / torch.clamp(e0[:, 0].abs(), min=1e-3)
+        total = total + overshoot_weight * torch.clamp(excursion, max=1.0)
     if terminal_weight:
         tail = max(1, n // 10)
         total = total + terminal_weight * (xs[:, -tail:, :].abs() / state_scale).mean((1, 2))
@@ -315,6 +325,19 @@ def linear_policy_losses(gain, members, x0: torch.Tensor, steps: int, *, u_min, 
                                          reduce=False, **loss_kw) for m in members])
 
 
+def linear_policy_radii(gain, members, n_x: int, n_u: int, dtype: torch.dtype = torch.float64
+                        ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """Per imitator of ``members``: (A, B) of its step at the origin (``linearize_imitator``) and
+    the spectral radius of the loop A - B K of u = -``gain`` x (the LQR, (n_u, n_x)) there, what
+    ``controller.robust_radius_weight`` holds the controller's own loop against."""
+    k = torch.as_tensor(gain, dtype=dtype).reshape(n_u, n_x)
+    out = []
+    for m in members:
+        a, b = linearize_imitator(m, n_x, n_u, dtype)
+        out.append((a, b, torch.linalg.eigvals(a - b @ k).abs().max()))
+    return out
+
+
 def linearize_imitator(imitator: Callable, n_x: int, n_u: int,
                        dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
     """(A (n_x, n_x), B (n_x, n_u)) of the imitator's step at the origin, x[k+1] ~ A x + B u."""
@@ -332,3 +355,12 @@ def local_spectral_radius(controller: torch.nn.Module, a: torch.Tensor, b: torch
     j = torch.autograd.functional.jacobian(lambda x: controller(x, ref), x0, create_graph=True)
     j = j.reshape(controller.n_u, controller.n_x)
     return torch.linalg.eigvals(a + b @ j).abs().max()
+
+
+def radius_excess(controller: torch.nn.Module, anchors) -> torch.Tensor:
+    """The mean over ``anchors`` (``linear_policy_radii``: per member A, B and the LQR loop's
+    spectral radius) of the excess of the controller loop's spectral radius at the origin over
+    the LQR's (``controller.robust_radius_weight``: the settling bands are crossed near the origin,
+    where the LQR decays fastest on the light, stiff variants)."""
+    return torch.stack([torch.relu(local_spectral_radius(controller, a, b) - rho)
+                        for a, b, rho in anchors]).mean()
