@@ -7,7 +7,7 @@ side by side with the nominal controller and the LQR on 10 000 variations of J, 
                            [--overshoot-weight W]
                            [--spread 20]
                            [--variations 10000] [--workers 2] [--train-spread NAME=PERCENT]
-                           [--name NAME]
+                           [--name NAME] [--reuse]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator and controller
 checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
@@ -99,6 +99,9 @@ def _arguments():
                              "--name folder")
     parser.add_argument("--name", default="final", help="folder of this training's controller "
                         "and sweep under <run>/robust-bench (the variants are shared)")
+    parser.add_argument("--reuse", action="store_true", help="take the robust controller already "
+                        "trained into the --name folder (by the same options: the training is "
+                        "deterministic) and go straight to the test cases and the sweep")
     return parser.parse_args()
 
 
@@ -127,9 +130,24 @@ def _train(s, args, fmu, run: Path, out: Path, gain):
               f"MSE {f['test_loss_before']:.3g} -> {f['test_loss_after']:.3g}")
     print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
           f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
+    _print_radii(r.model, gain, run, out if args.train_spread else out.parent, len(robust.imitators))
     t = robust.times
     print(f"time: ranking vertices {t['rank']:.0f} s, recording {t['record']:.0f} s, imitators "
           f"{t['imitators']:.0f} s, controller {t['controller']:.0f} s, total {t_train:.0f} s")
+
+
+def _print_radii(model, gain, run: Path, variants: Path, n: int) -> None:
+    """The spectral radius of the loop linearized at the origin through each member's imitator
+    (nominal, then the variants): the robust network's against the LQR's."""
+    from cosim.training.imitator import load_imitator
+    from cosim.training.rollout import linear_policy_radii
+
+    members = [load_imitator(run / "imitator" / "imitator.pt")] + [
+        load_imitator(variants / "variants" / f"variant-{i}" / "imitator.pt") for i in range(n)]
+    lqr = [float(rho) for _, _, rho in linear_policy_radii(gain, members, 4, 1)]
+    print("local spectral radius at the origin (nominal, variants): robust "
+          + " ".join(f"{x:.3f}" for x in model.info["local_radius"]) + "; LQR "
+          + " ".join(f"{x:.3f}" for x in lqr))
 
 
 def _cases(s, fmu, run: Path, out: Path, gain) -> tuple[dict, dict, dict]:
@@ -211,7 +229,10 @@ def main() -> None:
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
     times = [time.perf_counter()]
-    _train(s, args, fmu, run, out, gain)
+    if args.reuse and (out / "controller.pt").exists():
+        print(f"\nrobust controller reused: {out / 'controller.pt'} (no training)")
+    else:
+        _train(s, args, fmu, run, out, gain)
     times.append(time.perf_counter())
     onnx, nominal_case, heavy_case = _cases(s, fmu, run, out, gain)
     times.append(time.perf_counter())
