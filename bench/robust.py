@@ -1,7 +1,7 @@
 """Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
 side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
 
-    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 30]
+    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 90]
                            [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
                            [--soft-band-relative 0.005] [--lqr-weight 5] [--radius-weight W]
                            [--overshoot-weight W]
@@ -24,11 +24,18 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
    sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
 
-Measured with the defaults (seed 0, 10 000 variations; the nominal controller in brackets):
-faster than the LQR in 97.97 % (92.78 %) at 2 % and 96.21 % (90.80 %) at 5 %, none unsettled;
-nominal test case 1.02 s / 1.00 s (0.99 / 0.97 s); J + 30 % overshoot 79.0 % (141.8 %). The
-targets 99 %, 1.00 s and 10 % are not reached; the network still loses most at low J (7.1 % of
-J in [0.80, 0.88] at 2 %), where the LQR's loop at the origin is fastest.
+Measured with the defaults (seed 0, 10 000 variations, a machine under load 7-9; the nominal
+controller in brackets): faster than the LQR in 98.30 % (89.02 %) at 2 % and 97.58 % (89.84 %) at
+5 %, none unsettled; nominal test case 1.01 s / 0.99 s (0.98 / 0.97 s); J + 30 % overshoot 76.4 %
+(141.1 %); the sweep 273 s, both test cases 25 s, the training (90 epochs) about 20 min. The
+targets 99 %, 1.00 s and 10 % are not reached. At 1000 variations (same seed) against 30 epochs:
+97.9 / 96.1 %, 1.02 s, 88.7 %. What did not help (1000 variations): --radius-weight 10 (96.6 /
+95.2 %: the loops at the origin then are faster than the LQR's on every member, yet the losses at
+low J stay: they are near-ties of the large-signal approach), --lqr-weight 20 (98.1 / 96.6 %, but
+1.14 s), --loss quantile (92.3 / 90.6 %, 1.12 s). J + 30 % trades against the rest: a static
+state feedback cannot tell J from the state, so braking early enough for J = 1.3 is braking too
+early for J = 1: --train-spread J=35 (with --radius-weight 10) gives 58 % overshoot at 1.04 s and
+96.0 / 93.5 %, --train-spread J=35 --overshoot-weight 0.2 20.9 % at 1.12 s and 96.1 / 90.1 %.
 """
 
 from __future__ import annotations
@@ -73,7 +80,7 @@ def _arguments():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=None, help="parent of the run folder")
     parser.add_argument("--variants", type=int, default=6)
-    parser.add_argument("--epochs", type=int, default=30, help="robust epochs (0: the "
+    parser.add_argument("--epochs", type=int, default=90, help="robust epochs (0: the "
                                                                "scenario's rule)")
     parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
     parser.add_argument("--quantile", type=float, default=0.9)
