@@ -1,7 +1,7 @@
 """Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
 side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
 
-    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 90]
+    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 180]
                            [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
                            [--soft-band-relative 0.005] [--lqr-weight 5] [--radius-weight W]
                            [--overshoot-weight W]
@@ -24,13 +24,14 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
    sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
 
-Measured with the defaults (seed 0, 10 000 variations, a machine under load 7-9; the nominal
-controller in brackets): faster than the LQR in 98.30 % (89.02 %) at 2 % and 97.58 % (89.84 %) at
-5 %, none unsettled; nominal test case 1.01 s / 0.99 s (0.98 / 0.97 s); J + 30 % overshoot 76.4 %
-(141.1 %); the sweep 273 s, both test cases 25 s, the training (90 epochs) about 20 min. The
-targets 99 %, 1.00 s and 10 % are not reached. At 1000 variations (same seed) against 30 epochs:
-97.9 / 96.1 %, 1.02 s, 88.7 %. What did not help (1000 variations): --radius-weight 10 (96.6 /
-95.2 %: the loops at the origin then are faster than the LQR's on every member, yet the losses at
+Measured with the defaults (seed 0, 10 000 variations, a machine under load 6-9; the nominal
+controller in brackets): faster than the LQR in 99.19 % (89.02 %) at 2 % and 98.99 % (89.84 %) at
+5 % (one variation short of 99 %), none unsettled; nominal test case 1.00 s / 0.99 s (0.98 /
+0.97 s); J + 30 % overshoot 66.8 % (141.1 %); the sweep 127 s, both test cases 5 s, the training
+(180 epochs) 1895 s (its best epoch the last). The 10 % target is not reached. With 90 epochs:
+98.30 / 97.58 %, 1.01 s, 76.4 % (10 000 variations); with 30: 97.9 / 96.1 %, 1.02 s, 88.7 % (1000).
+(The 10 000 were run with --reuse on the controller of the 1000-variation run: same training.)
+What did not help (30 epochs, 1000 variations): --radius-weight 10 (96.6 / 95.2 %: the loops at the origin then are faster than the LQR's on every member, yet the losses at
 low J stay: they are near-ties of the large-signal approach), --lqr-weight 20 (98.1 / 96.6 %, but
 1.14 s), --loss quantile (92.3 / 90.6 %, 1.12 s). J + 30 % trades against the rest: a static
 state feedback cannot tell J from the state, so braking early enough for J = 1.3 is braking too
@@ -80,7 +81,7 @@ def _arguments():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=None, help="parent of the run folder")
     parser.add_argument("--variants", type=int, default=6)
-    parser.add_argument("--epochs", type=int, default=90, help="robust epochs (0: the "
+    parser.add_argument("--epochs", type=int, default=180, help="robust epochs (0: the "
                                                                "scenario's rule)")
     parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
     parser.add_argument("--quantile", type=float, default=0.9)
