@@ -1,11 +1,13 @@
 """Robust HydraulicDrive controller (issue 18): trained through imitators of the plant's spread, judged
 side by side with the nominal controller and the LQR on 10 000 variations of J, b, L and E.
 
-    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 30]
+    python bench/robust.py [--output DIR] [--variants 6] [--corners 4] [--epochs 180]
                            [--loss mean|quantile] [--quantile 0.9] [--local-radius R]
-                           [--soft-band-relative 0.005] [--lqr-weight 5] [--spread 20]
+                           [--soft-band-relative 0.005] [--lqr-weight 5] [--radius-weight W]
+                           [--overshoot-weight W]
+                           [--spread 20]
                            [--variations 10000] [--workers 2] [--train-spread NAME=PERCENT]
-                           [--name NAME]
+                           [--name NAME] [--reuse]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator and controller
 checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
@@ -22,11 +24,19 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
    sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
 
-Measured with the defaults (seed 0, 10 000 variations; the nominal controller in brackets):
-faster than the LQR in 97.97 % (92.78 %) at 2 % and 96.21 % (90.80 %) at 5 %, none unsettled;
-nominal test case 1.02 s / 1.00 s (0.99 / 0.97 s); J + 30 % overshoot 79.0 % (141.8 %). The
-targets 99 %, 1.00 s and 10 % are not reached; the network still loses most at low J (7.1 % of
-J in [0.80, 0.88] at 2 %), where the LQR's loop at the origin is fastest.
+Measured with the defaults (seed 0, 10 000 variations, a machine under load 6-9; the nominal
+controller in brackets): faster than the LQR in 99.19 % (89.02 %) at 2 % and 98.99 % (89.84 %) at
+5 % (one variation short of 99 %), none unsettled; nominal test case 1.00 s / 0.99 s (0.98 /
+0.97 s); J + 30 % overshoot 66.8 % (141.1 %); the sweep 127 s, both test cases 5 s, the training
+(180 epochs) 1895 s (its best epoch the last). The 10 % target is not reached. With 90 epochs:
+98.30 / 97.58 %, 1.01 s, 76.4 % (10 000 variations); with 30: 97.9 / 96.1 %, 1.02 s, 88.7 % (1000).
+(The 10 000 were run with --reuse on the controller of the 1000-variation run: same training.)
+What did not help (30 epochs, 1000 variations): --radius-weight 10 (96.6 / 95.2 %: the loops at the origin then are faster than the LQR's on every member, yet the losses at
+low J stay: they are near-ties of the large-signal approach), --lqr-weight 20 (98.1 / 96.6 %, but
+1.14 s), --loss quantile (92.3 / 90.6 %, 1.12 s). J + 30 % trades against the rest: a static
+state feedback cannot tell J from the state, so braking early enough for J = 1.3 is braking too
+early for J = 1: --train-spread J=35 (with --radius-weight 10) gives 58 % overshoot at 1.04 s and
+96.0 / 93.5 %, --train-spread J=35 --overshoot-weight 0.2 20.9 % at 1.12 s and 96.1 / 90.1 %.
 """
 
 from __future__ import annotations
@@ -71,7 +81,7 @@ def _arguments():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", default=None, help="parent of the run folder")
     parser.add_argument("--variants", type=int, default=6)
-    parser.add_argument("--epochs", type=int, default=30, help="robust epochs (0: the "
+    parser.add_argument("--epochs", type=int, default=180, help="robust epochs (0: the "
                                                                "scenario's rule)")
     parser.add_argument("--loss", choices=("mean", "quantile"), default="mean")
     parser.add_argument("--quantile", type=float, default=0.9)
@@ -83,6 +93,11 @@ def _arguments():
                         "training's controller.soft_band_relative (a band relative to |phi0|)")
     parser.add_argument("--lqr-weight", type=float, default=5.0, help="the robust training's "
                         "controller.robust_lqr_weight (excess loss over the LQR's)")
+    parser.add_argument("--radius-weight", type=float, default=0.0, help="the robust training's "
+                        "controller.robust_radius_weight (excess spectral radius at the origin "
+                        "over the LQR's, per variant)")
+    parser.add_argument("--overshoot-weight", type=float, default=0.0, help="the robust "
+                        "training's controller.overshoot_weight")
     parser.add_argument("--spread", type=float, default=20.0)
     parser.add_argument("--variations", type=int, default=10000)
     parser.add_argument("--workers", type=int, default=2)
@@ -92,6 +107,9 @@ def _arguments():
                              "--name folder")
     parser.add_argument("--name", default="final", help="folder of this training's controller "
                         "and sweep under <run>/robust-bench (the variants are shared)")
+    parser.add_argument("--reuse", action="store_true", help="take the robust controller already "
+                        "trained into the --name folder (by the same options: the training is "
+                        "deterministic) and go straight to the test cases and the sweep")
     return parser.parse_args()
 
 
@@ -120,9 +138,24 @@ def _train(s, args, fmu, run: Path, out: Path, gain):
               f"MSE {f['test_loss_before']:.3g} -> {f['test_loss_after']:.3g}")
     print(f"robust controller: {len(r.history) - 1} epochs, best {r.best_epoch}, held-out loss "
           f"{r.history[0]['holdout_loss']:.4g} -> {r.best_holdout_loss:.4g}")
+    _print_radii(r.model, gain, run, out if args.train_spread else out.parent, len(robust.imitators))
     t = robust.times
     print(f"time: ranking vertices {t['rank']:.0f} s, recording {t['record']:.0f} s, imitators "
           f"{t['imitators']:.0f} s, controller {t['controller']:.0f} s, total {t_train:.0f} s")
+
+
+def _print_radii(model, gain, run: Path, variants: Path, n: int) -> None:
+    """The spectral radius of the loop linearized at the origin through each member's imitator
+    (nominal, then the variants): the robust network's against the LQR's."""
+    from cosim.training.imitator import load_imitator
+    from cosim.training.rollout import linear_policy_radii
+
+    members = [load_imitator(run / "imitator" / "imitator.pt")] + [
+        load_imitator(variants / "variants" / f"variant-{i}" / "imitator.pt") for i in range(n)]
+    lqr = [float(rho) for _, _, rho in linear_policy_radii(gain, members, 4, 1)]
+    print("local spectral radius at the origin (nominal, variants): robust "
+          + " ".join(f"{x:.3f}" for x in model.info["local_radius"]) + "; LQR "
+          + " ".join(f"{x:.3f}" for x in lqr))
 
 
 def _cases(s, fmu, run: Path, out: Path, gain) -> tuple[dict, dict, dict]:
@@ -190,6 +223,8 @@ def main() -> None:
                                        robust_corners=args.corners,
                                        soft_band_relative=args.soft_band_relative,
                                        robust_lqr_weight=args.lqr_weight,
+                                       robust_radius_weight=args.radius_weight,
+                                       overshoot_weight=args.overshoot_weight,
                                        local_radius=(s.controller.local_radius
                                                      if args.local_radius is None
                                                      else args.local_radius)))
@@ -201,9 +236,17 @@ def main() -> None:
           f"{', '.join(f'{k} +-{v:g} %' for k, v in trained.items())}; {args.variants} variants, "
           f"loss {args.loss}{f' q={args.quantile:g}' if args.loss == 'quantile' else ''}; "
           f"load average {os.getloadavg()[0]:.1f}")
-    _train(s, args, fmu, run, out, gain)
+    times = [time.perf_counter()]
+    if args.reuse and (out / "controller.pt").exists():
+        print(f"\nrobust controller reused: {out / 'controller.pt'} (no training)")
+    else:
+        _train(s, args, fmu, run, out, gain)
+    times.append(time.perf_counter())
     onnx, nominal_case, heavy_case = _cases(s, fmu, run, out, gain)
+    times.append(time.perf_counter())
     res = _sweep(s, args, onnx, gain, judged, out)
+    times.append(time.perf_counter())
+    t_train, t_cases, t_sweep = np.diff(times)
 
     cmp, rob = res.summary["comparisons"], res.summary["robust"]
     print("\nacceptance:")
@@ -220,6 +263,9 @@ def main() -> None:
     ov = heavy_case["robust"]["overshoot"]
     print(f"  robust J + 30 % overshoot: {100 * ov:.1f} % (target <= 10 %) "
           f"{'PASS' if ov <= 0.10 else 'FAIL'}")
+    print(f"  time (wall, under the machine's load): robust training {t_train:.0f} s; both test "
+          f"cases {t_cases:.1f} s (with the export); the sweep (both bands, unsettled; "
+          f"{args.variations} variations x 3 controllers) {t_sweep:.0f} s")
 
 
 if __name__ == "__main__":

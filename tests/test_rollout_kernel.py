@@ -128,8 +128,8 @@ def _sat_imitator(seed):
 def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise():
     """A regulation training through fused imitators (an ensemble taking the batches in turn)
     runs the kernel, and its epochs (with the spectral-radius hinge added in torch) move the
-    weights as the torch path's do; a robust training, an imitator that is not fused, float32
-    and a tracking controller fall back."""
+    weights as the torch path's do; a robust training, an imitator that is not fused, float32,
+    a tracking controller and a loss with an overshoot term fall back."""
     members = [_sat_imitator(1), _sat_imitator(2)]
     runs = [_training(members), _training(members)]
     assert runs[0].kernel is not None
@@ -155,6 +155,8 @@ def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise
     assert build_kernel(ctl32, run.fused, run.loss_kw, None, None, 10) is None
     tracking = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], n_ref=1)
     assert build_kernel(tracking, run.fused, run.loss_kw, None, None, 10) is None
+    assert build_kernel(run.controller, run.fused, dict(run.loss_kw, overshoot_weight=0.2),
+                        None, None, 10) is None
 
 
 @pytest.mark.parametrize("activation, origin, u_max", [("leaky_relu", True, 10.0),

@@ -297,12 +297,14 @@ def build_fit(controller, span) -> ControllerFit | None:
 def build_kernel(controller, fused: list, loss_kw: dict, lower, upper, steps: int,
                  threads: int | None = None) -> RolloutKernel | None:
     """The kernel for this training, or None where it does not apply (a reference input, a
-    member not fused or stacked, another dtype, activation or loss, too many layers, no C
-    compiler): the trainer's torch path then runs."""
+    member not fused or stacked, another dtype, activation or loss, an overshoot term, too many
+    layers, no C compiler): the trainer's torch path then runs."""
     if not fused or any(m is None or m.a_x.dim() != 2 or m.a_x.dtype != torch.float64
                             for m in fused):
         return None
     if loss_kw.get("loss") not in _LOSSES or any(len(m.hidden) + 2 > _MAX_LAYERS for m in fused):
+        return None
+    if loss_kw.get("overshoot_weight"):
         return None
     if not _supported(controller):
         return None
