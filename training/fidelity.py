@@ -339,14 +339,17 @@ def plot_fidelity(model, recording, runs: Sequence[int], out_dir: str | Path) ->
         run = recording.runs[i]
         pred = simulate_imitator(model, np.asarray(run.x[:1]), np.asarray(run.u)[None])[0]
         n_x = run.x.shape[1]
-        fig = Figure(figsize=(7.0, 1.8 * (n_x + 1)), constrained_layout=True)
+        # fixed margins: a constrained layout draws the figure several times (half its cost)
+        fig = Figure(figsize=(7.0, 1.8 * (n_x + 1)))
+        fig.subplots_adjust(left=0.12, right=0.97, bottom=0.5 / (1.8 * (n_x + 1)),
+                            top=1.0 - 0.45 / (1.8 * (n_x + 1)), hspace=0.12)
         FigureCanvasAgg(fig)
         axes = fig.subplots(n_x + 1, 1, sharex=True, squeeze=False)[:, 0]
         for j, ax in enumerate(axes[:n_x]):
             ax.plot(run.t, run.x[:, j], color="0.6", lw=2.2, label="FMU")
             ax.plot(run.t, pred[:, j], "k--", lw=1.0, label="imitator")
             ax.set_ylabel(recording.state_names[j])
-        axes[0].legend(loc="best", fontsize=8)
+        axes[0].legend(loc="upper right", fontsize=8)
         axes[n_x].step(run.t[:-1], np.asarray(run.u), where="post", color="C0", lw=1.0)
         axes[n_x].set_ylabel(", ".join(recording.input_names))
         axes[n_x].set_xlabel("t (s)")
