@@ -127,7 +127,8 @@ def main() -> None:
 
     from cosim.fmu import CoSimSession, read_model
     from cosim.export.controller_fmu import export_controller_fmu
-    from cosim.export.network_c import compile_network, generate_network_c
+    from cosim.export.compiled_network import compile_network
+    from cosim.export.network_c import generate_network_c
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)

@@ -24,7 +24,6 @@ import hashlib
 import math
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -32,10 +31,8 @@ from cosim.errors import ExportError
 
 __all__ = [
     "NetworkC",
-    "CompiledNetwork",
     "SUPPORTED_OPERATORS",
     "generate_network_c",
-    "compile_network",
 ]
 
 # Elementwise operators: C expression over operands {0}, {1}, ... and attributes.
@@ -558,61 +555,3 @@ def generate_network_c(model, prefix: str = "cosim_net") -> NetworkC:
     lines += ["", f"void {prefix}_eval(const double *in, double *out)", "{"]
     lines += em.decls + em.body + copies + ["}", ""]
     return NetworkC("\n".join(lines), f"{prefix}_eval", layout_in, layout_out, em.operators)
-
-
-class CompiledNetwork:
-    """The generated C function loaded through ctypes: ``net(x)`` for x (n_in,) -> (n_out,)."""
-
-    def __init__(self, library: Path, network: NetworkC):
-        import ctypes
-
-        self.library = Path(library)
-        self.network = network
-        self._lib = ctypes.CDLL(str(self.library))
-        self._fn = getattr(self._lib, network.function)
-        self._fn.restype = None
-        self._fn.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-        self._out = np.zeros(network.n_out)
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        if x.shape != (self.network.n_in,):
-            raise ExportError(f"expected an input of shape ({self.network.n_in},), got {x.shape}")
-        self._fn(x.ctypes.data, self._out.ctypes.data)
-        return self._out.copy()
-
-    def evaluate(self, x: np.ndarray) -> np.ndarray:
-        """Row by row: x (N, n_in) -> (N, n_out)."""
-        x = np.ascontiguousarray(x, dtype=np.float64)
-        out = np.empty((x.shape[0], self.network.n_out))
-        for i in range(x.shape[0]):
-            self._fn(x[i].ctypes.data, out[i].ctypes.data)
-        return out
-
-
-def compile_network(network: NetworkC, directory: str | Path) -> CompiledNetwork:
-    """Compile the generated C into a shared library in ``directory`` and load it (tests, bench)."""
-    import os
-    import shutil
-    import subprocess
-    import sys
-
-    from cosim.errors import BuildError
-
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    # The file name carries the source hash: dlopen returns an already loaded library for a path
-    # it has seen, so a rebuilt network under the same name would silently stay the old one.
-    tag = hashlib.sha256(network.source.encode()).hexdigest()[:12]
-    source = directory / f"{network.function}_{tag}.c"
-    source.write_text(network.source)
-    suffix = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
-    library = directory / f"{network.function}_{tag}{suffix}"
-    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if compiler is None:
-        raise BuildError("no C compiler found (set CC)")
-    cmd = [compiler, "-O2", "-std=c99", "-shared", "-fPIC", "-o", str(library), str(source), "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise BuildError(f"compiling {source} failed:\n{proc.stderr}")
-    return CompiledNetwork(library, network)

@@ -12,7 +12,8 @@ ort = pytest.importorskip("onnxruntime")
 onnx = pytest.importorskip("onnx")
 
 from cosim.errors import ExportError  # noqa: E402
-from cosim.export.network_c import compile_network, generate_network_c  # noqa: E402
+from cosim.export.compiled_network import compile_network  # noqa: E402
+from cosim.export.network_c import generate_network_c  # noqa: E402
 
 torch.set_num_threads(1)
 
