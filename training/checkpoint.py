@@ -14,6 +14,7 @@ over: that training starts afresh and overwrites it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -27,7 +28,7 @@ from cosim.artifacts import write_atomic
 from cosim.errors import TrainingError
 
 __all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore_network",
-           "load_controller_network", "hash_pairs", "hash_state"]
+           "load_controller_network", "hash_pairs", "hash_state", "controller_fingerprint"]
 
 T = TypeVar("T")
 
@@ -131,4 +132,22 @@ def hash_state(model) -> str:
     for name, tensor in sorted(model.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def controller_fingerprint(config, plant, seed, low, high, members, lqr_gain, starts=None) -> str:
+    """sha256 of everything that decides a controller's training (its config, the plant, the
+    seed, the initial-state box, the LQR gain, given start states and every imitator member's
+    weights), so a training state is only resumed by the very training that wrote it."""
+    h = hashlib.sha256()
+    h.update(json.dumps([dataclasses.asdict(config), dataclasses.asdict(plant), seed,
+                         np.asarray(low).tolist(), np.asarray(high).tolist(),
+                         None if lqr_gain is None else np.asarray(lqr_gain).tolist()],
+                        sort_keys=True, default=str).encode())
+    for a in starts or ():
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    for m in members:
+        for name, tensor in sorted(m.state_dict().items()):
+            h.update(name.encode())
+            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()

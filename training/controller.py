@@ -30,7 +30,8 @@ from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.progress import progress_bar
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
-from cosim.training.checkpoint import load_controller_network, read_training_state, save_checkpoint
+from cosim.training.checkpoint import (controller_fingerprint, load_controller_network,
+                                       read_training_state, save_checkpoint)
 from cosim.training.initial_weights import fit_linear_gain, sample_initial_states
 from cosim.training.rollout import (draw_spread, fuse_imitator, fused_rollout, limiter_bounds,
                                    linear_policy_losses, linear_policy_radii, linearize_imitator,
@@ -188,25 +189,6 @@ def build_controller(plant: PlantConfig, config: ControllerConfig, low, high,
                       dtype=dtype)
 
 
-def _training_key(config, plant, seed, low, high, members, lqr_gain, starts=None) -> str:
-    """sha256 of everything that decides the training, so a checkpoint is only resumed by the
-    very training that wrote it."""
-    import hashlib
-
-    h = hashlib.sha256()
-    h.update(json.dumps([dataclasses.asdict(config), dataclasses.asdict(plant), seed,
-                         np.asarray(low).tolist(), np.asarray(high).tolist(),
-                         None if lqr_gain is None else np.asarray(lqr_gain).tolist()],
-                        sort_keys=True, default=str).encode())
-    for a in starts or ():
-        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    for m in members:
-        for name, tensor in sorted(m.state_dict().items()):
-            h.update(name.encode())
-            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
 def load_controller(path: str | Path) -> Controller:
     """Rebuild a controller from its checkpoint; ``model.info`` holds names, ts, config, meta.
     Raises ``TrainingError`` naming the file when it is missing, unreadable or not a
@@ -272,7 +254,7 @@ def train_controller(
         data.x_train, data.x_hold = (torch.as_tensor(np.asarray(a), dtype=dtype) for a in starts)
     out_dir = Path(out_dir)
     ckpt_path = out_dir / CHECKPOINT_NAME
-    key = _training_key(config, plant, seed, low, high,
+    key = controller_fingerprint(config, plant, seed, low, high,
                         members + ([] if initial is None else [controller]), lqr_gain,
                         starts)
     # the state of the very training that wrote it, else None; an unreadable file raises
