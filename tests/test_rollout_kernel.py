@@ -106,14 +106,14 @@ SAT = PlantConfig(fmu="SaturationLink", inputs=("u",), states=("x",), outputs=("
                   limiters=(Limiter("sat", "x", -1.0, 1.0, "x_limited"),))
 
 
-def _training(members, **kw):
+def _training(members, lqr_gain=None, **kw):
     cfg = ControllerConfig(hidden=(8,), horizon=0.3, initial_min=(-1.0,), initial_max=(1.0,),
                            n_train=32, n_holdout=16, epochs=3, batch_size=16, soft_band=0.1,
                            local_radius=0.9, **kw)
     torch.manual_seed(0)
     ctl = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], hidden=(8,))
     data = _draw_training_states(cfg, ctl, np.array([-1.0]), np.array([1.0]), 0, torch.float64)
-    return _Training(ctl, members, SAT, cfg, data)
+    return _Training(ctl, members, SAT, cfg, data, lqr_gain)
 
 
 def _sat_imitator(seed):
@@ -125,11 +125,43 @@ def _sat_imitator(seed):
                               linear=0, residual=True)).eval().requires_grad_(False)
 
 
+def _train_both(make):
+    """Three epochs of two equal trainings, the second forced onto the torch path; both runs."""
+    from cosim.training.rollout import stack_imitators
+
+    runs = [make(), make()]
+    assert runs[0].kernel is not None
+    runs[1].kernel = None
+    runs[1].stacked = stack_imitators(runs[1].fused) if runs[1].robust else None
+    for run in runs:
+        run.begin(None, 0.0)
+        for epoch in range(3):
+            run.record(epoch, run.train_epoch(epoch), run.holdout_loss(), 0.0)
+    return runs
+
+
+@pytest.mark.parametrize("kw", [dict(robust=True),
+                                dict(robust=True, robust_loss="quantile", robust_quantile=0.9,
+                                     robust_lqr_weight=5.0)])
+def test_robust_training_takes_the_kernel_with_the_torch_paths_steps(kw):
+    """Every batch through every member (mean or quantile over the spread, with the LQR's excess
+    term): the kernel's per-trajectory losses give the steps of the stacked torch rollout, to
+    1e-10 after 3 epochs (the sums run in another order, so not the same bits)."""
+    members = [_sat_imitator(1), _sat_imitator(2), _sat_imitator(3)]
+    runs = _train_both(lambda: _training(members, lqr_gain=np.array([[0.8]]), **kw))
+    assert runs[0].robust and runs[1].stacked is not None
+    assert (runs[0].anchor is not None) == ("robust_lqr_weight" in kw)
+    for ha, hb in zip(runs[0].history, runs[1].history):
+        assert ha["holdout_loss"] == pytest.approx(hb["holdout_loss"], rel=1e-10)
+    for pa, pb in zip(runs[0].controller.parameters(), runs[1].controller.parameters()):
+        assert torch.allclose(pa, pb, rtol=1e-10, atol=1e-12)
+
+
 def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise():
     """A regulation training through fused imitators (an ensemble taking the batches in turn)
     runs the kernel, and its epochs (with the spectral-radius hinge added in torch) move the
-    weights as the torch path's do; a robust training, an imitator that is not fused, float32,
-    a tracking controller and a loss with an overshoot term fall back."""
+    weights as the torch path's do; an imitator that is not fused, float32, a tracking controller
+    and a loss with an overshoot term fall back."""
     members = [_sat_imitator(1), _sat_imitator(2)]
     runs = [_training(members), _training(members)]
     assert runs[0].kernel is not None
@@ -149,7 +181,6 @@ def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise
             return torch.clamp(0.9 * state + 0.2 * input, -1.0, 1.0)
 
     assert _training([StandIn()]).kernel is None
-    assert _training(members, robust=True).kernel is None
     ctl32 = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], dtype=torch.float32)
     run = _training(members)
     assert build_kernel(ctl32, run.fused, run.loss_kw, None, None, 10) is None

@@ -375,7 +375,7 @@ def _optimizer_step(run, loss: torch.Tensor, epoch: int, what: str) -> float:
 
 class _Training:
     """One controller training: the loss, the rollouts (compiled with their gradient where the
-    kernel applies and the training is not robust, else fused where the imitator allows), Adam
+    kernel applies, else fused, robust ones stacked, where the imitator allows), Adam
     with its schedule, the running best and the history."""
 
     def __init__(self, controller: Controller, members: list[nn.Module], plant: PlantConfig,
@@ -400,9 +400,8 @@ class _Training:
         # robust: every batch through every member (one batched rollout where they stack), the
         # loss taken over the spread; else the members take the batches in turn
         self.robust = bool(config.robust) and len(members) > 1
-        self.stacked = stack_imitators(self.fused) if self.robust else None
-        self.kernel = None if self.robust else build_kernel(
-            controller, self.fused, self.loss_kw, lower, upper, self.steps)
+        self.kernel = build_kernel(controller, self.fused, self.loss_kw, lower, upper, self.steps)
+        self.stacked = stack_imitators(self.fused) if self.robust and self.kernel is None else None
         self.quantile = config.robust_quantile if config.robust_loss == "quantile" else None
         self.anchor = None  # the LQR's losses per member: (training (K, n_train), held-out)
         if self.robust and config.robust_lqr_weight > 0 and lqr_gain is not None:
@@ -438,15 +437,15 @@ class _Training:
         """(K,) the loss of the batch through each member; with ``anchor`` (K, batch: the LQR's
         own losses) plus ``robust_lqr_weight`` times the mean excess of each rollout over it."""
         if self.kernel is not None:
-            return torch.stack([self.kernel.losses(i, x0, spread).mean()
-                                for i in range(len(self.members))])
-        if self.stacked is None:
-            runs = [self.rollout(i, x0, reference, spread) for i in range(len(self.members))]
+            losses = torch.stack([self.kernel.losses(i, x0, spread) for i in range(len(self.members))])
         else:
-            runs = zip(*fused_rollout(self.controller, self.stacked, x0.expand(
-                len(self.members), -1, -1), self.steps, reference, spread=spread, **self.clamp))
-        losses = torch.stack([rollout_loss(x, u, reference=reference, reduce=False, **self.loss_kw)
-                              for x, u in runs])
+            if self.stacked is None:
+                runs = [self.rollout(i, x0, reference, spread) for i in range(len(self.members))]
+            else:
+                runs = zip(*fused_rollout(self.controller, self.stacked, x0.expand(
+                    len(self.members), -1, -1), self.steps, reference, spread=spread, **self.clamp))
+            losses = torch.stack([rollout_loss(x, u, reference=reference, reduce=False,
+                                               **self.loss_kw) for x, u in runs])
         if anchor is not None:
             losses = losses + self.config.robust_lqr_weight * torch.relu(losses - anchor)
         return losses.mean(1)
