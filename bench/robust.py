@@ -24,12 +24,15 @@ checkpoints and LQR, in ``<output>/hydraulic_drive``). Steps, each timed:
    sweep_map.png and sweep.html into ``<run>/robust-bench/<--name>/sweep``.
 The machine may be shared: timings are wall times under its load (printed).
 
-Measured with the defaults (seed 0, 10 000 variations, a machine under load 6-9; the nominal
-controller in brackets): faster than the LQR in 99.19 % (89.02 %) at 2 % and 98.99 % (89.84 %) at
-5 % (one variation short of 99 %), none unsettled; nominal test case 1.00 s / 0.99 s (0.98 /
-0.97 s); J + 30 % overshoot 66.8 % (141.1 %); the sweep 127 s, both test cases 5 s, the training
-(180 epochs) 1895 s (its best epoch the last). The 10 % target is not reached. With 90 epochs:
-98.30 / 97.58 %, 1.01 s, 76.4 % (10 000 variations); with 30: 97.9 / 96.1 %, 1.02 s, 88.7 % (1000).
+Measured with the defaults (seed 0, 10 000 variations; the nominal controller in brackets), the
+robust training through the compiled rollout kernel (training/rollout_kernel.py), load 2-3: faster
+than the LQR in 99.24 % (89.02 %) at 2 % and 99.00 % (89.84 %) at 5 %, none unsettled; nominal test
+case 1.00 s / 0.99 s (0.98 / 0.97 s); J + 30 % overshoot 70.7 % (141.1 %); the robust stage 372 s
+(vertices 7, recording 44, imitators 80, controller 241 s: 180 epochs, best 178), both test cases
+3.9 s, the sweep 65 s. The 10 % target is not reached. The same defaults through the torch path
+(before the kernel took robust trainings; other sums' order, so other bits), load 6-9: 99.19 /
+98.99 %, 1.00 s, 66.8 %, controller 1895 s. With 90 epochs (torch path): 98.30 / 97.58 %, 1.01 s,
+76.4 %; with 30: 97.9 / 96.1 %, 1.02 s, 88.7 % (1000 variations).
 (The 10 000 were run with --reuse on the controller of the 1000-variation run: same training.)
 What did not help (30 epochs, 1000 variations): --radius-weight 10 (96.6 / 95.2 %: the loops at the origin then are faster than the LQR's on every member, yet the losses at
 low J stay: they are near-ties of the large-signal approach), --lqr-weight 20 (98.1 / 96.6 %, but

@@ -110,6 +110,9 @@ class OnnxController:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        # errors still raise; what is silenced is the warning that a double LeakyRelu has no
+        # constant-folding kernel, printed once per session though the node runs as it should
+        opts.log_severity_level = 3
         try:
             self.session = ort.InferenceSession(str(self.path), sess_options=opts,
                                                 providers=["CPUExecutionProvider"])

@@ -61,6 +61,9 @@ def check_onnx(data: bytes, reference: list[np.ndarray], inputs: dict[str, np.nd
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 1
     opts.inter_op_num_threads = 1
+    # errors still raise; what is silenced is the warning that a double LeakyRelu has no
+    # constant-folding kernel, printed once per session though the node runs as it should
+    opts.log_severity_level = 3
     try:
         session = ort.InferenceSession(data, sess_options=opts, providers=["CPUExecutionProvider"])
         got = session.run(list(output_names), inputs)
