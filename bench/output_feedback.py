@@ -6,6 +6,7 @@
 
     [--lqr-runs 64] [--dither 2] [--controller-order N] [--controller-batch N]
     [--controller-horizon S] [--controller-learning-rate R] [--controller-grad-clip G]
+    [--start reconstruction|warm_start]
     [--state-controller runs/hydraulic_drive/controller/controller.pt]
 
 The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
@@ -22,6 +23,9 @@ for the controller and the baselines, the check still reports the search's), its
 loop against the FMU from the paper's test case [0, 0, 50, 1] and from ``--n-random`` random
 start states (uniform in controller.initial_min/max, a stream the training does not use).
 
+``controller.start = "reconstruction"`` (the scenario's): the training starts from a
+full-state controller trained from the recording alone, its states reconstructed from the
+windows (``train_reconstructed_start``), composed with the window's reconstruction.
 ``--state-controller``: the training starts from a full-state controller (of
 scenarios/hydraulic_drive.toml) on the window's reconstructed state x = M w instead of the LQR
 warm start, then fine-tunes it through the delay imitator: a controller that needed the full
@@ -77,6 +81,8 @@ def main() -> int:
                         help="start the training from this full-state controller checkpoint "
                              "(e.g. scenarios/hydraulic_drive.toml's controller.pt) on the "
                              "window's reconstructed state instead of the LQR warm start")
+    parser.add_argument("--start", choices=("reconstruction", "warm_start"), default=None,
+                        help="controller.start (default: the scenario's)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=None,
                         help="closed-loop runs of the observer LQR added to the recording "
@@ -139,6 +145,8 @@ def main() -> int:
     for key in ("horizon", "learning_rate", "grad_clip"):
         if getattr(args, f"controller_{key}") is not None:
             cfg = dataclasses.replace(cfg, **{key: getattr(args, f"controller_{key}")})
+    if args.start:
+        cfg = dataclasses.replace(cfg, start=args.start)
     lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
     if args.lqr_runs:
         # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of
@@ -197,6 +205,22 @@ def main() -> int:
     times["windows"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     start = {}
+    if not args.state_controller and cfg.start == "reconstruction":
+        from cosim.training.output_feedback import train_reconstructed_start
+
+        m = window_observer(lqr.ad, lqr.bd, c, order)
+        with limit_threads(1):
+            state = train_reconstructed_start(
+                recording, m, order, full, icfg, cfg, sc.validation, lqr_gain=lqr.K,
+                out_dir=out / "start", test_fraction=sc.excitation.test_fraction, seed=seed,
+                meta={"ts": plant.ts, "units": {}})
+        start = dict(state_controller=state, observer=m)
+        times["start"] = time.perf_counter() - t0
+        print(f"\nthe controller starts from a full-state controller trained on the recorded "
+              f"runs' states reconstructed from their windows (phi and u only), "
+              f"{cfg.start_epochs} epochs at {cfg.start_learning_rate:g} "
+              f"({times['start']:.0f} s)")
+        t0 = time.perf_counter()
     if args.state_controller:
         from cosim.training.controller import load_controller
 

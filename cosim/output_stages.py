@@ -159,12 +159,13 @@ def run_controller(ctx, d: Path, meta: dict) -> dict:
                            plant.input_max, observer="deadbeat")
     traced = trace_windows(ctx.model.path, full, deadbeat, starts, cfg.horizon, every=5)
     with limit_threads(1):
+        start = _reconstructed_start(ctx, d, meta, full, lqr, c, order)
         result = train_output_controller(
             load_imitator(ctx.artifact("imitator", "imitator.pt")), plant, cfg, s.validation,
             outputs=outputs, order=order, windows=windows[0], holdout=windows[1],
             window_gain=window_gain(lqr.K, lqr.ad, lqr.bd, c, order), distill=traced,
             coordinates=window_coordinates(lqr.ad, lqr.bd, c, order), out_dir=d, seed=s.seed,
-            meta=meta, progress=ctx.progress)
+            meta=meta, progress=ctx.progress, **start)
     both = np.vstack([*windows, traced])
     write_json(d / "windows.json", {"low": both.min(0).tolist(), "high": both.max(0).tolist()})
     return {"lqr_gain": lqr.K.tolist(), "order": order, "best_epoch": result.best_epoch,
@@ -175,6 +176,25 @@ def run_controller(ctx, d: Path, meta: dict) -> dict:
                         "columns": ["", *full.states],
                         "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]}],
             "artifacts": {"controller checkpoint": "controller.pt", "LQR design": "lqr.json"}}
+
+
+def _reconstructed_start(ctx, d: Path, meta: dict, full, lqr, c, order: int) -> dict:
+    """``controller.start = "reconstruction"``: the full-state controller trained from the
+    recording's reconstructed states (in ``d/start``) and the window observer M to compose it
+    with, as ``train_output_controller`` takes them; ``{}`` for the warm start."""
+    s = ctx.scenario
+    if s.controller.start != "reconstruction":
+        return {}
+    from cosim.output_feedback import window_observer
+    from cosim.recording import load_recording
+    from cosim.training.output_feedback import train_reconstructed_start
+
+    m = window_observer(lqr.ad, lqr.bd, c, order)
+    controller = train_reconstructed_start(
+        load_recording(ctx.artifact("record", "recording.npz")), m, order, full, s.imitator,
+        s.controller, s.validation, lqr_gain=lqr.K, out_dir=d / "start",
+        test_fraction=s.excitation.test_fraction, seed=s.seed, meta=meta, progress=ctx.progress)
+    return {"state_controller": controller, "observer": m}
 
 
 def run_certify(ctx, d: Path, meta: dict) -> dict:

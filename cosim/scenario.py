@@ -165,6 +165,13 @@ class ControllerConfig:
     through the imitator with its network's slope at rest removed within about that many
     spreads of the imitator's features (``LinearAtRest`` of training/output_feedback.py), so the
     loop near rest is the linear fit's; 0: the imitator as it is.
+    ``start`` (output feedback only): ``"reconstruction"`` starts the window controller from a
+    full-state controller on the window's reconstruction x = M w, trained from the recorded runs
+    alone (their states reconstructed from their windows, a state-mode imitator of them,
+    ``start_epochs`` epochs at ``start_learning_rate`` through it from the LQR, in
+    ``initial_min/max``; ``train_reconstructed_start`` of training/output_feedback.py), then
+    fine-tuned for ``epochs`` at ``learning_rate`` through the delay imitator; ``"warm_start"``:
+    the window controller from ``warm_start`` (the LQR with its window observer).
     """
 
     mode: str = "regulation"
@@ -200,6 +207,9 @@ class ControllerConfig:
     robust_corners: int = 0
     robust_lqr_weight: float = 0.0
     rest_radius: float = 0.0
+    start: str = "reconstruction"
+    start_epochs: int = 150
+    start_learning_rate: float = 3e-3
 
 
 @dataclass(frozen=True)

@@ -114,6 +114,37 @@ def test_window_observer_reconstructs_the_linear_model_state():
                                    atol=1e-9)
 
 
+def test_reconstructed_recording_holds_the_linear_model_states():
+    """Each run's states from its windows (``reconstruct_recording``) equal an independent
+    integration of the linear model from the first full window on, and the run's other columns
+    are cut to the same samples."""
+    from cosim.output_feedback import reconstruct_recording
+    from cosim.recording import Recording, Run
+
+    rng = np.random.default_rng(2)
+    ad = np.array([[0.9, 0.1, 0.0], [0.0, 0.95, 0.2], [0.05, 0.0, 0.8]])
+    bd = np.array([[0.0], [0.1], [0.3]])
+    c = np.array([[1.0, 0.0, 0.0]])
+    n, steps, runs, truth = 3, 15, [], []
+    for _ in range(2):
+        xs, us = [rng.normal(size=(3,))], rng.normal(size=(steps, 1))
+        for k in range(steps):
+            xs.append(ad @ xs[-1] + bd @ us[k])
+        xs = np.array(xs)
+        truth.append(xs)
+        runs.append(Run(t=0.01 * np.arange(steps + 1), u=us, x=np.zeros((steps + 1, 0)),
+                        y=xs @ c.T, active=np.zeros((steps + 1, 1), bool), category="none",
+                        signal={}))
+    rec = Recording(tuple(runs), ("u",), (), ("y",), ("lim",), 0.01)
+    out = reconstruct_recording(rec, window_observer(ad, bd, c, n), n, ("a", "b", "y"))
+    assert out.state_names == ("a", "b", "y")
+    for r, xs in zip(out.runs, truth):
+        assert r.x.shape == (steps + 2 - n, 3) and len(r.u) == len(r.t) - 1 == steps + 1 - n
+        # 1e-9: the observability matrix's condition ~1e3, as the observer test above
+        np.testing.assert_allclose(r.x, xs[n - 1:], rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(r.y[:, 0], xs[n - 1:, 0])
+
+
 def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
     """The controller FMU fed only the measured x (its delay line inside) in the two-FMU
     co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU."""
@@ -341,7 +372,8 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     text = text.replace('states = ["x"]', "").replace("[imitator]\n", '[imitator]\nmode = "delay"\n'
                                                       "order = 2\nsearch = true\n"
                                                       "search_target = 0.05\n")
-    text = text.replace("epochs = 40", "epochs = 4").replace("n_random = 10", "n_random = 3")
+    text = text.replace("epochs = 40", "epochs = 4\nstart_epochs = 3").replace("n_random = 10",
+                                                                       "n_random = 3")
     text = text.replace("[excitation]\n", "[excitation]\nclosed_loop_runs = 3\n")
     text = text.replace('output = "runs"', f'output = "{tmp_path}"')
     path = tmp_path / "s.toml"

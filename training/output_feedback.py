@@ -35,6 +35,7 @@ __all__ = [
     "distill_controller",
     "fold_coordinates",
     "compose_state_controller",
+    "train_reconstructed_start",
     "search_order",
 ]
 
@@ -223,6 +224,43 @@ def compose_state_controller(controller, m: np.ndarray, scale: np.ndarray):
         composed.net[first].weight.copy_((weight / controller.state_scale) @ m
                                          * composed.state_scale)
     return composed
+
+
+def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: PlantConfig,
+                              imitator_config, config: ControllerConfig,
+                              validation: ValidationConfig, *, lqr_gain, out_dir: str | Path,
+                              test_fraction: float, seed: int = 0, meta: dict | None = None,
+                              progress: bool = False):
+    """A full-state controller from output-feedback data alone (``controller.start =
+    "reconstruction"``): the recorded runs' states reconstructed from their windows
+    (``cosim.output_feedback.reconstruct_recording``, x = ``m`` w), a state-mode imitator fitted
+    on (x[k], u[k]) -> x[k+1] of them (``imitator_config``'s hidden layers, epochs and optimizer,
+    ``n_x`` linear coordinates, no search) into ``out_dir/imitator``, and a regulation controller
+    trained through it as a full-state scenario's (``train_controller``: ``config`` with
+    ``start_epochs`` and ``start_learning_rate``, the LQR warm start ``lqr_gain`` (n_u, n_x), the
+    start box ``config.initial_min/max`` on the FMU's states, which ``plant.states`` name) into
+    ``out_dir/controller``. Why: through the delay imitator from the LQR's distilled start the
+    training ends in a slower local minimum (1.34 s on the HydraulicDrive's test case against
+    about 1.0 s from this start). Returns the ``Controller``, to compose with ``m``."""
+    from cosim.recording import make_pairs
+    from cosim.training.controller import train_controller
+    from cosim.training.imitator import train_imitator
+    from cosim.output_feedback import reconstruct_recording
+
+    data = reconstruct_recording(recording, m, order, plant.states)
+    pairs = make_pairs(data, mode="state", test_fraction=test_fraction, seed=seed)
+    n_x, n_sat = len(plant.states), len(plant.limiters)
+    icfg = dataclasses.replace(imitator_config, mode="state", search=False, linear=n_x,
+                               difference=False, skip=False)
+    imitator = train_imitator(pairs, icfg, n_sat=n_sat, n_lin=max(n_x - n_sat, 0),
+                              out_dir=Path(out_dir) / "imitator", seed=seed, meta=meta,
+                              progress=progress).model
+    cfg = dataclasses.replace(config, epochs=config.start_epochs,
+                              learning_rate=config.start_learning_rate, warm_start="lqr",
+                              rest_radius=0.0)
+    return train_controller(imitator, plant, cfg, validation, lqr_gain=lqr_gain,
+                            out_dir=Path(out_dir) / "controller", seed=seed, meta=meta,
+                            progress=progress).model
 
 
 class _Coordinates(nn.Module):
