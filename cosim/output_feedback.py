@@ -199,22 +199,30 @@ def window_coordinates(ad, bd, c, order: int) -> np.ndarray:
     return np.vstack([diff, past])
 
 
-def reconstruct_recording(recording, m: np.ndarray, order: int, state_names: Sequence[str]):
+def reconstruct_recording(recording, m: np.ndarray, order: int, state_names: Sequence[str],
+                          limiters=()):
     """``recording`` (an output-feedback one: y, u, no states) with each run's states the
     window's reconstruction x[k] = ``m`` w[k] (``window_observer``) from its first full window
     on (samples k = n-1 .. N; the first n - 1 are dropped), named ``state_names``: state-like
     data from the measured outputs alone. Exact for the linear model; near the limiters (where
     the plant is not linear) the reconstruction overshoots the limited states (on the
-    HydraulicDrive p to about 36 MPa where the relief valve holds 20)."""
+    HydraulicDrive p to about 36 MPa where the relief valve holds 20), so each state a limiter
+    of ``limiters`` (``plant.limiters``) bounds is clipped to its bounds, which the plant's
+    state cannot leave."""
     import dataclasses
 
     n = int(order)
+    bounds = [(list(state_names).index(lim.variable), lim.lower, lim.upper) for lim in limiters
+              if lim.variable in state_names]
     runs = []
     for r in recording.runs:
         w = np.concatenate([history_window(r.y[None], r.u[None], k, n)
                             for k in range(n - 1, len(r.u) + 1)])
-        runs.append(dataclasses.replace(r, t=r.t[n - 1:], u=r.u[n - 1:], x=w @ np.asarray(m).T,
-                                        y=r.y[n - 1:], active=r.active[n - 1:]))
+        x = w @ np.asarray(m).T
+        for j, lower, upper in bounds:
+            x[:, j] = np.clip(x[:, j], lower, upper)
+        runs.append(dataclasses.replace(r, t=r.t[n - 1:], u=r.u[n - 1:], x=x, y=r.y[n - 1:],
+                                        active=r.active[n - 1:]))
     return dataclasses.replace(recording, runs=tuple(runs), state_names=tuple(state_names))
 
 

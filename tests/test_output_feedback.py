@@ -143,6 +143,13 @@ def test_reconstructed_recording_holds_the_linear_model_states():
         # 1e-9: the observability matrix's condition ~1e3, as the observer test above
         np.testing.assert_allclose(r.x, xs[n - 1:], rtol=1e-9, atol=1e-9)
         np.testing.assert_array_equal(r.y[:, 0], xs[n - 1:, 0])
+    lim = Limiter("b_lim", "b", -0.2, 0.1, "")
+    clipped = reconstruct_recording(rec, window_observer(ad, bd, c, n), n, ("a", "b", "y"),
+                                    (lim,))
+    for r, xs in zip(clipped.runs, truth):  # a limited state stays within its limiter's bounds
+        np.testing.assert_allclose(r.x[:, 1], np.clip(xs[n - 1:, 1], -0.2, 0.1), rtol=1e-9,
+                                   atol=1e-9)
+        np.testing.assert_allclose(r.x[:, [0, 2]], xs[n - 1:][:, [0, 2]], rtol=1e-9, atol=1e-9)
 
 
 def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):

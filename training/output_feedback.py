@@ -233,7 +233,8 @@ def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: Plant
                               progress: bool = False):
     """A full-state controller from output-feedback data alone (``controller.start =
     "reconstruction"``): the recorded runs' states reconstructed from their windows
-    (``cosim.output_feedback.reconstruct_recording``, x = ``m`` w), a state-mode imitator fitted
+    (``cosim.output_feedback.reconstruct_recording``, x = ``m`` w, the limited states clipped
+    to their limiters' bounds), a state-mode imitator fitted
     on (x[k], u[k]) -> x[k+1] of them (``imitator_config``'s hidden layers, epochs and optimizer,
     ``n_x`` linear coordinates, no search) into ``out_dir/imitator``, and a regulation controller
     trained through it as a full-state scenario's (``train_controller``: ``config`` with
@@ -247,7 +248,7 @@ def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: Plant
     from cosim.training.imitator import train_imitator
     from cosim.output_feedback import reconstruct_recording
 
-    data = reconstruct_recording(recording, m, order, plant.states)
+    data = reconstruct_recording(recording, m, order, plant.states, plant.limiters)
     pairs = make_pairs(data, mode="state", test_fraction=test_fraction, seed=seed)
     n_x, n_sat = len(plant.states), len(plant.limiters)
     icfg = dataclasses.replace(imitator_config, mode="state", search=False, linear=n_x,
