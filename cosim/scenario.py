@@ -171,6 +171,13 @@ class ControllerConfig:
     of the loop's spectral radius at the origin over the LQR loop's through the same member (both
     linearized through that member's imitator): near the origin, where the settling bands are
     crossed, the network then decays at least as fast as the LQR on every variant.
+    ``start`` (output feedback only): ``"reconstruction"`` starts the window controller from a
+    full-state controller on the window's reconstruction x = M w, trained from the recorded runs
+    alone (their states reconstructed from their windows, a state-mode imitator of them,
+    ``start_epochs`` epochs at ``start_learning_rate`` through it from the LQR, in
+    ``initial_min/max``; ``train_reconstructed_start`` of training/output_feedback.py), then
+    fine-tuned for ``epochs`` at ``learning_rate`` through the delay imitator; ``"warm_start"``:
+    the window controller from ``warm_start`` (the LQR with its window observer).
     """
 
     mode: str = "regulation"
@@ -208,6 +215,9 @@ class ControllerConfig:
     robust_lqr_weight: float = 0.0
     rest_radius: float = 0.0
     robust_radius_weight: float = 0.0
+    start: str = "reconstruction"
+    start_epochs: int = 150
+    start_learning_rate: float = 3e-3
 
 
 @dataclass(frozen=True)
