@@ -5,10 +5,9 @@
     python bench/imitator.py --epoch-cost RECORDING.npz [--epochs 5]
 
 ``--epoch-cost``: seconds per Adam epoch of the hydraulic_drive imitator (5-4L-24-4, its batch
-size) on that recording, the trainer's epoch (training/stack_adam.py: hand-written gradient, Adam
-on one flat vector) against the autograd epoch it replaced (module forward and backward, torch's
-fused Adam), the same epochs side by side, CPU and wall, and the polish's full-batch gradient
-both ways; nothing else.
+size) on that recording, the trainer's epoch (features normalized once, fused Adam, dead-ReLU
+revival every REVIVE_EVERY epochs) against the loop it replaced (normalization per batch, Adam's
+per-tensor loop, revival every epoch), the same epochs side by side, CPU and wall; nothing else.
 
 For each scenario (scenarios/<plant>.toml): records the excitation through the real FMU and the
 recorder (cached under .cache/bench-imitator/), then times the imitator stage as the pipeline runs
@@ -148,10 +147,7 @@ def bench_scenario(name: str, args) -> None:
 
 
 def bench_epoch_cost(recording: str, epochs: int) -> None:
-    """The trainer's Adam epoch (StackAdam: hand-written gradient, Adam on one flat vector)
-    against the autograd epoch it replaced (module forward, backward, torch's fused Adam), same
-    model start and data, alternating, CPU and wall per epoch; then one full-batch gradient
-    (the L-BFGS polish's closure) both ways."""
+    """The trainer's Adam epoch against the loop it replaced, same model start and data."""
     import copy
 
     from cosim.recording import load_recording
@@ -167,56 +163,42 @@ def bench_epoch_cost(recording: str, epochs: int) -> None:
     plan = im._plan_training(pairs, cfg, "structured", None, n_sat, len(s.plant.states) - n_sat, 0, meta)
     model, data, structured = im._start_model(pairs, cfg, plan, 0, meta)
 
-    def autograd_epoch(m, opt, epoch):
-        # the epoch before StackAdam: autograd through the module, torch's fused Adam
-        d = data
-        perm = torch.randperm(len(d.z), generator=torch.Generator().manual_seed(epoch))
-        for group in opt.param_groups:
-            group["lr"] = im._lr_at(cfg, epoch)
-        for i in range(0, len(d.z), cfg.batch_size):
-            idx = perm[i:i + cfg.batch_size]
-            opt.zero_grad(set_to_none=True)
-            loss = ((m.net(d.z[idx]) - d.t[idx]) ** 2).mean()
+    def legacy(run):
+        # the loop before issue 15: normalization per batch, per-tensor Adam, revival each epoch
+        d, m = run.data, run.model
+        perm = torch.randperm(len(d.s), generator=torch.Generator().manual_seed(run.epoch))
+        batch = cfg.batch_size
+        for i in range(0, len(d.s), batch):
+            idx = perm[i:i + batch]
+            run.opt.zero_grad(set_to_none=True)
+            loss = ((m.normalized(d.s[idx], d.u[idx]) - d.t[idx]) ** 2).mean()
             loss.backward()
-            opt.step()
-        if epoch % im.REVIVE_EVERY == 0:
-            revive_dead_relus(m, opt, d.s, d.u, torch.Generator().manual_seed(epoch + 7), features=d.z)
-        im._mse(m, d.z_te, d.t_te)
+            run.opt.step()
+            loss.item()
+        revive_dead_relus(m, run.opt, d.s, d.u, torch.Generator().manual_seed(run.epoch + 7))
+        with torch.no_grad():
+            ((m.normalized(d.s_te, d.u_te) - d.t_te) ** 2).mean().item()
+        run.epoch += 1
 
-    before = copy.deepcopy(model)
-    opt = torch.optim.Adam(before.parameters(), lr=cfg.learning_rate, fused=True)
-    run = im._AdamRun(copy.deepcopy(model), cfg, plan, data, 0, structured)
-    steps = {"autograd": lambda e: autograd_epoch(before, opt, e),
-             "StackAdam": lambda e: run.run_epoch()}
-    timing: dict[str, list] = {}
-    for rep in range(2):
-        for label, step in steps.items():
-            step(0)
-            w0, c0 = time.perf_counter(), time.process_time()
-            for e in range(epochs):
-                step(e + 1)
-            timing.setdefault(label, []).append(((time.perf_counter() - w0) / epochs,
-                                                 (time.process_time() - c0) / epochs))
+    timing = {}
+    for label in ("before", "trainer", "before ", "trainer "):
+        run = im._AdamRun(copy.deepcopy(model), cfg, plan, data, 0, structured)
+        if label.strip() == "before":
+            run.opt = torch.optim.Adam(run.model.parameters(), lr=cfg.learning_rate, foreach=False)
+        step = (lambda r=run: legacy(r)) if label.strip() == "before" else run.run_epoch
+        step()
+        w0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(epochs):
+            step()
+        timing.setdefault(label.strip(), []).append(((time.perf_counter() - w0) / epochs,
+                                                     (time.process_time() - c0) / epochs))
     print(f"imitator epoch, {plan.structure.describe()}, {len(data.z)} training pairs in batches of "
           f"{cfg.batch_size}, {len(data.z_te)} test pairs, torch threads {torch.get_num_threads()}:")
     best = {k: (min(w for w, _ in v), min(c for _, c in v)) for k, v in timing.items()}
     for k, (w, c) in best.items():
-        print(f"  {k:10s} {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
-    print(f"  ratio autograd / StackAdam: {best['autograd'][1] / best['StackAdam'][1]:.2f} CPU, "
-          f"{best['autograd'][0] / best['StackAdam'][0]:.2f} wall")
-
-    def full_autograd():
-        before.zero_grad()
-        ((before.net(data.z) - data.t) ** 2).mean().backward()
-
-    full = {"autograd": full_autograd, "StackAdam": lambda: run.opt.gradient(data.z, data.t)}
-    for label, f in full.items():
-        f()
-        c0 = time.process_time()
-        for _ in range(10):
-            f()
-        print(f"  full-batch gradient ({len(data.z)} pairs), {label}: "
-              f"{(time.process_time() - c0) / 10 * 1e3:.1f} ms CPU")
+        print(f"  {k:8s} {c:6.3f} s CPU, {w:6.3f} s wall per epoch (best of 2 x {epochs})")
+    print(f"  ratio before / trainer: {best['before'][1] / best['trainer'][1]:.2f} CPU, "
+          f"{best['before'][0] / best['trainer'][0]:.2f} wall")
 
 
 def main() -> None:

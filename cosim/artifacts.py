@@ -12,7 +12,6 @@ Only the standard library is imported here: workers, the CLI and torch-free stag
 from __future__ import annotations
 
 import contextlib
-import functools
 import hashlib
 import importlib.metadata
 import json
@@ -156,18 +155,11 @@ def is_temporary(path: str | os.PathLike) -> bool:
 def collect_versions(*extra: str) -> dict[str, str]:
     """Versions of Python and of the packages artifacts depend on (cosim, numpy, scipy, fmpy,
     torch, onnx, onnxruntime, control, then the ``extra`` distribution names; those installed),
-    read from the package metadata so that nothing, torch least of all, is imported. Read once
-    per process and names (each read parses every package's metadata file: about 0.1 s, and a
-    run writes a few dozen artifacts)."""
-    return dict(_read_versions(tuple(dict.fromkeys((*_VERSIONED, *extra)))))
-
-
-@functools.lru_cache(maxsize=None)
-def _read_versions(names: tuple[str, ...]) -> tuple[tuple[str, str], ...]:
-    versions = [("python", platform.python_version())]
-    for name in names:
+    read from the package metadata so that nothing, torch least of all, is imported."""
+    versions = {"python": platform.python_version()}
+    for name in dict.fromkeys((*_VERSIONED, *extra)):
         try:
-            versions.append((name, importlib.metadata.version(name)))
+            versions[name] = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             continue
-    return tuple(versions)
+    return versions

@@ -134,13 +134,10 @@ def _gain_vertices(loop: ClosedLoop, theta: float) -> list[np.ndarray]:
     return [np.array(v) for v in itertools.product(*ranges)]
 
 
-def _decreases(lin: Linearization, P: np.ndarray, lam2: float, gains, known: dict) -> bool:
-    # ``known``: each vertex's answer over one bisection (most vertices do not move with theta)
+def _decreases(lin: Linearization, P: np.ndarray, lam2: float, gains) -> bool:
     for g in gains:
-        if (ok := known.get(tuple(g))) is None:
-            Ag = lin.A + lin.B @ np.diag(g) @ lin.k
-            ok = known[tuple(g)] = not np.linalg.eigvalsh(Ag.T @ P @ Ag - lam2 * P).max() > 0
-        if not ok:
+        Ag = lin.A + lin.B @ np.diag(g) @ lin.k
+        if np.linalg.eigvalsh(Ag.T @ P @ Ag - lam2 * P).max() > 0:
             return False
     return True
 
@@ -149,17 +146,16 @@ def _sector_slope(loop: ClosedLoop, lin: Linearization, P: np.ndarray, lam2: flo
     """The smallest theta in [0, 1] such that the decrease holds for every gain in the box:
     the feasible theta form an interval ending at 1 (the condition is convex in the gain). NaN
     when it fails at the linearization's own gain (theta = 1)."""
-    known: dict = {}
-    if not _decreases(lin, P, lam2, _gain_vertices(loop, 1.0), known):
+    if not _decreases(lin, P, lam2, _gain_vertices(loop, 1.0)):
         return math.nan
     if loop.output == "clip":
         return 1.0
-    if _decreases(lin, P, lam2, _gain_vertices(loop, 0.0), known):
+    if _decreases(lin, P, lam2, _gain_vertices(loop, 0.0)):
         return 0.0
     lo, hi = 0.0, 1.0
     while hi - lo > 1e-12:
         mid = 0.5 * (lo + hi)
-        if _decreases(lin, P, lam2, _gain_vertices(loop, mid), known):
+        if _decreases(lin, P, lam2, _gain_vertices(loop, mid)):
             hi = mid
         else:
             lo = mid

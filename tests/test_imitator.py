@@ -235,21 +235,6 @@ def test_search_grows_until_the_target(recording, pairs, tmp_path):
     met = search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "b", target=1e-3,
                            recording=recording, steps=3, meta=recording.meta, progress=False)
     assert met.met and len(met.table) == 1 and met.table[0]["free_run_nrmse_max"] <= 1e-3
-    # the next structure, trained beside the first in a second process, was stopped and its
-    # folder removed: the run's files are those of the search one structure after the other
-    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["search-0"]
-
-
-def test_a_search_in_two_processes_trains_the_networks_of_one(recording, pairs, tmp_path):
-    cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False)
-    runs = {n: search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / str(n),
-                                target=0.0, recording=recording, steps=2, meta=recording.meta,
-                                progress=False, workers=n) for n in (1, 2)}
-    assert [r["error"] for r in runs[2].table] == [r["error"] for r in runs[1].table]
-    for step in (0, 1, 2):
-        assert states_equal(load_imitator(tmp_path / "2" / f"search-{step}"),
-                            load_imitator(tmp_path / "1" / f"search-{step}"))
-    assert all(r["train_time_s"] > 0 for r in runs[2].table)
 
 
 def test_a_search_from_a_later_step_trains_the_same_structures_from_there(recording, pairs,

@@ -11,8 +11,6 @@ growing structures and judges each by this fidelity.
 from __future__ import annotations
 
 import dataclasses
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -161,7 +159,7 @@ def _evaluate(model, recording, runs: list[int], horizon: float | None) -> dict:
 
 def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, target: float,
                      recording=None, seed: int = 0, meta: dict | None = None, steps: int | None = None,
-                     progress: bool = True, workers: int | None = None) -> SearchResult:
+                     progress: bool = True) -> SearchResult:
     """Step-by-step growth of the hidden part (paper section 3) until the requirement is met.
 
     Starts at ``config.hidden`` or eq. 7 and grows as ``grow_structure`` (width doubled, then a
@@ -172,12 +170,6 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
     <= ``target``; without one, the worst one-step NRMSE on the test pairs. Each structure trains
     into ``out_dir/search-<i>``. Returns the table (structure vs test error) and the first result
     meeting the target, or the best one with ``met`` False.
-
-    ``workers`` (default 2, or 1 on one core): with 2, the next structure trains in a second
-    process beside the one trained here (one torch thread each), so a search that needs it waits
-    for the longer of the two rather than their sum; when the first meets the target the second is
-    stopped and its folder removed. The structures, their order and each one's network are those
-    of the search one after the other (a training depends only on its inputs).
     """
     out_dir = Path(out_dir)
     steps = config.search_steps if steps is None else steps
@@ -186,103 +178,30 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
                              n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin).hidden
     criterion = "worst free-run NRMSE on held-out runs" if recording is not None \
         else "worst one-step NRMSE on the test pairs"
-    workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
-    order = list(range(min(config.search_from, steps), steps + 1))
-    jobs = {step: dict(config=dataclasses.replace(config, hidden=grow_structure(base, step),
-                                                  search=False),
-                       n_sat=n_sat, n_lin=n_lin, out_dir=out_dir / f"search-{step}", seed=seed,
-                       meta=meta) for step in order}
     table, best = [], None
-    beside = _Beside() if workers > 1 else None
-    try:
-        for i, step in enumerate(order):
-            if beside is not None and i + 1 < len(order) and beside.running is None:
-                beside.start(order[i + 1], pairs, jobs[order[i + 1]])
-            if beside is not None and beside.running == step:
-                res = beside.result(pairs, jobs[step])
-            else:
-                res = train_imitator(pairs, progress=progress, **jobs[step])
-            row = _judge(res, jobs[step]["config"], step, pairs, recording)
-            row["meets"] = bool(row["error"] <= target)
-            table.append(row)
-            if best is None or row["error"] < best[0]:
-                best = (row["error"], res)
-            if row["meets"]:
-                return SearchResult(table, res, True, criterion)
-    finally:
-        if beside is not None:
-            beside.stop()
+    for step in range(min(config.search_from, steps), steps + 1):
+        cfg = dataclasses.replace(config, hidden=grow_structure(base, step), search=False)
+        res = train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir / f"search-{step}",
+                             seed=seed, meta=meta, progress=progress)
+        row = {"step": step, "structure": res.metrics["structure"], "hidden": list(cfg.hidden),
+               "parameters": res.metrics["parameters"], "test_loss": res.metrics["test_loss"],
+               "one_step_nrmse_max": max(res.metrics["test_one_step_nrmse"].values()),
+               "epochs": res.metrics["epochs"], "train_time_s": res.metrics["train_time_s"]}
+        if recording is not None:
+            ev = evaluate_imitator(res.model, recording, pairs.test_runs)
+            row["free_run_nrmse_max"] = ev["worst_free_run"]
+            row["free_run_nrmse_limiters"] = ev["worst_free_run_limiters"]
+            error = ev["worst_free_run"]
+        else:
+            error = row["one_step_nrmse_max"]
+        row["error"] = error
+        row["meets"] = bool(error <= target)
+        table.append(row)
+        if best is None or error < best[0]:
+            best = (error, res)
+        if row["meets"]:
+            return SearchResult(table, res, True, criterion)
     return SearchResult(table, best[1], False, criterion)
-
-
-def _judge(res: ImitatorResult, cfg, step: int, pairs, recording) -> dict:
-    """The search table's row of one trained structure, its ``error`` the search's criterion."""
-    row = {"step": step, "structure": res.metrics["structure"], "hidden": list(cfg.hidden),
-           "parameters": res.metrics["parameters"], "test_loss": res.metrics["test_loss"],
-           "one_step_nrmse_max": max(res.metrics["test_one_step_nrmse"].values()),
-           "epochs": res.metrics["epochs"], "train_time_s": res.metrics["train_time_s"]}
-    if recording is not None:
-        ev = evaluate_imitator(res.model, recording, pairs.test_runs)
-        row["free_run_nrmse_max"] = ev["worst_free_run"]
-        row["free_run_nrmse_limiters"] = ev["worst_free_run_limiters"]
-        row["error"] = ev["worst_free_run"]
-    else:
-        row["error"] = row["one_step_nrmse_max"]
-    return row
-
-
-def _train_beside(connection, pairs, job: dict) -> None:
-    try:
-        res = train_imitator(pairs, progress=False, **job)
-        connection.send(("done", res.metrics["train_time_s"]))
-    except BaseException as err:  # reported to the search, which raises it
-        connection.send(("failed", err))
-    finally:
-        connection.close()
-
-
-class _Beside:
-    """One structure's training in a second process (forkserver: nothing of this process's
-    torch state is inherited); ``running`` is its step, or None."""
-
-    def __init__(self):
-        import multiprocessing
-
-        self.context = multiprocessing.get_context("forkserver" if os.name == "posix" else "spawn")
-        self.running, self.process, self.receive, self.out_dir = None, None, None, None
-
-    def start(self, step: int, pairs, job: dict) -> None:
-        self.receive, send = self.context.Pipe(duplex=False)
-        self.process = self.context.Process(target=_train_beside, args=(send, pairs, job),
-                                            daemon=True)
-        self.process.start()
-        send.close()
-        self.running, self.out_dir = step, Path(job["out_dir"])
-
-    def result(self, pairs, job: dict) -> ImitatorResult:
-        """The finished training, read back from its folder (the same fingerprint: reused)."""
-        try:
-            status, value = self.receive.recv()
-        except EOFError:
-            raise TrainingError(f"the training of {self.out_dir.name} in a second process ended "
-                                f"without a result (exit code {self.process.exitcode})") from None
-        self.process.join()
-        self.running = None
-        if status != "done":
-            raise value
-        res = train_imitator(pairs, progress=False, **job)
-        res.metrics["train_time_s"] = value
-        return res
-
-    def stop(self) -> None:
-        """Stop a training still running and remove what it wrote (not part of the result)."""
-        if self.running is None:
-            return
-        self.process.terminate()
-        self.process.join()
-        self.receive.close()
-        shutil.rmtree(self.out_dir, ignore_errors=True)
-        self.running = None
 
 
 def fit_imitator(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, seed: int = 0,
@@ -339,17 +258,14 @@ def plot_fidelity(model, recording, runs: Sequence[int], out_dir: str | Path) ->
         run = recording.runs[i]
         pred = simulate_imitator(model, np.asarray(run.x[:1]), np.asarray(run.u)[None])[0]
         n_x = run.x.shape[1]
-        # fixed margins: a constrained layout draws the figure several times (half its cost)
-        fig = Figure(figsize=(7.0, 1.8 * (n_x + 1)))
-        fig.subplots_adjust(left=0.12, right=0.97, bottom=0.5 / (1.8 * (n_x + 1)),
-                            top=1.0 - 0.45 / (1.8 * (n_x + 1)), hspace=0.12)
+        fig = Figure(figsize=(7.0, 1.8 * (n_x + 1)), constrained_layout=True)
         FigureCanvasAgg(fig)
         axes = fig.subplots(n_x + 1, 1, sharex=True, squeeze=False)[:, 0]
         for j, ax in enumerate(axes[:n_x]):
             ax.plot(run.t, run.x[:, j], color="0.6", lw=2.2, label="FMU")
             ax.plot(run.t, pred[:, j], "k--", lw=1.0, label="imitator")
             ax.set_ylabel(recording.state_names[j])
-        axes[0].legend(loc="upper right", fontsize=8)
+        axes[0].legend(loc="best", fontsize=8)
         axes[n_x].step(run.t[:-1], np.asarray(run.u), where="post", color="C0", lw=1.0)
         axes[n_x].set_ylabel(", ".join(recording.input_names))
         axes[n_x].set_xlabel("t (s)")

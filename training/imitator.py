@@ -38,7 +38,6 @@ from cosim.training.initial_weights import (find_limited_states, fit_normalizati
                                             revive_dead_relus)
 from cosim.training.initial_weights import normalized_mse as _mse
 from cosim.training.initial_weights import polish_lbfgs as _polish_lbfgs
-from cosim.training.stack_adam import StackAdam
 from cosim.training.structure import Structure, resolve_structure
 
 __all__ = [
@@ -51,8 +50,6 @@ __all__ = [
 ]
 
 FORMAT = "cosim.imitator/1"
-# the training's arithmetic: a checkpoint of another one is not resumed, nor its result reused
-TRAINER = "stack-adam/1"
 FINAL_NAME = "imitator.pt"
 CHECKPOINT_NAME = "imitator-checkpoint.pt"
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -372,8 +369,8 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
         dtype_name, init_key = config.dtype, init
     data_hash = hash_pairs(pairs)
     fingerprint = hashlib.sha256(json.dumps(
-        [FORMAT, TRAINER, structure.to_dict(), dataclasses.asdict(config), int(seed), data_hash,
-         init_key, meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
+        [FORMAT, structure.to_dict(), dataclasses.asdict(config), int(seed), data_hash, init_key,
+         meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
     return _Plan(structure, dtype_name, given, "given" if given is not None else init, n_state,
                  n_input, n_sat, n_lin, fingerprint, data_hash)
 
@@ -431,6 +428,14 @@ def _start_model(pairs, config, plan: _Plan, seed, meta) -> tuple[Imitator, _Dat
     return model, data, structured
 
 
+def _make_adam(model: Imitator, lr: float) -> torch.optim.Adam:
+    # one fused kernel for all parameters instead of a loop of small ones per tensor
+    try:
+        return torch.optim.Adam(model.parameters(), lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # a build or dtype without the fused CPU kernel
+        return torch.optim.Adam(model.parameters(), lr=lr, foreach=True)
+
+
 class _AdamRun:
     """The mini-batch Adam phase: state (epoch, best, patience count, phase), one epoch, the
     early stopping rule, and the checkpoints."""
@@ -439,7 +444,7 @@ class _AdamRun:
                  structured: bool):
         self.model, self.config, self.plan, self.data, self.seed = model, config, plan, data, int(seed)
         self.structured = structured
-        self.opt = StackAdam(model.net, max(1, min(config.batch_size, len(data.z))))
+        self.opt = _make_adam(model, config.learning_rate)
         # the start counts as epoch 0: a structured start may already beat what Adam finds
         self.initial_loss = _mse(model, data.z_te, data.t_te)
         self.best_loss, self.best_epoch, self.since_best = self.initial_loss, 0, 0
@@ -460,8 +465,7 @@ class _AdamRun:
 
     def snapshot(self) -> dict:
         return {"phase": self.phase, "stop_reason": self.stop_reason,
-                "model": {k: v.clone() for k, v in self.model.state_dict().items()},
-                "optimizer": self.opt.state_dict(),
+                "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "best_model": self.best_state, "epoch": self.epoch,
                 "best_test_loss": self.best_loss, "best_epoch": self.best_epoch,
                 "since_best": self.since_best, "train_time_s": self.train_time}
@@ -471,10 +475,20 @@ class _AdamRun:
         ``REVIVE_UNTIL`` of the budget, the dead-ReLU revival); its history record."""
         cfg, d, model, epoch = self.config, self.data, self.model, self.epoch
         lr = _lr_at(cfg, epoch)
-        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
-        perm = torch.randperm(len(d.z), generator=g)
+        for group in self.opt.param_groups:
+            group["lr"] = lr
+        n, batch = len(d.z), max(1, min(cfg.batch_size, len(d.z)))
+        perm = torch.randperm(n, generator=torch.Generator().manual_seed(self.seed * 1_000_003 + epoch))
         model.train()
-        train_loss = self.opt.epoch(d.z, d.t, perm, lr)
+        total = torch.zeros((), dtype=d.z.dtype)
+        for i in range(0, n, batch):
+            idx = perm[i:i + batch]
+            self.opt.zero_grad(set_to_none=True)
+            loss = ((model.net(d.z[idx]) - d.t[idx]) ** 2).mean()
+            loss.backward()
+            self.opt.step()
+            total += loss.detach() * len(idx)
+        train_loss = float(total) / n
         if not math.isfinite(train_loss):
             raise TrainingError(f"the training loss diverged at epoch {epoch} (lr {lr:g}); "
                                 "lower imitator.learning_rate")
@@ -565,8 +579,7 @@ def _polish_and_score(run: _AdamRun, pairs, config) -> dict:
     adam_loss = _mse(model, d.z_te, d.t_te)
     lbfgs_rounds = 0
     if config.lbfgs and not (config.target_loss > 0 and adam_loss <= config.target_loss):
-        _, lbfgs_rounds = _polish_lbfgs(model, d.z, d.t, d.z_te, d.t_te, stack=run.opt)
-    run.opt.release()
+        _, lbfgs_rounds = _polish_lbfgs(model, d.z, d.t, d.z_te, d.t_te)
     if run.plan.structure.skip:
         model.pin_rest()
     train_time = run.train_time + time.perf_counter() - t1

@@ -250,29 +250,20 @@ def normalized_mse(model, z, t, chunk: int = 65536) -> float:
         return total / (len(z) * t.shape[1])
 
 
-def polish_lbfgs(model, z, t, z_te, t_te, rounds: int = 8, max_iter: int = 40,
-                 stack=None) -> tuple[float, int]:
+def polish_lbfgs(model, z, t, z_te, t_te, rounds: int = 8,
+                  max_iter: int = 40) -> tuple[float, int]:
     """Full-batch L-BFGS from the Adam result on the normalized pairs; keeps the best state on the
-    test part. ``stack``: a ``cosim.training.stack_adam.StackAdam`` of ``model.net`` whose
-    hand-written gradient replaces autograd's (the same values, a fraction of the time).
-    Returns (test loss, rounds that improved it)."""
+    test part. Returns (test loss, rounds that improved it)."""
     best = normalized_mse(model, z_te, t_te)
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=max_iter, history_size=50,
                             tolerance_grad=1e-14, tolerance_change=1e-16, line_search_fn="strong_wolfe")
 
-    if stack is not None:
-        for p in stack.params:
-            p.grad = stack.grad_of[p]
-
-        def closure():
-            return stack.gradient(z, t) / t.numel()
-    else:
-        def closure():
-            opt.zero_grad()
-            loss = ((model.net(z) - t) ** 2).mean()
-            loss.backward()
-            return loss
+    def closure():
+        opt.zero_grad()
+        loss = ((model.net(z) - t) ** 2).mean()
+        loss.backward()
+        return loss
 
     improved, worse = 0, 0
     for _ in range(rounds):
