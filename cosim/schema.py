@@ -4,7 +4,8 @@ the conversion of a TOML table into the frozen dataclasses of ``cosim.scenario``
 The dataclasses (fields, types, defaults, docs) are in ``cosim.scenario``; this module knows the
 rules that the annotations alone cannot state, keyed by the dotted key path (``plant.ts``,
 ``baseline.q[]`` for each item of a list, ``sweep.spread_percent.*`` for each value of a table),
-and the two helpers both use: ``section_hash`` (a section's canonical hash, re-exported by
+the checks of what values mean together (``check_measured``, ``check_reference``,
+``check_meaning``: each raises a ``ScenarioError`` naming the key), and the two helpers both use: ``section_hash`` (a section's canonical hash, re-exported by
 ``cosim.scenario``) and ``nearest_state``.
 """
 
@@ -22,7 +23,7 @@ from typing import Any
 from cosim.errors import ScenarioError
 
 __all__ = ["RANGES", "CHOICES", "SIGNALS", "build_table", "range_text", "check_measured",
-           "check_reference", "nearest_state", "section_hash"]
+           "check_reference", "check_meaning", "nearest_state", "section_hash"]
 
 _INTERNAL = {"path", "hash"}
 CHOICES = {
@@ -305,6 +306,95 @@ def check_reference(s) -> None:
                 raise ScenarioError(f"{v} lies outside controller.reference_min/max "
                                     f"[{c.reference_min}, {c.reference_max}]",
                                     f"validation.reference.values[{i}]")
+
+
+def check_meaning(s) -> None:
+    """What the values mean together: excitation the sample time can represent and the actuator
+    can deliver, durations of at least one sample, boxes with min below max, initial states inside
+    the limiters, complete sweep ranges."""
+    p, e, c, v, w = s.plant, s.excitation, s.controller, s.validation, s.sweep
+    nyquist = 0.5 / p.ts
+    if not e.signals:
+        raise ScenarioError("no signals: give 'sine' and/or 'meander'", "excitation.signals")
+    if not e.frequencies:
+        raise ScenarioError("no frequencies to excite", "excitation.frequencies")
+    if not v.bands:
+        raise ScenarioError("no settling bands: give at least one (e.g. [0.02, 0.05])",
+                            "validation.bands")
+    if v.reference.sine_frequency >= nyquist:
+        raise ScenarioError(f"{v.reference.sine_frequency:g} Hz is not below the Nyquist limit "
+                            f"1/(2 ts) = {nyquist:g} Hz of ts = {p.ts:g} s",
+                            "validation.reference.sine_frequency")
+    for i, f in enumerate(e.frequencies):
+        if f >= nyquist:
+            raise ScenarioError(f"{f:g} Hz is not below the Nyquist limit 1/(2 ts) = {nyquist:g} Hz "
+                                f"of ts = {p.ts:g} s: the samples cannot represent it",
+                                f"excitation.frequencies[{i}]")
+    for key, value in (("excitation.duration", e.duration), ("validation.duration", v.duration),
+                       ("controller.horizon", c.horizon)):
+        if value < 2 * p.ts:
+            raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s", key)
+    for key, value in (("sweep.duration", w.duration), ("aggregation.duration", s.aggregation.duration)):
+        if 0 < value < 2 * p.ts:
+            raise ScenarioError(f"{value:g} s is shorter than two samples of ts = {p.ts:g} s "
+                                "(0 takes validation.duration)", key)
+    if s.imitator.search_from > s.imitator.search_steps:
+        raise ScenarioError(f"search_from {s.imitator.search_from} is beyond search_steps "
+                            f"{s.imitator.search_steps}", "imitator.search_from")
+    if s.aggregation.enabled and c.mode != "regulation":
+        raise ScenarioError("aggregation fine-tunes regulation controllers only", "aggregation.enabled")
+    if s.aggregation.dither_hold < p.ts:
+        raise ScenarioError(f"shorter than one sample (ts = {p.ts:g} s)", "aggregation.dither_hold")
+    if not e.offsets:
+        raise ScenarioError("at least one offset is needed (0 for none)", "excitation.offsets")
+    for j, name in enumerate(p.inputs):
+        lo, hi = p.input_min[j], p.input_max[j]
+        for i, off in enumerate(e.offsets):
+            if not lo < off < hi:
+                raise ScenarioError(f"offset {off:g} leaves no room inside the actuator limits "
+                                    f"[{lo:g}, {hi:g}] of {name}", f"excitation.offsets[{i}]")
+            for k, a in enumerate(e.amplitudes):
+                if off - a < lo - 1e-12 or off + a > hi + 1e-12:
+                    raise ScenarioError(f"amplitude {a:g} about offset {off:g} leaves the actuator "
+                                        f"limits [{lo:g}, {hi:g}] of {name}",
+                                        f"excitation.amplitudes[{k}]")
+    for low_key, high_key, low, high in (
+            ("controller.initial_min", "controller.initial_max", c.initial_min, c.initial_max),
+            ("validation.random_min", "validation.random_max", v.random_min, v.random_max)):
+        if bool(low) != bool(high):
+            raise ScenarioError(f"give both {low_key} and {high_key}, or neither",
+                                high_key if low else low_key)
+        for i, (lo, hi) in enumerate(zip(low, high)):
+            if lo > hi:
+                raise ScenarioError(f"{hi:g} is below {low_key}[{i}] = {lo:g}", f"{high_key}[{i}]")
+    if c.reference_min > c.reference_max:
+        raise ScenarioError(f"reference_min {c.reference_min:g} is above reference_max "
+                            f"{c.reference_max:g}", "controller.reference_max")
+    boxes = [("validation.initial_state", v.initial_state), ("controller.initial_min", c.initial_min),
+             ("controller.initial_max", c.initial_max), ("validation.random_min", v.random_min),
+             ("validation.random_max", v.random_max)]
+    boxes += [(f"excitation.start_states[{k}]", vec) for k, vec in enumerate(e.start_states)]
+    for lim in p.limiters:
+        if lim.variable not in p.states:
+            continue  # a near-miss name: check_scenario reports it at plant.states or the limiter
+        i = p.states.index(lim.variable)
+        for key, vec in boxes:
+            if vec and not lim.lower <= vec[i] <= lim.upper:
+                raise ScenarioError(f"{vec[i]:g} is outside the limiter '{lim.name}' "
+                                    f"[{lim.lower:g}, {lim.upper:g}] of {lim.variable}: the plant "
+                                    "cannot be in that state", f"{key}[{i}]")
+    for name in sorted(set(w.range_min) | set(w.range_max)):
+        if name not in w.range_min or name not in w.range_max:
+            missing = "range_min" if name not in w.range_min else "range_max"
+            raise ScenarioError(f"{name!r} needs both range_min and range_max",
+                                f"sweep.{missing}.{name}")
+        if not w.range_min[name] < w.range_max[name]:
+            raise ScenarioError(f"range_min {w.range_min[name]:g} is not below range_max "
+                                f"{w.range_max[name]:g}", f"sweep.range_max.{name}")
+    if w.scheduler:
+        from cosim.cluster import parse_scheduler_address  # stdlib only
+
+        parse_scheduler_address(w.scheduler, "sweep.scheduler")
 
 
 def nearest_state(name: str, names) -> list[str]:
