@@ -129,10 +129,15 @@ def hash_pairs(pairs) -> str:
 def hash_state(model) -> str:
     """sha256 of a module's state dict (names and values)."""
     h = hashlib.sha256()
+    _update_with_state(h, model)
+    return h.hexdigest()
+
+
+def _update_with_state(h, model) -> None:
+    """Feed a module's state dict (names and values, in name order) into the hash ``h``."""
     for name, tensor in sorted(model.state_dict().items()):
         h.update(name.encode())
         h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 def controller_fingerprint(config, plant, seed, low, high, members, lqr_gain, starts=None) -> str:
@@ -147,7 +152,5 @@ def controller_fingerprint(config, plant, seed, low, high, members, lqr_gain, st
     for a in starts or ():
         h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
     for m in members:
-        for name, tensor in sorted(m.state_dict().items()):
-            h.update(name.encode())
-            h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        _update_with_state(h, m)
     return h.hexdigest()

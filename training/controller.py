@@ -471,11 +471,15 @@ class _Training:
 
     def penalties(self) -> torch.Tensor:
         """The sum of the configured penalties on the controller itself (0 without any)."""
-        def radius():
-            return self.config.robust_radius_weight * radius_excess(self.controller, self.radius_anchor)
-        return sum((f() for on, f in ((self.local, self.stability_penalty), (self.region,
-                    self.region_penalty), (self.radius_anchor, radius)) if on),
-                   torch.zeros((), dtype=self.controller.u_min.dtype))
+        total = torch.zeros((), dtype=self.controller.u_min.dtype)
+        if self.local:
+            total = total + self.stability_penalty()
+        if self.region:
+            total = total + self.region_penalty()
+        if self.radius_anchor:
+            total = total + self.config.robust_radius_weight * radius_excess(self.controller,
+                                                                             self.radius_anchor)
+        return total
 
     def train_epoch(self, epoch: int) -> float:
         """One pass over the training states in batches; the mean batch loss."""

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cosim.errors import BuildError
+from cosim.errors import BuildError, TrainingError
 
 __all__ = ["RolloutKernel", "ControllerFit", "build_kernel", "build_fit", "kernel_threads"]
 
@@ -163,7 +163,7 @@ class _ControllerPart:
 
 def _check(lib, problem: _Problem, n_params: int) -> None:
     if lib.rk_n_params(ctypes.byref(problem)) != n_params:
-        raise RuntimeError("rollout kernel: parameter layout differs from the controller's")
+        raise TrainingError("rollout kernel: its parameter layout differs from the controller's")
 
 
 class RolloutKernel:
@@ -217,7 +217,8 @@ class RolloutKernel:
         status = lib.rk_run(ctypes.byref(problem), batch, _address(x0), _address(s),
                             _address(losses), _address(rows), self.threads)
         if status != 0:
-            raise MemoryError(f"rollout kernel failed (status {status})")
+            raise TrainingError(f"rollout kernel failed (status {status}: -1 a layout or batch "
+                                "it rejects, -2 out of memory)")
         return losses, rows
 
     def losses(self, member: int, x0, spread=None) -> torch.Tensor:
@@ -264,7 +265,8 @@ class ControllerFit:
         status = lib.rk_fit(ctypes.byref(problem), x.shape[0], _address(x), _address(target),
                             _address(self._span), ctypes.byref(loss), _address(grad))
         if status != 0:
-            raise MemoryError(f"rollout kernel fit failed (status {status})")
+            raise TrainingError(f"rollout kernel fit failed (status {status}: -1 a layout or "
+                                "batch it rejects, -2 out of memory)")
         return loss.value, grad
 
     def loss(self, x, target) -> torch.Tensor:
