@@ -31,13 +31,13 @@ from torch import nn
 from cosim.artifacts import collect_versions
 from cosim.errors import DatasetError, TrainingError
 from cosim.progress import progress_bar
+from cosim.training.adam_steps import AdamSteps, plain_forward
 from cosim.training.checkpoint import (hash_pairs, hash_state, read_checkpoint,
                                        read_training_state, restore_network, save_checkpoint)
-from cosim.training.initial_weights import build_structured_start, draw_default_weights
-from cosim.training.initial_weights import (find_limited_states, fit_normalization, fit_skip,
+from cosim.training.initial_weights import (build_structured_start, draw_default_weights,
+                                            find_limited_states, fit_normalization, fit_skip,
                                             revive_dead_relus)
-from cosim.training.initial_weights import normalized_mse as _mse
-from cosim.training.initial_weights import polish_lbfgs as _polish_lbfgs
+from cosim.training.initial_weights import normalized_mse as _mse, polish_lbfgs as _polish_lbfgs
 from cosim.training.structure import Structure, resolve_structure
 
 __all__ = [
@@ -481,13 +481,15 @@ class _AdamRun:
         perm = torch.randperm(n, generator=torch.Generator().manual_seed(self.seed * 1_000_003 + epoch))
         model.train()
         total = torch.zeros((), dtype=d.z.dtype)
+        # net(z), opt.step() as their kernels, batches sliced from z[perm]: same bits, 2/3 the CPU
+        net, steps = plain_forward(model.net) or model.net, AdamSteps(self.opt)
+        z, t = d.z[perm], d.t[perm]
         for i in range(0, n, batch):
-            idx = perm[i:i + batch]
-            self.opt.zero_grad(set_to_none=True)
-            loss = ((model.net(d.z[idx]) - d.t[idx]) ** 2).mean()
+            steps.zero_grad()
+            loss = ((net(z[i:i + batch]) - t[i:i + batch]) ** 2).mean()
             loss.backward()
-            self.opt.step()
-            total += loss.detach() * len(idx)
+            steps.step()
+            total += loss.detach() * min(batch, n - i)
         train_loss = float(total) / n
         if not math.isfinite(train_loss):
             raise TrainingError(f"the training loss diverged at epoch {epoch} (lr {lr:g}); "
@@ -528,8 +530,7 @@ class _AdamRun:
         if progress:
             bar = progress_bar(total=self.config.epochs, initial=self.epoch, desc="imitator",
                                unit="epoch", leave=False, progress=True)
-        t0, saved, last_save = time.perf_counter(), self.epoch, time.perf_counter()
-        base = self.train_time
+        t0, saved, last_save, base = time.perf_counter(), self.epoch, time.perf_counter(), self.train_time
         try:
             while self.phase == "adam" and self.epoch < self.config.epochs:
                 rec = self.run_epoch()
