@@ -146,16 +146,21 @@ def _sector_slope(loop: ClosedLoop, lin: Linearization, P: np.ndarray, lam2: flo
     """The smallest theta in [0, 1] such that the decrease holds for every gain in the box:
     the feasible theta form an interval ending at 1 (the condition is convex in the gain). NaN
     when it fails at the linearization's own gain (theta = 1)."""
-    if not _decreases(lin, P, lam2, _gain_vertices(loop, 1.0)):
+    top = _gain_vertices(loop, 1.0)
+    if not _decreases(lin, P, lam2, top):
         return math.nan
     if loop.output == "clip":
         return 1.0
-    if _decreases(lin, P, lam2, _gain_vertices(loop, 0.0)):
+    # a box's vertices that are vertices at theta = 1 too hold (just checked): not checked again
+    passed = {tuple(g) for g in top}
+    holds = lambda t: _decreases(lin, P, lam2, [g for g in _gain_vertices(loop, t)  # noqa: E731
+                                                if tuple(g) not in passed])
+    if holds(0.0):
         return 0.0
     lo, hi = 0.0, 1.0
     while hi - lo > 1e-12:
         mid = 0.5 * (lo + hi)
-        if _decreases(lin, P, lam2, _gain_vertices(loop, mid)):
+        if holds(mid):
             hi = mid
         else:
             lo = mid
@@ -219,8 +224,7 @@ def region_facets(loop: ClosedLoop, lin: Linearization, s_bar: float):
                 add(Ag[i], hi[i], f"state {i} clamp (upper)")
             if math.isfinite(lo[i]):
                 add(-Ag[i], -lo[i], f"state {i} clamp (lower)")
-    a = np.array(rows).reshape(-1, n_x)
-    b = np.array(rhs)
+    a, b = np.array(rows).reshape(-1, n_x), np.array(rhs)
     # a facet whose normal vanishes is no constraint when b >= 0 (a neuron that does not see x)
     keep = np.linalg.norm(a, axis=1) > 0
     if np.any(~keep & (b < 0)):
