@@ -59,7 +59,8 @@ class AdamSteps:
 
     def _bind(self) -> tuple | None:
         opt = self.opt
-        if len(opt.param_groups) != 1 or getattr(opt, "grad_scale", None) is not None \
+        # a torch without the kernel (the fused CPU Adam is torch >= 2.4) takes opt.step()
+        if not hasattr(torch, "_fused_adam_") or len(opt.param_groups) != 1 or getattr(opt, "grad_scale", None) is not None \
                 or getattr(opt, "found_inf", None) is not None:
             return None
         g = opt.param_groups[0]
