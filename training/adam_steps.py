@@ -59,7 +59,7 @@ class AdamSteps:
 
     def _bind(self) -> tuple | None:
         opt = self.opt
-        # a torch without the kernel (the fused CPU Adam is torch >= 2.4) takes opt.step()
+        # a torch build without the fused kernel (see _make_adam in imitator.py) takes opt.step()
         if not hasattr(torch, "_fused_adam_") or len(opt.param_groups) != 1 or getattr(opt, "grad_scale", None) is not None \
                 or getattr(opt, "found_inf", None) is not None:
             return None
