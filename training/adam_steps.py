@@ -3,8 +3,10 @@
 kernels on the same tensors in the same order as ``net(z)`` and ``Adam.step()``, so the same bits.
 
 The imitator's networks have a few hundred weights and train on batches of 512 pairs, so a step
-costs little more than that bookkeeping: in the main scenario (seed 0, 12.5k steps) these two
-shortcuts took about a fifth off its training's CPU time with a byte-identical checkpoint.
+costs little more than that bookkeeping: in the main scenario, with its batches sliced from the
+epoch's order gathered once, its Adam epochs take 0.64-0.69 of their CPU time (side by side in one
+process; seed 0's 5-4L-24-4, seed 2's 5-4L-24-24-4), and every file of the run folders of seeds
+0-2 stays byte-identical.
 """
 
 from __future__ import annotations
