@@ -3,7 +3,7 @@ Python loop it replaced, and 10 000 variations on a local cluster of 2 worker pr
 
     python bench/sweep.py [--controller ONNX] [--output DIR] [--variations 10000]
                           [--ref-variations 64] [--spread 20] [--duration 5] [--chunk 1000]
-                          [--initial random]
+                          [--initial random] [--no-plot]
 
 1. Serially in this process, on the same ``--ref-variations`` variations: closed-loop runs per
    second with the Python loop (onnxruntime in lockstep, ``engine="python"``) and with the
@@ -11,10 +11,12 @@ Python loop it replaced, and 10 000 variations on a local cluster of 2 worker pr
    Each variation is two runs: the network and the LQR.
 2. ``--variations`` variations, +-``--spread`` % on J, b, L and E, initial states drawn from the
    scenario's ranges, on a local Dask cluster of 2 workers, ``--chunk`` variations per task: the
-   wall time of the runs (submission to the last result, metrics included; target <= 15 s on 2
-   cores for 10 000), of the whole call (files written too), and the cluster's start; the CPU
-   seconds of each worker over the runs (what 2 free cores would take: the busier worker's); then the
-   outcome (share where the network settles faster than the LQR, distributions).
+   wall time of the whole ``run_sweep`` call (target <= 15 s on 2 cores for 10 000) and its
+   stages (the runs: submission to the last result, metrics included; summary and document;
+   sweep.json and .npz; the figures, drawn by the workers while the files are written, and
+   sweep.html; ``--no-plot`` leaves them out), and the cluster's start; the CPU seconds of each
+   worker and of this process over the call; then the outcome (share where the network settles
+   faster than the LQR, distributions).
 
 The controller is ``--controller``, else the pipeline's ``<run_dir>/export/controller.onnx``,
 else a 4-24-8-1 controller warm-started on the LQR (bench/closed_loop.py); the LQR the run's
@@ -59,6 +61,7 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=5.0, help="s per closed-loop run")
     parser.add_argument("--initial", choices=("random", "test_case"), default="random")
     parser.add_argument("--chunk", type=int, default=1000, help="variations per task")
+    parser.add_argument("--no-plot", action="store_true", help="write no figures")
     args = parser.parse_args()
 
     from cosim.cluster import make_executor
@@ -107,31 +110,29 @@ def main() -> None:
               f"settling times equal: {same}")
 
     if args.variations > 0:
-        n = args.variations
+        n, plot = args.variations, not args.no_plot
         t0 = time.perf_counter()
         with make_executor(workers=2) as client:
             start = time.perf_counter() - t0
+            # imports (matplotlib too), builds and FMU instances on each worker
             run_sweep(scenario, onnx, gain, n_variations=2 * args.chunk, client=client,
-                      out_dir=out / "warm", plot=False)  # imports, builds, instances per worker
+                      out_dir=out / "warm", plot=plot)
             cpu0 = client.run(_cpu_seconds)
             c0, t1 = time.process_time(), time.perf_counter()
             res = run_sweep(scenario, onnx, gain, n_variations=n, client=client,
-                            out_dir=out / "big", plot=False)
+                            out_dir=out / "big", plot=plot)
             call, client_cpu = time.perf_counter() - t1, time.process_time() - c0
             cpu1 = client.run(_cpu_seconds)
         worker_cpu = [cpu1[w] - cpu0[w] for w in cpu1 if w in cpu0]
-        # on 2 free cores each worker has its own: the runs take the busier worker's CPU
-        # seconds (the client only waits and gathers, on the same cores)
-        quiet = max(worker_cpu)
-        print(f"\n{n} variations ({2 * n} runs of {args.duration:g} s) on 2 workers: runs "
-              f"{res.wall_s:.1f} s, whole call {call:.1f} s (sweep.json and .npz written), "
-              f"cluster start {start:.1f} s; {res.runs_per_s:.0f} runs/s; {_load()}")
-        print(f"CPU seconds: workers {' + '.join(f'{c:.1f}' for c in worker_cpu)} = "
-              f"{sum(worker_cpu):.1f} ({1e3 * sum(worker_cpu) / (2 * n):.3f} ms per run), client "
-              f"{client_cpu:.1f} (whole call); on 2 free cores the runs would take about "
-              f"{quiet:.1f} s (the busier worker's CPU)")
-        print(f"target <= 15 s for the runs: wall {'PASS' if res.wall_s <= 15 else 'FAIL'} "
-              f"(loaded machine), 2 free cores {'PASS' if quiet <= 15 else 'FAIL'}")
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in res.stage_s.items())
+        print(f"\n{n} variations ({2 * n} runs of {args.duration:g} s) on 2 workers: whole call "
+              f"{call:.2f} s ({stages}; {'figures drawn' if plot else 'no figures'}), cluster "
+              f"start {start:.1f} s; {res.runs_per_s:.0f} runs/s; {_load()}")
+        print(f"CPU seconds over the call: workers {' + '.join(f'{c:.2f}' for c in worker_cpu)} = "
+              f"{sum(worker_cpu):.2f} ({1e3 * sum(worker_cpu) / (2 * n):.3f} ms per run), this "
+              f"process {client_cpu:.2f}")
+        print(f"target <= 15 s for the whole call: {'PASS' if call <= 15 else 'FAIL'} "
+              f"({_load()}); files in {out / 'big'}")
         print(format_sweep(res.summary))
         for f in res.failures:
             print(f"failed task {f['chunk']}: {f['error']}")

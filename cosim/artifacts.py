@@ -28,6 +28,7 @@ __all__ = [
     "write_json",
     "write_npz",
     "jsonable",
+    "jsonable_text",
     "hash_file",
     "is_temporary",
     "collect_versions",
@@ -135,6 +136,61 @@ def jsonable(obj: Any) -> Any:
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     return obj
+
+
+def jsonable_text(obj: Any, *, indent: int = 1, sort_keys: bool = False) -> str:
+    """``json.dumps(jsonable(obj), indent=indent, sort_keys=sort_keys, default=str)``, the same
+    text, several times faster on large documents (a sweep's 10 000 variations: 3 s of the pure
+    Python encoder, which ``json`` uses whenever ``indent`` is set): the plain values go through
+    one recursive function here; anything else (subclasses, other types) goes through ``json``
+    itself, its lines re-indented (JSON text holds no raw newline, so that is safe)."""
+    pad = " " * int(indent)
+    breaks: list[str] = []  # "\n" and the indentation of each level, made once
+    strings: dict[str, str] = {}  # the keys repeat in every variation: each encoded once
+    finite, real = math.isfinite, float.__repr__
+
+    def string(s: str) -> str:
+        text = strings.get(s)
+        if text is None:
+            text = strings[s] = json.dumps(s)
+        return text
+
+    def encode(o: Any, level: int) -> str:
+        t = type(o)
+        if t is float:
+            return real(o) if finite(o) else "null"
+        if t is str:
+            return string(o)
+        if o is None:
+            return "null"
+        if o is True:
+            return "true"
+        if o is False:
+            return "false"
+        if t is int:
+            return int.__repr__(o)
+        while len(breaks) <= level + 1:
+            breaks.append("\n" + pad * len(breaks))
+        inner, outer = breaks[level + 1], breaks[level]
+        if t is list or t is tuple:
+            if not o:
+                return "[]"
+            # floats, most of a sweep's values, without a call each
+            parts = [real(v) if type(v) is float and finite(v) else encode(v, level + 1) for v in o]
+            return "[" + inner + ("," + inner).join(parts) + outer + "]"
+        if t is dict:
+            if not o:
+                return "{}"
+            if not all(type(k) is str for k in o):
+                o = {str(k): v for k, v in o.items()}  # as jsonable does
+            items = sorted(o.items()) if sort_keys else o.items()
+            parts = [string(k) + ": " + (real(v) if type(v) is float and finite(v)
+                                         else encode(v, level + 1)) for k, v in items]
+            return "{" + inner + ("," + inner).join(parts) + outer + "}"
+        text = json.dumps(jsonable(o), indent=int(indent), sort_keys=sort_keys, default=str)
+        return text.replace("\n", outer)
+
+    return encode(obj, 0)
 
 
 def hash_file(path: str | os.PathLike) -> str:

@@ -33,6 +33,7 @@ __all__ = [
     "worker_cache_dir",
     "ship_fmu",
     "run_tasks",
+    "offload",
 ]
 
 
@@ -240,6 +241,56 @@ def run_tasks(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=No
     finally:
         bar.close()
     return results, sorted(failures, key=lambda f: f["task"])
+
+
+def offload(fn: Callable, tasks: Sequence, *, shared: Sequence = (), client=None, executor=None
+            ) -> Callable[[float], list]:
+    """Start ``fn(*shared, task)`` for every task on ``client`` (a ``distributed.Client``) or
+    ``executor`` (a ``concurrent.futures.Executor``) and return at once, so that this process can
+    do other work meanwhile (a sweep writes its JSON while idle workers draw its figures).
+
+    Returns ``collect(timeout)``: the results in task order, None for each task that did not
+    finish there within ``timeout`` s (failed, its worker or the cluster lost, or nowhere to
+    run: neither client nor executor); the caller then runs those itself. Never raises for a
+    task's failure.
+    """
+    if client is not None:
+        import cloudpickle
+
+        payload = cloudpickle.dumps((fn, tuple(shared)))
+        futures = [client.submit(_run_packed, payload, cloudpickle.dumps(task), pure=False,
+                                 key=f"cosim-{fn.__name__}-{os.urandom(4).hex()}-{i}")
+                   for i, task in enumerate(tasks)]
+    elif executor is not None:
+        futures = [executor.submit(fn, *shared, task) for task in tasks]
+    else:
+        futures = []
+
+    def collect(timeout: float) -> list:
+        if not futures:
+            return [None] * len(tasks)
+        import concurrent.futures as cf
+
+        try:
+            if client is not None:
+                from distributed import wait
+
+                wait(futures, timeout=timeout)
+            else:
+                cf.wait(futures, timeout=timeout)
+        except Exception:  # noqa: BLE001 - a timeout or a lost cluster: the caller runs the rest
+            pass
+        results = []
+        for fut in futures:
+            try:
+                # result() of a finished future returns at once (Dask's takes no timeout of 0)
+                results.append(fut.result() if fut.done() else None)
+            except Exception:  # noqa: BLE001 - as above
+                results.append(None)
+            fut.cancel()
+        return results
+
+    return collect
 
 
 _UNPACKED: dict = {}

@@ -33,13 +33,14 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from cosim.artifacts import collect_versions, jsonable, write_json, write_npz
-from cosim.cluster import ShippedFile, run_tasks
+from cosim.artifacts import collect_versions, jsonable_text, write_atomic, write_npz
+from cosim.cluster import ShippedFile, offload, run_tasks
 from cosim.errors import CosimError, ScenarioError
 from cosim.metrics import band_label
 from cosim.scenario import PlantConfig, Scenario
 from cosim.variations import nominal_parameters, run_variations, sample_variations
-from cosim.sweep_view import format_sweep, plot_sweep, plot_sweep_map, write_sweep_report
+from cosim.sweep_view import (format_sweep, plot_sweep, plot_sweep_map, sweep_map_png, sweep_png,
+                               write_sweep_report)
 
 __all__ = [
     "SweepResult",
@@ -122,7 +123,10 @@ class SweepResult:
     network's, ``"network"`` by default, or ``"lqr"``, the last) is the run's ``compute_metrics`` dict, or None when its task failed
     for good (``failures``: chunk index, rows, attempts, error) or its FMU failed (``errors``: row
     -> message). ``summary`` as written to ``json_path``; ``wall_s`` the time the runs took and
-    ``runs_per_s`` closed-loop runs (two per variation) per second of it."""
+    ``runs_per_s`` closed-loop runs (two per variation) per second of it; ``stage_s`` the wall
+    seconds of the call's stages (``runs``; ``summary``: collecting, summary and document;
+    ``files``: sweep.json and .npz; ``figures``: waiting for them after the files, and the
+    report), for benches: they are not written anywhere."""
 
     x0: np.ndarray
     parameters: np.ndarray
@@ -141,6 +145,7 @@ class SweepResult:
     report_path: Path | None = None
     lost_workers: list[dict] = dataclasses.field(default_factory=list)
     retried_chunks: list[int] = dataclasses.field(default_factory=list)
+    stage_s: dict[str, float] = dataclasses.field(default_factory=dict)
 
     @property
     def networks(self) -> tuple[str, ...]:
@@ -366,24 +371,59 @@ def _sweep_document(scenario, plan: _Plan, model, specs, controllers, gain, resu
                            for i in range(plan.n)]}
 
 
-def _write_sweep(result: SweepResult, doc: dict, out: Path, plot: bool) -> None:
-    """``sweep.json``, ``sweep.npz`` and, with ``plot``, the figures and ``sweep.html``."""
+_FIGURES = {"sweep": ("sweep.png", "Settling and overshoot distributions"),
+            "map": ("sweep_map.png", "Where the network loses: settling ratio network / LQR over "
+                                     "the parameter space")}
+_FIGURE_WAIT = 300.0  # s for the workers' figures before this process draws them itself
+
+
+def _figure_view(result: SweepResult) -> SweepResult:
+    """``result`` with only what its figures read (settling times, overshoot, the worst
+    variations): what travels to the worker that draws them."""
+    keep = ("settling_time", "overshoot")
+    metrics = {label: [None if m is None else {k: m[k] for k in keep} for m in runs]
+               for label, runs in result.metrics.items()}
+    return dataclasses.replace(result, metrics=metrics, failures=[], errors={},
+                               summary={"losses": result.summary.get("losses", {})})
+
+
+def _figure_png(result: SweepResult, kind: str) -> bytes:
+    """One figure of a sweep as PNG bytes (a task: it may run on a worker)."""
+    return sweep_png(result) if kind == "sweep" else sweep_map_png(result)
+
+
+def _write_sweep(result: SweepResult, doc: dict, out: Path, plot: bool, client=None,
+                 executor=None) -> None:
+    """``sweep.json``, ``sweep.npz`` and, with ``plot``, the figures and ``sweep.html``. With a
+    client or an executor the figures are drawn there, one task each, while this process writes
+    the files (the workers are idle once the runs are done); what they do not return in time is
+    drawn here."""
+    stages = result.stage_s
+    t0 = time.perf_counter()
+    kinds = ("sweep", "map") if result.parameter_names else ("sweep",)
+    if plot:
+        collect = offload(_figure_png, kinds, shared=(_figure_view(result),), client=client,
+                          executor=executor)
     result.json_path = out / "sweep.json"
-    write_json(result.json_path, jsonable(doc), indent=1, sort_keys=True)
+    write_atomic(result.json_path, jsonable_text(doc, indent=1, sort_keys=True) + "\n")
     arrays = {"x0": result.x0, "parameters": result.parameters}
     for label in result.metrics:
         for b in result.bands:
             arrays[f"{label}_settling_{band_label(b).rstrip('%')}"] = result.settling(label, b)
         arrays[f"{label}_overshoot"] = result.values(label, "overshoot")
     write_npz(out / "sweep.npz", arrays, compress=True)
+    t1 = time.perf_counter()
+    stages["files"] = t1 - t0
     if plot:
-        result.plot_path = plot_sweep(result, out / "sweep.png")
-        figures = [(result.plot_path, "Settling and overshoot distributions")]
-        if result.parameter_names:
-            result.map_path = plot_sweep_map(result, out / "sweep_map.png")
-            figures.append((result.map_path, "Where the network loses: settling ratio "
-                                             "network / LQR over the parameter space"))
+        figures = []
+        for kind, png in zip(kinds, collect(_FIGURE_WAIT)):
+            name, caption = _FIGURES[kind]
+            path = write_atomic(out / name, png if png is not None else _figure_png(result, kind))
+            figures.append((path, caption))
+        result.plot_path = figures[0][0]
+        result.map_path = figures[1][0] if len(figures) > 1 else None
         result.report_path = write_sweep_report(result, out / "sweep.html", figures)
+        stages["figures"] = time.perf_counter() - t1
 
 
 def run_sweep(
@@ -422,7 +462,8 @@ def run_sweep(
     Writes ``sweep.json`` (summary, failures, per-variation inputs and metrics, infinities as
     null, scenario hash, versions and seed), ``sweep.npz`` (x0, parameters, settling times) and,
     with ``plot``, ``sweep.png``, ``sweep_map.png`` (``plot_sweep_map``) and ``sweep.html``
-    showing them into ``out_dir`` (default ``<run_dir>/sweep``). Only regulation.
+    showing them into ``out_dir`` (default ``<run_dir>/sweep``); on a client or an executor the
+    figures are drawn there while this process writes the files. Only regulation.
     Lost workers and the chunks run again go to ``notify`` (one line each) and into
     ``sweep.json``; with no worker left for ``lost_after`` s the finished chunks are written and
     ``CosimError`` (one line) is raised.
@@ -459,6 +500,7 @@ def run_sweep(
                                 desc="sweep", unit="variation", report=report, notify=notify,
                                 lost_after=lost_after)
     wall = time.perf_counter() - t0
+    t1 = time.perf_counter()
     metrics, errors, failures = _collect(results, failed, chunks, labels, n)
     n_runs = sum(m is not None for label in labels for m in metrics[label])
     result = SweepResult(x0=plan.x0, parameters=plan.params, parameter_names=plan.names,
@@ -470,7 +512,11 @@ def run_sweep(
     result.summary = summarize_sweep(result)
     out = Path(out_dir) if out_dir is not None else scenario.run_dir / "sweep"
     doc = _sweep_document(scenario, plan, model, specs, controller_onnx, gain, result, report)
-    _write_sweep(result, doc, out, plot)
+    result.stage_s.update(runs=wall, summary=time.perf_counter() - t1)
+    # a lost cluster draws nothing more: the figures are drawn here
+    alive = not report.get("cluster_lost")
+    _write_sweep(result, doc, out, plot, client=client if alive else None,
+                 executor=executor if alive else None)
     if report.get("cluster_lost"):
         done = sum(r is not None for r in results)
         raise CosimError(f"sweep stopped, {report['cluster_lost']}: the {done} of {len(chunks)} "

@@ -6,16 +6,18 @@ the plotting functions (Figure API on an Agg canvas, no pyplot).
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from pathlib import Path
 
 import numpy as np
 
-from cosim.artifacts import atomic_path
+from cosim.artifacts import atomic_path, write_atomic
 from cosim.metrics import band_label
 
-__all__ = ["format_sweep", "plot_sweep", "plot_sweep_map", "write_sweep_report"]
+__all__ = ["format_sweep", "plot_sweep", "plot_sweep_map", "sweep_png", "sweep_map_png",
+           "write_sweep_report"]
 
 
 def _colors(result) -> dict[str, str]:
@@ -23,16 +25,33 @@ def _colors(result) -> dict[str, str]:
     return {**{lb: f"C{i + (i > 0)}" for i, lb in enumerate(result.networks)}, "lqr": "C1"}
 
 
+def _png(fig, dpi: int) -> bytes:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, dpi=dpi, format="png")
+    return buffer.getvalue()
+
+
 def plot_sweep(result, path: str | os.PathLike) -> Path:
+    """``sweep_png`` written atomically to ``path``."""
+    return write_atomic(path, sweep_png(result))
+
+
+def plot_sweep_map(result, path: str | os.PathLike, band: float | None = None) -> Path:
+    """``sweep_map_png`` written atomically to ``path``."""
+    return write_atomic(path, sweep_map_png(result, band))
+
+
+def sweep_png(result) -> bytes:
     """Histograms and CDFs of the settling times of each network and the LQR, the overshoot
-    histogram and each network's settling against the LQR's; a PNG (matplotlib Agg) written
-    atomically."""
+    histogram and each network's settling against the LQR's: PNG bytes (matplotlib Agg)."""
     from matplotlib.figure import Figure
 
-    path = Path(path)
     labels, colors = tuple(result.metrics), _colors(result)
-    fig = Figure(figsize=(10, 7), layout="tight")
-    axes = fig.subplots(2, 2)
+    # fixed margins rather than a layout engine: "tight" measured every tick label again and
+    # took a third of the figure's time on a 10 000-variation sweep
+    fig = Figure(figsize=(10, 7))
+    axes = fig.subplots(2, 2, gridspec_kw=dict(left=0.075, right=0.985, bottom=0.075, top=0.93,
+                                               wspace=0.22, hspace=0.28))
     band = result.bands[0]
     finite_all = np.concatenate([s[np.isfinite(s)] for s in
                                  (result.settling(lb, band) for lb in labels)] or [np.zeros(0)])
@@ -46,8 +65,9 @@ def plot_sweep(result, path: str | os.PathLike) -> Path:
         s = result.settling(label, band)
         s = s[~np.isnan(s)]
         unsettled = np.mean(~np.isfinite(s)) if s.size else 0.0
+        # "stepfilled": one patch per histogram, not one per bar
         axes[0, 0].hist(s[np.isfinite(s)], bins=bins, alpha=0.55, color=colors[label],
-                        label=f"{label} ({100 * unsettled:.1f} % unsettled)")
+                        histtype="stepfilled", label=f"{label} ({100 * unsettled:.1f} % unsettled)")
         for b, style in zip(result.bands, ("-", "--", ":")):
             sb = np.sort(result.settling(label, b))
             sb = sb[~np.isnan(sb)]
@@ -60,7 +80,7 @@ def plot_sweep(result, path: str | os.PathLike) -> Path:
         o = o[np.isfinite(o)]
         beyond = int(np.sum(o > o_top))
         axes[1, 0].hist(np.minimum(o, o_top), bins=40, range=(0.0, o_top), alpha=0.55,
-                        color=colors[label],
+                        color=colors[label], histtype="stepfilled",
                         label=f"{label} ({beyond} beyond, in the last bin)" if beyond else label)
     axes[0, 0].set_xlabel(f"settling time {band_label(band)} (s)")
     axes[0, 0].set_ylabel("variations")
@@ -84,27 +104,31 @@ def plot_sweep(result, path: str | os.PathLike) -> Path:
     axes[1, 1].set_ylabel(f"network settling {band_label(band)} (s)")
     axes[1, 1].legend(fontsize="small")
     fig.suptitle(f"{result.x0.shape[0]} variations of {', '.join(result.parameter_names) or 'the initial state'}")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=100, format="png")
-    return path
+    return _png(fig, dpi=100)
 
 
-def plot_sweep_map(result, path: str | os.PathLike, band: float | None = None) -> Path:
+def sweep_map_png(result, band: float | None = None) -> bytes:
     """Where each network loses: one row per network, one panel per pair of varied parameters
     (or the ratio against the one parameter), every variation a dot coloured by its settling
     ratio network / LQR in ``band`` (default the first; log scale centred on 1: blue where the
     network is faster, red where slower), the network's unsettled runs as black crosses and its
-    worst variations of the summary (``losses``) circled. A PNG (matplotlib Agg) written atomically."""
+    worst variations of the summary (``losses``) circled: PNG bytes (matplotlib Agg)."""
     from matplotlib.colors import LogNorm
     from matplotlib.figure import Figure
 
-    path = Path(path)
     band = result.bands[0] if band is None else band
     names, p = result.parameter_names, result.parameters
     pairs = [(i, j) for i in range(len(names)) for j in range(i + 1, len(names))] or [(0, None)]
     rows = result.networks
-    fig = Figure(figsize=(3.2 * len(pairs) + 1.5, 3.0 * len(rows)), layout="constrained")
-    axes = np.atleast_2d(fig.subplots(len(rows), len(pairs), squeeze=False))
+    # fixed margins and a column of colour bars rather than the constrained layout, which
+    # measured every tick label again and took half of the figure's time
+    width, height = 3.2 * len(pairs) + 1.5, 3.0 * len(rows)
+    fig = Figure(figsize=(width, height))
+    grid = fig.add_gridspec(len(rows), len(pairs) + 1, width_ratios=[1.0] * len(pairs) + [0.06],
+                            left=0.6 / width, right=1.0 - 0.95 / width, bottom=0.5 / height,
+                            top=1.0 - 0.3 / height, wspace=0.32, hspace=0.45)
+    axes = np.array([[fig.add_subplot(grid[r, c]) for c in range(len(pairs))]
+                     for r in range(len(rows))])
     norm = LogNorm(vmin=0.5, vmax=2.0)
     size = float(np.clip(3000.0 / max(len(p), 1), 3.0, 12.0))  # dots visible, not a blot
     for r, label in enumerate(rows):
@@ -134,13 +158,11 @@ def plot_sweep_map(result, path: str | os.PathLike, band: float | None = None) -
                 ax.set_title(f"{label}: slower in {100 * share:.1f} %", fontsize="small", loc="left")
                 if j is not None:
                     ax.legend(fontsize="x-small", loc="upper right")
-        bar = fig.colorbar(sc, ax=axes[r, :].tolist(),
+        bar = fig.colorbar(sc, cax=fig.add_subplot(grid[r, len(pairs)]),
                            label=f"settling ratio {band_label(band)} (network / LQR)")
         bar.set_ticks([0.5, 0.7, 1.0, 1.4, 2.0], labels=["<= 0.5", "0.7", "1", "1.4", ">= 2"])
         bar.minorticks_off()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    return path
+    return _png(fig, dpi=90)
 
 
 def write_sweep_report(result, path: str | os.PathLike, figures) -> Path:

@@ -18,6 +18,7 @@ from cosim.artifacts import (
     hash_file,
     is_temporary,
     jsonable,
+    jsonable_text,
     write_atomic,
     write_json,
 )
@@ -88,6 +89,32 @@ def test_json_round_trip_and_strict_values(tmp_path):
     text = (tmp_path / "p.json").read_text()
     assert "NaN" not in text and "Infinity" not in text
     assert json.loads(text) == {"1": [0.5, 3, True], "array": [[1.0, 2.0]], "bad": [None, None]}
+
+
+def _document(rng: np.random.Generator) -> dict:
+    """A sweep-like document with every kind of value jsonable meets."""
+    from collections import OrderedDict
+
+    rows = [{"x0": rng.normal(size=4), "parameters": rng.normal(size=3).tolist(),
+             "network": {"settling_time": {"2%": math.inf if i % 7 == 0 else float(rng.random()),
+                                           "5%": 0.0},
+                         "settled": {"2%": i % 7 != 0, "5%": True}, "overshoot": -0.0,
+                         "limiter_time": {}, "peak": float(rng.normal()) * 1e-300, "n": i},
+             "lqr": None if i % 5 == 0 else {"max_abs_u": np.float64(rng.random()),
+                                              "hit": np.bool_(i % 2), "k": np.int64(i)}}
+            for i in range(40)]
+    return {"variations": rows, "empty": [[], {}, [[]], ()], 3: "int key", 2.5: "float key",
+            "text": 'unicode é \u2603 "quoted" \\ \n tab\t', "path": Path("/a/b"),
+            "ordered": OrderedDict(b=1, a=(2, 3.5)), "big": 10**30, "tiny": 5e-324,
+            "nan": math.nan, "matrix": np.arange(6.0).reshape(2, 3), "f32": np.float32(0.1)}
+
+
+@pytest.mark.parametrize("indent", [1, 2])
+@pytest.mark.parametrize("sort_keys", [True, False])
+def test_jsonable_text_is_the_text_of_json_dumps_of_jsonable(indent, sort_keys):
+    doc = _document(np.random.default_rng(0))
+    expected = json.dumps(jsonable(doc), indent=indent, sort_keys=sort_keys, default=str)
+    assert jsonable_text(doc, indent=indent, sort_keys=sort_keys) == expected
 
 
 def test_hash_file_is_the_sha256_of_the_bytes(tmp_path):

@@ -13,7 +13,7 @@ import cloudpickle
 import numpy as np
 import pytest
 
-from cosim.cluster import ShippedFile, make_executor, run_tasks, ship_fmu
+from cosim.cluster import ShippedFile, make_executor, offload, run_tasks, ship_fmu
 from cosim.errors import CosimError
 from cosim.plants import resolve_fmu
 from cosim.recording import record_excitation
@@ -57,6 +57,30 @@ def test_tasks_run_on_both_workers(client):
     assert len(client.scheduler_info()["workers"]) == 2
     results, failures = run_tasks(_pid_after, [0.3] * 4, client=client)
     assert not failures and len(set(results)) == 2
+
+
+def _square_or_fail(offset: int, x: int) -> int:
+    if x < 0:
+        raise RuntimeError("injected failure")
+    return (x + offset) ** 2
+
+
+@pytest.mark.parametrize("where", ["dask", "executor", "here"])
+def test_offload_returns_at_once_and_none_for_what_did_not_finish_there(client, where):
+    with cf.ThreadPoolExecutor(2) as pool:
+        kw = {"client": client} if where == "dask" else {"executor": pool} if where == "executor" else {}
+        collect = offload(_square_or_fail, [1, -1, 2], shared=(1,), **kw)
+        results = collect(60.0)
+    # a failed task, or nowhere to run: None, for the caller to run itself
+    assert results == ([None] * 3 if where == "here" else [4, None, 9])
+
+
+def test_offload_gives_up_after_the_timeout(client):
+    # short: a cancelled task still holds its worker until it ends (the tests after share them)
+    collect = offload(_pid_after, [4.0], client=client)
+    t0 = time.perf_counter()
+    assert collect(0.5) == [None]
+    assert time.perf_counter() - t0 < 3.0  # the wait, not the task
 
 
 def _worker_config() -> tuple:

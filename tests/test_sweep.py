@@ -151,6 +151,22 @@ def test_dask_two_workers_equal_serial(tmp_path, client):
                                          plot=False).values("network", "iae"), rtol=1e-12)
 
 
+def test_figures_drawn_on_the_workers_are_those_drawn_here_and_the_files_the_same(tmp_path, client):
+    sc = _scenario(tmp_path, n_variations=24)
+    onnx = _onnx_gain(tmp_path / "net.onnx", 2.0)
+    serial = run_sweep(sc, onnx, K_LQR, out_dir=tmp_path / "serial")
+    dask = run_sweep(sc, onnx, K_LQR, client=client, out_dir=tmp_path / "dask")
+    assert set(dask.stage_s) == {"runs", "summary", "files", "figures"}
+    # the workers draw from the figure view: it must hold all they read
+    for name in ("sweep.png", "sweep_map.png", "sweep.npz"):
+        assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "serial" / name).read_bytes()
+    docs = [json.loads((tmp_path / d / "sweep.json").read_text()) for d in ("serial", "dask")]
+    for doc in docs:
+        del doc["wall_s"], doc["runs_per_s"]
+    assert docs[0] == docs[1]
+    assert dask.report_path.read_text().count("data:image/png;base64,") == 2
+
+
 class FlakyController:
     """The network gain, raising on a batch that holds ``marker`` for the first ``failures``
     attempts; each failure appends a line to ``log`` (the workers share this disk in the test)."""
