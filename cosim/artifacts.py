@@ -29,6 +29,7 @@ __all__ = [
     "write_npz",
     "jsonable",
     "jsonable_text",
+    "JsonText",
     "hash_file",
     "is_temporary",
     "collect_versions",
@@ -138,6 +139,13 @@ def jsonable(obj: Any) -> Any:
     return obj
 
 
+class JsonText(str):
+    """A value ``jsonable_text`` has already encoded (at level 0, with the same ``indent`` and
+    ``sort_keys``): a later ``jsonable_text`` puts it in as it is, re-indented to where it
+    stands, so that parts of a large document can be encoded elsewhere (a sweep's workers
+    encode their variations). Only ``jsonable_text`` knows it: ``json`` sees a string."""
+
+
 def jsonable_text(obj: Any, *, indent: int = 1, sort_keys: bool = False) -> str:
     """``json.dumps(jsonable(obj), indent=indent, sort_keys=sort_keys, default=str)``, the same
     text, several times faster on large documents (a sweep's 10 000 variations: 3 s of the pure
@@ -172,6 +180,8 @@ def jsonable_text(obj: Any, *, indent: int = 1, sort_keys: bool = False) -> str:
         while len(breaks) <= level + 1:
             breaks.append("\n" + pad * len(breaks))
         inner, outer = breaks[level + 1], breaks[level]
+        if t is JsonText:
+            return o.replace("\n", outer)
         if t is list or t is tuple:
             if not o:
                 return "[]"

@@ -33,7 +33,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from cosim.artifacts import collect_versions, jsonable_text, write_atomic, write_npz
+from cosim.artifacts import JsonText, collect_versions, jsonable_text, write_atomic, write_npz
 from cosim.cluster import ShippedFile, offload, run_tasks
 from cosim.errors import CosimError, ScenarioError
 from cosim.metrics import band_label
@@ -82,6 +82,7 @@ class _Setup:
 
 
 _NETWORKS: dict = {}
+_JSON = {"indent": 1, "sort_keys": True}  # how sweep.json is written (the workers encode parts)
 
 
 def _network(spec) -> Callable:
@@ -109,7 +110,19 @@ def _run_chunk(setup: _Setup, fmu: ShippedFile, networks: dict, chunk: _Chunk) -
                                          engine=setup.engine)
         result[label] = metrics
         result["errors"].update({chunk.rows[j]: f"{label}: {msg}" for j, msg in errors.items()})
+    # each variation's part of sweep.json, encoded here: on the workers, this is done on both
+    # cores while the runs go on instead of on one after them
+    labels = [label for label, _ in controllers]
+    result["text"] = [JsonText(jsonable_text(
+        _variation_entry(chunk.x0[j], chunk.params[j], {lb: result[lb][j] for lb in labels}),
+        **_JSON)) for j in range(len(chunk.rows))]
     return result
+
+
+def _variation_entry(x0: np.ndarray, params: np.ndarray, metrics: dict) -> dict:
+    """One variation of sweep.json: its inputs and each controller's metrics (label -> dict, or
+    None where it did not run)."""
+    return {"x0": x0.tolist(), "parameters": params.tolist(), **metrics}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -328,23 +341,29 @@ def _network_specs(controllers) -> dict:
     return {str(k): v if callable(v) else ShippedFile.read(v) for k, v in controllers.items()}
 
 
-def _collect(results, failed, chunks, labels, n) -> tuple[dict, dict, list]:
+def _collect(results, failed, chunks, labels, n) -> tuple[dict, dict, list, list]:
     """The tasks' results in variation order: metrics per label (None where missing), FMU
-    errors by row, failed tasks."""
+    errors by row, failed tasks, each variation's encoded part of sweep.json (None where its
+    task failed)."""
     failures = [{"chunk": f["task"], "rows": list(chunks[f["task"]].rows),
                  "attempts": f["attempts"], "error": f["error"]} for f in failed]
     metrics: dict[str, list] = {label: [None] * n for label in labels}
     errors: dict[int, str] = {}
+    texts: list = [None] * n
     for res in (r for r in results if r is not None):
         for label in labels:
             for row, m in zip(res["rows"], res[label]):
                 metrics[label][row] = m
+        for row, text in zip(res["rows"], res["text"]):
+            texts[row] = text
         errors.update({int(k): v for k, v in res["errors"].items()})
-    return metrics, errors, failures
+    return metrics, errors, failures, texts
 
 
-def _sweep_document(scenario, plan: _Plan, model, specs, controllers, gain, result, report) -> dict:
-    """``sweep.json``: settings, summary, failures and every variation's inputs and metrics."""
+def _sweep_document(scenario, plan: _Plan, model, specs, controllers, gain, result, report,
+                    texts) -> dict:
+    """``sweep.json``: settings, summary, failures and every variation's inputs and metrics
+    (``texts[i]``, its part as a task encoded it, else from ``result``)."""
     def name(v):
         return Path(v).name if not callable(v) else type(v).__name__
 
@@ -366,9 +385,9 @@ def _sweep_document(scenario, plan: _Plan, model, specs, controllers, gain, resu
             "lost_workers": result.lost_workers, "retried_chunks": result.retried_chunks,
             "cluster_lost": report.get("cluster_lost"),
             "state_names": list(scenario.plant.states), "parameter_names": list(plan.names),
-            "variations": [{"x0": plan.x0[i].tolist(), "parameters": plan.params[i].tolist(),
-                            **{lb: result.metrics[lb][i] for lb in labels}}
-                           for i in range(plan.n)]}
+            "variations": [texts[i] if texts[i] is not None else _variation_entry(
+                plan.x0[i], plan.params[i], {lb: result.metrics[lb][i] for lb in labels})
+                for i in range(plan.n)]}
 
 
 _FIGURES = {"sweep": ("sweep.png", "Settling and overshoot distributions"),
@@ -377,14 +396,28 @@ _FIGURES = {"sweep": ("sweep.png", "Settling and overshoot distributions"),
 _FIGURE_WAIT = 300.0  # s for the workers' figures before this process draws them itself
 
 
-def _figure_view(result: SweepResult) -> SweepResult:
-    """``result`` with only what its figures read (settling times, overshoot, the worst
-    variations): what travels to the worker that draws them."""
-    keep = ("settling_time", "overshoot")
-    metrics = {label: [None if m is None else {k: m[k] for k in keep} for m in runs]
-               for label, runs in result.metrics.items()}
-    return dataclasses.replace(result, metrics=metrics, failures=[], errors={},
-                               summary={"losses": result.summary.get("losses", {})})
+@dataclass
+class _FigureView(SweepResult):
+    """What a sweep's figures read, as arrays (``arrays[label, band]`` the settling times,
+    ``arrays[label, name]`` a metric): what travels to the worker that draws them, with no
+    per-variation dicts to pickle and walk again."""
+
+    arrays: dict = dataclasses.field(default_factory=dict)
+
+    def settling(self, label: str, band: float) -> np.ndarray:
+        return self.arrays[label, band].copy()
+
+    def values(self, label: str, name: str) -> np.ndarray:
+        return self.arrays[label, name].copy()
+
+
+def _figure_view(result: SweepResult) -> _FigureView:
+    arrays = {(label, b): result.settling(label, b) for label in result.metrics for b in result.bands}
+    arrays.update({(label, "overshoot"): result.values(label, "overshoot") for label in result.metrics})
+    fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(SweepResult)}
+    fields.update(metrics={label: [] for label in result.metrics}, failures=[], errors={},
+                  summary={"losses": result.summary.get("losses", {})})
+    return _FigureView(**fields, arrays=arrays)
 
 
 def _figure_png(result: SweepResult, kind: str) -> bytes:
@@ -405,7 +438,7 @@ def _write_sweep(result: SweepResult, doc: dict, out: Path, plot: bool, client=N
         collect = offload(_figure_png, kinds, shared=(_figure_view(result),), client=client,
                           executor=executor)
     result.json_path = out / "sweep.json"
-    write_atomic(result.json_path, jsonable_text(doc, indent=1, sort_keys=True) + "\n")
+    write_atomic(result.json_path, jsonable_text(doc, **_JSON) + "\n")
     arrays = {"x0": result.x0, "parameters": result.parameters}
     for label in result.metrics:
         for b in result.bands:
@@ -501,7 +534,7 @@ def run_sweep(
                                 lost_after=lost_after)
     wall = time.perf_counter() - t0
     t1 = time.perf_counter()
-    metrics, errors, failures = _collect(results, failed, chunks, labels, n)
+    metrics, errors, failures, texts = _collect(results, failed, chunks, labels, n)
     n_runs = sum(m is not None for label in labels for m in metrics[label])
     result = SweepResult(x0=plan.x0, parameters=plan.params, parameter_names=plan.names,
                          state_names=tuple(plant.states), bands=setup.bands, metrics=metrics,
@@ -511,7 +544,8 @@ def run_sweep(
                          retried_chunks=report.get("retried", []))
     result.summary = summarize_sweep(result)
     out = Path(out_dir) if out_dir is not None else scenario.run_dir / "sweep"
-    doc = _sweep_document(scenario, plan, model, specs, controller_onnx, gain, result, report)
+    doc = _sweep_document(scenario, plan, model, specs, controller_onnx, gain, result, report,
+                          texts)
     result.stage_s.update(runs=wall, summary=time.perf_counter() - t1)
     # a lost cluster draws nothing more: the figures are drawn here
     alive = not report.get("cluster_lost")

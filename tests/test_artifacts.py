@@ -18,6 +18,7 @@ from cosim.artifacts import (
     hash_file,
     is_temporary,
     jsonable,
+    JsonText,
     jsonable_text,
     write_atomic,
     write_json,
@@ -115,6 +116,16 @@ def test_jsonable_text_is_the_text_of_json_dumps_of_jsonable(indent, sort_keys):
     doc = _document(np.random.default_rng(0))
     expected = json.dumps(jsonable(doc), indent=indent, sort_keys=sort_keys, default=str)
     assert jsonable_text(doc, indent=indent, sort_keys=sort_keys) == expected
+
+
+@pytest.mark.parametrize("sort_keys", [True, False])
+def test_parts_encoded_apart_are_put_in_at_their_level(sort_keys):
+    doc = _document(np.random.default_rng(1))
+    expected = jsonable_text(doc, indent=1, sort_keys=sort_keys)
+    # every other variation encoded on its own first, as a sweep's workers do
+    doc["variations"] = [JsonText(jsonable_text(v, indent=1, sort_keys=sort_keys)) if i % 2 else v
+                         for i, v in enumerate(doc["variations"])]
+    assert jsonable_text(doc, indent=1, sort_keys=sort_keys) == expected
 
 
 def test_hash_file_is_the_sha256_of_the_bytes(tmp_path):
