@@ -344,12 +344,15 @@ def run_closed_loop(
     else:
         raw, u_all, errors = _run_python(fmu_path, plant, loop, controller, inputs, ref,
                                          max_sessions, progress)
-    from cosim.fmu import check_start
+    from cosim.fmu import check_start, starts_taken
 
-    for i in range(batch):
+    # check_start's rule on the whole batch at once; check_start words the runs that fail it
+    x_read = raw[:, 0, list(loop.cols_x)]
+    name = Path(fmu_path).name
+    for i in np.flatnonzero(~starts_taken(x0s, x_read)).tolist():
         if i not in errors:
             try:
-                check_start(plant, x0s[i], raw[i, 0, list(loop.cols_x)], fmu=Path(fmu_path).name)
+                check_start(plant, x0s[i], x_read[i], fmu=name)
             except FMUError as err:
                 if on_error == "raise":
                     raise

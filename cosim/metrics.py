@@ -167,16 +167,25 @@ def compute_metrics_batch(
     itae = np.sum(0.5 * (ty[:, 1:] + ty[:, :-1]) * dt, axis=1)
     peak = y[np.arange(m), np.argmax(abs_y, axis=1)]
     max_u = np.max(np.abs(u), axis=(1, 2)) if u.size else np.zeros(m)
-    lim_time = [[float(np.sum(dt[active[i, :-1, j]])) for j in range(len(names))] for i in range(m)]
-    lim_hit = active.any(axis=1)
+    # the sum over each run's active samples as compute_metrics forms it (np.sum of dt[mask]: the
+    # same pairwise rounding), on contiguous masks, skipped where the limiter never acted (the
+    # sum of none is 0.0)
+    masks = np.ascontiguousarray(active[:, :-1, :].transpose(0, 2, 1))  # (m, n_lim, N)
+    acted = masks.any(axis=2).tolist()
+    add = np.add.reduce
+    lim_time = [[float(add(dt[mask])) if hit else 0.0 for mask, hit in zip(run, hits)]
+                for run, hits in zip(masks, acted)]
+    # Python floats and bools through tolist (the same values as float() of each element)
+    lim_hit = active.any(axis=1).tolist()
+    times = [dict(zip(settling, row)) for row in zip(*(v.tolist() for v in settling.values()))]
     out = []
-    for i in range(m):
-        st = {k: float(v[i]) for k, v in settling.items()}
+    for i, (o, a, ta, p, mu) in enumerate(zip(overshoot.tolist(), iae.tolist(), itae.tolist(),
+                                                peak.tolist(), max_u.tolist())):
+        st = times[i]
         out.append({
             "settling_time": st, "settled": {k: math.isfinite(v) for k, v in st.items()},
-            "overshoot": float(overshoot[i]), "iae": float(iae[i]), "itae": float(itae[i]),
-            "peak": float(peak[i]), "max_abs_u": float(max_u[i]),
+            "overshoot": o, "iae": a, "itae": ta, "peak": p, "max_abs_u": mu,
             "limiter_time": dict(zip(names, lim_time[i])),
-            "limiter_hit": {n: bool(lim_hit[i, j]) for j, n in enumerate(names)},
+            "limiter_hit": dict(zip(names, lim_hit[i])),
         })
     return out

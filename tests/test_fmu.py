@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from cosim.errors import FMUError, ScenarioError
-from cosim.fmu import (CoSimSession, ModelExchangeInstance, plant_parameters, read_model,
-                       require_variables, simulate_me)
+from cosim.fmu import (CoSimSession, ModelExchangeInstance, check_start, plant_parameters,
+                       read_model, require_variables, simulate_me, starts_taken)
 from cosim.plants import build_plant
 from cosim.scenario import PlantConfig
 
@@ -229,3 +229,24 @@ def test_settable_before_initialization_follows_the_fmi_tables():
     assert not settable_before_init(var("local", "constant"))
     assert not settable_before_init(var("calculatedParameter", "fixed"))
     assert nearest_names("PHI", ["phi", "p", "omega"])[0] == "phi"
+
+
+def test_starts_taken_is_check_starts_rule_on_a_batch():
+    plant = PlantConfig(fmu="x.fmu", states=["a", "b"], outputs=["a"], inputs=["u"], ts=0.01,
+                        input_min=[-1.0], input_max=[1.0])
+    rng = np.random.default_rng(0)
+    want = rng.normal(scale=[0.5, 50.0], size=(400, 2))
+    # within, just within, just beyond the 1e-6 relative (absolute below 1) tolerance, NaN
+    tol = 1e-6 * np.maximum(1.0, np.abs(want))
+    step = rng.choice([0.0, 0.5, 1.0, 1.0 + 1e-9, 3.0], size=want.shape) * rng.choice([-1, 1], size=want.shape)
+    got = want + step * tol
+    got[::37, 1] = np.nan
+    expected = []
+    for w, g in zip(want, got):
+        try:
+            check_start(plant, w, g)
+            expected.append(True)
+        except FMUError:
+            expected.append(False)
+    assert starts_taken(want, got).tolist() == expected
+    assert 0 < sum(expected) < len(expected)

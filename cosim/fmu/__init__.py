@@ -7,7 +7,7 @@ Model Exchange instances and runs (``cosim.fmu.model_exchange``), and the FMI ca
 from cosim.fmu.description import (FMUVariable, ModelInfo, check_start, default_initial,
                                    nearest_names, plant_parameters, read_model,
                                    require_settable_states, require_variables,
-                                   settable_before_init, start_values)
+                                   settable_before_init, start_values, starts_taken)
 from cosim.fmu.co_simulation import CoSimSession
 from cosim.fmu.model_exchange import ModelExchangeInstance, simulate_me
 
@@ -23,6 +23,7 @@ __all__ = [
     "require_settable_states",
     "start_values",
     "check_start",
+    "starts_taken",
     "CoSimSession",
     "ModelExchangeInstance",
     "simulate_me",

@@ -31,6 +31,7 @@ __all__ = [
     "require_settable_states",
     "start_values",
     "check_start",
+    "starts_taken",
 ]
 
 
@@ -277,6 +278,17 @@ def start_values(plant: PlantConfig, x0: Sequence[float]) -> dict[str, float]:
     each state's own variable, or the parameter ``plant.initial_parameters`` names for it."""
     names = [plant.initial_parameters.get(n, n) for n in plant.states]
     return {name: float(v) for name, v in zip(names, x0)}
+
+
+def starts_taken(x0s, x_read):
+    """(batch,) bool: whether each run's ``x_read`` (batch, n_x) passes ``check_start``'s rule
+    for its ``x0s`` row, the same float arithmetic on the whole batch (NaN fails), so that a
+    closed loop of thousands of runs words only those that do not through ``check_start``.
+    Keep the two rules one."""
+    import numpy as np
+
+    with np.errstate(invalid="ignore"):
+        return np.all(np.abs(x_read - x0s) <= 1e-6 * np.maximum(1.0, np.abs(x0s)), axis=1)
 
 
 def check_start(plant: PlantConfig, x0: Sequence[float], x_read: Sequence[float],
