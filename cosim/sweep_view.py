@@ -27,7 +27,9 @@ def _colors(result) -> dict[str, str]:
 
 def _png(fig, dpi: int) -> bytes:
     buffer = io.BytesIO()
-    fig.savefig(buffer, dpi=dpi, format="png")
+    # zlib level 1: a tenth of the map's time less than the default 6, and no larger here
+    # (10 000 dots compress badly at any level)
+    fig.savefig(buffer, dpi=dpi, format="png", pil_kwargs={"compress_level": 1})
     return buffer.getvalue()
 
 
