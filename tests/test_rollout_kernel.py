@@ -53,19 +53,34 @@ def _loss_kw(ctl, **kw):
     (0, (12, 8), False, False, "tanh", 10.0, 0.2, dict(loss="itae", soft_band_relative=0.02)),
     (0, (12, 8), True, True, "relu", 10.0, 0.0,
      dict(loss="mse", terminal_weight=1.0, effort_weight=0.1)),
+    # the overshoot term, alone with the robust bench's loss and with every other term
+    (4, (24,), True, True, "leaky_relu", 10.0, 0.0,
+     dict(loss="itae", soft_band=0.1, soft_band_relative=0.005, overshoot_weight=0.3)),
+    (4, (24,), True, True, "leaky_relu", 8.0, 0.1,
+     dict(loss="iae", soft_band=0.1, effort_weight=0.3, terminal_weight=0.5,
+          overshoot_weight=2.0)),
 ])
 def test_kernel_equals_the_module_path(linear, hidden, residual, origin, activation, u_max,
                                        spread, loss_kw):
     """Loss and gradient in every controller weight equal to the module path's (rollout through
     the Controller and Imitator modules, rollout_loss, autograd) to 1e-12 (float64): the kernel
     only reorders sums, so the bound is rounding over 100 steps of a loop that saturates its
-    input and runs into the limiters (both checked to happen)."""
+    input and runs into the limiters (both checked to happen). With an overshoot term, some
+    trajectories overshoot below the cap of 1 (their gradient through the largest excursion's
+    step) and some past it (none)."""
     imitator, ctl = _loop(linear, hidden, residual, origin, activation, u_max)
     x0, s = _starts(16, spread)
+    if loss_kw.get("overshoot_weight"):
+        # phi near 0 at the start, so that the random loop's slow drift of phi crosses 0
+        x0[:, 3] *= 0.01
     kw = _loss_kw(ctl, **loss_kw)
     xs, us = rollout(ctl, imitator, x0, 100, lower=LOWER, upper=UPPER, spread=s)
     assert (us.abs() >= 0.99 * 8.0).double().mean() > 0.2  # the input saturates
     assert (xs[..., :2].abs() == UPPER[:2]).any()  # the limiters clamp
+    if kw.get("overshoot_weight"):
+        e0 = xs[:, 0, 3]
+        excursion = torch.relu(-torch.sign(e0)[:, None] * xs[:, 1:, 3]).amax(1) / e0.abs()
+        assert ((excursion > 0.01) & (excursion < 1)).sum() >= 2 and (excursion > 1).any()
     reference = rollout_loss(xs, us, **kw)
     reference.backward()
     expected = [p.grad.clone() for p in ctl.parameters()]
@@ -142,10 +157,11 @@ def _train_both(make):
 
 @pytest.mark.parametrize("kw", [dict(robust=True),
                                 dict(robust=True, robust_loss="quantile", robust_quantile=0.9,
-                                     robust_lqr_weight=5.0)])
+                                     robust_lqr_weight=5.0),
+                                dict(robust=True, overshoot_weight=0.5, robust_lqr_weight=5.0)])
 def test_robust_training_takes_the_kernel_with_the_torch_paths_steps(kw):
     """Every batch through every member (mean or quantile over the spread, with the LQR's excess
-    term): the kernel's per-trajectory losses give the steps of the stacked torch rollout, to
+    term, with an overshoot term): the kernel's per-trajectory losses give the steps of the stacked torch rollout, to
     1e-10 after 3 epochs (the sums run in another order, so not the same bits)."""
     members = [_sat_imitator(1), _sat_imitator(2), _sat_imitator(3)]
     runs = _train_both(lambda: _training(members, lqr_gain=np.array([[0.8]]), **kw))
@@ -160,8 +176,8 @@ def test_robust_training_takes_the_kernel_with_the_torch_paths_steps(kw):
 def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise():
     """A regulation training through fused imitators (an ensemble taking the batches in turn)
     runs the kernel, and its epochs (with the spectral-radius hinge added in torch) move the
-    weights as the torch path's do; an imitator that is not fused, float32, a tracking controller
-    and a loss with an overshoot term fall back."""
+    weights as the torch path's do; an imitator that is not fused, float32 and a tracking
+    controller fall back."""
     members = [_sat_imitator(1), _sat_imitator(2)]
     runs = [_training(members), _training(members)]
     assert runs[0].kernel is not None
@@ -186,8 +202,6 @@ def test_training_takes_the_kernel_where_it_applies_and_the_torch_path_otherwise
     assert build_kernel(ctl32, run.fused, run.loss_kw, None, None, 10) is None
     tracking = Controller(1, 1, u_min=[-1.0], u_max=[1.0], state_scale=[1.0], n_ref=1)
     assert build_kernel(tracking, run.fused, run.loss_kw, None, None, 10) is None
-    assert build_kernel(run.controller, run.fused, dict(run.loss_kw, overshoot_weight=0.2),
-                        None, None, 10) is None
 
 
 @pytest.mark.parametrize("activation, origin, u_max", [("leaky_relu", True, 10.0),

@@ -46,6 +46,7 @@ typedef struct {
     int loss, out_index;
     double y_scale, ts, soft_band, soft_band_relative, effort_weight, terminal_weight;
     const double *u_scale, *state_scale;
+    double overshoot_weight;
 } rk_problem;
 
 /* offsets (in doubles) of one step's record and of the parameters; the record's offsets count
@@ -250,6 +251,8 @@ typedef struct {
     double band[LANES], gain;  /* soft band (units of e) per lane and its factor; 0: plain |e| */
     double wsum;               /* the ITAE weights' sum */
     int tail;                  /* first step of the terminal tail */
+    double os_sign[LANES], os_max[LANES], os_grad[LANES];  /* overshoot: -sign(e0), the largest
+        excursion -sign(e0) e_k (0: none), d loss / d x_out at a step reaching it (0: none) */
 } loss_terms;
 
 static loss_terms make_terms(const rk_problem *p, const double *x0) {
@@ -269,21 +272,29 @@ static loss_terms make_terms(const rk_problem *p, const double *x0) {
     q.wsum = 0.0;
     for (int k = 1; k <= p->steps; k++) q.wsum += (double)k * p->ts;
     q.tail = p->steps + 1 - (p->steps / 10 > 1 ? p->steps / 10 : 1);
+    EACH { q.os_sign[t] = -sgn(x0[p->out_index * LANES + t] / p->y_scale); q.os_max[t] = 0.0;
+           q.os_grad[t] = 0.0; }
     return q;
 }
 
-/* each lane's loss from the records (steps + 1 of them, the last only its state) */
+/* each lane's loss from the records (steps + 1 of them, the last only its state); the
+   overshoot term rollout_loss's weight x min(1, max_k relu(-sign(e0) e_k) / max(|e0|, 1e-3)),
+   its gradient as torch's: the amax's shared evenly by the steps at the maximum, none where
+   the excursion is 0 or past the cap of 1 (q->os_grad) */
 static void block_loss(const rk_problem *p, const layout *o, const double *rec,
-                       const loss_terms *q, double *loss) {
+                       loss_terms *q, double *loss) {
     int n = p->steps, n_x = p->n_x, n_u = p->n_u;
-    double err[LANES] = {0}, effort[LANES] = {0}, terminal[LANES] = {0};
+    double err[LANES] = {0}, effort[LANES] = {0}, terminal[LANES] = {0}, ties[LANES] = {0};
     for (int k = 1; k <= n; k++) {
         const double *y = rec + k * o->stride + o->x + p->out_index * LANES;
         double wk = (double)k * p->ts;
         EACH {
-            double e = y[t] / p->y_scale;
+            double e = y[t] / p->y_scale, v = q->os_sign[t] * e;
             double a = q->band[t] > 0 ? q->gain * log1p(fabs(e) / q->band[t]) : fabs(e);
             err[t] += p->loss == LOSS_ITAE ? a * wk : (p->loss == LOSS_IAE ? a : e * e);
+            v = v > 0 ? v : 0.0;
+            if (v > q->os_max[t]) q->os_max[t] = v, ties[t] = 1;
+            else if (v == q->os_max[t]) ties[t] += 1;
         }
     }
     EACH loss[t] = p->loss == LOSS_ITAE ? err[t] / q->wsum : err[t] / n;
@@ -294,6 +305,13 @@ static void block_loss(const rk_problem *p, const layout *o, const double *rec,
                 EACH { double c = u[t] / p->u_scale[i]; effort[t] += c * c; }
             }
         EACH loss[t] += p->effort_weight * (effort[t] / ((double)n * n_u));
+    }
+    if (p->overshoot_weight) EACH {
+        double e0 = fabs(rec[o->x + p->out_index * LANES + t] / p->y_scale);
+        double den = e0 < 1e-3 ? 1e-3 : e0, excursion = q->os_max[t] / den;
+        loss[t] += p->overshoot_weight * (excursion < 1.0 ? excursion : 1.0);
+        if (q->os_max[t] > 0 && excursion <= 1.0)
+            q->os_grad[t] = p->overshoot_weight / ties[t] / den * q->os_sign[t] / p->y_scale;
     }
     if (p->terminal_weight) {
         for (int k = q->tail; k <= n; k++)
@@ -319,6 +337,7 @@ static void loss_grad_x(const rk_problem *p, const double *x, int k, const loss_
             ga = w * slope * sgn(e);
         }
         gx[m + t] += ga / p->y_scale;
+        if (q->os_grad[t] != 0.0 && q->os_sign[t] * e == q->os_max[t]) gx[m + t] += q->os_grad[t];
     }
     if (p->terminal_weight && k >= q->tail) {
         double c = p->terminal_weight / ((double)(n + 1 - q->tail) * p->n_x);
@@ -541,55 +560,4 @@ void rk_reduce(int batch, long n, const double *weights, const double *rows, dou
         const double *row = rows + (long)b * n;
         for (long j = 0; j < n; j++) out[j] += w * row[j];
     }
-}
-
-/* The warm start's fit (cosim.training.initial_weights.fit_linear_gain): loss (one value) =
-   mean over the batch and the inputs of ((u(x) - target) / span)^2 and, in grad (n_params), its
-   gradient, for x (batch x n_x), target (batch x n_u), span (n_u); the imitator fields unused.
-   One thread; per lane sums over the blocks, the lanes summed in order. 0 on success. */
-int rk_fit(const rk_problem *p, int batch, const double *x, const double *target,
-           const double *span, double *loss, double *grad) {
-    static layout zero;
-    layout o = zero;
-    if (make_layout(p, &o) || batch < 1) return -1;
-    int n_x = p->n_x, n_u = p->n_u;
-    long np = o.n_params, w = o.width;
-    double *rec = lane_alloc(o.stride), *g = lane_alloc((size_t)np * LANES);
-    double *buf = lane_alloc((size_t)(3 * n_u + n_x + 2 * w) * LANES);
-    double *orec = origin_record(p, &o);
-    if (!rec || !g || !buf || !orec) {
-        free(rec); free(g); free(buf); free(orec);
-        return -2;
-    }
-    double *gu = buf, *gz = gu + n_u * LANES, *gsum = gz + n_u * LANES, *gx = gsum + n_u * LANES;
-    double *b0 = gx + n_x * LANES, *b1 = b0 + w * LANES, sums[LANES] = {0};
-    memset(g, 0, sizeof(double) * np * LANES);
-    memset(buf, 0, sizeof(double) * (3 * n_u + n_x + 2 * w) * LANES);
-    double count = (double)batch * n_u;
-    for (int b0i = 0; b0i < batch; b0i += LANES) {
-        EACH {
-            int b = b0i + t < batch ? b0i + t : b0i;
-            for (int j = 0; j < n_x; j++) rec[o.x + j * LANES + t] = x[(long)b * n_x + j];
-        }
-        controller_forward(p, &o, rec, 1);
-        for (int i = 0; i < n_u; i++) EACH {
-            int b = b0i + t, k = i * LANES + t;
-            double e = b < batch ? (rec[o.u + k] - target[(long)b * n_u + i]) / span[i] : 0.0;
-            sums[t] += e * e;
-            gu[k] = 2.0 * e / count / span[i];
-        }
-        output_back(p, &o, rec, gu, gz, gsum);
-        controller_back(p, &o, rec, gz, g, gx, b0, b1);
-    }
-    if (p->zero_origin) origin_back(p, &o, gsum, g, gz, gx, b0, b1);
-    double total = 0.0;
-    EACH total += sums[t];
-    *loss = total / count;
-    for (long k = 0; k < np; k++) {
-        double acc = 0.0;
-        EACH acc += g[k * LANES + t];
-        grad[k] = acc;
-    }
-    free(rec), free(g), free(buf), free(orec);
-    return 0;
 }

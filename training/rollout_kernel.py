@@ -11,8 +11,10 @@ order: the same bits whatever the number of threads. It is compiled once into th
 
 ``build_kernel`` returns a ``RolloutKernel`` where the configuration is supported (regulation
 controller without reference, float64, every imitator fused in state mode, loss ``itae``, ``iae``
-or ``mse`` with the soft bands, effort and terminal terms, clamp and spread) and None otherwise;
-the trainer then keeps the torch path. ``RolloutKernel.losses`` returns the per-trajectory losses
+or ``mse`` with the soft bands, effort, overshoot and terminal terms, clamp and spread) and None
+otherwise; the trainer then keeps the torch path. The overshoot term's gradient flows, as
+torch's through its ``amax``, only into the step (or the steps, shared evenly) of the largest
+excursion. ``RolloutKernel.losses`` returns the per-trajectory losses
 as a tensor whose gradient flows into the controller's parameters through an autograd function,
 so penalties computed in torch (the local spectral radius) add to it and Adam, the gradient
 clipping and the schedule stay as they are.
@@ -33,7 +35,9 @@ from cosim.errors import BuildError, TrainingError
 
 __all__ = ["RolloutKernel", "ControllerFit", "build_kernel", "build_fit", "kernel_threads"]
 
-_SOURCE = Path(__file__).with_name("rollout_kernel.c")
+# the rollout and its gradient, then the warm start's fit, which uses the first's functions
+_SOURCES = tuple(Path(__file__).with_name(name)
+                 for name in ("rollout_kernel.c", "rollout_kernel_fit.c"))
 _ACTIVATIONS = {"leaky_relu": 0, "relu": 1, "tanh": 2}
 _LOSSES = {"itae": 0, "iae": 1, "mse": 2}
 _MAX_LAYERS = 16  # RK_MAX_LAYERS of the C source
@@ -55,6 +59,7 @@ class _Problem(ctypes.Structure):
         ("y_scale", ctypes.c_double), ("ts", ctypes.c_double), ("soft_band", ctypes.c_double),
         ("soft_band_relative", ctypes.c_double), ("effort_weight", ctypes.c_double),
         ("terminal_weight", ctypes.c_double), ("u_scale", _P), ("state_scale", _P),
+        ("overshoot_weight", ctypes.c_double),
     ]
 
 
@@ -62,7 +67,8 @@ def _library() -> ctypes.CDLL:
     if not _LIBRARY:
         from cosim.native_loop import load_library
 
-        lib = load_library(_SOURCE.read_text(), "cosim_rollout_kernel", ("-pthread",))
+        lib = load_library("".join(p.read_text() for p in _SOURCES), "cosim_rollout_kernel",
+                           ("-pthread",))
         p = ctypes.c_void_p
         lib.rk_n_params.restype, lib.rk_n_params.argtypes = ctypes.c_long, [p]
         lib.rk_run.restype = ctypes.c_int
@@ -190,7 +196,8 @@ class RolloutKernel:
             soft_band=float(loss_kw.get("soft_band", 0.0)),
             soft_band_relative=float(loss_kw.get("soft_band_relative", 0.0)),
             effort_weight=float(loss_kw.get("effort_weight", 0.0)),
-            terminal_weight=float(loss_kw.get("terminal_weight", 0.0)))
+            terminal_weight=float(loss_kw.get("terminal_weight", 0.0)),
+            overshoot_weight=float(loss_kw.get("overshoot_weight", 0.0)))
         self.n_params = self._part.n_params
 
     def _problem(self, member: int, fields: dict) -> _Problem:
@@ -299,14 +306,12 @@ def build_fit(controller, span) -> ControllerFit | None:
 def build_kernel(controller, fused: list, loss_kw: dict, lower, upper, steps: int,
                  threads: int | None = None) -> RolloutKernel | None:
     """The kernel for this training, or None where it does not apply (a reference input, a
-    member not fused or stacked, another dtype, activation or loss, an overshoot term, too many
-    layers, no C compiler): the trainer's torch path then runs."""
+    member not fused or stacked, another dtype, activation or loss, too many layers, no C
+    compiler): the trainer's torch path then runs."""
     if not fused or any(m is None or m.a_x.dim() != 2 or m.a_x.dtype != torch.float64
                             for m in fused):
         return None
     if loss_kw.get("loss") not in _LOSSES or any(len(m.hidden) + 2 > _MAX_LAYERS for m in fused):
-        return None
-    if loss_kw.get("overshoot_weight"):
         return None
     if not _supported(controller):
         return None
