@@ -40,6 +40,10 @@ low J stay: they are near-ties of the large-signal approach), --lqr-weight 20 (9
 state feedback cannot tell J from the state, so braking early enough for J = 1.3 is braking too
 early for J = 1: --train-spread J=35 (with --radius-weight 10) gives 58 % overshoot at 1.04 s and
 96.0 / 93.5 %, --train-spread J=35 --overshoot-weight 0.2 20.9 % at 1.12 s and 96.1 / 90.1 %.
+(Those ran --overshoot-weight on the torch path; the rollout kernel now has the overshoot term,
+about 9x fewer CPU seconds per batch: bench/kernel_overshoot.py.) bench/robust_j30.py maps how
+close trainings aimed at only these two figures come, with the static network and with one that
+also sees the last state and input.
 """
 
 from __future__ import annotations

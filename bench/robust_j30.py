@@ -47,9 +47,18 @@ to compare), test case 2 % settling / J + 30 % overshoot:
   history, w 0.03,  60 epochs: 1.04 s /   0.2 %   (395 s, 92 s CPU)
   history, w 0.03, 120 epochs: 1.08 s /   0.2 %   (750 s, 182 s CPU; lower held-out loss than
            at 60 epochs, 0.0618 against 0.0655, yet the test case's 2 % settling later)
-HISTORY_MORE
-No configuration meets both (<= 1.00 s, <= 10 %); every training's best epoch was at or near
-its last (none converged). On the 32 random states every controller above settles faster than
+  history, test case in training, w 0.02, 100 epochs: 1.02 s / 0.1 %; w 0.03: 1.02 s / 0.2 %
+           (502 and 498 s, 147 and 146 s CPU)
+  history, test case in training, w 0.01, 100 epochs: 1.01 s / 18.6 %; w 0.005: 1.00 s / 41.8 %
+           (265 and 267 s, 130 and 131 s CPU, load 4)
+  history, test case in training, 200 epochs: w 0.02 1.02 s / 0.5 %; w 0.015 1.02 s / 5.9 %
+           (676 and 683 s, 336 and 339 s CPU, load 5)
+No configuration meets both (<= 1.00 s, <= 10 %). The best epoch was the last or within 3 of
+it in every training but static w 0.3 (59 of 100): none had converged. Against the static
+network's front the history network's is lower (at 1.04 s 0.2 % against 12.9 %; with the test
+case in training at 1.02 s 0.1 % against 12.0 % at 1.01 s), but not at 1.00 s, and the test
+case's 2 % settling is one crossing time: it moved from 1.04 to 1.08 s between 60 and 120
+epochs while the held-out loss fell. On the 32 random states every controller above settles faster than
 the LQR on the nominal plant, none unsettled.
 """
 
