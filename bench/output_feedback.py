@@ -212,7 +212,8 @@ def main() -> int:
         with limit_threads(1):
             state = train_reconstructed_start(
                 recording, m, order, full, icfg, cfg, sc.validation, lqr_gain=lqr.K,
-                out_dir=out / "start", test_fraction=sc.excitation.test_fraction, seed=seed,
+                model=(lqr.a, lqr.b, c) if lqr.a.shape[1] else None, out_dir=out / "start",
+                test_fraction=sc.excitation.test_fraction, seed=seed,
                 meta={"ts": plant.ts, "units": {}})
         start = dict(state_controller=state, observer=m)
         times["start"] = time.perf_counter() - t0

@@ -25,6 +25,11 @@ from cosim.controllers import ControllerInputs, history_window
 from cosim.errors import ScenarioError
 from cosim.scenario import PlantConfig
 
+# sub-steps per sample of the limited linear model a model-based reconstruction runs on
+# (``LimitedModel``): ten keep the HydraulicDrive's pressure within 0.23 % of its range over 40
+# samples from the true state, one step per sample 2.2 %
+SUBSTEPS = 10
+
 __all__ = [
     "start_plant",
     "draw_windows",
@@ -35,6 +40,7 @@ __all__ = [
     "window_gain",
     "window_coordinates",
     "reconstruct_recording",
+    "LimitedModel",
     "ObserverLQR",
 ]
 
@@ -200,20 +206,34 @@ def window_coordinates(ad, bd, c, order: int) -> np.ndarray:
 
 
 def reconstruct_recording(recording, m: np.ndarray, order: int, state_names: Sequence[str],
-                          limiters=()):
-    """``recording`` (an output-feedback one: y, u, no states) with each run's states the
-    window's reconstruction x[k] = ``m`` w[k] (``window_observer``) from its first full window
-    on (samples k = n-1 .. N; the first n - 1 are dropped), named ``state_names``: state-like
-    data from the measured outputs alone. Exact for the linear model; near the limiters (where
-    the plant is not linear) the reconstruction overshoots the limited states (on the
-    HydraulicDrive p to about 36 MPa where the relief valve holds 20), so each state a limiter
-    of ``limiters`` (``plant.limiters``) bounds is clipped to its bounds, which the plant's
-    state cannot leave."""
+                          limiters=(), *, model=None, ts: float | None = None,
+                          substeps: int = SUBSTEPS):
+    """``recording`` (an output-feedback one: y, u, no states) with each run's states
+    reconstructed from its measured outputs and inputs from its first full window on (samples
+    k = n-1 .. N; the first n - 1 are dropped), named ``state_names``: state-like data from the
+    measured outputs alone. Each state a limiter of ``limiters`` (``plant.limiters``) bounds
+    stays within its bounds, which the plant's state cannot leave.
+
+    ``model`` None: x[k] = ``m`` w[k] (``window_observer``), exact for the linear model; near the
+    limiters, where the plant is not linear, it is badly wrong (on the HydraulicDrive the cradle
+    angle's error is 21 % of its range on the samples where a limiter is active, the pressure
+    overshoots to 36 MPa where the relief valve holds 20). ``model`` (a, b, c), the continuous
+    linear model (x' = a x + b u, y = c x) at the sample period ``ts``: x[n-1] = m w[n-1], then
+    the current-form Kalman filter of ``LimitedModel`` (``substeps`` sub-steps per sample, the
+    limited states clipped after each), corrected by y each sample (on the HydraulicDrive's
+    recording: the cradle angle within 0.65 % of its range where a limiter is active, the
+    pressure 0.41 %)."""
     import dataclasses
 
     n = int(order)
-    bounds = [(list(state_names).index(lim.variable), lim.lower, lim.upper) for lim in limiters
-              if lim.variable in state_names]
+    names = list(state_names)
+    bounds = [(names.index(lim.variable), lim.lower, lim.upper) for lim in limiters
+              if lim.variable in names]
+    filt = None
+    if model is not None:
+        if ts is None:
+            raise ScenarioError("a model-based reconstruction needs the sample period ts")
+        filt = LimitedModel(*model, ts, bounds, substeps=substeps)
     runs = []
     for r in recording.runs:
         w = np.concatenate([history_window(r.y[None], r.u[None], k, n)
@@ -221,9 +241,66 @@ def reconstruct_recording(recording, m: np.ndarray, order: int, state_names: Seq
         x = w @ np.asarray(m).T
         for j, lower, upper in bounds:
             x[:, j] = np.clip(x[:, j], lower, upper)
+        if filt is not None:
+            x = filt.filter(x[0], r.u[n - 1:], r.y[n - 1:])
         runs.append(dataclasses.replace(r, t=r.t[n - 1:], u=r.u[n - 1:], x=x, y=r.y[n - 1:],
                                         active=r.active[n - 1:]))
     return dataclasses.replace(recording, runs=tuple(runs), state_names=tuple(state_names))
+
+
+class LimitedModel:
+    """The linear model x' = a x + b u with saturation limiters: each sample period ``ts`` in
+    ``substeps`` exact (ZOH) sub-steps, after each the limited states (``bounds``: (state
+    index, lower, upper)) clipped to their bounds. For a first-order state driven by a held
+    input (the HydraulicDrive's cradle) the clip is the saturation limiter itself; for a state
+    pushed hard against its bound (the relief valve, about 2000 MPa/s) the sub-steps keep the
+    others from integrating the state beyond it (one step per sample: the pressure's error over
+    40 samples from the true state 2.2 % of its range, ten: 0.23 %). ``filter`` runs the
+    current-form Kalman filter of the unlimited discrete model's gain (process and measurement
+    noise as ``ObserverLQR``'s defaults) on it, the estimate clipped as well."""
+
+    def __init__(self, a, b, c, ts: float, bounds=(), *, substeps: int = SUBSTEPS):
+        import control
+        from scipy.linalg import expm
+
+        a = np.atleast_2d(np.asarray(a, dtype=float))
+        n_x = a.shape[0]
+        b = np.asarray(b, dtype=float).reshape(n_x, -1)
+        self.c = np.atleast_2d(np.asarray(c, dtype=float))
+        n_u, n_y = b.shape[1], self.c.shape[0]
+        if int(substeps) < 1:
+            raise ScenarioError(f"substeps must be >= 1, got {substeps}")
+        self.substeps = int(substeps)
+        block = np.zeros((n_x + n_u, n_x + n_u))
+        block[:n_x, :n_x], block[:n_x, n_x:] = a, b
+        e = expm(block * (ts / self.substeps))
+        self.a_sub, self.b_sub = e[:n_x, :n_x], e[:n_x, n_x:]
+        ad = expm(a * ts)
+        self.low, self.high = np.full(n_x, -np.inf), np.full(n_x, np.inf)
+        for j, lower, upper in bounds:
+            self.low[j], self.high[j] = lower, upper
+        qn, rn = np.eye(n_x) * 1e-2 ** 2, np.eye(n_y) * 1e-4 ** 2
+        _, p, _ = control.dlqe(ad, np.eye(n_x), self.c, qn, rn)
+        p = np.asarray(p)
+        self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + rn)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x[k+1] (b, n_x) from x[k] (b, n_x) and u[k] (b, n_u) held over the sample."""
+        for _ in range(self.substeps):
+            x = np.clip(x @ self.a_sub.T + u @ self.b_sub.T, self.low, self.high)
+        return x
+
+    def filter(self, x0: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The estimates (N+1, n_x) of one run from x0 (n_x,) at its first sample, its inputs
+        u (N, n_u) and outputs y (N+1, n_y)."""
+        x = np.clip(np.asarray(x0, dtype=float)[None], self.low, self.high)
+        out = [x[0]]
+        for k in range(len(u)):
+            pred = self.step(x, np.asarray(u[k], dtype=float)[None])
+            x = np.clip(pred + (y[k + 1][None] - pred @ self.c.T) @ self.gain.T, self.low,
+                        self.high)
+            out.append(x[0])
+        return np.array(out)
 
 
 class ObserverLQR:

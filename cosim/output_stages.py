@@ -190,9 +190,12 @@ def _reconstructed_start(ctx, d: Path, meta: dict, full, lqr, c, order: int) -> 
     from cosim.training.output_feedback import train_reconstructed_start
 
     m = window_observer(lqr.ad, lqr.bd, c, order)
+    # the limited linear model's filter where the linear model has a continuous form (an
+    # identified one without it: the window's reconstruction)
+    model = (lqr.a, lqr.b, c) if lqr.a.shape[1] else None
     controller = train_reconstructed_start(
         load_recording(ctx.artifact("record", "recording.npz")), m, order, full, s.imitator,
-        s.controller, s.validation, lqr_gain=lqr.K, out_dir=d / "start",
+        s.controller, s.validation, lqr_gain=lqr.K, model=model, out_dir=d / "start",
         test_fraction=s.excitation.test_fraction, seed=s.seed, meta=meta, progress=ctx.progress)
     return {"state_controller": controller, "observer": m}
 

@@ -152,6 +152,61 @@ def test_reconstructed_recording_holds_the_linear_model_states():
         np.testing.assert_allclose(r.x[:, [0, 2]], xs[n - 1:][:, [0, 2]], rtol=1e-9, atol=1e-9)
 
 
+def test_limited_model_clips_a_first_order_state_as_its_saturation_limiter():
+    """A first-order state x' = (k u - x) / T driven by a held input beyond its bound: the
+    limited model's sample (sub-steps, each clipped) is the free exponential clipped at the
+    bound, the saturation limiter's own trajectory; below the bound it is the ZOH step."""
+    from cosim.output_feedback import LimitedModel
+
+    t_g, k, ts = 0.05, 0.06, 0.01
+    lm = LimitedModel([[-1 / t_g]], [[k / t_g]], [[1.0]], ts, [(0, -0.3, 0.3)])
+    x, free = np.zeros((1, 1)), 0.0
+    for _ in range(30):
+        x = lm.step(x, np.array([[10.0]]))
+        free = k * 10.0 + (free - k * 10.0) * np.exp(-ts / t_g)
+        # 1e-12: the matrix exponential against the scalar one, rounding only
+        np.testing.assert_allclose(x[0, 0], min(free, 0.3), rtol=1e-12, atol=1e-12)
+    below = lm.step(np.zeros((1, 1)), np.array([[1.0]]))
+    np.testing.assert_allclose(below[0, 0], k * (1 - np.exp(-ts / t_g)), rtol=1e-12, atol=1e-12)
+
+
+def test_model_reconstruction_follows_a_limited_run_the_window_misses():
+    """On runs of the limited model itself, driven into its limiter, the model-based
+    reconstruction (``reconstruct_recording(model=...)``) follows the true states, where the
+    window's linear reconstruction goes wrong while the limiter acts."""
+    from cosim.output_feedback import LimitedModel, reconstruct_recording
+    from cosim.recording import Recording, Run
+
+    a = np.array([[-20.0, 0.0, 0.0], [50.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    b = np.array([[1.2], [0.0], [0.0]])
+    c = np.array([[0.0, 0.0, 1.0]])
+    ts, n, steps = 0.01, 3, 200
+    plant = LimitedModel(a, b, c, ts, [(0, -0.3, 0.3)])
+    free = LimitedModel(a, b, c, ts, substeps=1)  # one unclipped step: the ZOH model
+    ad, bd = free.a_sub, free.b_sub
+    rng = np.random.default_rng(4)
+    us = np.repeat(rng.uniform(-10, 10, (steps // 20, 1)), 20, axis=0)
+    xs = [np.zeros(3)]
+    for k in range(steps):
+        xs.append(plant.step(xs[-1][None], us[k][None])[0])
+    xs = np.array(xs)
+    active = (np.abs(xs[:, :1]) >= 0.3 - 1e-12)
+    assert active.mean() > 0.3  # the run spends a good part of its time on the limit
+    rec = Recording((Run(t=ts * np.arange(steps + 1), u=us, x=np.zeros((steps + 1, 0)),
+                         y=xs @ c.T, active=active, category="lim", signal={}),),
+                    ("u",), (), ("y",), ("lim",), ts)
+    lim = Limiter("lim", "a", -0.3, 0.3, "")
+    m = window_observer(ad, bd, c, n)
+    window = reconstruct_recording(rec, m, n, ("a", "b", "y"), (lim,)).runs[0].x
+    model = reconstruct_recording(rec, m, n, ("a", "b", "y"), (lim,), model=(a, b, c),
+                                  ts=ts).runs[0].x
+    truth = xs[n - 1:]
+    err = lambda x: np.abs(x[:, 0] - truth[:, 0]).max()  # noqa: E731
+    # the model's run is the plant's: 1e-9 (the filter's rounding only, 2e-16 measured); the
+    # window's reconstruction is off by more than 1 % of the bound (0.0089 measured)
+    assert err(model) < 1e-9 and err(window) > 3e-3
+
+
 def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
     """The controller FMU fed only the measured x (its delay line inside) in the two-FMU
     co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU."""

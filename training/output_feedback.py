@@ -229,12 +229,13 @@ def compose_state_controller(controller, m: np.ndarray, scale: np.ndarray):
 def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: PlantConfig,
                               imitator_config, config: ControllerConfig,
                               validation: ValidationConfig, *, lqr_gain, out_dir: str | Path,
-                              test_fraction: float, seed: int = 0, meta: dict | None = None,
-                              progress: bool = False):
+                              test_fraction: float, model=None, seed: int = 0,
+                              meta: dict | None = None, progress: bool = False):
     """A full-state controller from output-feedback data alone (``controller.start =
     "reconstruction"``): the recorded runs' states reconstructed from their windows
-    (``cosim.output_feedback.reconstruct_recording``, x = ``m`` w, the limited states clipped
-    to their limiters' bounds), a state-mode imitator fitted
+    (``cosim.output_feedback.reconstruct_recording``: x = ``m`` w, or with ``model`` (a, b, c),
+    the continuous linear model, its Kalman filter on the limited model started from m w; the
+    limited states clipped to their limiters' bounds), a state-mode imitator fitted
     on (x[k], u[k]) -> x[k+1] of them (``imitator_config``'s hidden layers, epochs and optimizer,
     ``n_x`` linear coordinates, no search) into ``out_dir/imitator``, and a regulation controller
     trained through it as a full-state scenario's (``train_controller``: ``config`` with
@@ -248,7 +249,8 @@ def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: Plant
     from cosim.training.imitator import train_imitator
     from cosim.output_feedback import reconstruct_recording
 
-    data = reconstruct_recording(recording, m, order, plant.states, plant.limiters)
+    data = reconstruct_recording(recording, m, order, plant.states, plant.limiters, model=model,
+                                 ts=plant.ts)
     pairs = make_pairs(data, mode="state", test_fraction=test_fraction, seed=seed)
     n_x, n_sat = len(plant.states), len(plant.limiters)
     icfg = dataclasses.replace(imitator_config, mode="state", search=False, linear=n_x,
