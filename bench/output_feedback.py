@@ -6,7 +6,7 @@
 
     [--lqr-runs 64] [--dither 2] [--controller-order N] [--controller-batch N]
     [--controller-horizon S] [--controller-learning-rate R] [--controller-grad-clip G]
-    [--start reconstruction|warm_start]
+    [--start reconstruction|warm_start] [--reconstruction filter|window]
     [--state-controller runs/hydraulic_drive/controller/controller.pt]
 
 The chain on the real HydraulicDrive FMU, through the library functions (not the pipeline):
@@ -83,6 +83,9 @@ def main() -> int:
                              "window's reconstructed state instead of the LQR warm start")
     parser.add_argument("--start", choices=("reconstruction", "warm_start"), default=None,
                         help="controller.start (default: the scenario's)")
+    parser.add_argument("--reconstruction", choices=("filter", "window"), default="filter",
+                        help="the reconstruction start's states: the Kalman filter on the "
+                             "limited linear model (the pipeline's) or the window's x = M w")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=None,
                         help="closed-loop runs of the observer LQR added to the recording "
@@ -212,7 +215,8 @@ def main() -> int:
         with limit_threads(1):
             state = train_reconstructed_start(
                 recording, m, order, full, icfg, cfg, sc.validation, lqr_gain=lqr.K,
-                model=(lqr.a, lqr.b, c) if lqr.a.shape[1] else None, out_dir=out / "start",
+                model=(lqr.a, lqr.b, c) if lqr.a.shape[1] and args.reconstruction == "filter"
+                else None, out_dir=out / "start",
                 test_fraction=sc.excitation.test_fraction, seed=seed,
                 meta={"ts": plant.ts, "units": {}})
         start = dict(state_controller=state, observer=m)

@@ -116,6 +116,13 @@ def run_imitator(ctx, d: Path, meta: dict) -> dict:
         result = train_imitator(pairs, s.imitator, n_sat=len(s.plant.limiters),
                                 n_lin=max(order - len(s.plant.limiters), 1), out_dir=d,
                                 seed=s.seed, meta=meta, progress=ctx.progress)
+        if s.imitator.free_run_steps:
+            from cosim.training.free_run import fine_tune_free_run
+
+            result = fine_tune_free_run(result, recording, pairs.train_runs,
+                                        steps=s.imitator.free_run_steps,
+                                        iterations=s.imitator.free_run_iterations, seed=s.seed)
+            shutil.copyfile(result.path, d / "imitator.pt")
         metrics = {**result.metrics, "order": order}
     pairs = make_pairs(recording, mode="delay", n_delay=order,
                        test_fraction=s.excitation.test_fraction, seed=s.seed)

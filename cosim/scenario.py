@@ -111,7 +111,9 @@ class ImitatorConfig:
     ``difference`` (delay mode) reads the output history as its differences, for a plant whose
     dynamics do not depend on the output's level; ``skip`` adds the least-squares linear fit of
     the runs without limits to the network. A missed target is a warning, an error with
-    ``require_target``.
+    ``require_target``. ``free_run_steps`` > 0 (delay mode) fine-tunes the one-step fit on its
+    own free runs of that many samples for ``free_run_iterations`` batches
+    (training/free_run.py).
     """
 
     mode: str = "state"
@@ -133,6 +135,8 @@ class ImitatorConfig:
     order: int = 0
     difference: bool = False
     skip: bool = False
+    free_run_steps: int = 0
+    free_run_iterations: int = 1500
 
 
 @dataclass(frozen=True)

@@ -72,6 +72,8 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "imitator.search_from": (0, 100, True, True),
     "imitator.order": (0, 100, True, True),
     "imitator.search_target": (0.0, 1.0, False, True),
+    "imitator.free_run_steps": (0, 100_000, True, True),
+    "imitator.free_run_iterations": (1, 10_000_000, True, True),
     "controller.hidden[]": (1, 100_000, True, True),
     "controller.certificate_weight": (0.0, None, True, False),
     "certificate.margin": (0.0, 1.0, False, False),
@@ -262,6 +264,9 @@ def check_measured(s) -> None:
     if not s.plant.states and s.controller.mode != "regulation":
         raise ScenarioError("output feedback (no plant.states) trains a regulation controller",
                             "controller.mode")
+    if s.imitator.free_run_steps and s.imitator.mode != "delay":
+        raise ScenarioError("imitator.free_run_steps fine-tunes a delay-mode imitator "
+                            "(mode = 'delay')", "imitator.free_run_steps")
     for key in ("difference", "skip"):
         if getattr(s.imitator, key) and (s.imitator.mode != "delay" or not s.imitator.residual):
             raise ScenarioError(f"imitator.{key} is for the delay mode predicting the increment "

@@ -340,13 +340,16 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
     """The smallest order n in ``orders`` whose delay-mode imitator meets ``target`` (worst
     free-run NRMSE on the held-out runs; paper: the order of the object sets the number of
     delays). Each order trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat`` limited and
-    ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``. Returns ``{"order", "met",
+    ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``, then with
+    ``config.free_run_steps`` > 0 fine-tunes it on its free runs
+    (``cosim.training.free_run.fine_tune_free_run``, the training runs). Returns ``{"order", "met",
     "table": [{"order", "structure", "test_loss", "free_run", "meets", "train_time_s"}],
     "result"}`` (the chosen ``ImitatorResult``; when none meets the target, the largest order
     tried, the object's order of the paper's rule, which the window observer and the training
     coordinates need to hold the state)."""
     from cosim.recording import make_pairs
     from cosim.training.fidelity import evaluate_imitator
+    from cosim.training.free_run import fine_tune_free_run
     from cosim.training.imitator import train_imitator
 
     table, last = [], None
@@ -357,6 +360,10 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
         res = train_imitator(pairs, cfg, n_sat=min(n_sat, n), n_lin=max(int(n) - n_sat, 0) or 1,
                              out_dir=Path(out_dir) / f"order-{n}", seed=seed, meta=meta,
                              progress=progress)
+        if config.free_run_steps:
+            res = fine_tune_free_run(res, recording, pairs.train_runs,
+                                     steps=config.free_run_steps,
+                                     iterations=config.free_run_iterations, seed=seed)
         error = evaluate_imitator(res.model, recording, pairs.test_runs)["worst_free_run"]
         row = {"order": int(n), "structure": res.metrics["structure"],
                "test_loss": res.metrics["test_loss"], "free_run": error,
