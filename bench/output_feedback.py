@@ -83,9 +83,9 @@ def main() -> int:
                              "window's reconstructed state instead of the LQR warm start")
     parser.add_argument("--start", choices=("reconstruction", "warm_start"), default=None,
                         help="controller.start (default: the scenario's)")
-    parser.add_argument("--reconstruction", choices=("filter", "window"), default="filter",
-                        help="the reconstruction start's states: the Kalman filter on the "
-                             "limited linear model (the pipeline's) or the window's x = M w")
+    parser.add_argument("--reconstruction", choices=("filter", "window"), default=None,
+                        help="controller.reconstruction (default: the scenario's): the start's "
+                             "states from the window (x = M w) or the limited model's filter")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--lqr-runs", type=int, default=None,
                         help="closed-loop runs of the observer LQR added to the recording "
@@ -150,6 +150,8 @@ def main() -> int:
             cfg = dataclasses.replace(cfg, **{key: getattr(args, f"controller_{key}")})
     if args.start:
         cfg = dataclasses.replace(cfg, start=args.start)
+    if args.reconstruction:
+        cfg = dataclasses.replace(cfg, reconstruction=args.reconstruction)
     lo, hi = np.asarray(cfg.initial_min), np.asarray(cfg.initial_max)
     if args.lqr_runs:
         # where a controller's runs go (moving starts, braking on the limits): closed-loop runs of
@@ -215,8 +217,8 @@ def main() -> int:
         with limit_threads(1):
             state = train_reconstructed_start(
                 recording, m, order, full, icfg, cfg, sc.validation, lqr_gain=lqr.K,
-                model=(lqr.a, lqr.b, c) if lqr.a.shape[1] and args.reconstruction == "filter"
-                else None, out_dir=out / "start",
+                model=(lqr.a, lqr.b, c) if cfg.reconstruction == "filter" else None,
+                out_dir=out / "start",
                 test_fraction=sc.excitation.test_fraction, seed=seed,
                 meta={"ts": plant.ts, "units": {}})
         start = dict(state_controller=state, observer=m)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.artifacts import write_json
+from cosim.errors import ScenarioError
 from cosim.output_feedback import (ObserverLQR, draw_windows, start_plant, trace_windows,
                                    window_coordinates, window_gain)
 
@@ -197,9 +198,13 @@ def _reconstructed_start(ctx, d: Path, meta: dict, full, lqr, c, order: int) -> 
     from cosim.training.output_feedback import train_reconstructed_start
 
     m = window_observer(lqr.ad, lqr.bd, c, order)
-    # the limited linear model's filter where the linear model has a continuous form (an
-    # identified one without it: the window's reconstruction)
-    model = (lqr.a, lqr.b, c) if lqr.a.shape[1] else None
+    model = None
+    if s.controller.reconstruction == "filter":
+        if not lqr.a.shape[1]:
+            raise ScenarioError("the filter reconstruction needs a continuous linear model (the "
+                                "identified one has none): use 'window'",
+                                "controller.reconstruction")
+        model = (lqr.a, lqr.b, c)
     controller = train_reconstructed_start(
         load_recording(ctx.artifact("record", "recording.npz")), m, order, full, s.imitator,
         s.controller, s.validation, lqr_gain=lqr.K, model=model, out_dir=d / "start",

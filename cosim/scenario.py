@@ -182,6 +182,9 @@ class ControllerConfig:
     ``initial_min/max``; ``train_reconstructed_start`` of training/output_feedback.py), then
     fine-tuned for ``epochs`` at ``learning_rate`` through the delay imitator; ``"warm_start"``:
     the window controller from ``warm_start`` (the LQR with its window observer).
+    ``reconstruction``: how that start's recorded states are reconstructed, ``"window"`` x = M w
+    of each window, ``"filter"`` the Kalman filter of the limited linear model started from it
+    (``reconstruct_recording`` of cosim/output_feedback.py; needs a continuous linear model).
     """
 
     mode: str = "regulation"
@@ -222,6 +225,7 @@ class ControllerConfig:
     start: str = "reconstruction"
     start_epochs: int = 150
     start_learning_rate: float = 3e-3
+    reconstruction: str = "window"
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ CHOICES = {
     "controller.loss": ("itae", "iae", "mse"),
     "controller.warm_start": ("lqr", "none"),
     "controller.start": ("reconstruction", "warm_start"),
+    "controller.reconstruction": ("window", "filter"),
     "controller.robust_loss": ("mean", "quantile"),
     "baseline.linear_model": ("auto", "linearize", "identify", "given"),
     "excitation.zero_mean": ("auto", "always", "never"),

@@ -343,6 +343,22 @@ def test_without_states_the_imitator_must_be_in_delay_mode(tmp_path):
         load_scenario(path)
 
 
+def test_reconstruction_and_free_run_keys_are_checked(tmp_path):
+    text = (ROOT / "scenarios" / "hydraulic_drive_output.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text.replace('reconstruction = "window"', 'reconstruction = "filter"')
+                    .replace("lbfgs = true", "lbfgs = true\nfree_run_steps = 50"))
+    s = load_scenario(path)
+    assert s.controller.reconstruction == "filter" and s.imitator.free_run_steps == 50
+    path.write_text(text.replace('reconstruction = "window"', 'reconstruction = "kalman"'))
+    with pytest.raises(ScenarioError, match="controller.reconstruction"):
+        load_scenario(path)
+    state = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    path.write_text(state.replace("[imitator]\n", "[imitator]\nfree_run_steps = 10\n"))
+    with pytest.raises(ScenarioError, match="imitator.free_run_steps"):
+        load_scenario(path)  # a state-mode imitator has no free-run fine-tuning
+
+
 def test_closed_loop_runs_are_recorded_for_output_feedback_only(tmp_path):
     text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
     path = tmp_path / "s.toml"
