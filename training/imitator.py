@@ -367,9 +367,10 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
                                       n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
                                       residual=config.residual if residual is None else residual)
         dtype_name, init_key = config.dtype, init
-    data_hash = hash_pairs(pairs)
+    data_hash = hash_pairs(pairs)  # imitator.free_run_* (training/free_run.py): not this fit
+    keys = {k: v for k, v in dataclasses.asdict(config).items() if not k.startswith("free_run_")}
     fingerprint = hashlib.sha256(json.dumps(
-        [FORMAT, structure.to_dict(), dataclasses.asdict(config), int(seed), data_hash, init_key,
+        [FORMAT, structure.to_dict(), keys, int(seed), data_hash, init_key,
          meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()
     return _Plan(structure, dtype_name, given, "given" if given is not None else init, n_state,
                  n_input, n_sat, n_lin, fingerprint, data_hash)
