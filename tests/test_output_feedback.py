@@ -347,7 +347,7 @@ def test_reconstruction_and_free_run_keys_are_checked(tmp_path):
     text = (ROOT / "scenarios" / "hydraulic_drive_output.toml").read_text()
     path = tmp_path / "s.toml"
     path.write_text(text.replace('reconstruction = "window"', 'reconstruction = "filter"')
-                    .replace("lbfgs = true", "lbfgs = true\nfree_run_steps = 50"))
+                    .replace("free_run_steps = 100", "free_run_steps = 50"))
     s = load_scenario(path)
     assert s.controller.reconstruction == "filter" and s.imitator.free_run_steps == 50
     path.write_text(text.replace('reconstruction = "window"', 'reconstruction = "kalman"'))
