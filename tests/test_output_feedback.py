@@ -449,7 +449,9 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
     text = text.replace('states = ["x"]', "").replace("[imitator]\n", '[imitator]\nmode = "delay"\n'
                                                       "order = 2\nsearch = true\n"
-                                                      "search_target = 0.05\n")
+                                                      "search_target = 0.05\n"
+                                                      "free_run_steps = 5\n"
+                                                      "free_run_iterations = 3\n")
     text = text.replace("epochs = 40", "epochs = 4\nstart_epochs = 3").replace("n_random = 10",
                                                                        "n_random = 3")
     text = text.replace("[excitation]\n", "[excitation]\nclosed_loop_runs = 3\n")
@@ -461,6 +463,8 @@ def test_pipeline_runs_a_scenario_without_states(tmp_path):
     run = s.run_dir
     imitator = result.stages["imitator"].manifest["summary"]["metrics"]
     assert imitator["order"] in (1, 2) and imitator["order_search"][0]["order"] == 1
+    # the free-run fine-tuned imitator is the stage's
+    assert imitator["free_run_steps"] == 5 and imitator["free_run_iterations"] == 3
     contract = read_network_metadata(run / "export" / "controller.onnx", kind="controller")
     n = imitator["order"]
     assert contract.mode == "output" and contract.variables["history"] == history_columns(
