@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.artifacts import write_json
+from cosim.errors import ScenarioError
 from cosim.output_feedback import (ObserverLQR, draw_windows, start_plant, trace_windows,
                                    window_coordinates, window_gain)
 
@@ -116,6 +117,13 @@ def run_imitator(ctx, d: Path, meta: dict) -> dict:
         result = train_imitator(pairs, s.imitator, n_sat=len(s.plant.limiters),
                                 n_lin=max(order - len(s.plant.limiters), 1), out_dir=d,
                                 seed=s.seed, meta=meta, progress=ctx.progress)
+        if s.imitator.free_run_steps:
+            from cosim.training.free_run import fine_tune_free_run
+
+            result = fine_tune_free_run(result, recording, pairs.train_runs,
+                                        steps=s.imitator.free_run_steps,
+                                        iterations=s.imitator.free_run_iterations, seed=s.seed)
+            shutil.copyfile(result.path, d / "imitator.pt")
         metrics = {**result.metrics, "order": order}
     pairs = make_pairs(recording, mode="delay", n_delay=order,
                        test_fraction=s.excitation.test_fraction, seed=s.seed)
@@ -190,9 +198,16 @@ def _reconstructed_start(ctx, d: Path, meta: dict, full, lqr, c, order: int) -> 
     from cosim.training.output_feedback import train_reconstructed_start
 
     m = window_observer(lqr.ad, lqr.bd, c, order)
+    model = None
+    if s.controller.reconstruction == "filter":
+        if not lqr.a.shape[1]:
+            raise ScenarioError("the filter reconstruction needs a continuous linear model (the "
+                                "identified one has none): use 'window'",
+                                "controller.reconstruction")
+        model = (lqr.a, lqr.b, c)
     controller = train_reconstructed_start(
         load_recording(ctx.artifact("record", "recording.npz")), m, order, full, s.imitator,
-        s.controller, s.validation, lqr_gain=lqr.K, out_dir=d / "start",
+        s.controller, s.validation, lqr_gain=lqr.K, model=model, out_dir=d / "start",
         test_fraction=s.excitation.test_fraction, seed=s.seed, meta=meta, progress=ctx.progress)
     return {"state_controller": controller, "observer": m}
 

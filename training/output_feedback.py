@@ -229,12 +229,13 @@ def compose_state_controller(controller, m: np.ndarray, scale: np.ndarray):
 def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: PlantConfig,
                               imitator_config, config: ControllerConfig,
                               validation: ValidationConfig, *, lqr_gain, out_dir: str | Path,
-                              test_fraction: float, seed: int = 0, meta: dict | None = None,
-                              progress: bool = False):
+                              test_fraction: float, model=None, seed: int = 0,
+                              meta: dict | None = None, progress: bool = False):
     """A full-state controller from output-feedback data alone (``controller.start =
     "reconstruction"``): the recorded runs' states reconstructed from their windows
-    (``cosim.output_feedback.reconstruct_recording``, x = ``m`` w, the limited states clipped
-    to their limiters' bounds), a state-mode imitator fitted
+    (``cosim.output_feedback.reconstruct_recording``: x = ``m`` w, or with ``model`` (a, b, c),
+    the continuous linear model, its Kalman filter on the limited model started from m w; the
+    limited states clipped to their limiters' bounds), a state-mode imitator fitted
     on (x[k], u[k]) -> x[k+1] of them (``imitator_config``'s hidden layers, epochs and optimizer,
     ``n_x`` linear coordinates, no search) into ``out_dir/imitator``, and a regulation controller
     trained through it as a full-state scenario's (``train_controller``: ``config`` with
@@ -248,7 +249,8 @@ def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: Plant
     from cosim.training.imitator import train_imitator
     from cosim.output_feedback import reconstruct_recording
 
-    data = reconstruct_recording(recording, m, order, plant.states, plant.limiters)
+    data = reconstruct_recording(recording, m, order, plant.states, plant.limiters, model=model,
+                                 ts=plant.ts)
     pairs = make_pairs(data, mode="state", test_fraction=test_fraction, seed=seed)
     n_x, n_sat = len(plant.states), len(plant.limiters)
     icfg = dataclasses.replace(imitator_config, mode="state", search=False, linear=n_x,
@@ -338,13 +340,16 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
     """The smallest order n in ``orders`` whose delay-mode imitator meets ``target`` (worst
     free-run NRMSE on the held-out runs; paper: the order of the object sets the number of
     delays). Each order trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat`` limited and
-    ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``. Returns ``{"order", "met",
+    ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``, then with
+    ``config.free_run_steps`` > 0 fine-tunes it on its free runs
+    (``cosim.training.free_run.fine_tune_free_run``, the training runs). Returns ``{"order", "met",
     "table": [{"order", "structure", "test_loss", "free_run", "meets", "train_time_s"}],
     "result"}`` (the chosen ``ImitatorResult``; when none meets the target, the largest order
     tried, the object's order of the paper's rule, which the window observer and the training
     coordinates need to hold the state)."""
     from cosim.recording import make_pairs
     from cosim.training.fidelity import evaluate_imitator
+    from cosim.training.free_run import fine_tune_free_run
     from cosim.training.imitator import train_imitator
 
     table, last = [], None
@@ -355,6 +360,10 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
         res = train_imitator(pairs, cfg, n_sat=min(n_sat, n), n_lin=max(int(n) - n_sat, 0) or 1,
                              out_dir=Path(out_dir) / f"order-{n}", seed=seed, meta=meta,
                              progress=progress)
+        if config.free_run_steps:
+            res = fine_tune_free_run(res, recording, pairs.train_runs,
+                                     steps=config.free_run_steps,
+                                     iterations=config.free_run_iterations, seed=seed)
         error = evaluate_imitator(res.model, recording, pairs.test_runs)["worst_free_run"]
         row = {"order": int(n), "structure": res.metrics["structure"],
                "test_loss": res.metrics["test_loss"], "free_run": error,
