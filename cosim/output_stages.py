@@ -114,8 +114,12 @@ def run_imitator(ctx, d: Path, meta: dict) -> dict:
         order = n_max
         pairs = make_pairs(recording, mode="delay", n_delay=order,
                            test_fraction=s.excitation.test_fraction, seed=s.seed)
+        # the free-run fine-tuning's key is its one-step source's bytes: the source is kept in
+        # its own folder (as the order search's are), so that d/imitator.pt, the fine-tuned
+        # copy, is never taken for it when the stage runs again in this folder
         result = train_imitator(pairs, s.imitator, n_sat=len(s.plant.limiters),
-                                n_lin=max(order - len(s.plant.limiters), 1), out_dir=d,
+                                n_lin=max(order - len(s.plant.limiters), 1),
+                                out_dir=d / f"order-{order}" if s.imitator.free_run_steps else d,
                                 seed=s.seed, meta=meta, progress=ctx.progress)
         if s.imitator.free_run_steps:
             from cosim.training.free_run import fine_tune_free_run

@@ -6,6 +6,7 @@ chain on the SaturationLink and the HardStopLink with only the output measured."
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -509,3 +510,33 @@ def test_closed_loop_windows_and_runs_keep_only_what_is_measured():
     assert len(runs) == 2 and runs[0].x.shape == (31, 0) and runs[0].y.shape[0] == 31
     assert runs[0].y[0, 0] == 0.8 and runs[0].u[0, 0] == 0.0  # the start, the pre-roll
     assert runs[0].signal["kind"] == "closed_loop"
+
+
+def test_a_resumed_imitator_stage_fine_tunes_the_same_one_step_imitator(tmp_path):
+    """Without the order search, the free-run fine-tuned imitator.pt must come out the same when
+    an interrupted imitator stage resumes in its folder: the one-step source it is keyed on is
+    kept apart from the copy (before, the resumed stage took the fine-tuned copy for the
+    one-step fit and fine-tuned it once more)."""
+    from cosim.pipeline import run_pipeline
+    from cosim.stages import MANIFEST, MARKER
+
+    text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    text = text.replace('states = ["x"]', "").replace("[imitator]\n", '[imitator]\nmode = "delay"\n'
+                                                      "order = 1\nsearch = false\n"
+                                                      "free_run_steps = 5\n"
+                                                      "free_run_iterations = 3\n")
+    text = text.replace("epochs = 150", "epochs = 3").replace('output = "runs"',
+                                                             f'output = "{tmp_path}"')
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    s = load_scenario(path)
+    run_pipeline(s, progress=False, until="imitator")
+    d = s.run_dir / "imitator"
+    first = (d / "imitator.pt").read_bytes()
+    # an interruption after the copy: the stage's marker is there, its manifest not yet
+    inputs_hash = json.loads((d / MANIFEST).read_text())["inputs_hash"]
+    (d / MANIFEST).unlink()
+    (d / MARKER).write_text(json.dumps({"inputs_hash": inputs_hash}))
+    result = run_pipeline(s, progress=False, until="imitator")
+    assert result.stages["imitator"].status == "resumed"
+    assert (d / "imitator.pt").read_bytes() == first

@@ -280,15 +280,21 @@ def start_values(plant: PlantConfig, x0: Sequence[float]) -> dict[str, float]:
     return {name: float(v) for name, v in zip(names, x0)}
 
 
-def starts_taken(x0s, x_read):
-    """(batch,) bool: whether each run's ``x_read`` (batch, n_x) passes ``check_start``'s rule
-    for its ``x0s`` row, the same float arithmetic on the whole batch (NaN fails), so that a
-    closed loop of thousands of runs words only those that do not through ``check_start``.
-    Keep the two rules one."""
+def _taken(x0, x_read):
+    """(..., n_x) bool: the start rule, each state read back within 1e-6 relative of the value
+    asked for (1e-6 absolute below 1; NaN fails), which leaves room for float32 variables only."""
     import numpy as np
 
+    x0, x_read = np.asarray(x0, dtype=float), np.asarray(x_read, dtype=float)
     with np.errstate(invalid="ignore"):
-        return np.all(np.abs(x_read - x0s) <= 1e-6 * np.maximum(1.0, np.abs(x0s)), axis=1)
+        return np.abs(x_read - x0) <= 1e-6 * np.maximum(1.0, np.abs(x0))
+
+
+def starts_taken(x0s, x_read):
+    """(batch,) bool: whether each run's ``x_read`` (batch, n_x) took its ``x0s`` row, the rule
+    ``check_start`` words, on the whole batch at once (a closed loop of thousands of runs words
+    only those that fail)."""
+    return _taken(x0s, x_read).all(axis=1)
 
 
 def check_start(plant: PlantConfig, x0: Sequence[float], x_read: Sequence[float],
@@ -296,8 +302,8 @@ def check_start(plant: PlantConfig, x0: Sequence[float], x_read: Sequence[float]
     """FMUError naming the first state the FMU did not take: ``x_read`` (n_x), read back after
     initialization, must equal the ``x0`` asked for within 1e-6 relative (1e-6 absolute below 1),
     which leaves room for float32 variables only."""
-    for name, want, got in zip(plant.states, x0, x_read):
-        if not abs(float(got) - float(want)) <= 1e-6 * max(1.0, abs(float(want))):
+    for name, want, got, ok in zip(plant.states, x0, x_read, _taken(x0, x_read).tolist()):
+        if not ok:
             via = plant.initial_parameters.get(name)
             how = f"through parameter {via!r}" if via else "as its start value"
             raise FMUError(f"the initial value {float(want):g} of state {name!r}, set {how}, was "
