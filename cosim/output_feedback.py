@@ -40,6 +40,7 @@ __all__ = [
     "window_gain",
     "window_coordinates",
     "reconstruct_recording",
+    "kalman_gain",
     "LimitedModel",
     "ObserverLQR",
 ]
@@ -248,6 +249,23 @@ def reconstruct_recording(recording, m: np.ndarray, order: int, state_names: Seq
     return dataclasses.replace(recording, runs=tuple(runs), state_names=tuple(state_names))
 
 
+def kalman_gain(ad, c, process_std=None, measurement_std=None) -> np.ndarray:
+    """(n_x, n_y) gain of the current-form steady-state Kalman filter of (``ad``, ``c``)
+    (python-control ``dlqe``), process noise covariance ``diag(process_std)^2`` (default 1e-2
+    per state) and measurement noise ``diag(measurement_std)^2`` (default 1e-4 per output):
+    x_hat = pred + gain (y - c pred)."""
+    import control
+
+    ad, c = np.atleast_2d(np.asarray(ad, dtype=float)), np.atleast_2d(np.asarray(c, dtype=float))
+    n_x, n_y = ad.shape[0], c.shape[0]
+    qn = np.diag(np.square(np.broadcast_to(1e-2 if process_std is None else process_std, n_x)))
+    rn = np.diag(np.square(np.broadcast_to(1e-4 if measurement_std is None
+                                           else measurement_std, n_y)))
+    _, p, _ = control.dlqe(ad, np.eye(n_x), c, qn, rn)
+    p = np.asarray(p)
+    return p @ c.T @ np.linalg.inv(c @ p @ c.T + rn)
+
+
 class LimitedModel:
     """The linear model x' = a x + b u with saturation limiters: each sample period ``ts`` in
     ``substeps`` exact (ZOH) sub-steps, after each the limited states (``bounds``: (state
@@ -260,7 +278,6 @@ class LimitedModel:
     noise as ``ObserverLQR``'s defaults) on it, the estimate clipped as well."""
 
     def __init__(self, a, b, c, ts: float, bounds=(), *, substeps: int = SUBSTEPS):
-        import control
         from scipy.linalg import expm
 
         a = np.atleast_2d(np.asarray(a, dtype=float))
@@ -279,10 +296,7 @@ class LimitedModel:
         self.low, self.high = np.full(n_x, -np.inf), np.full(n_x, np.inf)
         for j, lower, upper in bounds:
             self.low[j], self.high[j] = lower, upper
-        qn, rn = np.eye(n_x) * 1e-2 ** 2, np.eye(n_y) * 1e-4 ** 2
-        _, p, _ = control.dlqe(ad, np.eye(n_x), self.c, qn, rn)
-        p = np.asarray(p)
-        self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + rn)
+        self.gain = kalman_gain(ad, self.c)
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x[k+1] (b, n_x) from x[k] (b, n_x) and u[k] (b, n_u) held over the sample."""
@@ -313,8 +327,6 @@ class ObserverLQR:
 
     def __init__(self, K, ad, bd, c, outputs: Sequence[str], order: int, u_min, u_max, *,
                  observer: str = "kalman", process_std=None, measurement_std=None):
-        import control
-
         self.K = np.atleast_2d(np.asarray(K, dtype=float))
         self.ad = np.atleast_2d(np.asarray(ad, dtype=float))
         self.bd = np.asarray(bd, dtype=float).reshape(self.ad.shape[0], -1)
@@ -326,13 +338,7 @@ class ObserverLQR:
         self.observer, self.order = observer, int(order)
         self.inputs = ControllerInputs(("history",), tuple(outputs), self.order)
         self.m = window_observer(self.ad, self.bd, self.c, self.order)
-        n_x, n_y = self.ad.shape[0], self.c.shape[0]
-        qn = np.diag(np.square(np.broadcast_to(1e-2 if process_std is None else process_std, n_x)))
-        rn = np.diag(np.square(np.broadcast_to(1e-4 if measurement_std is None
-                                               else measurement_std, n_y)))
-        _, p, _ = control.dlqe(self.ad, np.eye(n_x), self.c, qn, rn)
-        p = np.asarray(p)
-        self.gain = p @ self.c.T @ np.linalg.inv(self.c @ p @ self.c.T + rn)  # current form
+        self.gain = kalman_gain(self.ad, self.c, process_std, measurement_std)
         self.x_hat = None
 
     def start(self, n: int) -> None:
