@@ -96,7 +96,7 @@ def main() -> int:
 
     import torch
 
-    from cosim.closed_loop import OnnxController, draw_initial_states, validate_closed_loop
+    from cosim.closed_loop import OnnxController, validate_closed_loop
     from cosim.baseline import design_baseline
     from cosim.fmu import read_model
     from cosim.output_feedback import (ObserverLQR, draw_windows, record_lqr_runs,

@@ -9,7 +9,6 @@ recording's ts), so least squares on them gives Ad, Bd. No torch here.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 

@@ -284,7 +284,7 @@ class LimitedModel:
         n_x = a.shape[0]
         b = np.asarray(b, dtype=float).reshape(n_x, -1)
         self.c = np.atleast_2d(np.asarray(c, dtype=float))
-        n_u, n_y = b.shape[1], self.c.shape[0]
+        n_u = b.shape[1]
         if int(substeps) < 1:
             raise ScenarioError(f"substeps must be >= 1, got {substeps}")
         self.substeps = int(substeps)

@@ -96,8 +96,6 @@ def run_variations(path: str, plant: PlantConfig, controller: Callable, x0: np.n
     Returns (metrics per variation: ``compute_metrics`` of the first output with ``bands``, plus
     ``final_state`` (n_x,); None where the FMU failed) and the failures (j -> message).
     """
-    from cosim.fmu import check_start, start_values
-
     x0 = np.atleast_2d(np.asarray(x0, dtype=float))
     parameters = np.asarray(parameters, dtype=float).reshape(len(x0), len(parameter_names))
     result = run_closed_loop(path, plant, controller, x0, duration,

@@ -270,7 +270,7 @@ def _settable_hint(model: ModelInfo, state: FMUVariable) -> str:
                   if v.causality == "parameter" and settable_before_init(v)
                   and v.name.lower() != stem and v.name.lower().startswith(stem)]
     return f" (candidates: {', '.join(candidates)})" if candidates else " (the FMU has no parameter " \
-        f"named after it: check its documentation)"
+        "named after it: check its documentation)"
 
 
 def start_values(plant: PlantConfig, x0: Sequence[float]) -> dict[str, float]:
