@@ -17,7 +17,8 @@ delay-mode imitator's inputs, the output-feedback controller's ``history`` input
 order is the tensor's column order. An output-feedback controller's window of order n is
 ``history_columns(outputs, inputs, n)``: the last n outputs ``y[k] .. y[k-n+1]``, then the last
 n inputs ``u[k-1] .. u[k-n]``, each sample's variables in their order; ``check_history`` refuses
-any other order or length.
+any other order or length. An output-feedback tracking controller (mode ``output_tracking``)
+reads that window and then ``reference``, r[k] of each measured output, in the outputs' order.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from cosim.errors import ExportError
 __all__ = [
     "CONTRACT_VERSION",
     "TENSORS",
+    "WINDOW_MODES",
     "NetworkContract",
     "parse_column",
     "network_metadata",
@@ -53,8 +55,12 @@ TENSORS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
                  "delay": (("state", "input"), ("next_state",))},
     "controller": {"regulation": (("state",), ("u",)),
                    "tracking": (("state", "reference"), ("u",)),
-                   "output": (("history",), ("u",))},
+                   "output": (("history",), ("u",)),
+                   "output_tracking": (("history", "reference"), ("u",))},
 }
+
+# the controller modes on the output-feedback window (``history``): regulation and tracking
+WINDOW_MODES = ("output", "output_tracking")
 
 # keys every network carries (besides cosim.versions and cosim.check, added by the exporter)
 _REQUIRED = ("cosim.contract", "cosim.kind", "cosim.mode", "cosim.variables", "cosim.units",
@@ -176,7 +182,7 @@ def _check_values(values: Mapping[str, Any], where: str) -> NetworkContract:
         if len(units[tensor]) != len(cols):
             raise ExportError(f"{where}: cosim.units[{tensor!r}] has {len(units[tensor])} units "
                               f"for {len(cols)} columns")
-    if (kind, mode) == ("controller", "output"):
+    if kind == "controller" and mode in WINDOW_MODES:
         _check_window(values["cosim.structure"], variables, where)
     ts = values["cosim.ts"]
     if isinstance(ts, bool) or not isinstance(ts, (int, float)) or not (math.isfinite(ts) and ts > 0):
@@ -240,6 +246,9 @@ def _check_window(structure, variables, where: str) -> None:
         raise ExportError(f"{where}: cosim.structure.outputs must list the measured outputs")
     check_history(variables["history"], outputs, variables["u"], order,
                   f"{where}: cosim.variables['history']")
+    if "reference" in variables and list(variables["reference"]) != list(outputs):
+        raise ExportError(f"{where}: an output-feedback tracking controller's reference columns "
+                          f"are its measured outputs {outputs}, got {variables['reference']}")
 
 
 def _check_certificate(cert, states, where: str) -> None:
@@ -370,15 +379,20 @@ def controller_fmu_variables(contract: NetworkContract) -> tuple[list[dict], lis
     column v -> input ``v_ref`` (never shadowing the state v), ``u`` column v -> output ``v``
     (the plant input it drives). An output-feedback controller's ``history`` window becomes one
     input per measured output (its ``[k]`` columns): the FMU keeps the delayed values in its own
-    delay line (the window's layout is fixed by ``check_history``). Any other delayed column
-    raises ``ExportError``.
+    delay line (the window's layout is fixed by ``check_history``); in tracking
+    (``output_tracking``) the inputs ``<output>_ref`` follow. Any other delayed column raises
+    ``ExportError``.
     """
     if contract.kind != "controller":
         raise ExportError(f"an FMU is exported from a controller, not from a {contract.kind}")
-    if contract.mode == "output":
+    if contract.mode in WINDOW_MODES:
         units = dict(zip(contract.variables["history"], contract.units["history"]))
         ins = [{"name": v, "unit": units[_lag(v, 0)], "tensor": "history", "column": _lag(v, 0)}
                for v in contract.structure["outputs"]]
+        if "reference" in contract.inputs:  # then r[k] of each output, as in state tracking
+            ins += [{"name": v + "_ref", "unit": u, "tensor": "reference", "column": v}
+                    for v, u in zip(contract.variables["reference"],
+                                    contract.units["reference"])]
         outs = [{"name": parse_column(c)[0], "unit": u, "tensor": "u", "column": c}
                 for c, u in zip(contract.variables["u"], contract.units["u"])]
         return ins, outs

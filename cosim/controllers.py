@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.contract import check_history, decode_network_metadata
+from cosim.contract import WINDOW_MODES, check_history, decode_network_metadata
 from cosim.errors import ExportError, ScenarioError
 from cosim.scenario import PlantConfig
 
@@ -53,7 +53,7 @@ def controller_inputs(controller, plant: PlantConfig, tracking: bool = False) ->
     contract = getattr(controller, "contract", None)
     if isinstance(given, ControllerInputs):
         spec = given
-    elif contract is not None and contract.mode == "output":
+    elif contract is not None and contract.mode in WINDOW_MODES:
         spec = ControllerInputs(contract.inputs, tuple(contract.structure["outputs"]),
                                 int(contract.structure["order"]))
         check_history(contract.variables["history"], spec.outputs, plant.inputs, spec.order,

@@ -38,11 +38,13 @@ __all__ = [
     "record_lqr_runs",
     "window_observer",
     "window_gain",
+    "window_equilibrium",
     "window_coordinates",
     "reconstruct_recording",
     "kalman_gain",
     "LimitedModel",
     "ObserverLQR",
+    "TrackingObserverLQR",
 ]
 
 
@@ -345,7 +347,8 @@ class ObserverLQR:
         """A new chunk of ``n`` runs: forget the estimates."""
         self.x_hat = None
 
-    def __call__(self, window: np.ndarray) -> np.ndarray:
+    def estimate(self, window: np.ndarray) -> np.ndarray:
+        """x_hat (b, n_x) at this sample from ``window`` (b, width), the observer updated."""
         w = np.atleast_2d(window)
         n_y, n_u = self.c.shape[0], self.bd.shape[1]
         if self.observer == "deadbeat" or self.x_hat is None or len(self.x_hat) != len(w):
@@ -356,4 +359,39 @@ class ObserverLQR:
             pred = self.x_hat @ self.ad.T + u_prev @ self.bd.T
             x_hat = pred + (y - pred @ self.c.T) @ self.gain.T
         self.x_hat = x_hat
-        return np.clip(-x_hat @ self.K.T, self.u_min, self.u_max)
+        return x_hat
+
+    def __call__(self, window: np.ndarray) -> np.ndarray:
+        return np.clip(-self.estimate(window) @ self.K.T, self.u_min, self.u_max)
+
+
+class TrackingObserverLQR(ObserverLQR):
+    """The observer LQR in tracking form: u = clip(-K (x_hat - X r) + U r, u_min, u_max) with
+    x_hat as ``ObserverLQR``'s and the equilibrium map ``x_gain`` X (n_x, n_y), ``u_gain`` U
+    (n_u, n_y) of the linear model (``cosim.tracking.tracking_equilibrium``); the inputs of an
+    output-feedback tracking network, ``__call__(window (b, width), r (b, n_y)) -> (b, n_u)``."""
+
+    def __init__(self, K, ad, bd, c, outputs: Sequence[str], order: int, u_min, u_max, *,
+                 x_gain, u_gain, **observer):
+        super().__init__(K, ad, bd, c, outputs, order, u_min, u_max, **observer)
+        self.inputs = ControllerInputs(("history", "reference"), tuple(outputs), self.order)
+        n_u, n_x = self.K.shape
+        self.x_gain = np.asarray(x_gain, dtype=float).reshape(n_x, -1)
+        self.u_gain = np.asarray(u_gain, dtype=float).reshape(n_u, -1)
+
+    def __call__(self, window: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        r = np.atleast_2d(reference)
+        dev = self.estimate(window) - r @ self.x_gain.T
+        return np.clip(-dev @ self.K.T + r @ self.u_gain.T, self.u_min, self.u_max)
+
+
+def window_equilibrium(x_gain, u_gain, c, order: int) -> np.ndarray:
+    """W (n (n_y + n_u), n_ref): the window at rest at the equilibrium of reference r is W r,
+    y = C X r in each of its n output samples and u = U r in each input sample
+    (``cosim.contract.history_columns``; X, U the tracking equilibrium map, C X = I when C picks
+    the outputs)."""
+    x_gain = np.atleast_2d(np.asarray(x_gain, dtype=float))
+    c = np.atleast_2d(np.asarray(c, dtype=float))
+    u_gain = np.asarray(u_gain, dtype=float).reshape(-1, x_gain.shape[1])
+    n = int(order)
+    return np.vstack([np.tile(c @ x_gain, (n, 1)), np.tile(u_gain, (n, 1))])

@@ -9,6 +9,13 @@ controller: the LQR of the linearized FMU, windows of FMU runs from the controll
 states, the window controller; certify: not covered (written as uncertified); export: imitator
 and controller ONNX (history input) and the controller FMU with its delay line; validate: the
 network against the LQR with its Kalman observer, both from the same start and pre-roll.
+
+Tracking (``controller.mode = "tracking"``): the controller stage trains u = nn(history, r)
+(training/output_tracking.py) on the equilibrium map of the linear model, the export's ONNX takes
+``history`` and ``reference`` and the controller FMU the measured outputs and ``<output>_ref``,
+and the validation is the tracking one (``cosim.tracking.validate_tracking``: the reference
+profile and the random step sequences) against the observer LQR in tracking form
+(``TrackingObserverLQR``), from the same start and pre-roll.
 """
 
 from __future__ import annotations
@@ -155,6 +162,8 @@ def run_controller(ctx, d: Path, meta: dict) -> dict:
     from cosim.training.output_feedback import train_output_controller
 
     s = ctx.scenario
+    if s.controller.mode == "tracking":
+        return _run_tracking_controller(ctx, d, meta)
     plant, full = _plants(ctx)
     outputs = list(plant.outputs)
     order = window_order(ctx)
@@ -230,6 +239,8 @@ def run_export(ctx, d: Path, meta: dict) -> dict:
     from cosim.training.imitator import load_imitator
 
     s = ctx.scenario
+    if s.controller.mode == "tracking":
+        return _run_tracking_export(ctx, d, meta)
     units = meta.get("units", {})
     export_imitator(load_imitator(ctx.artifact("imitator", "imitator.pt")), d / "imitator.onnx",
                     units=units, seed=s.seed)
@@ -250,13 +261,14 @@ def run_validate(ctx, d: Path, meta: dict) -> dict:
     from cosim.closed_loop import validate_closed_loop
 
     s = ctx.scenario
+    if s.controller.mode == "tracking":
+        return _run_tracking_validate(ctx, d, meta)
     _, full = _plants(ctx)
     lqr = json.loads(ctx.artifact("controller", "lqr.json").read_text())
     order = lqr["order"]
     baseline = ObserverLQR(lqr["K"], lqr["ad"], lqr["bd"], lqr["c"], lqr["outputs"], order,
                            s.plant.input_min, s.plant.input_max)
-    start = (f"the FMU's states {list(full.states)} set, then a pre-roll of {order - 1} samples "
-             "of u = 0 (the first window); settling counted from t = 0")
+    start = _pre_roll_words(full, order)
     result = validate_closed_loop(ctx.model.path, full, s.validation,
                                   ctx.artifact("export", "controller.onnx"), baseline, d,
                                   controller_config=s.controller, seed=s.seed,
@@ -273,3 +285,141 @@ def run_validate(ctx, d: Path, meta: dict) -> dict:
             "artifacts": {"validation metrics": "validation.json",
                           "closed-loop trajectories": "validation.npz",
                           "closed-loop plot": "closed_loop.png"}}
+
+
+# tracking (controller.mode = "tracking"): u = nn(history, r) against the observer LQR in
+# tracking form ---------------------------------------------------------------------------------
+
+
+def _pre_roll_words(full, order: int) -> str:
+    return (f"the FMU's states {list(full.states)} set, then a pre-roll of {order - 1} samples "
+            "of u = 0 (the first window); settling counted from t = 0")
+
+
+def _run_tracking_controller(ctx, d: Path, meta: dict) -> dict:
+    """The tracking window controller: the equilibrium map of the linear model on the FMU's
+    states (``lqr.json`` gets ``x_gain``/``u_gain`` and the window's ``window_x_gain``), the
+    start windows and the observer LQR's traced windows as in regulation, the training of
+    training/output_tracking.py; ``windows.json`` the box of the windows it meets, shifted over
+    the reference range, and that range."""
+    from cosim.baseline import design_baseline
+    from cosim.output_feedback import window_equilibrium
+    from cosim.tracking import tracking_equilibrium
+    from cosim.training.imitator import limit_threads, load_imitator
+    from cosim.training.output_tracking import train_output_tracking_controller
+
+    s = ctx.scenario
+    plant, full = _plants(ctx)
+    outputs, cfg = list(plant.outputs), s.controller
+    order = window_order(ctx)
+    lqr = design_baseline(full, s.baseline, s.validation, fmu_path=ctx.model.path)
+    if not lqr.a.shape[1]:
+        raise ScenarioError("tracking needs the equilibrium map of a continuous linear model (the "
+                            "identified one has none): baseline.linear_model = 'linearize' or "
+                            "'given'", "baseline.linear_model")
+    c = np.eye(len(full.states))[[full.states.index(v) for v in outputs]]
+    x_gain, u_gain = tracking_equilibrium(lqr.a, lqr.b, [full.states.index(v) for v in outputs])
+    w_gain = window_equilibrium(x_gain, u_gain, c, order)
+    write_json(d / "lqr.json", {**lqr.to_dict(), "c": c.tolist(), "outputs": outputs,
+                                "order": order, "states": list(full.states),
+                                "x_gain": x_gain.tolist(), "u_gain": u_gain.tolist(),
+                                "window_x_gain": w_gain.tolist()})
+    starts = _start_states(cfg, cfg.n_train, s.seed, 0x0F)
+    windows = [draw_windows(ctx.model.path, full, x0, outputs, order)
+               for x0 in (starts, _start_states(cfg, cfg.n_holdout, s.seed, 0xF0))]
+    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
+                           plant.input_max, observer="deadbeat")
+    traced = trace_windows(ctx.model.path, full, deadbeat, starts, cfg.horizon, every=5)
+    with limit_threads(1):
+        result = train_output_tracking_controller(
+            load_imitator(ctx.artifact("imitator", "imitator.pt")), plant, cfg, s.validation,
+            outputs=outputs, order=order, windows=windows[0], holdout=windows[1],
+            window_x_gain=w_gain, u_gain=u_gain,
+            window_gain=window_gain(lqr.K, lqr.ad, lqr.bd, c, order), distill=traced,
+            coordinates=window_coordinates(lqr.ad, lqr.bd, c, order), out_dir=d, seed=s.seed,
+            meta=meta, progress=ctx.progress)
+    both = np.vstack([*windows, traced])
+    ends = np.hstack([w_gain * cfg.reference_min, w_gain * cfg.reference_max])
+    r_abs = max(abs(cfg.reference_min), abs(cfg.reference_max))
+    write_json(d / "windows.json", {"low": (both.min(0) + ends.min(1)).tolist(),
+                                    "high": (both.max(0) + ends.max(1)).tolist(),
+                                    "reference_low": [-r_abs] * len(outputs),
+                                    "reference_high": [r_abs] * len(outputs)})
+    eq = result.equilibria
+    return {"lqr_gain": lqr.K.tolist(), "x_gain": x_gain.tolist(), "u_gain": u_gain.tolist(),
+            "order": order, "best_epoch": result.best_epoch,
+            "best_holdout_loss": result.best_holdout_loss,
+            "warm_start_error": result.warm_start_error, "train_time_s": result.train_time_s,
+            "equilibria": eq,
+            "tables": [{"title": f"LQR of the FMU's states {list(full.states)} (in tracking form "
+                                 "with a Kalman observer on the window of order "
+                                 f"{order} in validation)",
+                        "columns": ["", *full.states],
+                        "rows": [[f"K[{i}]", *row] for i, row in enumerate(lqr.K.tolist())]},
+                       {"title": f"Tracking equilibria: steady input from the linear model and "
+                                 f"from the imitator's fixed point with {outputs[0]} = r",
+                        "columns": [f"r ({outputs[0]})",
+                                    *[f"u_r {n} linear" for n in plant.inputs],
+                                    *[f"u_r {n} imitator" for n in plant.inputs], "residual"],
+                        "rows": [[r, *ul, *ui, res] for r, ul, ui, res in zip(
+                            eq["reference"], eq["u_linear"], eq["u"], eq["residual"])]}],
+            "artifacts": {"controller checkpoint": "controller.pt", "LQR design": "lqr.json"}}
+
+
+def _run_tracking_export(ctx, d: Path, meta: dict) -> dict:
+    """Imitator and controller ONNX (inputs ``history`` and ``reference``) and the controller
+    FMU (inputs the measured outputs, then ``<output>_ref``; its delay line), the parity checks
+    on the box of ``windows.json``."""
+    from cosim.export.controller_fmu import export_controller_fmu
+    from cosim.export.network import export_controller, export_imitator
+    from cosim.training.imitator import load_imitator
+    from cosim.training.tracking import load_tracking_controller
+
+    s = ctx.scenario
+    units = meta.get("units", {})
+    export_imitator(load_imitator(ctx.artifact("imitator", "imitator.pt")), d / "imitator.onnx",
+                    units=units, seed=s.seed)
+    box = json.loads(ctx.artifact("controller", "windows.json").read_text())
+    low, high = np.asarray(box["low"]), np.asarray(box["high"])
+    r_low, r_high = np.asarray(box["reference_low"]), np.asarray(box["reference_high"])
+    export_controller(load_tracking_controller(ctx.artifact("controller", "controller.pt")),
+                      d / "controller.onnx", units=units,
+                      input_ranges=[(low, high), (r_low, r_high)], seed=s.seed, dtype="float64",
+                      tolerance=1e-7)
+    n_y = len(s.plant.outputs)
+    export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
+                          fmi_version=s.export.fmi_version,
+                          input_ranges=(np.concatenate([low[:n_y], r_low]),
+                                        np.concatenate([high[:n_y], r_high])),
+                          seed=s.seed, n_check=2000)
+    return {"artifacts": {"imitator ONNX": "imitator.onnx", "controller ONNX": "controller.onnx",
+                          "controller FMU": "NeuralController.fmu"}}
+
+
+def _run_tracking_validate(ctx, d: Path, meta: dict) -> dict:
+    """The tracking validation on the FMU (the reference profile, the random step sequences) of
+    the network against the observer LQR in tracking form, u = clip(-K (x_hat - X r) + U r),
+    both from the same start and pre-roll."""
+    from cosim.output_feedback import TrackingObserverLQR
+    from cosim.tracking import tracking_summary, validate_tracking
+
+    s = ctx.scenario
+    _, full = _plants(ctx)
+    lqr = json.loads(ctx.artifact("controller", "lqr.json").read_text())
+    order = lqr["order"]
+    baseline = TrackingObserverLQR(lqr["K"], lqr["ad"], lqr["bd"], lqr["c"], lqr["outputs"],
+                                   order, s.plant.input_min, s.plant.input_max,
+                                   x_gain=lqr["x_gain"], u_gain=lqr["u_gain"])
+    start = _pre_roll_words(full, order)
+    result = validate_tracking(ctx.model.path, full, s.validation, s.controller,
+                               ctx.artifact("export", "controller.onnx"), baseline, d,
+                               seed=s.seed, meta={**meta, "start": start})
+    summary = tracking_summary(result, full, s.validation.bands)
+    words = "the LQR with a Kalman observer in tracking form"
+    summary.update(
+        start=start,
+        comparison_title=summary["comparison_title"].replace("tracking LQR", words),
+        section_title=f"Tracking with output feedback on the FMU: network vs {words} ({start})")
+    summary["figures"][0]["caption"] = summary["figures"][0]["caption"].replace(
+        "tracking LQR", words)
+    return summary

@@ -257,14 +257,16 @@ def build_table(cls: type, table: dict, prefix: str) -> Any:
 
 def check_measured(s) -> None:
     """What a scenario measures: the states, or (``plant.states`` empty) only the outputs, which
-    is output feedback: a delay-mode imitator and a regulation controller on the window of the
-    last n outputs and inputs (docs/design.md, "Output feedback"). ``s`` is a ``Scenario``."""
+    is output feedback: a delay-mode imitator and a controller on the window of the last n
+    outputs and inputs (and the reference in tracking) (docs/design.md, "Output feedback"). ``s`` is a ``Scenario``."""
     if not s.plant.states and s.imitator.mode != "delay":
         raise ScenarioError("without plant.states only the outputs are measured: the imitator "
                             "needs imitator.mode = 'delay'", "imitator.mode")
-    if not s.plant.states and s.controller.mode != "regulation":
-        raise ScenarioError("output feedback (no plant.states) trains a regulation controller",
-                            "controller.mode")
+    if not s.plant.states and s.controller.mode == "tracking" and \
+            s.controller.start == "reconstruction":
+        raise ScenarioError("output-feedback tracking starts from the warm start (the "
+                            "reconstruction start trains a regulation controller): "
+                            "controller.start = 'warm_start'", "controller.start")
     if s.imitator.free_run_steps and s.imitator.mode != "delay":
         raise ScenarioError("imitator.free_run_steps fine-tunes a delay-mode imitator "
                             "(mode = 'delay')", "imitator.free_run_steps")

@@ -33,8 +33,8 @@ import numpy as np
 
 from cosim.artifacts import atomic_path, collect_versions
 from cosim.errors import ExportError, ExportMismatchError
-from cosim.contract import (CONTRACT_VERSION, check_graph, controller_fmu_variables,
-                            decode_network_metadata)
+from cosim.contract import (CONTRACT_VERSION, WINDOW_MODES, check_graph,
+                            controller_fmu_variables, decode_network_metadata)
 
 __all__ = [
     "TOLERANCE",
@@ -277,13 +277,16 @@ def check_controller_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int
 def _delay_line_fields(contract, n_in: int, n_out: int) -> dict:
     """Template fields of an output-feedback controller: its window, and the delay line as
     internal variables after the outputs (the window's delayed columns, then the count of
-    communication points committed)."""
+    communication points committed). Of the ``n_in`` inputs the first are the measured outputs,
+    the rest (a tracking controller's) the references."""
     columns = contract.variables["history"]
     order = int(contract.structure["order"])
-    line = list(columns[n_in:])
+    n_y = len(contract.structure["outputs"])
+    line = list(columns[n_y:])
     vr_line = 1 + n_in + n_out
     defines = {"CONTROLLER_ORDER": order, "CONTROLLER_WINDOW": len(columns),
-               "CONTROLLER_VR_LINE": vr_line, "CONTROLLER_N_LINE_Y": (order - 1) * n_in,
+               "CONTROLLER_N_MEASURED": n_y, "CONTROLLER_N_REF": n_in - n_y,
+               "CONTROLLER_VR_LINE": vr_line, "CONTROLLER_N_LINE_Y": (order - 1) * n_y,
                "CONTROLLER_N_LINE_U": order * n_out, "CONTROLLER_VR_COUNT": vr_line + len(line)}
     return {"n_variables": vr_line + len(line) + 1,
             "extra_defines": "".join(f"#define {k} {v}\n" for k, v in defines.items()),
@@ -293,11 +296,12 @@ def _delay_line_fields(contract, n_in: int, n_out: int) -> dict:
 def check_delay_line_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int = 10_000,
                          seed: int = 0) -> dict:
     """An output-feedback controller FMU against onnxruntime over one sequence of ``n_check``
-    communication points: measured outputs drawn uniformly from ``input_ranges`` ((low, high),
-    each (n_y,); default: around the graph's normalization of the window's y[k] columns), the
-    FMU's u[k] against the network on the window of the same sequence and its own past u
-    (``cosim.controllers.history_window``, u = 0 during the pre-roll). Returns the parity record
-    of ``check_controller_fmu``."""
+    communication points: the FMU's inputs (measured outputs, then a tracking controller's
+    references) drawn uniformly from ``input_ranges`` ((low, high), each of the FMU's input
+    count; default: around the graph's normalization of the window's y[k] columns and of the
+    reference), the FMU's u[k] against the network on the window of the same sequence and its own
+    past u (``cosim.controllers.history_window``, u = 0 during the pre-roll) and r[k]. Returns the
+    parity record of ``check_controller_fmu``."""
     import onnx
 
     from cosim.controllers import OnnxController, history_window
@@ -311,22 +315,29 @@ def check_delay_line_fmu(fmu_path, onnx_path, *, input_ranges=None, n_check: int
                      key=lambda v: v.vr)
     ins = [v.name for v in ordered if v.causality == "input"]
     outs = [v.name for v in ordered if v.causality == "output"]
+    n_y = len(contract.structure["outputs"])
+    tracking = "reference" in contract.inputs
     if input_ranges is None:
-        width = len(contract.variables["history"])
-        low, high = _affine_box(onnx.load(str(onnx_path)), "history", width)
-        low, high = low[:len(ins)], high[:len(ins)]
+        proto = onnx.load(str(onnx_path))
+        low, high = _affine_box(proto, "history", len(contract.variables["history"]))
+        low, high = low[:n_y], high[:n_y]
+        if tracking:
+            r_low, r_high = _affine_box(proto, "reference", len(ins) - n_y)
+            low, high = np.concatenate([low, r_low]), np.concatenate([high, r_high])
     else:
         low, high = (np.asarray(r, dtype=np.float64).reshape(len(ins)) for r in input_ranges)
     rng = np.random.default_rng(seed)
-    y = low + (high - low) * rng.random((1, n_check, len(ins)))
+    v = low + (high - low) * rng.random((1, n_check, len(ins)))
+    y = v[..., :n_y]
     expected = np.zeros((1, n_check, len(outs)))
     got = np.empty((n_check, len(outs)))
     with CoSimSession(fmu_path, ins, outs, info.default_step or 1.0) as session:
         session.reset()
         for k in range(n_check):
             if k >= order - 1:
-                expected[:, k] = net(history_window(y[:, :k + 1], expected[:, :k], k, order))
-            got[k] = session.exchange(y[0, k])
+                w = history_window(y[:, :k + 1], expected[:, :k], k, order)
+                expected[:, k] = net(w, v[:, k, n_y:]) if tracking else net(w)
+            got[k] = session.exchange(v[0, k])
             session.advance()
     scale = np.maximum(np.abs(expected[0]).max(axis=0), np.finfo(np.float64).tiny)
     error = float((np.abs(got - expected[0]).max(axis=0) / scale).max())
@@ -378,7 +389,7 @@ def export_controller_fmu(onnx_path, out_path, *, fmi_version: int = 2,
         ts = float("nan")
     if not (np.isfinite(ts) and ts > 0):
         raise ExportError(f"no valid sample time: pass ts or store 'cosim.ts' in {onnx_path.name}")
-    window = contract is not None and contract.mode == "output"
+    window = contract is not None and contract.mode in WINDOW_MODES
     sha = hashlib.sha256(data).hexdigest()
     token = "{" + str(uuid.UUID(sha[:32])) + "}"
     description = (f"Neural controller from {onnx_path.name} (sha256 {sha[:12]}), sample time "

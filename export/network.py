@@ -234,10 +234,13 @@ def controller_metadata(model, *, units: dict[str, str] | None = None,
     mode, extra = "tracking" if model.n_ref else "regulation", {}
     if model.n_ref:
         variables["reference"] = info.get("outputs", [])[:model.n_ref]
-    if info.get("mode") == "output":
-        # output feedback (training/output_feedback.py): the window replaces the state
+    if info.get("mode") in ("output", "output_tracking"):
+        # output feedback (training/output_feedback.py, training/output_tracking.py): the window
+        # replaces the state; in tracking the reference (one per measured output) follows it
         variables = {"history": info.get("history", []), "u": info.get("inputs", [])}
-        mode, extra = "output", {"order": info.get("order"), "outputs": info.get("outputs")}
+        if info["mode"] == "output_tracking":
+            variables["reference"] = info.get("outputs", [])[:model.n_ref]
+        mode, extra = info["mode"], {"order": info.get("order"), "outputs": info.get("outputs")}
     return network_metadata(
         "controller", mode, variables=variables,
         units=dict(meta.get("units", {}) if units is None else units), ts=info.get("ts"),

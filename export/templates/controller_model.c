@@ -6,9 +6,11 @@
    a master that sets the plant state and then gets u at the same communication point reads u for
    that state. doStep only advances time.
 
-   Output feedback (CONTROLLER_ORDER n defined): inputs are the measured outputs y[k], outputs the
-   plant inputs u[k], and the FMU keeps its own delay line. The network reads the window
-   [y[k] .. y[k-n+1], u[k-1] .. u[k-n]] (cosim.contract.history_columns); the delayed values live
+   Output feedback (CONTROLLER_ORDER n defined): inputs are the measured outputs y[k] (then, for
+   a tracking controller, the references r[k], CONTROLLER_N_REF of them), outputs the plant
+   inputs u[k], and the FMU keeps its own delay line. The network reads the window
+   [y[k] .. y[k-n+1], u[k-1] .. u[k-n]] (cosim.contract.history_columns), then r[k]; the
+   references never enter the line. The delayed values live
    in the line, internal variables after the outputs (saved with the FMU state). For the first
    n - 1 communication points the line is not full and u = 0 (the pre-roll, as in
    cosim.closed_loop); u before t = 0 is 0. u is a function of the current inputs and the line
@@ -66,17 +68,20 @@ void model_calculate(ModelInstance *m)
 
 void model_calculate(ModelInstance *m)
 {
-    double window[CONTROLLER_WINDOW];
+    /* the network's in: the window, then the references (none in regulation) */
+    double window[CONTROLLER_WINDOW + CONTROLLER_N_REF];
     double *u = m->v + CONTROLLER_VR_OUTPUTS;
     int i;
     if (m->v[CONTROLLER_VR_COUNT] < CONTROLLER_ORDER - 1) {
         for (i = 0; i < CONTROLLER_N_OUTPUTS; i++) u[i] = 0.0;
         return;
     }
-    /* the window: y[k] (the inputs), then the line (y[k-1] .., then u[k-1] ..) */
-    memcpy(window, m->v + CONTROLLER_VR_INPUTS, sizeof(double) * CONTROLLER_N_INPUTS);
-    memcpy(window + CONTROLLER_N_INPUTS, m->v + CONTROLLER_VR_LINE,
-           sizeof(double) * (CONTROLLER_WINDOW - CONTROLLER_N_INPUTS));
+    /* the window: y[k] (the first inputs), then the line (y[k-1] .., then u[k-1] ..) */
+    memcpy(window, m->v + CONTROLLER_VR_INPUTS, sizeof(double) * CONTROLLER_N_MEASURED);
+    memcpy(window + CONTROLLER_N_MEASURED, m->v + CONTROLLER_VR_LINE,
+           sizeof(double) * (CONTROLLER_WINDOW - CONTROLLER_N_MEASURED));
+    memcpy(window + CONTROLLER_WINDOW, m->v + CONTROLLER_VR_INPUTS + CONTROLLER_N_MEASURED,
+           sizeof(double) * CONTROLLER_N_REF);
     $function(window, u);
 }
 
@@ -88,9 +93,9 @@ void model_update_modes(ModelInstance *m)
     if (m->mode != MODE_STEP) return;
     model_calculate(m);
     if (CONTROLLER_N_LINE_Y > 0) {
-        memmove(line_y + CONTROLLER_N_INPUTS, line_y,
-                sizeof(double) * (CONTROLLER_N_LINE_Y - CONTROLLER_N_INPUTS));
-        memcpy(line_y, m->v + CONTROLLER_VR_INPUTS, sizeof(double) * CONTROLLER_N_INPUTS);
+        memmove(line_y + CONTROLLER_N_MEASURED, line_y,
+                sizeof(double) * (CONTROLLER_N_LINE_Y - CONTROLLER_N_MEASURED));
+        memcpy(line_y, m->v + CONTROLLER_VR_INPUTS, sizeof(double) * CONTROLLER_N_MEASURED);
     }
     memmove(line_u + CONTROLLER_N_OUTPUTS, line_u,
             sizeof(double) * (CONTROLLER_N_LINE_U - CONTROLLER_N_OUTPUTS));
