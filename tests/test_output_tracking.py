@@ -235,3 +235,44 @@ def test_output_tracking_chain_on_the_saturation_link(tmp_path):
         # each step reached to 5 % of its size by the end of its segment
         assert all(st["steady_state_error"] < 0.05 for st in steps), (label, steps)
     assert len(val["sequences"]["network"]) == 6
+
+
+@pytest.mark.slow
+def test_pipeline_runs_a_tracking_scenario_without_states(tmp_path):
+    """`cosim run` on the SaturationLink measuring x only, in tracking mode: delay-mode imitator,
+    window tracking controller, output_tracking ONNX and the controller FMU with x and x_ref,
+    the tracking validation against the observer LQR in tracking form, report."""
+    from cosim.contract import read_network_metadata
+    from cosim.export.controller_fmu import read_controller_fmu_info
+    from cosim.pipeline import run_pipeline
+
+    text = (ROOT / "scenarios" / "saturation_link.toml").read_text()
+    text = text.replace('states = ["x"]', "").replace("[imitator]\n", '[imitator]\nmode = "delay"\n'
+                                                      "order = 1\n")
+    text = text.replace("[controller]\n", '[controller]\nmode = "tracking"\nstart = "warm_start"\n'
+                                          "reference_min = -0.8\nreference_max = 0.8\n")
+    text = text.replace("initial_min = [-1.0]", "initial_min = [-0.2]").replace(
+        "initial_max = [1.0]", "initial_max = [0.2]").replace("epochs = 40", "epochs = 4")
+    text = text.replace("initial_state = [0.8]\nduration = 1.0",
+                        "initial_state = [0.0]\nduration = 2.0")
+    text += ("\n[validation.reference]\ntimes = [0.0, 1.0]\nvalues = [0.5, -0.3]\n"
+             "n_sequences = 4\nsequence_steps = 2\nstep_interval = 1.0\nstep_min = 0.2\n"
+             "step_max = 0.8\n")
+    text = text.replace('output = "runs"', f'output = "{tmp_path}"')
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    s = load_scenario(path)
+    result = run_pipeline(s, progress=False)
+    run = s.run_dir
+    contract = read_network_metadata(run / "export" / "controller.onnx", kind="controller")
+    assert contract.mode == "output_tracking" and contract.inputs == ("history", "reference")
+    assert contract.variables["history"] == history_columns(["x"], ["u"], 1)
+    fmu = read_controller_fmu_info(run / "export" / "NeuralController.fmu")
+    assert [v["name"] for v in fmu["inputs"]] == ["x", "x_ref"]
+    validate = result.stages["validate"].manifest["summary"]
+    assert validate["mode"] == "tracking" and "pre-roll" in validate["start"]
+    assert "Kalman observer" in validate["section_title"]
+    val = json.loads((run / "validate" / "validation.json").read_text())
+    assert [st["size"] for st in val["profile"]["lqr"]] == pytest.approx([0.5, -0.8])
+    assert len(val["sequences"]["network"]) == 8
+    assert (run / "report" / "report.html").is_file()
