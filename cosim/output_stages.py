@@ -339,12 +339,13 @@ def _run_tracking_controller(ctx, d: Path, meta: dict) -> dict:
             coordinates=window_coordinates(lqr.ad, lqr.bd, c, order), out_dir=d, seed=s.seed,
             meta=meta, progress=ctx.progress)
     both = np.vstack([*windows, traced])
-    ends = np.hstack([w_gain * cfg.reference_min, w_gain * cfg.reference_max])
-    r_abs = max(abs(cfg.reference_min), abs(cfg.reference_max))
-    write_json(d / "windows.json", {"low": (both.min(0) + ends.min(1)).tolist(),
-                                    "high": (both.max(0) + ends.max(1)).tolist(),
-                                    "reference_low": [-r_abs] * len(outputs),
-                                    "reference_high": [r_abs] * len(outputs)})
+    # W r over the box of references: each column's extremes at one end of each r's range
+    ends = w_gain * cfg.reference_min, w_gain * cfg.reference_max
+    write_json(d / "windows.json", {
+        "low": (both.min(0) + np.minimum(*ends).sum(1)).tolist(),
+        "high": (both.max(0) + np.maximum(*ends).sum(1)).tolist(),
+        "reference_low": [cfg.reference_min] * len(outputs),
+        "reference_high": [cfg.reference_max] * len(outputs)})
     eq = result.equilibria
     return {"lqr_gain": lqr.K.tolist(), "x_gain": x_gain.tolist(), "u_gain": u_gain.tolist(),
             "order": order, "best_epoch": result.best_epoch,

@@ -224,6 +224,10 @@ def test_output_tracking_chain_on_the_saturation_link(tmp_path):
                                                                 (-np.ones(1), np.ones(1))])
     net = OnnxController(onnx_path)
     assert net.contract.variables["history"] == history_columns(["x"], ["u"], order)
+    # at the equilibrium window of r the trained network gives u_r = r / k (k = 2) exactly
+    # (float64 graph: 1e-12)
+    r = np.linspace(-0.8, 0.8, 5)[:, None]
+    np.testing.assert_allclose(net(r @ w_gain.T, r), r @ u_gain.T, rtol=0, atol=1e-12)
     base = TrackingObserverLQR(lqr.K, lqr.ad, lqr.bd, c, plant.outputs, order, plant.input_min,
                                plant.input_max, x_gain=x_gain, u_gain=u_gain)
     val = validate_tracking(plant.fmu, full, validation, cfg, onnx_path, base, tmp_path / "val",

@@ -105,6 +105,8 @@ def train_output_tracking_controller(
     run = _TrackingRun(controller, [step], wplant, cfg, step_min, *sets, g_train)
     run.train(progress, None, t_start)
     equilibria, radii = _equilibria(run, t @ w_gain, u_gain)
+    # the imitator's fixed points as windows, not in the training coordinates
+    equilibria["x"] = (np.asarray(equilibria["x"]) @ t_inv.T).tolist()
     if coordinates is not None:
         controller = fold_tracking_coordinates(
             controller, t, _scale(np.vstack([windows, holdout]), plant, order, n_y))
