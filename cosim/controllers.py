@@ -96,8 +96,9 @@ class LinearController:
 
 
 class OnnxController:
-    """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) (and ``reference``
-    (batch, n_y) for a tracking controller), output ``u`` (batch, n_u); float64 in and out whatever
+    """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) or the
+    output-feedback window ``history`` (and ``reference`` (batch, n_y) for a tracking
+    controller of either), output ``u`` (batch, n_u); float64 in and out whatever
     the graph's precision. ``contract``: its ``cosim.contract.NetworkContract`` (None for a graph
     without cosim metadata); a graph whose metadata breaks the contract is an ``ExportError``."""
 
