@@ -417,11 +417,12 @@ def _run_tracking_validate(ctx, d: Path, meta: dict) -> dict:
                                    order, s.plant.input_min, s.plant.input_max,
                                    x_gain=lqr["x_gain"], u_gain=lqr["u_gain"])
     start = _pre_roll_words(full, order)
+    words = "the LQR with a Kalman observer in tracking form"
     result = validate_tracking(ctx.model.path, full, s.validation, s.controller,
                                ctx.artifact("export", "controller.onnx"), baseline, d,
-                               seed=s.seed, meta={**meta, "start": start})
+                               seed=s.seed, meta={**meta, "start": start},
+                               baseline="LQR + Kalman observer")
     summary = tracking_summary(result, full, s.validation.bands)
-    words = "the LQR with a Kalman observer in tracking form"
     summary.update(
         start=start,
         comparison_title=summary["comparison_title"].replace("tracking LQR", words),

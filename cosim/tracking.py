@@ -312,7 +312,7 @@ def validate_tracking(fmu_path: str | os.PathLike, plant: PlantConfig,
                       network: Callable | str | os.PathLike, lqr: Callable,
                       out_dir: str | os.PathLike, *, seed: int = 0,
                       parameters: dict[str, float] | None = None, meta: dict | None = None,
-                      plot: bool = True) -> dict:
+                      plot: bool = True, baseline: str = "tracking LQR") -> dict:
     """Network (a callable or its ONNX file, run by onnxruntime) against the tracking LQR on the
     FMU: the scenario's reference profile from ``validation.initial_state`` (default rest) and
     ``validation.reference.n_sequences`` random step sequences from rest.
@@ -320,7 +320,8 @@ def validate_tracking(fmu_path: str | os.PathLike, plant: PlantConfig,
     Writes the validation's files (the names of the regulation's, so that both modes keep one
     artifact contract): ``out_dir/validation.json`` (``"mode": "tracking"``, per-step metrics of
     both, summaries, the sine's errors), ``validation.npz`` (trajectories) and, with ``plot``,
-    ``closed_loop.png`` (:func:`plot_tracking` of the profile). Returns the dict."""
+    ``closed_loop.png`` (:func:`plot_tracking` of the profile, its title naming ``baseline``).
+    Returns the dict."""
     from cosim.closed_loop import OnnxController
 
     out_dir = Path(out_dir)
@@ -379,7 +380,7 @@ def validate_tracking(fmu_path: str | os.PathLike, plant: PlantConfig,
         np.savez_compressed(tmp, **arrays)
     if plot:
         plot_tracking(profile.t, profile.r, runs, out_dir / "closed_loop.png",
-                      title="reference profile on the FMU: network vs tracking LQR")
+                      title=f"reference profile on the FMU: network vs {baseline}")
     return result
 
 
