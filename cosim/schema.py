@@ -258,7 +258,8 @@ def build_table(cls: type, table: dict, prefix: str) -> Any:
 def check_measured(s) -> None:
     """What a scenario measures: the states, or (``plant.states`` empty) only the outputs, which
     is output feedback: a delay-mode imitator and a controller on the window of the last n
-    outputs and inputs (and the reference in tracking) (docs/design.md, "Output feedback"). ``s`` is a ``Scenario``."""
+    outputs and inputs, and the reference in tracking (docs/design.md, "Output feedback"). ``s``
+    is a ``Scenario``."""
     if not s.plant.states and s.imitator.mode != "delay":
         raise ScenarioError("without plant.states only the outputs are measured: the imitator "
                             "needs imitator.mode = 'delay'", "imitator.mode")
