@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.contract import check_history, decode_network_metadata
+from cosim.contract import WINDOW_MODES, check_history, decode_network_metadata
 from cosim.errors import ExportError, ScenarioError
 from cosim.scenario import PlantConfig
 
@@ -53,7 +53,7 @@ def controller_inputs(controller, plant: PlantConfig, tracking: bool = False) ->
     contract = getattr(controller, "contract", None)
     if isinstance(given, ControllerInputs):
         spec = given
-    elif contract is not None and contract.mode == "output":
+    elif contract is not None and contract.mode in WINDOW_MODES:
         spec = ControllerInputs(contract.inputs, tuple(contract.structure["outputs"]),
                                 int(contract.structure["order"]))
         check_history(contract.variables["history"], spec.outputs, plant.inputs, spec.order,
@@ -96,8 +96,9 @@ class LinearController:
 
 
 class OnnxController:
-    """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) (and ``reference``
-    (batch, n_y) for a tracking controller), output ``u`` (batch, n_u); float64 in and out whatever
+    """A controller ONNX file run by onnxruntime: input ``state`` (batch, n_x) or the
+    output-feedback window ``history`` (and ``reference`` (batch, n_y) for a tracking
+    controller of either), output ``u`` (batch, n_u); float64 in and out whatever
     the graph's precision. ``contract``: its ``cosim.contract.NetworkContract`` (None for a graph
     without cosim metadata); a graph whose metadata breaks the contract is an ``ExportError``."""
 
