@@ -29,6 +29,7 @@ from cosim.training.checkpoint import read_checkpoint, save_checkpoint
 
 __all__ = [
     "WindowStep",
+    "WindowCoordinates",
     "LinearAtRest",
     "window_plant",
     "train_output_controller",
@@ -161,7 +162,7 @@ def train_output_controller(imitator: nn.Module, plant: PlantConfig, config: Con
         raise TrainingError(f"the coordinates must be ({width}, {width}) with y[k] first")
     t_inv = np.linalg.inv(t)
     if coordinates is not None:
-        step = _Coordinates(step, t, t_inv)
+        step = WindowCoordinates(step, t, t_inv)
         windows, holdout = windows @ t.T, holdout @ t.T
         distill = None if distill is None else np.asarray(distill) @ t.T
         window_gain = None if window_gain is None else np.asarray(window_gain) @ t_inv
@@ -266,7 +267,7 @@ def train_reconstructed_start(recording, m: np.ndarray, order: int, plant: Plant
                             progress=progress).model
 
 
-class _Coordinates(nn.Module):
+class WindowCoordinates(nn.Module):
     """``step`` in the coordinates z = T w: ``forward(z, u) = T step(T^-1 z, u)``."""
 
     def __init__(self, step: nn.Module, t: np.ndarray, t_inv: np.ndarray):

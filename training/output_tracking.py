@@ -30,9 +30,9 @@ from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
 from cosim.training.checkpoint import save_checkpoint
-from cosim.training.output_feedback import LinearAtRest, WindowStep, _Coordinates, window_plant
+from cosim.training.output_feedback import LinearAtRest, WindowStep, WindowCoordinates, window_plant
 from cosim.training.tracking import (FINAL_NAME, FORMAT, TrackingController, TrackingResult,
-                                     _equilibria, _step_range, _TrackingRun,
+                                     imitator_equilibrium_table, reference_step_range, TrackingRun,
                                      draw_reference_profiles)
 
 __all__ = ["train_output_tracking_controller", "fold_tracking_coordinates"]
@@ -81,7 +81,7 @@ def train_output_tracking_controller(
     imitator.requires_grad_(False)
     step = WindowStep(imitator, order, n_y, n_u)
     if coordinates is not None:
-        step = _Coordinates(step, t, t_inv)
+        step = WindowCoordinates(step, t, t_inv)
     torch.manual_seed(seed)
     devs = [torch.as_tensor(w @ t.T) for w in (windows, holdout)]
     scale = _scale(torch.cat(devs).numpy(), plant, order, n_y)
@@ -91,7 +91,7 @@ def train_output_tracking_controller(
         u_max=plant.input_max, state_scale=scale, reference_scale=[r_abs] * n_y,
         hidden=config.hidden, activation=config.activation, dtype=torch.float64)
     cfg = dataclasses.replace(config, clamp_limiters=False)  # no limiter inside the window
-    step_min, step_max = _step_range(cfg, validation)
+    step_min, step_max = reference_step_range(cfg, validation)
     steps = max(1, int(round(cfg.horizon / plant.ts)))
     g_train = torch.Generator().manual_seed(seed)
     g_hold = torch.Generator().manual_seed(seed + 7_919)
@@ -102,9 +102,9 @@ def train_output_tracking_controller(
         fit = windows if distill is None else np.asarray(distill, dtype=float)
         warm_err = _fit_window_lqr(controller, np.atleast_2d(window_gain) @ t_inv,
                                    torch.as_tensor(fit @ t.T), cfg, g_train)
-    run = _TrackingRun(controller, [step], wplant, cfg, step_min, *sets, g_train)
+    run = TrackingRun(controller, [step], wplant, cfg, step_min, *sets, g_train)
     run.train(progress, None, t_start)
-    equilibria, radii = _equilibria(run, t @ w_gain, u_gain)
+    equilibria, radii = imitator_equilibrium_table(run, t @ w_gain, u_gain)
     # the imitator's fixed points as windows, not in the training coordinates
     equilibria["x"] = (np.asarray(equilibria["x"]) @ t_inv.T).tolist()
     if coordinates is not None:

@@ -49,6 +49,9 @@ __all__ = [
     "tracking_loss",
     "imitator_equilibria",
     "train_tracking_controller",
+    "TrackingRun",
+    "reference_step_range",
+    "imitator_equilibrium_table",
     "load_tracking_controller",
     "load_any_controller",
 ]
@@ -382,7 +385,7 @@ def train_tracking_controller(
     torch.manual_seed(seed)
     low, high = initial_ranges(plant, config, validation)
     controller = _new_tracking_controller(plant, config, low, high, x_gain, u_gain)
-    step_min, step_max = _step_range(config, validation)
+    step_min, step_max = reference_step_range(config, validation)
     steps = max(1, int(round(config.horizon / plant.ts)))
     g_train = torch.Generator().manual_seed(seed)
     g_hold = torch.Generator().manual_seed(seed + 7_919)
@@ -390,9 +393,9 @@ def train_tracking_controller(
                           torch.float64)
             for n, g in ((config.n_train, g_train), (config.n_holdout, g_hold))]
     warm_err = _warm_start(controller, plant, config, lqr_gain, low, high, step_max, g_train)
-    run = _TrackingRun(controller, members, plant, config, step_min, *sets, g_train)
+    run = TrackingRun(controller, members, plant, config, step_min, *sets, g_train)
     run.train(progress, callback, t_start)
-    equilibria, radii = _equilibria(run, x_gain, u_gain)
+    equilibria, radii = imitator_equilibrium_table(run, x_gain, u_gain)
     train_time = time.perf_counter() - t_start
     controller.info = json.loads(json.dumps({
         "states": list(plant.states), "inputs": list(plant.inputs), "outputs": list(plant.outputs),
@@ -439,7 +442,7 @@ def _new_tracking_controller(plant: PlantConfig, config: ControllerConfig, low, 
         dtype=torch.float64)
 
 
-def _step_range(config: ControllerConfig, validation: ValidationConfig) -> tuple[float, float]:
+def reference_step_range(config: ControllerConfig, validation: ValidationConfig) -> tuple[float, float]:
     """(step_min, step_max) of the training profiles: the validation's, else a tenth of the
     reference span to the whole span."""
     span = config.reference_max - config.reference_min
@@ -461,7 +464,7 @@ def _warm_start(controller: TrackingController, plant: PlantConfig, config: Cont
                              config.reference_max, g)
 
 
-class _TrackingRun:
+class TrackingRun:
     """One tracking training: the loss and its equilibrium-radius hinge, Adam with its schedule,
     the epochs, the running best and the history."""
 
@@ -539,7 +542,7 @@ class _TrackingRun:
         self.controller.load_state_dict(self.best_state)
 
 
-def _equilibria(run: _TrackingRun, x_gain, u_gain) -> tuple[dict, list[float]]:
+def imitator_equilibrium_table(run: TrackingRun, x_gain, u_gain) -> tuple[dict, list[float]]:
     """The imitator's fixed points at five reference levels next to the linear model's, and the
     spectral radius of the trained loop at the hinge's equilibria."""
     cfg, c = run.config, run.controller
