@@ -208,17 +208,20 @@ def test_model_reconstruction_follows_a_limited_run_the_window_misses():
     assert err(model) < 1e-9 and err(window) > 3e-3
 
 
-def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path):
-    """The controller FMU fed only the measured x (its delay line inside) in the two-FMU
-    co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU."""
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path, fmi_version):
+    """The controller FMU (FMI 2 and 3) fed only the measured x (its delay line inside) in the
+    two-FMU co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU."""
     from cosim.cosimulation import cosimulate
     from cosim.export.controller_fmu import export_controller_fmu, read_controller_fmu_info
     from cosim.fmu import read_model
 
     onnx_path = _window_controller(3, tmp_path)
-    fmu = export_controller_fmu(onnx_path, tmp_path / "c.fmu", n_check=500)
+    fmu = export_controller_fmu(onnx_path, tmp_path / "c.fmu", n_check=500,
+                                fmi_version=fmi_version)
     info = read_controller_fmu_info(fmu)
     assert [v["name"] for v in info["inputs"]] == ["x"] and info["mode"] == "output"
+    assert info["fmi_version"] == fmi_version
     assert info["parity"]["sequence"] and info["parity"]["max_error"] <= 1e-12
     model = read_model(fmu)
     assert sorted(v.name for v in model.variables.values() if v.causality == "input") == ["x"]

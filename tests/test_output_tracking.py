@@ -113,17 +113,21 @@ def test_a_wrong_history_or_reference_width_is_a_clear_error(tmp_path):
         net(np.zeros((1, 4)))
 
 
-def test_controller_fmu_delay_line_with_reference_equals_the_onnxruntime_loop(tmp_path):
-    """The controller FMU fed the measured x and x_ref (its delay line inside) in the two-FMU
-    co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU, along
-    a reference with steps."""
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_controller_fmu_delay_line_with_reference_equals_the_onnxruntime_loop(tmp_path,
+                                                                              fmi_version):
+    """The controller FMU (FMI 2 and 3) fed the measured x and x_ref (its delay line inside) in
+    the two-FMU co-simulation against run_closed_loop with onnxruntime on the same SaturationLink
+    FMU, along a reference with steps."""
     from cosim.cosimulation import cosimulate
     from cosim.export.controller_fmu import export_controller_fmu, read_controller_fmu_info
 
     _, _, onnx_path = _tracking_window_controller(3, tmp_path)
-    fmu = export_controller_fmu(onnx_path, tmp_path / "c.fmu", n_check=500)
+    fmu = export_controller_fmu(onnx_path, tmp_path / "c.fmu", n_check=500,
+                                fmi_version=fmi_version)
     info = read_controller_fmu_info(fmu)
     assert [v["name"] for v in info["inputs"]] == ["x", "x_ref"]
+    assert info["fmi_version"] == fmi_version
     assert info["mode"] == "output_tracking" and info["parity"]["sequence"]
     assert info["parity"]["max_error"] <= 1e-12
     r = np.where(np.arange(201) < 80, 0.4, -0.3)
