@@ -211,7 +211,8 @@ def test_model_reconstruction_follows_a_limited_run_the_window_misses():
 @pytest.mark.parametrize("fmi_version", [2, 3])
 def test_controller_fmu_delay_line_equals_the_onnxruntime_loop(tmp_path, fmi_version):
     """The controller FMU (FMI 2 and 3) fed only the measured x (its delay line inside) in the
-    two-FMU co-simulation against run_closed_loop with onnxruntime on the same SaturationLink FMU."""
+    two-FMU co-simulation against run_closed_loop with onnxruntime on the same SaturationLink
+    FMU."""
     from cosim.cosimulation import cosimulate
     from cosim.export.controller_fmu import export_controller_fmu, read_controller_fmu_info
     from cosim.fmu import read_model
