@@ -156,6 +156,19 @@ def _start_states(cfg, n: int, seed: int, stream: int) -> np.ndarray:
     return lo + (hi - lo) * np.random.default_rng([seed, stream]).random((n, lo.size))
 
 
+def _training_windows(ctx, plant, full, lqr, c, order: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """([training windows, held-out windows], traced windows) of an output controller: the FMU's
+    windows from start states in the controller's box through the pre-roll, and for the warm
+    start's fit the windows the deadbeat observer LQR meets along its own FMU runs."""
+    s, cfg, outputs = ctx.scenario, ctx.scenario.controller, list(plant.outputs)
+    starts = _start_states(cfg, cfg.n_train, s.seed, 0x0F)
+    windows = [draw_windows(ctx.model.path, full, x0, outputs, order)
+               for x0 in (starts, _start_states(cfg, cfg.n_holdout, s.seed, 0xF0))]
+    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
+                           plant.input_max, observer="deadbeat")
+    return windows, trace_windows(ctx.model.path, full, deadbeat, starts, cfg.horizon, every=5)
+
+
 def run_controller(ctx, d: Path, meta: dict) -> dict:
     from cosim.baseline import design_baseline
     from cosim.training.imitator import limit_threads, load_imitator
@@ -172,13 +185,7 @@ def run_controller(ctx, d: Path, meta: dict) -> dict:
     write_json(d / "lqr.json", {**lqr.to_dict(), "c": c.tolist(), "outputs": outputs,
                                 "order": order, "states": list(full.states)})
     cfg = s.controller
-    starts = _start_states(cfg, cfg.n_train, s.seed, 0x0F)
-    windows = [draw_windows(ctx.model.path, full, x0, outputs, order)
-               for x0 in (starts, _start_states(cfg, cfg.n_holdout, s.seed, 0xF0))]
-    # the warm start's fit: the windows the observer LQR meets along its own FMU runs
-    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
-                           plant.input_max, observer="deadbeat")
-    traced = trace_windows(ctx.model.path, full, deadbeat, starts, cfg.horizon, every=5)
+    windows, traced = _training_windows(ctx, plant, full, lqr, c, order)
     with limit_threads(1):
         start = _reconstructed_start(ctx, d, meta, full, lqr, c, order)
         result = train_output_controller(
@@ -324,12 +331,7 @@ def _run_tracking_controller(ctx, d: Path, meta: dict) -> dict:
                                 "order": order, "states": list(full.states),
                                 "x_gain": x_gain.tolist(), "u_gain": u_gain.tolist(),
                                 "window_x_gain": w_gain.tolist()})
-    starts = _start_states(cfg, cfg.n_train, s.seed, 0x0F)
-    windows = [draw_windows(ctx.model.path, full, x0, outputs, order)
-               for x0 in (starts, _start_states(cfg, cfg.n_holdout, s.seed, 0xF0))]
-    deadbeat = ObserverLQR(lqr.K, lqr.ad, lqr.bd, c, outputs, order, plant.input_min,
-                           plant.input_max, observer="deadbeat")
-    traced = trace_windows(ctx.model.path, full, deadbeat, starts, cfg.horizon, every=5)
+    windows, traced = _training_windows(ctx, plant, full, lqr, c, order)
     with limit_threads(1):
         result = train_output_tracking_controller(
             load_imitator(ctx.artifact("imitator", "imitator.pt")), plant, cfg, s.validation,

@@ -29,11 +29,10 @@ import torch
 from cosim.artifacts import collect_versions
 from cosim.errors import TrainingError
 from cosim.scenario import ControllerConfig, PlantConfig, ValidationConfig
-from cosim.training.checkpoint import save_checkpoint
 from cosim.training.output_feedback import LinearAtRest, WindowStep, WindowCoordinates, window_plant
-from cosim.training.tracking import (FINAL_NAME, FORMAT, TrackingController, TrackingResult,
-                                     imitator_equilibrium_table, reference_step_range, TrackingRun,
-                                     draw_reference_profiles)
+from cosim.training.tracking import (TrackingController, TrackingResult, TrackingRun,
+                                     draw_reference_profiles, imitator_equilibrium_table,
+                                     reference_step_range, save_tracking_controller)
 
 __all__ = ["train_output_tracking_controller", "fold_tracking_coordinates"]
 
@@ -120,14 +119,7 @@ def train_output_tracking_controller(
         "local_radius": radii, "step_min": step_min, "step_max": step_max,
         "equilibria": equilibria, "versions": collect_versions(), "meta": dict(meta or {}),
     }, default=str))
-    path = Path(out_dir) / FINAL_NAME
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint({"format": FORMAT, "spec": controller.spec(), "info": controller.info,
-                     "state_dict": controller.state_dict(), "history": run.history}, path)
-    return TrackingResult(model=controller, path=path, history=run.history,
-                          best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,
-                          warm_start_error=warm_err, train_time_s=train_time,
-                          equilibria=equilibria)
+    return save_tracking_controller(controller, run, out_dir, warm_err, train_time, equilibria)
 
 
 def _scale(devs: np.ndarray, plant: PlantConfig, order: int, n_y: int) -> np.ndarray:

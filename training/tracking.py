@@ -52,6 +52,7 @@ __all__ = [
     "TrackingRun",
     "reference_step_range",
     "imitator_equilibrium_table",
+    "save_tracking_controller",
     "load_tracking_controller",
     "load_any_controller",
 ]
@@ -406,10 +407,17 @@ def train_tracking_controller(
         "local_radius": radii, "step_min": step_min, "step_max": step_max,
         "equilibria": equilibria, "versions": collect_versions(), "meta": dict(meta or {}),
     }, default=str))
+    return save_tracking_controller(controller, run, out_dir, warm_err, train_time, equilibria)
+
+
+def save_tracking_controller(controller: TrackingController, run: TrackingRun, out_dir,
+                             warm_err, train_time: float, equilibria: dict) -> TrackingResult:
+    """The trained ``controller`` (its ``info`` set) and ``run``'s history as the checkpoint
+    ``out_dir/controller.pt`` (``FORMAT``); the result the stage reports."""
     path = Path(out_dir) / FINAL_NAME
     path.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint({"format": FORMAT, "spec": controller.spec(), "info": controller.info,
-                  "state_dict": controller.state_dict(), "history": run.history}, path)
+                     "state_dict": controller.state_dict(), "history": run.history}, path)
     return TrackingResult(model=controller, path=path, history=run.history,
                           best_epoch=run.best_epoch, best_holdout_loss=run.best_loss,
                           warm_start_error=warm_err, train_time_s=train_time,
