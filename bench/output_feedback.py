@@ -2,7 +2,8 @@
 
     python bench/output_feedback.py [scenarios/hydraulic_drive_output.toml] [--out DIR]
                                     [--n-random 200] [--orders 1,2,3,4] [--epochs N] [--seed N]
-                                    [--controller-epochs N]
+                                    [--controller-epochs N] [--search-criterion C]
+                                    [--free-run-whole-iterations N]
 
     [--lqr-runs 64] [--dither 2] [--controller-order N] [--controller-batch N]
     [--controller-horizon S] [--controller-learning-rate R] [--controller-grad-clip G]
@@ -67,6 +68,10 @@ def main() -> int:
     parser.add_argument("--n-random", type=int, default=200)
     parser.add_argument("--orders", default="")
     parser.add_argument("--epochs", type=int, default=0, help="imitator epochs (0: the scenario's)")
+    parser.add_argument("--search-criterion", choices=("free_run", "linear_free_run"),
+                        default=None, help="imitator.search_criterion (default: the scenario's)")
+    parser.add_argument("--free-run-whole-iterations", type=int, default=None,
+                        help="imitator.free_run_whole_iterations (default: the scenario's)")
     parser.add_argument("--controller-epochs", type=int, default=0,
                         help="controller epochs (0: the scenario's)")
     parser.add_argument("--controller-batch", type=int, default=0,
@@ -171,6 +176,10 @@ def main() -> int:
     t0 = time.perf_counter()
     orders = [int(o) for o in args.orders.split(",")] if args.orders else list(range(1, n_max + 1))
     icfg = sc.imitator if not args.epochs else dataclasses.replace(sc.imitator, epochs=args.epochs)
+    if args.search_criterion:
+        icfg = dataclasses.replace(icfg, search_criterion=args.search_criterion)
+    if args.free_run_whole_iterations is not None:
+        icfg = dataclasses.replace(icfg, free_run_whole_iterations=args.free_run_whole_iterations)
     with limit_threads(1):
         found = search_order(recording, icfg, orders=orders, n_sat=len(plant.limiters),
                              out_dir=out / "imitator", test_fraction=sc.excitation.test_fraction,
@@ -178,12 +187,17 @@ def main() -> int:
                              meta={"ts": plant.ts, "units": {}})
     times["order search"] = time.perf_counter() - t0
     order, imitator = found["order"], found["result"].model
-    print(f"\norder search (target: worst free-run NRMSE <= {sc.imitator.search_target:g} on "
-          f"held-out runs):")
+    judged = ("the linear part's worst free-run error on the held-out runs without limits, in "
+              "units of each run's range" if icfg.search_criterion == "linear_free_run" else
+              "worst free-run NRMSE on held-out runs")
+    print(f"\norder search (target: {judged} <= {sc.imitator.search_target:g}):")
     for row in found["table"]:
-        print(f"  n = {row['order']}: {row['structure']:>12s}  test loss {row['test_loss']:.3e}  "
-              f"worst free-run NRMSE {row['free_run']:.4f}  "
-              f"{'meets' if row['meets'] else 'misses'}  ({row['train_time_s']:.0f} s)")
+        line = "" if row["linear_free_run"] is None else \
+            f"linear free run (no limits) {row['linear_free_run']:.3g}  "
+        net = "(not trained)" if row["structure"] is None else (
+            f"{row['structure']:>12s}  test loss {row['test_loss']:.3e}  worst free-run NRMSE "
+            f"{row['free_run']:.4f}  ({row['train_time_s']:.0f} s)")
+        print(f"  n = {row['order']}: {line}{net}  {'meets' if row['meets'] else 'misses'}")
     verdict = "meets the target" if found["met"] else "target missed: the largest tried"
     print(f"  order found: n = {order} ({verdict})")
     if args.controller_order and args.controller_order != order:

@@ -102,12 +102,17 @@ def run_imitator(ctx, d: Path, meta: dict) -> dict:
                              progress=ctx.progress)
         shutil.copyfile(found["result"].path, d / "imitator.pt")
         result, order = found["result"], found["order"]
-        tables.append({"title": "Order search: the smallest n whose delay-mode imitator meets "
-                                f"{s.imitator.search_target:g} (worst free-run NRMSE, held-out "
-                                "runs)",
-                       "columns": ["n", "structure", "test loss", "worst free-run NRMSE", "meets"],
-                       "rows": [[r["order"], r["structure"], r["test_loss"], r["free_run"],
-                                 "yes" if r["meets"] else "no"] for r in found["table"]]})
+        judged = ("the linear part's worst free-run error on the held-out runs without limits, "
+                  "in units of each run's range" if s.imitator.search_criterion ==
+                  "linear_free_run" else "worst free-run NRMSE, held-out runs")
+        tables.append({"title": "Order search: the smallest n that meets "
+                                f"{s.imitator.search_target:g} ({judged}; an order not trained: "
+                                "no imitator figures)",
+                       "columns": ["n", "linear free run (no limits)", "structure", "test loss",
+                                   "worst free-run NRMSE", "meets"],
+                       "rows": [[r["order"], r["linear_free_run"], r["structure"], r["test_loss"],
+                                 r["free_run"], "yes" if r["meets"] else "no"]
+                                for r in found["table"]]})
         metrics = {**result.metrics, "order": order, "order_search": found["table"],
                    "search_met": found["met"]}
     else:
@@ -126,7 +131,8 @@ def run_imitator(ctx, d: Path, meta: dict) -> dict:
 
             result = fine_tune_free_run(result, recording, pairs.train_runs,
                                         steps=s.imitator.free_run_steps,
-                                        iterations=s.imitator.free_run_iterations, seed=s.seed)
+                                        iterations=s.imitator.free_run_iterations, seed=s.seed,
+                                        whole_iterations=s.imitator.free_run_whole_iterations)
             shutil.copyfile(result.path, d / "imitator.pt")
         metrics = {**result.metrics, "order": order}
     pairs = make_pairs(recording, mode="delay", n_delay=order,

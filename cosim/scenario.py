@@ -107,12 +107,16 @@ class ImitatorConfig:
     from eq. 7 for up to ``search_steps`` steps (delay mode without states: the order grows from
     1) until the worst free-run NRMSE on held-out runs is at most ``search_target``;
     ``search_from`` > 0 skips training the first growth steps (known to miss: the structures
-    tried are those of the growth from eq. 7 either way). ``residual`` predicts the increment;
+    tried are those of the growth from eq. 7 either way). The order search's
+    ``search_criterion``: ``"free_run"`` (the imitator's, as above) or ``"linear_free_run"`` (the
+    linear part's free run on the held-out runs without limits, in units of each run's range:
+    ``cosim.linear_order``). ``residual`` predicts the increment;
     ``difference`` (delay mode) reads the output history as its differences, for a plant whose
     dynamics do not depend on the output's level; ``skip`` adds the least-squares linear fit of
     the runs without limits to the network. A missed target is a warning, an error with
     ``require_target``. ``free_run_steps`` > 0 (delay mode) fine-tunes the one-step fit on its
-    own free runs of that many samples for ``free_run_iterations`` batches
+    own free runs of that many samples for ``free_run_iterations`` batches, then for
+    ``free_run_whole_iterations`` batches of free runs over whole training runs
     (training/free_run.py).
     """
 
@@ -130,6 +134,7 @@ class ImitatorConfig:
     search_steps: int = 4
     search_from: int = 0
     search_target: float = 0.01
+    search_criterion: str = "free_run"
     residual: bool = True
     require_target: bool = False
     order: int = 0
@@ -137,6 +142,7 @@ class ImitatorConfig:
     skip: bool = False
     free_run_steps: int = 0
     free_run_iterations: int = 1500
+    free_run_whole_iterations: int = 0
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ CHOICES = {
     "plant.fmi_version": (2, 3),
     "excitation.interface": ("", "cs", "me"),
     "imitator.mode": ("state", "delay"),
+    "imitator.search_criterion": ("free_run", "linear_free_run"),
     "imitator.dtype": ("float32", "float64"),
     "controller.mode": ("regulation", "tracking"),
     "controller.activation": ("leaky_relu", "relu", "tanh"),
@@ -75,6 +76,7 @@ RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "imitator.search_target": (0.0, 1.0, False, True),
     "imitator.free_run_steps": (0, 100_000, True, True),
     "imitator.free_run_iterations": (1, 10_000_000, True, True),
+    "imitator.free_run_whole_iterations": (0, 10_000_000, True, True),
     "controller.hidden[]": (1, 100_000, True, True),
     "controller.certificate_weight": (0.0, None, True, False),
     "certificate.margin": (0.0, 1.0, False, False),
@@ -268,6 +270,10 @@ def check_measured(s) -> None:
     if s.imitator.free_run_steps and s.imitator.mode != "delay":
         raise ScenarioError("imitator.free_run_steps fine-tunes a delay-mode imitator "
                             "(mode = 'delay')", "imitator.free_run_steps")
+    if s.imitator.free_run_whole_iterations and not s.imitator.free_run_steps:
+        raise ScenarioError("imitator.free_run_whole_iterations is the second stage of the "
+                            "free-run fine-tuning (imitator.free_run_steps > 0)",
+                            "imitator.free_run_whole_iterations")
     for key in ("difference", "skip"):
         if getattr(s.imitator, key) and (s.imitator.mode != "delay" or not s.imitator.residual):
             raise ScenarioError(f"imitator.{key} is for the delay mode predicting the increment "

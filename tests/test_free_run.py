@@ -64,3 +64,21 @@ def test_free_run_fine_tuning_refuses_what_it_cannot_roll_out(one_step):
         fine_tune_free_run(res, rec, pairs.train_runs, steps=0, iterations=10)
     with pytest.raises(TrainingError, match="at least"):
         fine_tune_free_run(res, rec, pairs.train_runs, steps=10_000, iterations=10)
+
+
+def test_the_whole_run_stage_trains_on_whole_runs_and_keys_its_file(one_step):
+    rec, pairs, res = one_step
+    short = fine_tune_free_run(res, rec, pairs.train_runs, steps=10, iterations=20, seed=5)
+    data = short.path.read_bytes()
+    both = fine_tune_free_run(res, rec, pairs.train_runs, steps=10, iterations=20, seed=5,
+                              whole_iterations=30)
+    assert both.path.read_bytes() != data and both.metrics["free_run_whole_iterations"] == 30
+    assert "free_run_whole_iterations" not in short.metrics
+    loss = both.metrics["free_run_whole_loss"]
+    assert loss[1] < loss[0]  # measured on the whole runs: it falls within 30 batches
+    again = fine_tune_free_run(res, rec, pairs.train_runs, steps=10, iterations=20, seed=5,
+                               whole_iterations=30)
+    assert again.metrics["free_run_time_s"] == 0.0  # the same key: loaded, not trained
+    with pytest.raises(TrainingError, match="whole_iterations"):
+        fine_tune_free_run(res, rec, pairs.train_runs, steps=10, iterations=20,
+                           whole_iterations=-1)

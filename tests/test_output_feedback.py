@@ -358,6 +358,16 @@ def test_reconstruction_and_free_run_keys_are_checked(tmp_path):
     path.write_text(state.replace("[imitator]\n", "[imitator]\nfree_run_steps = 10\n"))
     with pytest.raises(ScenarioError, match="imitator.free_run_steps"):
         load_scenario(path)  # a state-mode imitator has no free-run fine-tuning
+    assert load_scenario(ROOT / "scenarios" / "hydraulic_drive_output.toml").imitator \
+        .search_criterion == "linear_free_run"
+    path.write_text(text.replace('search_criterion = "linear_free_run"',
+                                 'search_criterion = "linear"'))
+    with pytest.raises(ScenarioError, match="imitator.search_criterion"):
+        load_scenario(path)
+    path.write_text(text.replace("free_run_steps = 100", "free_run_steps = 0\n"
+                                 "free_run_whole_iterations = 10"))
+    with pytest.raises(ScenarioError, match="imitator.free_run_whole_iterations"):
+        load_scenario(path)  # the whole-run stage follows the short one
 
 
 def test_closed_loop_runs_are_recorded_for_output_feedback_only(tmp_path):
@@ -540,3 +550,24 @@ def test_a_resumed_imitator_stage_fine_tunes_the_same_one_step_imitator(tmp_path
     result = run_pipeline(s, progress=False, until="imitator")
     assert result.stages["imitator"].status == "resumed"
     assert (d / "imitator.pt").read_bytes() == first
+
+
+def test_order_search_on_the_linear_part_trains_only_the_order_it_finds(tmp_path):
+    """search_criterion = "linear_free_run": the integrating link is of order 2 off its limit; the
+    linear part of order 1 misses (0.23 of the held-out run's range), order 2 meets to rounding,
+    and only order 2's imitator is trained."""
+    from cosim.scenario import ImitatorConfig
+    from cosim.training.output_feedback import search_order
+    from tests.test_imitator import integrator_recording
+
+    rec = integrator_recording()
+    cfg = ImitatorConfig(mode="delay", hidden=(8,), epochs=5, batch_size=256, difference=True,
+                         skip=True, lbfgs=False, search_criterion="linear_free_run")
+    found = search_order(rec, cfg, orders=[1, 2, 3], n_sat=1, out_dir=tmp_path,
+                         test_fraction=0.25, target=0.01)
+    first, second = found["table"]
+    assert found["order"] == 2 and found["met"]
+    assert first["linear_free_run"] > 0.1 and not first["meets"] and first["structure"] is None
+    assert second["linear_free_run"] < 1e-9 and second["meets"] and second["free_run"] > 0
+    assert found["result"].model.structure.n_state == 2
+    assert not (tmp_path / "order-1").exists() and (tmp_path / "order-2").is_dir()

@@ -35,10 +35,12 @@ FREE_RUN_NAME = "imitator-free-run.pt"
 LEARNING_RATE = 1e-3
 BATCH = 64
 GRAD_CLIP = 1.0
+# the whole-run stage's step (from the short stage's end: 1e-3 there undid part of its gain)
+WHOLE_LEARNING_RATE = 3e-4
 
 
 def _key(source: Path, recording, runs: Sequence[int], steps: int, iterations: int,
-         seed: int) -> str:
+         seed: int, whole: int) -> str:
     h = hashlib.sha256(Path(source).read_bytes())
     for i in runs:
         r = recording.runs[i]
@@ -46,6 +48,8 @@ def _key(source: Path, recording, runs: Sequence[int], steps: int, iterations: i
         h.update(np.ascontiguousarray(r.u, dtype=float).tobytes())
     h.update(repr((int(steps), int(iterations), int(seed), LEARNING_RATE, BATCH,
                    GRAD_CLIP)).encode())
+    if whole:  # without the whole-run stage the key is the one of the files saved before it
+        h.update(repr(("whole", int(whole), WHOLE_LEARNING_RATE)).encode())
     return h.hexdigest()
 
 
@@ -65,16 +69,45 @@ def _rollout_loss(model, y: torch.Tensor, u: torch.Tensor, rows, k0, steps: int,
     return loss / steps
 
 
+def _stage(model, params, y, u, scale, g, iterations: int, lr: float, steps: int, n: int,
+           starts: range) -> list[float]:
+    """``iterations`` Adam steps at ``lr`` (cosine to a tenth, the gradient norm clipped) on
+    batches of free runs of ``steps`` samples from windows k0 in ``starts``; the losses."""
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * i / iterations)))
+    losses = []
+    for _ in range(int(iterations)):
+        rows = torch.randint(y.shape[0], (BATCH,), generator=g)
+        k0 = torch.randint(starts.start, starts.stop, (BATCH,), generator=g)
+        loss = _rollout_loss(model, y, u, rows, k0, steps, n, scale)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+    return losses
+
+
+def _ends(losses: list[float]) -> list[float]:
+    """The first batch's loss and the mean of the last twentieth's."""
+    return [losses[0], float(np.mean(losses[-max(1, len(losses) // 20):]))]
+
+
 def fine_tune_free_run(result, recording, train_runs: Sequence[int], *, steps: int,
-                       iterations: int, seed: int = 0):
+                       iterations: int, seed: int = 0, whole_iterations: int = 0):
     """Fine-tune the delay-mode imitator of ``result`` (an ``ImitatorResult`` of
     ``train_imitator``) on ``iterations`` batches of free runs of ``steps`` samples from windows
     of the runs ``train_runs`` of ``recording`` (runs of equal length), the error in units of
-    each output's range over the recording. The one-step fit's normalization, skip and
+    each output's range over the recording; then, with ``whole_iterations`` > 0, on that many
+    batches of free runs over whole training runs (from each run's first window to its end, the
+    free run the order search judges; Adam at ``WHOLE_LEARNING_RATE`` on the same cosine). The one-step fit's normalization, skip and
     structure stay; the prediction at rest is pinned again (``Imitator.pin_rest``). Saved to
     ``FREE_RUN_NAME`` in the result's folder; returns an ``ImitatorResult`` of it (metrics:
     the one-step training's plus ``free_run_steps``, ``free_run_iterations``,
-    ``free_run_loss`` (the first batch's, the mean of the last twentieth's) and
+    ``free_run_loss`` (the first batch's, the mean of the last twentieth's), with the whole-run
+    stage ``free_run_whole_iterations`` and ``free_run_whole_loss`` (the same two), and
     ``free_run_time_s``)."""
     from cosim.training.imitator import FORMAT, ImitatorResult, load_imitator
 
@@ -82,9 +115,10 @@ def fine_tune_free_run(result, recording, train_runs: Sequence[int], *, steps: i
     s = model.structure
     if s.mode != "delay":
         raise TrainingError("free-run fine-tuning is for a delay-mode imitator")
-    if steps < 1 or iterations < 1:
-        raise TrainingError(f"free-run fine-tuning needs steps and iterations >= 1, got "
-                            f"{steps} and {iterations}")
+    if steps < 1 or iterations < 1 or whole_iterations < 0:
+        raise TrainingError(f"free-run fine-tuning needs steps and iterations >= 1 (and "
+                            f"whole_iterations >= 0), got {steps}, {iterations} and "
+                            f"{whole_iterations}")
     runs = [recording.runs[i] for i in train_runs]
     lengths = {len(r.u) for r in runs}
     n = s.n_state // s.n_output
@@ -92,7 +126,7 @@ def fine_tune_free_run(result, recording, train_runs: Sequence[int], *, steps: i
         raise TrainingError(f"free-run fine-tuning needs training runs of one length of at "
                             f"least {n + steps} samples, got lengths {sorted(lengths)}")
     path = Path(result.path).with_name(FREE_RUN_NAME)
-    key = _key(result.path, recording, train_runs, steps, iterations, seed)
+    key = _key(result.path, recording, train_runs, steps, iterations, seed, whole_iterations)
     if path.is_file():
         ckpt = read_checkpoint(path, FORMAT, "imitator")
         if ckpt.get("free_run_key") == key:
@@ -107,29 +141,23 @@ def fine_tune_free_run(result, recording, train_runs: Sequence[int], *, steps: i
     scale = torch.as_tensor(np.where(np.ptp(every, 0) > 0, np.ptp(every, 0), 1.0), dtype=td)
     g = torch.Generator().manual_seed(int(seed) + 0xF4EE)
     params = list(tuned.net.parameters())
-    opt = torch.optim.Adam(params, lr=LEARNING_RATE)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda i: 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * i / iterations)))
     n_steps = u.shape[1]
     t0 = time.perf_counter()
-    losses = []
-    for _ in range(int(iterations)):
-        rows = torch.randint(len(runs), (BATCH,), generator=g)
-        k0 = torch.randint(n - 1, n_steps - steps + 1, (BATCH,), generator=g)
-        loss = _rollout_loss(tuned, y, u, rows, k0, steps, n, scale)
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
+    # the short stage's windows start anywhere in a run; the whole-run stage's at the first
+    losses = _stage(tuned, params, y, u, scale, g, iterations, LEARNING_RATE, steps, n,
+                    range(n - 1, n_steps - steps + 1))
+    whole = _stage(tuned, params, y, u, scale, g, whole_iterations, WHOLE_LEARNING_RATE,
+                   n_steps - n + 1, n, range(n - 1, n)) if whole_iterations else []
     tuned.eval()
     if s.skip:
         tuned.pin_rest()
     ckpt = read_checkpoint(result.path, FORMAT, "imitator")
     saved = {**ckpt.get("metrics", {}), "free_run_steps": int(steps),
              "free_run_iterations": int(iterations),
-             "free_run_loss": [losses[0], float(np.mean(losses[-max(1, iterations // 20):]))]}
+             "free_run_loss": _ends(losses)}
+    if whole:
+        saved.update(free_run_whole_iterations=int(whole_iterations),
+                     free_run_whole_loss=_ends(whole))
     ckpt.update(model=tuned.state_dict(), metrics=saved, free_run_key=key)
     save_checkpoint(ckpt, path)  # no timing in the file: the same inputs give the same bytes
     return ImitatorResult(model=load_imitator(path), path=path,

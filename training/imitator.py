@@ -367,8 +367,11 @@ def _plan_training(pairs, config, init, residual, n_sat, n_lin, seed, meta) -> _
                                       n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin,
                                       residual=config.residual if residual is None else residual)
         dtype_name, init_key = config.dtype, init
-    data_hash = hash_pairs(pairs)  # imitator.free_run_* (training/free_run.py): not this fit
-    keys = {k: v for k, v in dataclasses.asdict(config).items() if not k.startswith("free_run_")}
+    # not this fit: imitator.free_run_* (training/free_run.py) and the order search's criterion,
+    # which picks the order to train (training/output_feedback.py)
+    data_hash = hash_pairs(pairs)
+    keys = {k: v for k, v in dataclasses.asdict(config).items()
+            if not k.startswith("free_run_") and k != "search_criterion"}
     fingerprint = hashlib.sha256(json.dumps(
         [FORMAT, structure.to_dict(), keys, int(seed), data_hash, init_key,
          meta.get("limiters")], sort_keys=True, default=str).encode()).hexdigest()

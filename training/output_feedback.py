@@ -337,39 +337,65 @@ def distill_controller(wplant: PlantConfig, config: ControllerConfig, gain, wind
 def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_dir: str | Path,
                  test_fraction: float, target: float, seed: int = 0, meta: dict | None = None,
                  progress: bool = False) -> dict:
-    """The smallest order n in ``orders`` whose delay-mode imitator meets ``target`` (worst
-    free-run NRMSE on the held-out runs; paper: the order of the object sets the number of
-    delays). Each order trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat`` limited and
-    ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``, then with
-    ``config.free_run_steps`` > 0 fine-tunes it on its free runs
-    (``cosim.training.free_run.fine_tune_free_run``, the training runs). Returns ``{"order", "met",
-    "table": [{"order", "structure", "test_loss", "free_run", "meets", "train_time_s"}],
-    "result"}`` (the chosen ``ImitatorResult``; when none meets the target, the largest order
-    tried, the object's order of the paper's rule, which the window observer and the training
-    coordinates need to hold the state)."""
+    """The smallest order n in ``orders`` that meets ``target`` (paper: the order of the object
+    sets the number of delays). ``config.search_criterion`` says what must meet it:
+    ``"free_run"``, the worst free-run NRMSE of the order's delay-mode imitator on the held-out
+    runs; ``"linear_free_run"``, the worst free-run error of its linear part on the held-out runs
+    that reach no limiter, in units of each run's range (``cosim.linear_order``; ``linear_free_run``
+    in the table, None under the other criterion), which needs no network: only the order chosen
+    is trained. Each order trained trains ``config`` (its
+    ``hidden`` or eq. 7 with ``n_sat`` limited and ``n - n_sat`` free coordinates) into
+    ``out_dir/order-<n>``, then with ``config.free_run_steps`` > 0 fine-tunes it on its free runs
+    (``cosim.training.free_run.fine_tune_free_run``, the training runs). Returns ``{"order",
+    "met", "table": [{"order", "linear_free_run", "structure", "test_loss", "free_run", "meets",
+    "train_time_s"}], "result"}`` (``structure`` .. ``train_time_s`` None for an order not
+    trained; ``result`` the chosen ``ImitatorResult``; when none meets the target, the largest
+    order tried, the object's order of the paper's rule, which the window observer and the
+    training coordinates need to hold the state)."""
+    from cosim.linear_order import linear_order_error
     from cosim.recording import make_pairs
+
+    linear = config.search_criterion == "linear_free_run"
+    table = []
+    for n in orders:
+        pairs = make_pairs(recording, mode="delay", n_delay=int(n), test_fraction=test_fraction,
+                           seed=seed)
+        line = linear_order_error(recording, pairs.train_runs, pairs.test_runs, int(n),
+                                  difference=config.difference)["worst"] if linear else None
+        row = {"order": int(n), "linear_free_run": line, "structure": None, "test_loss": None,
+               "free_run": None, "meets": linear and line <= target, "train_time_s": None}
+        table.append(row)
+        last = n == orders[-1]
+        if linear and not (row["meets"] or last):
+            continue
+        res = _order_imitator(recording, config, pairs, int(n), n_sat, out_dir, seed, meta,
+                              progress)
+        row.update(structure=res["structure"], test_loss=res["test_loss"],
+                   free_run=res["free_run"], train_time_s=res["train_time_s"])
+        if not linear:
+            row["meets"] = bool(res["free_run"] <= target)
+        if row["meets"] or last:
+            return {"order": int(n), "met": row["meets"], "table": table, "result": res["result"]}
+    raise TrainingError("the order search needs at least one order")
+
+
+def _order_imitator(recording, config, pairs, n: int, n_sat: int, out_dir, seed, meta,
+                    progress) -> dict:
+    """The delay-mode imitator of order ``n`` (one-step fit, then the free-run fine-tuning) and
+    its worst free-run NRMSE on the held-out runs."""
     from cosim.training.fidelity import evaluate_imitator
     from cosim.training.free_run import fine_tune_free_run
     from cosim.training.imitator import train_imitator
 
-    table, last = [], None
-    for n in orders:
-        pairs = make_pairs(recording, mode="delay", n_delay=int(n), test_fraction=test_fraction,
-                           seed=seed)
-        cfg = dataclasses.replace(config, mode="delay", search=False)
-        res = train_imitator(pairs, cfg, n_sat=min(n_sat, n), n_lin=max(int(n) - n_sat, 0) or 1,
-                             out_dir=Path(out_dir) / f"order-{n}", seed=seed, meta=meta,
-                             progress=progress)
-        if config.free_run_steps:
-            res = fine_tune_free_run(res, recording, pairs.train_runs,
-                                     steps=config.free_run_steps,
-                                     iterations=config.free_run_iterations, seed=seed)
-        error = evaluate_imitator(res.model, recording, pairs.test_runs)["worst_free_run"]
-        row = {"order": int(n), "structure": res.metrics["structure"],
-               "test_loss": res.metrics["test_loss"], "free_run": error,
-               "meets": bool(error <= target), "train_time_s": res.metrics["train_time_s"]}
-        table.append(row)
-        last = (int(n), res)
-        if row["meets"]:
-            return {"order": int(n), "met": True, "table": table, "result": res}
-    return {"order": last[0], "met": False, "table": table, "result": last[1]}
+    cfg = dataclasses.replace(config, mode="delay", search=False)
+    res = train_imitator(pairs, cfg, n_sat=min(n_sat, n), n_lin=max(n - n_sat, 0) or 1,
+                         out_dir=Path(out_dir) / f"order-{n}", seed=seed, meta=meta,
+                         progress=progress)
+    if config.free_run_steps:
+        res = fine_tune_free_run(res, recording, pairs.train_runs, steps=config.free_run_steps,
+                                 iterations=config.free_run_iterations, seed=seed,
+                                 whole_iterations=config.free_run_whole_iterations)
+    error = evaluate_imitator(res.model, recording, pairs.test_runs)["worst_free_run"]
+    return {"result": res, "structure": res.metrics["structure"],
+            "test_loss": res.metrics["test_loss"], "free_run": error,
+            "train_time_s": res.metrics["train_time_s"]}
