@@ -364,8 +364,8 @@ def test_reconstruction_and_free_run_keys_are_checked(tmp_path):
                                  'search_criterion = "linear"'))
     with pytest.raises(ScenarioError, match="imitator.search_criterion"):
         load_scenario(path)
-    path.write_text(text.replace("free_run_steps = 100", "free_run_steps = 0\n"
-                                 "free_run_whole_iterations = 10"))
+    path.write_text(text.replace("free_run_steps = 100", "free_run_steps = 0")
+                    .replace("free_run_whole_iterations = 0", "free_run_whole_iterations = 10"))
     with pytest.raises(ScenarioError, match="imitator.free_run_whole_iterations"):
         load_scenario(path)  # the whole-run stage follows the short one
 
