@@ -343,9 +343,8 @@ def search_order(recording, config, *, orders: Sequence[int], n_sat: int, out_di
     runs; ``"linear_free_run"``, the worst free-run error of its linear part on the held-out runs
     that reach no limiter, in units of each run's range (``cosim.linear_order``; ``linear_free_run``
     in the table, None under the other criterion), which needs no network: only the order chosen
-    is trained. Each order trained trains ``config`` (its
-    ``hidden`` or eq. 7 with ``n_sat`` limited and ``n - n_sat`` free coordinates) into
-    ``out_dir/order-<n>``, then with ``config.free_run_steps`` > 0 fine-tunes it on its free runs
+    is trained. An order trained trains ``config`` (its ``hidden`` or eq. 7 with ``n_sat``
+    limited and ``n - n_sat`` free coordinates) into ``out_dir/order-<n>``, then with ``config.free_run_steps`` > 0 fine-tunes it on its free runs
     (``cosim.training.free_run.fine_tune_free_run``, the training runs). Returns ``{"order",
     "met", "table": [{"order", "linear_free_run", "structure", "test_loss", "free_run", "meets",
     "train_time_s"}], "result"}`` (``structure`` .. ``train_time_s`` None for an order not
