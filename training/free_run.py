@@ -35,7 +35,8 @@ FREE_RUN_NAME = "imitator-free-run.pt"
 LEARNING_RATE = 1e-3
 BATCH = 64
 GRAD_CLIP = 1.0
-# the whole-run stage's step (from the short stage's end: 1e-3 there undid part of its gain)
+# the whole-run stage's step, from the short stage's end (HydraulicDrive order 4, worst held-out
+# free run 0.022: 300 batches at 3e-4 gave 0.016, 600 at 1e-3 0.021)
 WHOLE_LEARNING_RATE = 3e-4
 
 
