@@ -350,11 +350,12 @@ def _export_inputs(ctx: RunContext) -> dict:
 
 def _certificate(ctx: RunContext) -> dict | None:
     """The plant's certified set {x' P x <= c} for ``cosim.certificate`` (docs/design.md), when
-    the certify stage ran and certified the loop."""
+    the certify stage ran and certified a set of the plant: none where the loop is uncertified
+    or the plant's sampled error leaves no level (c = 0, though the imitator loop's holds)."""
     if "certify" not in ctx.manifests:
         return None
     doc = json.loads(ctx.artifact("certify", "certificate.json").read_text())
-    if "P" not in doc:
+    if "P" not in doc or not doc["c"] > 0:
         return None
     return {"P": doc["P"], "c": doc["c"], "states": doc["state_names"],
             "spectral_radius": doc["imitator_loop"]["spectral_radius"]}

@@ -294,3 +294,22 @@ def test_a_robust_run_and_its_side_by_side_sweep(tmp_path, capsys):
     doc = json.loads((run_dir / "sweep" / "sweep.json").read_text())
     assert doc["networks"] == {"robust": "controller.onnx", "nominal": "nominal-controller.onnx"}
     assert (run_dir / "sweep" / "sweep_map.png").is_file() and (run_dir / "sweep" / "sweep.html").is_file()
+
+
+def test_a_plant_level_of_zero_exports_no_certificate(tmp_path):
+    """The imitator loop certified but the plant's sampled error leaves no level (c = 0, seen on
+    the HydraulicDrive): the exports carry no certificate, where the ONNX contract refuses c = 0."""
+    import json
+    from types import SimpleNamespace
+
+    from cosim.pipeline import _certificate
+
+    doc = {"P": [[1.0, 0.0], [0.0, 1.0]], "c": 0.0, "state_names": ["a", "b"],
+           "imitator_loop": {"spectral_radius": 0.9, "c": 14.5}}
+    path = tmp_path / "certificate.json"
+    path.write_text(json.dumps(doc))
+    ctx = SimpleNamespace(manifests={"certify": {}}, artifact=lambda stage, name: path)
+    assert _certificate(ctx) is None
+    path.write_text(json.dumps({**doc, "c": 0.25}))
+    assert _certificate(ctx) == {"P": doc["P"], "c": 0.25, "states": ["a", "b"],
+                                 "spectral_radius": 0.9}
