@@ -3,18 +3,21 @@ at <= 1.00 s (issue 18)? Specialised trainings through exactly the imitators tha
 
     python bench/robust_j30.py [--controller static|history] [--weights 1,3,10] [--epochs 60]
                                [--test-case-weight 0] [--variant-time-weight 0]
-                               [--extra-j 0.8] [--random 32] [--output DIR] [--name NAME]
+                               [--extra-j 0.8] [--random 32] [--soft-band-relative 0.005]
+                               [--output DIR] [--name NAME]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator, controller
 and LQR in ``<output>/hydraulic_drive``). Steps:
 1. The J + 30 % variant (J = 1.3, the FMU parameter) recorded and the nominal imitator
    fine-tuned on it, as training/robust.py makes its variants (``fit_variant_imitators``; cached
-   in ``<run>/robust-bench/j30/variants``, reused when there); ``--extra-j`` adds variants of
+   in ``<run>/robust-bench/j30/J<J>``, reused when there); ``--extra-j`` adds variants of
    further J values (history controller: members that teach it more than two inertias).
 2. For each overshoot weight w of ``--weights``: a controller trained on from the nominal one
    for ``--epochs`` with the loss  time(nominal) + ``--variant-time-weight`` x time(variants)
    + w x overshoot(J + 30 %)  plus the scenario's local-radius hinge on every member. time() is the
-   robust bench's time loss (itae, soft_band_relative 0.005), overshoot() the metric's (the
+   robust bench's time loss (itae, soft_band_relative ``--soft-band-relative``: default 0.005,
+   that of the rows below to 'No configuration'; the main scenario's 0.02 since 986602e, the
+   2 % settling band, in the rows after it), overshoot() the metric's (the
    largest excursion of phi past 0 over |phi0|, capped at 1, ``rollout_loss``'s definition).
    ``--test-case-weight`` a > 0 adds a times both terms from the test case's initial state
    (a diagnostic: the test case then is a training state). The epoch of lowest held-out loss is
@@ -400,7 +403,8 @@ def main() -> None:
     out = run / "robust-bench" / "j30" / (args.name or args.controller)
     print(f"run {run}; {args.controller} controller, {args.epochs} epochs, overshoot weights "
           f"{args.weights}, test-case weight {args.test_case_weight:g}, variant time weight "
-          f"{args.variant_time_weight:g}, extra J {args.extra_j}; load average "
+          f"{args.variant_time_weight:g}, extra J {args.extra_j}, soft_band_relative "
+          f"{args.soft_band_relative:g}; load average "
           f"{os.getloadavg()[0]:.1f}")
     members, t_members = _members(s, args, fmu, run)
     print(f"members (nominal, J = {J_HEAVY}, {args.extra_j}): {t_members:.0f} s")
