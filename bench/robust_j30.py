@@ -63,6 +63,30 @@ case in training at 1.02 s 0.1 % against 12.0 % at 1.01 s), but not at 1.00 s, a
 case's 2 % settling is one crossing time: it moved from 1.04 to 1.08 s between 60 and 120
 epochs while the held-out loss fell. On the 32 random states every controller above settles faster than
 the LQR on the nominal plant, none unsettled.
+
+Measured after 986602e (seed 0 run of that scenario: its controller trained with
+soft_band_relative 0.02; test case 0.99 s, J + 30 % overshoot 111.1 % in this loop), the time
+loss here ``--soft-band-relative 0.02``; load 1-4 on 2 shared cores:
+  static,  w 0.01,   200 epochs: 0.99 s / 105.2 %   (153 s wall, 95 s CPU; best epoch 130)
+  static,  w 0.015,  200 epochs: 1.03 s /  20.6 %   (179 s, 102 s CPU)
+  static,  w 0.02,   200 epochs: 1.03 s /  15.4 %   (98 s, 87 s CPU)
+  static,  w 0.03,   100 epochs: 1.15 s /   3.4 %   (5 % settling 1.05 s; 109 s, 50 s CPU)
+  history, w 0.005,  120 epochs: 0.98 s / 126.4 %   (194 s, 154 s CPU)
+  history, w 0.01,   120 epochs: 1.01 s /  35.7 %   (285 s, 166 s CPU)
+  history, w 0.015,  120 epochs: 1.02 s /  16.6 %   (159 s, 141 s CPU)
+  history, w 0.015,  200 epochs: 1.04 s /   1.4 %   (238 s, 237 s CPU)
+  history, w 0.0175, 120 epochs: 1.03 s /   4.8 %   (140 s, 140 s CPU; best epoch 87; on the
+           random states faster than the LQR in 91 %, the only row below 100 %)
+  history, w 0.02,   120 epochs: 1.03 s /   0.2 %   (219 s, 163 s CPU; best epoch 62)
+  history, test case in training, w 0.01, 100 epochs: 1.01 s / 12.1 %; w 0.0075: 1.01 s /
+           18.5 %   (116 and 142 s, 115 and 142 s CPU)
+Controls on the same run with the old ``--soft-band-relative 0.005``: static w 0.02, 200 epochs
+1.04 s / 20.1 % (106 s, 96 s CPU); history w 0.02, 120 epochs 1.04 s / 9.1 % (137 s, 136 s CPU).
+Still no configuration meets both: the 2 % band loss lowers the overshoot at a given w and
+settling time (static w 0.02: 15.4 against 20.1 %; history w 0.02: 0.2 against 9.1 %, and
+1.03 against 1.04 s), but the front has not reached 1.00 s: at <= 1.01 s the overshoot stays
+>= 35.7 % (12.1 % with the test case in training), at <= 10 % the test case takes 1.03 s.
+On the 32 random states none of these is unsettled on the nominal plant.
 """
 
 from __future__ import annotations
