@@ -3,18 +3,21 @@ at <= 1.00 s (issue 18)? Specialised trainings through exactly the imitators tha
 
     python bench/robust_j30.py [--controller static|history] [--weights 1,3,10] [--epochs 60]
                                [--test-case-weight 0] [--variant-time-weight 0]
-                               [--extra-j 0.8] [--random 32] [--output DIR] [--name NAME]
+                               [--extra-j 0.8] [--random 32] [--soft-band-relative 0.005]
+                               [--output DIR] [--name NAME]
 
 Needs the trained run of ``cosim run scenarios/hydraulic_drive.toml`` (its imitator, controller
 and LQR in ``<output>/hydraulic_drive``). Steps:
 1. The J + 30 % variant (J = 1.3, the FMU parameter) recorded and the nominal imitator
    fine-tuned on it, as training/robust.py makes its variants (``fit_variant_imitators``; cached
-   in ``<run>/robust-bench/j30/variants``, reused when there); ``--extra-j`` adds variants of
+   in ``<run>/robust-bench/j30/J<J>``, reused when there); ``--extra-j`` adds variants of
    further J values (history controller: members that teach it more than two inertias).
 2. For each overshoot weight w of ``--weights``: a controller trained on from the nominal one
    for ``--epochs`` with the loss  time(nominal) + ``--variant-time-weight`` x time(variants)
    + w x overshoot(J + 30 %)  plus the scenario's local-radius hinge on every member. time() is the
-   robust bench's time loss (itae, soft_band_relative 0.005), overshoot() the metric's (the
+   robust bench's time loss (itae, soft_band_relative ``--soft-band-relative``: default 0.005,
+   that of the rows below to 'No configuration'; the main scenario's 0.02 since 986602e, the
+   2 % settling band, in the rows after it), overshoot() the metric's (the
    largest excursion of phi past 0 over |phi0|, capped at 1, ``rollout_loss``'s definition).
    ``--test-case-weight`` a > 0 adds a times both terms from the test case's initial state
    (a diagnostic: the test case then is a training state). The epoch of lowest held-out loss is
@@ -60,6 +63,30 @@ case in training at 1.02 s 0.1 % against 12.0 % at 1.01 s), but not at 1.00 s, a
 case's 2 % settling is one crossing time: it moved from 1.04 to 1.08 s between 60 and 120
 epochs while the held-out loss fell. On the 32 random states every controller above settles faster than
 the LQR on the nominal plant, none unsettled.
+
+Measured after 986602e (seed 0 run of that scenario: its controller trained with
+soft_band_relative 0.02; test case 0.99 s, J + 30 % overshoot 111.1 % in this loop), the time
+loss here ``--soft-band-relative 0.02``; load 1-4 on 2 shared cores:
+  static,  w 0.01,   200 epochs: 0.99 s / 105.2 %   (153 s wall, 95 s CPU; best epoch 130)
+  static,  w 0.015,  200 epochs: 1.03 s /  20.6 %   (179 s, 102 s CPU)
+  static,  w 0.02,   200 epochs: 1.03 s /  15.4 %   (98 s, 87 s CPU)
+  static,  w 0.03,   100 epochs: 1.15 s /   3.4 %   (5 % settling 1.05 s; 109 s, 50 s CPU)
+  history, w 0.005,  120 epochs: 0.98 s / 126.4 %   (194 s, 154 s CPU)
+  history, w 0.01,   120 epochs: 1.01 s /  35.7 %   (285 s, 166 s CPU)
+  history, w 0.015,  120 epochs: 1.02 s /  16.6 %   (159 s, 141 s CPU)
+  history, w 0.015,  200 epochs: 1.04 s /   1.4 %   (238 s, 237 s CPU)
+  history, w 0.0175, 120 epochs: 1.03 s /   4.8 %   (140 s, 140 s CPU; best epoch 87; on the
+           random states faster than the LQR in 91 %, the only row below 100 %)
+  history, w 0.02,   120 epochs: 1.03 s /   0.2 %   (219 s, 163 s CPU; best epoch 62)
+  history, test case in training, w 0.01, 100 epochs: 1.01 s / 12.1 %; w 0.0075: 1.01 s /
+           18.5 %   (116 and 142 s, 115 and 142 s CPU)
+Controls on the same run with the old ``--soft-band-relative 0.005``: static w 0.02, 200 epochs
+1.04 s / 20.1 % (106 s, 96 s CPU); history w 0.02, 120 epochs 1.04 s / 9.1 % (137 s, 136 s CPU).
+Still no configuration meets both: the 2 % band loss lowers the overshoot at a given w and
+settling time (static w 0.02: 15.4 against 20.1 %; history w 0.02: 0.2 against 9.1 %, and
+1.03 against 1.04 s), but the front has not reached 1.00 s: at <= 1.01 s the overshoot stays
+>= 35.7 % (12.1 % with the test case in training), at <= 10 % the test case takes 1.03 s.
+On the 32 random states none of these is unsettled on the nominal plant.
 """
 
 from __future__ import annotations
@@ -400,7 +427,8 @@ def main() -> None:
     out = run / "robust-bench" / "j30" / (args.name or args.controller)
     print(f"run {run}; {args.controller} controller, {args.epochs} epochs, overshoot weights "
           f"{args.weights}, test-case weight {args.test_case_weight:g}, variant time weight "
-          f"{args.variant_time_weight:g}, extra J {args.extra_j}; load average "
+          f"{args.variant_time_weight:g}, extra J {args.extra_j}, soft_band_relative "
+          f"{args.soft_band_relative:g}; load average "
           f"{os.getloadavg()[0]:.1f}")
     members, t_members = _members(s, args, fmu, run)
     print(f"members (nominal, J = {J_HEAVY}, {args.extra_j}): {t_members:.0f} s")
