@@ -256,6 +256,26 @@ def test_a_search_from_a_later_step_trains_the_same_structures_from_there(record
     assert not (tmp_path / "b" / "search-0").exists()
 
 
+def test_a_search_with_the_next_structure_in_a_worker_is_the_same_search(recording, pairs,
+                                                                         tmp_path):
+    # the worker trains on one thread from the same pairs, config and seed: the same bytes; a
+    # structure that meets the target stops the worker and leaves no folder of the next one
+    cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False)
+    runs = {w: search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / f"w{w}",
+                                target=0.0, recording=recording, steps=2, meta=recording.meta,
+                                progress=False, workers=w) for w in (1, 2)}
+    assert [r["error"] for r in runs[2].table] == [r["error"] for r in runs[1].table]
+    assert len(runs[2].table) == 3
+    for step in (0, 1, 2):
+        assert ((tmp_path / "w2" / f"search-{step}" / "imitator.pt").read_bytes()
+                == (tmp_path / "w1" / f"search-{step}" / "imitator.pt").read_bytes())
+    met = search_structure(pairs, cfg, n_sat=1, n_lin=0, out_dir=tmp_path / "met", target=1e-3,
+                           recording=recording, steps=2, meta=recording.meta, progress=False,
+                           workers=2)
+    assert met.met and len(met.table) == 1
+    assert sorted(p.name for p in (tmp_path / "met").iterdir()) == ["search-0"]
+
+
 def test_train_with_search_keeps_the_chosen_network(recording, pairs, tmp_path):
     cfg = dataclasses.replace(SHORT, epochs=3, lbfgs=False, search=True, search_steps=2)
     with pytest.raises(TrainingError, match="fit_imitator"):

@@ -18,6 +18,7 @@ import dataclasses
 import hashlib
 import io
 import json
+import sys
 from pathlib import Path
 from typing import Callable, TypeVar
 
@@ -33,13 +34,31 @@ __all__ = ["save_checkpoint", "read_checkpoint", "read_training_state", "restore
 T = TypeVar("T")
 
 
+def _interned(obj):
+    """``obj`` with every string interned, dicts, lists and tuples rebuilt (an ordered dict keeps
+    its type and torch's ``_metadata``). Pickle writes a string once per object, then refers to
+    it: equal strings that are one object in one process and two in another (a worker's
+    unpickled arguments) would give the same checkpoint other bytes."""
+    if isinstance(obj, str):
+        return sys.intern(obj)
+    if isinstance(obj, dict):
+        out = type(obj)((_interned(k), _interned(v)) for k, v in obj.items())
+        if hasattr(obj, "_metadata"):
+            out._metadata = _interned(obj._metadata)
+        return out
+    if isinstance(obj, (list, tuple)) and type(obj) in (list, tuple):
+        return type(obj)(_interned(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(obj: dict, path: str | Path) -> Path:
-    """Write ``obj`` to ``path`` atomically (a reader never sees half a file)."""
+    """Write ``obj`` to ``path`` atomically (a reader never sees half a file); the same values
+    give the same bytes in any process (``_interned``)."""
     path = Path(path)
     # Through a buffer: torch.save to a file names the archive's root folder after the file, and
     # the temporary's random name would make the same tensors give other bytes.
     buffer = io.BytesIO()
-    torch.save(obj, buffer)
+    torch.save(_interned(obj), buffer)
     write_atomic(path, buffer.getvalue())
     return path
 

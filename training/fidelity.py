@@ -11,6 +11,8 @@ growing structures and judges each by this fidelity.
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -157,9 +159,57 @@ def _evaluate(model, recording, runs: list[int], horizon: float | None) -> dict:
             "horizon_s": (steps if steps is not None else max(len(r.u) for r in selected)) * recording.ts}
 
 
+def _train_structure(args: tuple) -> None:
+    """``train_imitator`` of one structure in a worker process (``_Ahead``); its result is the
+    checkpoint it leaves in its folder."""
+    pairs, cfg, n_sat, n_lin, out_dir, seed, meta = args
+    train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir, seed=seed, meta=meta,
+                   progress=False)
+
+
+class _Ahead:
+    """The search's next structure trained in a second process while the current one trains
+    here: on a structure that misses, the next is ready when it is judged. Each training runs on
+    one thread and depends only on the pairs, the config and the seed, so a worker's checkpoint
+    has the same bytes as one trained here (tests/test_imitator.py), and the search calls
+    ``train_imitator`` on the worker's finished folder, which returns it as is. A next structure
+    not needed (the current one meets the target) is stopped and its folder removed."""
+
+    def __init__(self, workers: int):
+        self.workers, self.running = int(workers), {}
+        if self.workers > 1:
+            import multiprocessing
+            import os
+
+            self.context = multiprocessing.get_context("forkserver" if os.name == "posix"
+                                                       else "spawn")
+
+    def start(self, step: int, args: tuple) -> None:
+        if self.workers < 2 or step in self.running:
+            return
+        process = self.context.Process(target=_train_structure, args=(args,), daemon=True)
+        process.start()
+        self.running[step] = (process, Path(args[4]))
+
+    def wait(self, step: int) -> None:
+        """Until the worker of ``step`` (if any) has ended; a failed one leaves its checkpoint,
+        and the training here takes it up (or raises its error)."""
+        if step in self.running:
+            process, _ = self.running.pop(step)
+            process.join()
+
+    def cancel(self, *, remove: bool) -> None:
+        for process, folder in self.running.values():
+            process.terminate()
+            process.join()
+            if remove:
+                shutil.rmtree(folder, ignore_errors=True)
+        self.running.clear()
+
+
 def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Path, target: float,
                      recording=None, seed: int = 0, meta: dict | None = None, steps: int | None = None,
-                     progress: bool = True) -> SearchResult:
+                     progress: bool = True, workers: int | None = None) -> SearchResult:
     """Step-by-step growth of the hidden part (paper section 3) until the requirement is met.
 
     Starts at ``config.hidden`` or eq. 7 and grows as ``grow_structure`` (width doubled, then a
@@ -169,7 +219,10 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
     ``recording``, the worst free-run NRMSE over states and categories on ``pairs.test_runs`` is
     <= ``target``; without one, the worst one-step NRMSE on the test pairs. Each structure trains
     into ``out_dir/search-<i>``. Returns the table (structure vs test error) and the first result
-    meeting the target, or the best one with ``met`` False.
+    meeting the target, or the best one with ``met`` False. ``workers`` (default: 2 where the
+    machine has two cores) > 1: the next structure trains in a second process meanwhile
+    (``_Ahead``; the same networks and table as one after the other, in less wall time where a
+    structure misses).
     """
     out_dir = Path(out_dir)
     steps = config.search_steps if steps is None else steps
@@ -178,11 +231,26 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
                              n_output=pairs.y_train.shape[1], n_sat=n_sat, n_lin=n_lin).hidden
     criterion = "worst free-run NRMSE on held-out runs" if recording is not None \
         else "worst one-step NRMSE on the test pairs"
+    order = list(range(min(config.search_from, steps), steps + 1))
+    args = {step: (pairs, dataclasses.replace(config, hidden=grow_structure(base, step), search=False),
+                   n_sat, n_lin, out_dir / f"search-{step}", seed, meta) for step in order}
+    ahead = _Ahead(min(2, os.cpu_count() or 1) if workers is None else workers)
+    try:
+        return _search(order, args, ahead, recording, target, criterion, progress)
+    except BaseException:
+        ahead.cancel(remove=False)  # an interrupted worker's checkpoint is resumed next time
+        raise
+
+
+def _search(order, args, ahead: _Ahead, recording, target, criterion, progress) -> SearchResult:
     table, best = [], None
-    for step in range(min(config.search_from, steps), steps + 1):
-        cfg = dataclasses.replace(config, hidden=grow_structure(base, step), search=False)
-        res = train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=out_dir / f"search-{step}",
-                             seed=seed, meta=meta, progress=progress)
+    for i, step in enumerate(order):
+        pairs, cfg, n_sat, n_lin, folder, seed, meta = args[step]
+        ahead.wait(step)
+        if i + 1 < len(order):
+            ahead.start(order[i + 1], args[order[i + 1]])
+        res = train_imitator(pairs, cfg, n_sat=n_sat, n_lin=n_lin, out_dir=folder, seed=seed,
+                             meta=meta, progress=progress)
         row = {"step": step, "structure": res.metrics["structure"], "hidden": list(cfg.hidden),
                "parameters": res.metrics["parameters"], "test_loss": res.metrics["test_loss"],
                "one_step_nrmse_max": max(res.metrics["test_one_step_nrmse"].values()),
@@ -200,6 +268,7 @@ def search_structure(pairs, config, *, n_sat: int, n_lin: int, out_dir: str | Pa
         if best is None or error < best[0]:
             best = (error, res)
         if row["meets"]:
+            ahead.cancel(remove=True)
             return SearchResult(table, res, True, criterion)
     return SearchResult(table, best[1], False, criterion)
 
