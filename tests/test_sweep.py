@@ -154,7 +154,7 @@ def test_dask_two_workers_equal_serial(tmp_path, client):
 def test_figures_drawn_on_the_workers_are_those_drawn_here_and_the_files_the_same(tmp_path, client):
     sc = _scenario(tmp_path, n_variations=24)
     onnx = _onnx_gain(tmp_path / "net.onnx", 2.0)
-    serial = run_sweep(sc, onnx, K_LQR, out_dir=tmp_path / "serial")
+    run_sweep(sc, onnx, K_LQR, out_dir=tmp_path / "serial")
     dask = run_sweep(sc, onnx, K_LQR, client=client, out_dir=tmp_path / "dask")
     assert set(dask.stage_s) == {"runs", "summary", "files", "figures"}
     # the workers draw from the figure view: it must hold all they read
