@@ -265,7 +265,6 @@ def main() -> int:
     both = np.vstack([w_train, w_hold, w_lqr])
     onnx_path = export_controller(result.model, out / "controller.onnx",
                                   input_ranges=[(both.min(0), both.max(0))], dtype="float64",
-                                  tolerance=1e-7,
                                   seed=seed)
 
     t0 = time.perf_counter()
@@ -300,8 +299,11 @@ def main() -> int:
     sn = test["network"]["settling_time"]["2%"]
     best_lqr = min(test["lqr"]["settling_time"]["2%"],
                    figures["deadbeat"]["test_case"]["lqr"]["settling_time"]["2%"])
+    # settling times lie on the sample grid as floats (115 x 0.01 = 1.1500000000000001): the
+    # bound is met on that grid, half a sample of slack
+    grid = 0.5 * plant.ts
     checks = [
-        ("network 2 % settling <= 1.15 s", sn <= 1.15, f"{sn:.3f} s"),
+        ("network 2 % settling <= 1.15 s", sn <= 1.15 + grid, f"{sn:.3f} s"),
         ("<= 0.75 x the observer-LQR's (the better observer)", sn <= 0.75 * best_lqr,
          f"ratio {sn / best_lqr:.3f} (LQR {best_lqr:.3f} s)"),
         (f"{args.n_random} random states, none unsettled (2 %)",

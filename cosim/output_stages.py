@@ -261,7 +261,7 @@ def run_export(ctx, d: Path, meta: dict) -> dict:
     low, high = np.asarray(box["low"]), np.asarray(box["high"])
     export_controller(load_controller(ctx.artifact("controller", "controller.pt")),
                       d / "controller.onnx", units=units, input_ranges=[(low, high)],
-                      seed=s.seed, dtype="float64", tolerance=1e-7)
+                      seed=s.seed, dtype="float64")
     n_y = len(s.plant.outputs)
     export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                           fmi_version=s.export.fmi_version, input_ranges=(low[:n_y], high[:n_y]),
@@ -391,15 +391,9 @@ def _run_tracking_export(ctx, d: Path, meta: dict) -> dict:
     box = json.loads(ctx.artifact("controller", "windows.json").read_text())
     low, high = np.asarray(box["low"]), np.asarray(box["high"])
     r_low, r_high = np.asarray(box["reference_low"]), np.asarray(box["reference_high"])
-    # 1e-6 against torch, not the regulation's 1e-7: the box's windows are no windows of runs
-    # (each sample drawn on its own implies speeds of 1e3 rad/s on the HydraulicDrive, the first
-    # layer's pre-activations reach 1e4), where ONNX's float32 LeakyRelu slope (off by a relative
-    # 2e-8) makes 2.1e-7 of u; on 11856 windows of the recorded runs shifted to random
-    # equilibria the two agree to 5.4e-10. The FMU's parity against onnxruntime stays 1e-12.
     export_controller(load_tracking_controller(ctx.artifact("controller", "controller.pt")),
                       d / "controller.onnx", units=units,
-                      input_ranges=[(low, high), (r_low, r_high)], seed=s.seed, dtype="float64",
-                      tolerance=1e-6)
+                      input_ranges=[(low, high), (r_low, r_high)], seed=s.seed, dtype="float64")
     n_y = len(s.plant.outputs)
     export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                           fmi_version=s.export.fmi_version,

@@ -36,9 +36,8 @@ __all__ = ["STAGE_NAMES", "default_stages", "run_pipeline", "read_run", "run_rec
 STAGE_NAMES = ("record", "imitator", "controller", "certify", "export", "validate", "report")
 # The controller graph in double: the controller FMU and the native validation loop compute it in
 # double, so onnxruntime, the FMU and the validation are the same arithmetic (the two loops agree
-# to 1e-9 on the states). The parity check against torch allows 1e-7, since ONNX holds the
-# LeakyRelu slope as a float32 attribute (0.01 is off by a relative 2e-8 there).
-CONTROLLER_ONNX = {"dtype": "float64", "tolerance": 1e-7}
+# to 1e-9 on the states), checked against torch at the float64 default (1e-12).
+CONTROLLER_ONNX = {"dtype": "float64"}
 
 
 def _plant_inputs(ctx: RunContext) -> dict:

@@ -80,6 +80,36 @@ def check_onnx(data: bytes, reference: list[np.ndarray], inputs: dict[str, np.nd
     return worst
 
 
+def _exact_slopes(model, dtype):
+    """``model`` with every ``nn.LeakyReLU`` exported as ONNX ``PRelu``, its slope a tensor of the
+    graph's ``dtype`` (the same function bit for bit: x if x >= 0 else slope x). Why: the
+    ``LeakyRelu`` operator holds its slope as a float32 attribute (0.01 becomes 0.0099999998, a
+    relative 2.2e-8 on the negative side), which the later layers' weights amplify (1.6e-7 of u
+    on an output-feedback controller of the HydraulicDrive, whose first layer's weights reach
+    640), so torch, onnxruntime and the C generated from the graph were not the same arithmetic
+    in double."""
+    import torch
+    from torch import nn
+
+    class _PRelu(nn.Module):
+        def __init__(self, slope: float):
+            super().__init__()
+            self.register_buffer("slope", torch.tensor([slope], dtype=dtype))
+
+        def forward(self, x):
+            return nn.functional.prelu(x, self.slope)
+
+    def replace(module):
+        for name, child in list(module.named_children()):
+            if isinstance(child, nn.LeakyReLU):
+                setattr(module, name, _PRelu(child.negative_slope))
+            else:
+                replace(child)
+
+    replace(model)
+    return model
+
+
 def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_names: Sequence[str],
                 input_ranges: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
                 input_dims: Sequence[int] | None = None, metadata: dict | None = None,
@@ -131,7 +161,7 @@ def export_onnx(model, path: str | Path, *, input_names: Sequence[str], output_n
         raise ExportError(f"the model returns {len(reference)} outputs, {len(output_names)} names given")
 
     tdt = torch.float32 if dtype == "float32" else torch.float64
-    graph_model = copy.deepcopy(model).to(tdt).eval()
+    graph_model = _exact_slopes(copy.deepcopy(model).to(tdt).eval(), tdt)
     dummy = tuple(torch.as_tensor(x[:2], dtype=tdt) for x in samples)
     axes = {name: {0: "batch"} for name in (*input_names, *output_names)}
     buf = io.BytesIO()

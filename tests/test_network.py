@@ -107,6 +107,34 @@ def test_generic_module_with_several_inputs_and_outputs(tmp_path):
     assert props["cosim.kind"] == '"test"' and "cosim.check" in props
 
 
+def test_leaky_relu_slope_exact_in_a_double_graph(tmp_path):
+    """A leaky-ReLU network with large first-layer weights (an output-feedback controller's reach
+    640): ONNX's LeakyRelu would hold the slope 0.01 as a float32 attribute (a relative 2.2e-8 off
+    on the negative side, amplified by the weights after it); exported as PRelu with a double
+    slope the graph is the module's arithmetic."""
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Linear(8, 24), nn.LeakyReLU(0.01), nn.Linear(24, 8),
+                          nn.LeakyReLU(0.01), nn.Linear(8, 1)).double()
+    with torch.no_grad():
+        model[0].weight.mul_(600.0)
+        model[2].weight.mul_(50.0)
+    path = export_onnx(model, tmp_path / "leaky.onnx", input_names=("x",), output_names=("y",),
+                       input_ranges=[(-30 * np.ones(8), 30 * np.ones(8))], dtype="float64")
+    ops = [n.op_type for n in onnx.load(str(path)).graph.node]
+    assert "LeakyRelu" not in ops and ops.count("PRelu") == 2
+    x = np.random.default_rng(1).uniform(-30, 30, (2000, 8))
+    _, (y,) = run_onnx(path, {"x": x})
+    with torch.no_grad():
+        ref = model(torch.as_tensor(x)).numpy()
+    # the same operations in double: rounding of sums of about 1e6 only
+    np.testing.assert_allclose(y, ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    # the float32 slope the LeakyRelu operator would have used is visibly off at these weights
+    slope32 = float(np.float32(0.01))
+    h = x @ model[0].weight.detach().numpy().T + model[0].bias.detach().numpy()
+    off = np.where(h >= 0, h, slope32 * h) - np.where(h >= 0, h, 0.01 * h)
+    assert np.abs(off).max() > 1e-6
+
+
 def test_mismatch_is_an_error_and_writes_nothing(tmp_path):
     model = imitator_with_normalization()
     target = tmp_path / "imitator.onnx"
