@@ -111,6 +111,7 @@ def main() -> int:
     from cosim.recording import load_recording, record_excitation
     from cosim.scenario import load_scenario
     from cosim.export.network import export_controller
+    from cosim.output_stages import WINDOW_ONNX
     from cosim.training.imitator import limit_threads
     from cosim.training.output_feedback import search_order, train_output_controller
 
@@ -264,8 +265,8 @@ def main() -> int:
           f"training {result.train_time_s:.0f} s")
     both = np.vstack([w_train, w_hold, w_lqr])
     onnx_path = export_controller(result.model, out / "controller.onnx",
-                                  input_ranges=[(both.min(0), both.max(0))], dtype="float64",
-                                  seed=seed)
+                                  input_ranges=[(both.min(0), both.max(0))], seed=seed,
+                                  **WINDOW_ONNX)
 
     t0 = time.perf_counter()
     validation = dataclasses.replace(sc.validation, n_random=args.n_random)

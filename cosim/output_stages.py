@@ -32,8 +32,16 @@ from cosim.errors import ScenarioError
 from cosim.output_feedback import (ObserverLQR, draw_windows, start_plant, trace_windows,
                                    window_coordinates, window_gain)
 
-__all__ = ["window_order", "record_inputs", "add_closed_loop_runs", "run_imitator",
-           "run_controller", "run_certify", "run_export", "run_validate"]
+__all__ = ["WINDOW_ONNX", "window_order", "record_inputs", "add_closed_loop_runs",
+           "run_imitator", "run_controller", "run_certify", "run_export", "run_validate"]
+
+# A window controller's graph in double, checked against torch at 1e-10 rather than the float64
+# default 1e-12: the check draws each window column on its own over the windows' box, which
+# implies speeds far beyond any run (1e3 rad/s on the HydraulicDrive), so the first layer's
+# pre-activations reach 1e4-1e5 and torch's and onnxruntime's double sums round differently
+# there (measured 2.4e-13 of u on seed 2's controller, 1.3e-14 on the tracking one); a real
+# mismatch is far larger (the float32 LeakyRelu slope was 1.6e-7).
+WINDOW_ONNX = {"dtype": "float64", "tolerance": 1e-10}
 
 
 def window_order(ctx) -> int:
@@ -261,7 +269,7 @@ def run_export(ctx, d: Path, meta: dict) -> dict:
     low, high = np.asarray(box["low"]), np.asarray(box["high"])
     export_controller(load_controller(ctx.artifact("controller", "controller.pt")),
                       d / "controller.onnx", units=units, input_ranges=[(low, high)],
-                      seed=s.seed, dtype="float64")
+                      seed=s.seed, **WINDOW_ONNX)
     n_y = len(s.plant.outputs)
     export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                           fmi_version=s.export.fmi_version, input_ranges=(low[:n_y], high[:n_y]),
@@ -393,7 +401,7 @@ def _run_tracking_export(ctx, d: Path, meta: dict) -> dict:
     r_low, r_high = np.asarray(box["reference_low"]), np.asarray(box["reference_high"])
     export_controller(load_tracking_controller(ctx.artifact("controller", "controller.pt")),
                       d / "controller.onnx", units=units,
-                      input_ranges=[(low, high), (r_low, r_high)], seed=s.seed, dtype="float64")
+                      input_ranges=[(low, high), (r_low, r_high)], seed=s.seed, **WINDOW_ONNX)
     n_y = len(s.plant.outputs)
     export_controller_fmu(d / "controller.onnx", d / "NeuralController.fmu",
                           fmi_version=s.export.fmi_version,
