@@ -88,21 +88,12 @@ def _exact_slopes(model, dtype):
     on an output-feedback controller of the HydraulicDrive, whose first layer's weights reach
     640), so torch, onnxruntime and the C generated from the graph were not the same arithmetic
     in double."""
-    import torch
     from torch import nn
-
-    class _PRelu(nn.Module):
-        def __init__(self, slope: float):
-            super().__init__()
-            self.register_buffer("slope", torch.tensor([slope], dtype=dtype))
-
-        def forward(self, x):
-            return nn.functional.prelu(x, self.slope)
 
     def replace(module):
         for name, child in list(module.named_children()):
             if isinstance(child, nn.LeakyReLU):
-                setattr(module, name, _PRelu(child.negative_slope))
+                setattr(module, name, nn.PReLU(init=child.negative_slope, dtype=dtype))
             else:
                 replace(child)
 
